@@ -1,0 +1,26 @@
+# Two commands do all set-up on a fresh machine:
+#   make demo   -> builds .venv, flies a real 1-vs-1 match through MAVSDK, writes logs/*.mcap and an .rrd
+#   make test   -> builds .venv, runs the test suite
+VENV ?= .venv
+PY := $(VENV)/bin/python
+MISSION ?= missions/one_vs_one.toml
+
+.PHONY: demo test bench clean-venv
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install -e '.[test]'
+	touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/sitl-peg run $(MISSION) --log-dir logs/ --save-rrd
+
+test: $(VENV)/.installed
+	$(VENV)/bin/python -m pytest -q
+
+bench: $(VENV)/.installed
+	for a in vehicle guidance match log; do $(VENV)/bin/sitl-peg bench $$a; done
+
+clean-venv:
+	rm -rf $(VENV)
