@@ -1,0 +1,305 @@
+"""The onboard MPC problem definition shared by every MPC-style guidance law (Clarabel SOCP, QP and NMPC
+baselines): vehicle limits, tuning, and the discretised 3-DoF translational model.
+
+Model (per vehicle, NED, SI): state x = (r, v), input u = commanded specific thrust (thrust / mass, m/s^2,
+NED), ``r_dot = v``, ``v_dot = u + g e3``. Hover is ``u = -g e3``.
+
+Thrust limits as in thesis Problem 1/2 (lossless convexification with the slack Gamma):
+``||u_k|| <= Gamma_k``, ``u_min <= Gamma_k <= u_max`` with ``u_min > 0`` and the tilt cone. The thesis writes
+the tilt cone in a z-*up* frame as ``Gamma cos(theta_max) <= e3' u``; in NED "up" is ``-e3`` so the cone
+here is ``Gamma_k cos(theta_max) <= -e3' u_k``.
+
+Discretisations (``MpcConfig.discretisation``):
+
+- ``"zoh"`` (default): exact zero-order hold of the double integrator. It is the default because it is what
+  the vehicle actually receives: the first input is sent as a setpoint and held until the next replanning,
+  so with the replanning period equal to ``dt_s`` the prediction is exact for the executed input.
+- ``"foh"``: exact first-order hold (input linear between nodes, N+1 input nodes).
+- ``"trapezoidal"``: the thesis's Problem 2 scheme, velocity by the trapezoidal rule and position by the
+  trapezoidal rule with the ``dt^2/12`` end correction. The thesis prints the correction as
+  ``+dt^2/12 (a_{k+1} - a_k)``; the Euler-Maclaurin formula ``int_0^h v = h/2 (v_0 + v_1) - h^2/12 (a_1 - a_0)``
+  has the opposite sign, and only that sign is exact for a linearly varying acceleration (with the printed
+  sign the position error is O(dt^2) per step, see tests). We implement the physically sound sign, written as
+  an implicit two-node constraint; for this model it coincides with the exact first-order hold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.rotations import GRAVITY_MPS2
+
+if TYPE_CHECKING:  # pragma: no cover - import only for type checkers
+    from sitl_peg.airframe import Airframe
+
+FloatArray = NDArray[np.float64]
+DiscretisationKind = Literal["zoh", "foh", "trapezoidal"]
+DISCRETISATIONS: tuple[str, ...] = ("zoh", "foh", "trapezoidal")
+YAW_MODES: tuple[str, ...] = ("velocity", "opponent", "fixed")
+
+GRAVITY_NED_MPS2 = np.array([0.0, 0.0, GRAVITY_MPS2])
+
+
+class GuidanceConfigError(ValueError):
+    """A guidance parameter is missing, unknown, of the wrong type or out of range; the message names it."""
+
+
+def _require(cond: bool, name: str, message: str) -> None:
+    if not cond:
+        raise GuidanceConfigError(f"{name}: {message}")
+
+
+def _finite_positive(name: str, value: float) -> None:
+    _require(isinstance(value, (int, float)) and not isinstance(value, bool), name, f"must be a number, got {value!r}")
+    _require(math.isfinite(float(value)) and float(value) > 0.0, name, f"must be finite and > 0, got {value!r}")
+
+
+def _finite_nonnegative(name: str, value: float) -> None:
+    _require(isinstance(value, (int, float)) and not isinstance(value, bool), name, f"must be a number, got {value!r}")
+    _require(math.isfinite(float(value)) and float(value) >= 0.0, name, f"must be finite and >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class VehicleLimits:
+    """What the guidance may ask of the vehicle (already including control headroom).
+
+    ``u_max_vehicle_mps2`` is the airframe's full specific thrust, used only to normalise the thrust command
+    the way PX4 does (``thrust_normalised = ||u|| / u_max_vehicle``).
+    """
+
+    u_min_mps2: float = 2.0
+    u_max_mps2: float = 17.0
+    max_tilt_rad: float = math.radians(35.0)
+    max_horizontal_speed_mps: float = 10.0
+    max_climb_speed_mps: float = 4.0
+    max_descent_speed_mps: float = 3.0
+    u_max_vehicle_mps2: float = 20.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            _finite_positive(f.name, getattr(self, f.name))
+        _require(self.u_min_mps2 < GRAVITY_MPS2, "u_min_mps2", f"must be below g={GRAVITY_MPS2} so the vehicle can descend")
+        _require(self.u_max_mps2 > GRAVITY_MPS2, "u_max_mps2", f"must exceed g={GRAVITY_MPS2} so the vehicle can hover")
+        _require(self.u_max_mps2 <= self.u_max_vehicle_mps2 * (1 + 1e-9), "u_max_mps2", "must not exceed u_max_vehicle_mps2")
+        _require(self.max_tilt_rad < math.pi / 2, "max_tilt_rad", "must be below pi/2")
+
+    @property
+    def cos_tilt(self) -> float:
+        return math.cos(self.max_tilt_rad)
+
+    @classmethod
+    def from_airframe(cls, airframe: "Airframe", thrust_margin: float = 0.85) -> "VehicleLimits":
+        """Limits from an airframe. ``thrust_margin`` (0, 1] keeps ``1 - margin`` of the full thrust as
+        headroom for the attitude loop (PX4's mixer needs differential thrust to keep rotating the vehicle
+        while guidance saturates the collective)."""
+        _require(0.0 < thrust_margin <= 1.0, "thrust_margin", f"must be in (0, 1], got {thrust_margin!r}")
+        u_full = float(airframe.max_specific_thrust_mps2)
+        return cls(
+            u_min_mps2=float(airframe.min_specific_thrust_mps2),
+            u_max_mps2=thrust_margin * u_full,
+            max_tilt_rad=float(airframe.max_tilt_rad),
+            max_horizontal_speed_mps=float(airframe.max_horizontal_speed_mps),
+            max_climb_speed_mps=float(airframe.max_climb_speed_mps),
+            max_descent_speed_mps=float(airframe.max_descent_speed_mps),
+            u_max_vehicle_mps2=u_full,
+        )
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """Tuning of one MPC problem (one vehicle). Weights are per horizon step.
+
+    ``q_weight`` weights the squared position error (m^2) to the opponent's prediction (thesis Q = q I);
+    ``r_weight`` the squared input change (thesis R = r I), with ``Delta u_0 = u_0 - u_last_applied``.
+    ``gamma_weight`` is a small linear penalty on the thrust slack Gamma (it makes Gamma tight above u_min).
+    Slack weights are exact-penalty weights for the soft volume, speed and keep-out constraints (per metre
+    or m/s of violation, per step) plus a quadratic term to keep the slack small once it is needed.
+    """
+
+    horizon_steps: int = 20
+    dt_s: float = 0.1
+    q_weight: float = 1.0
+    r_weight: float = 0.05
+    gamma_weight: float = 1e-3
+    discretisation: str = "zoh"
+    volume_margin_m: float = 0.5
+    volume_slack_weight: float = 2000.0
+    speed_slack_weight: float = 500.0
+    keepout_slack_weight: float = 2000.0
+    slack_quadratic_weight: float = 50.0
+    time_budget_s: float = 0.05
+    max_solver_iterations: int = 60
+    terminal_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        _require(
+            isinstance(self.horizon_steps, int) and not isinstance(self.horizon_steps, bool),
+            "horizon_steps",
+            f"must be an integer, got {self.horizon_steps!r}",
+        )
+        _require(2 <= self.horizon_steps <= 400, "horizon_steps", f"must be in [2, 400], got {self.horizon_steps}")
+        _finite_positive("dt_s", self.dt_s)
+        _require(self.dt_s <= 2.0, "dt_s", f"must be <= 2 s, got {self.dt_s}")
+        _finite_positive("q_weight", self.q_weight)
+        _finite_positive("r_weight", self.r_weight)
+        _finite_nonnegative("gamma_weight", self.gamma_weight)
+        _finite_nonnegative("volume_margin_m", self.volume_margin_m)
+        for name in ("volume_slack_weight", "speed_slack_weight", "keepout_slack_weight", "slack_quadratic_weight"):
+            _finite_positive(name, getattr(self, name))
+        _finite_positive("time_budget_s", self.time_budget_s)
+        _require(
+            isinstance(self.max_solver_iterations, int) and self.max_solver_iterations >= 5,
+            "max_solver_iterations",
+            f"must be an integer >= 5, got {self.max_solver_iterations!r}",
+        )
+        _finite_positive("terminal_weight", self.terminal_weight)
+        _require(
+            self.discretisation in DISCRETISATIONS,
+            "discretisation",
+            f"must be one of {DISCRETISATIONS}, got {self.discretisation!r}",
+        )
+
+    @property
+    def n_input_nodes(self) -> int:
+        """Number of input nodes: N for zero-order hold, N+1 for the two-node schemes."""
+        return self.horizon_steps + (0 if self.discretisation == "zoh" else 1)
+
+
+@dataclass(frozen=True)
+class Discretisation:
+    """One step of the discretised model as an implicit linear equation
+
+    ``E_next x_{k+1} + E_now x_k + G_now u_k + G_next u_{k+1} = c``
+
+    with x = (r, v). ZOH has ``G_next = 0``. This single form lets the SOCP write every scheme as equality
+    constraints and lets :meth:`propagate` simulate a plan.
+    """
+
+    kind: str
+    dt_s: float
+    E_next: FloatArray = field(repr=False)
+    E_now: FloatArray = field(repr=False)
+    G_now: FloatArray = field(repr=False)
+    G_next: FloatArray = field(repr=False)
+    c: FloatArray = field(repr=False)
+
+    @property
+    def uses_next_input(self) -> bool:
+        return bool(np.any(self.G_next != 0.0))
+
+    def propagate(self, x0: FloatArray, inputs: FloatArray) -> FloatArray:
+        """States (N+1, 6) from x0 and the input nodes ((N, 3) for ZOH, (N+1, 3) otherwise)."""
+        u = np.asarray(inputs, dtype=float)
+        n = u.shape[0] - (1 if self.uses_next_input else 0)
+        solve = np.linalg.inv(self.E_next)
+        X = np.empty((n + 1, 6))
+        X[0] = np.asarray(x0, dtype=float)
+        for k in range(n):
+            u_next = u[k + 1] if self.uses_next_input else np.zeros(3)
+            rhs = self.c - self.E_now @ X[k] - self.G_now @ u[k] - self.G_next @ u_next
+            X[k + 1] = solve @ rhs
+        return X
+
+
+def make_discretisation(kind: str, dt_s: float) -> Discretisation:
+    """The one-step model for ``kind`` in :data:`DISCRETISATIONS` (see module docstring)."""
+    _require(kind in DISCRETISATIONS, "discretisation", f"must be one of {DISCRETISATIONS}, got {kind!r}")
+    _finite_positive("dt_s", dt_s)
+    I3, Z3 = np.eye(3), np.zeros((3, 3))
+    g = GRAVITY_NED_MPS2
+    h = float(dt_s)
+    if kind in ("zoh", "foh"):
+        A = np.block([[I3, h * I3], [Z3, I3]])
+        if kind == "zoh":
+            B0 = np.vstack([0.5 * h * h * I3, h * I3])
+            B1 = np.zeros((6, 3))
+        else:
+            B0 = np.vstack([h * h / 3.0 * I3, 0.5 * h * I3])
+            B1 = np.vstack([h * h / 6.0 * I3, 0.5 * h * I3])
+        c = np.concatenate([0.5 * h * h * g, h * g])
+        return Discretisation(kind, h, np.eye(6), -A, -B0, -B1, c)
+    # Trapezoidal with the Euler-Maclaurin dt^2/12 correction, acceleration a = u + g e3:
+    #   r1 - r0 - h/2 (v0 + v1) - h^2/12 (a0 - a1) = 0
+    #   v1 - v0 - h/2 (a0 + a1)                    = 0
+    E_next = np.block([[I3, -0.5 * h * I3], [Z3, I3]])
+    E_now = np.block([[-I3, -0.5 * h * I3], [Z3, -I3]])
+    G_now = np.vstack([-h * h / 12.0 * I3, -0.5 * h * I3])
+    G_next = np.vstack([h * h / 12.0 * I3, -0.5 * h * I3])
+    # gravity terms: r row: h^2/12 (g - g) = 0; v row: h/2 (g + g) = h g
+    c = np.concatenate([np.zeros(3), h * g])
+    return Discretisation("trapezoidal", h, E_next, E_now, G_now, G_next, c)
+
+
+@dataclass(frozen=True)
+class ConstraintReport:
+    """Largest violation of each constraint over a plan (0 when satisfied); thrust values in m/s^2."""
+
+    thrust_above_max_mps2: float
+    thrust_below_min_mps2: float
+    tilt_excess_rad: float
+    horizontal_speed_excess_mps: float
+    vertical_speed_excess_mps: float
+    volume_breach_m: float
+    dynamics_residual: float
+
+    def worst(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+
+def check_plan(
+    positions_ned_m: FloatArray,
+    velocities_ned_mps: FloatArray,
+    inputs_ned_mps2: FloatArray,
+    limits: VehicleLimits,
+    volume: EngagementVolume,
+    discretisation: Discretisation | None = None,
+) -> ConstraintReport:
+    """Measure how far a plan violates the *original* (non-convex) constraints of thesis Problem 1.
+
+    Checks the states k = 1..N (k = 0 is the measured state, which guidance cannot change) and every input.
+    With ``discretisation`` given, also the residual of the model equations.
+    """
+    r = np.asarray(positions_ned_m, float)
+    v = np.asarray(velocities_ned_mps, float)
+    u = np.asarray(inputs_ned_mps2, float)
+    norm_u = np.linalg.norm(u, axis=1)
+    up = -u[:, 2]
+    tilt = np.arccos(np.clip(up / np.maximum(norm_u, 1e-12), -1.0, 1.0))
+    vh = np.linalg.norm(v[1:, :2], axis=1)
+    vz = v[1:, 2]
+    breach = max((volume.breach_depth_m(p) for p in r[1:]), default=0.0)
+    resid = 0.0
+    if discretisation is not None:
+        X = np.hstack([r, v])
+        resid = float(np.max(np.abs(discretisation.propagate(X[0], u) - X)))
+    return ConstraintReport(
+        thrust_above_max_mps2=float(max(0.0, np.max(norm_u - limits.u_max_mps2))),
+        thrust_below_min_mps2=float(max(0.0, np.max(limits.u_min_mps2 - norm_u))),
+        tilt_excess_rad=float(max(0.0, np.max(tilt - limits.max_tilt_rad))),
+        horizontal_speed_excess_mps=float(max(0.0, np.max(vh - limits.max_horizontal_speed_mps, initial=0.0))),
+        vertical_speed_excess_mps=float(
+            max(0.0, np.max(-vz - limits.max_climb_speed_mps, initial=0.0), np.max(vz - limits.max_descent_speed_mps, initial=0.0))
+        ),
+        volume_breach_m=float(breach),
+        dynamics_residual=resid,
+    )
+
+
+def hover_input() -> FloatArray:
+    """Specific thrust that holds a vehicle still: ``-g e3``."""
+    return -GRAVITY_NED_MPS2.copy()
+
+
+def config_from_mapping(cls: type, values: dict[str, Any], prefix: str = "") -> Any:
+    """Build a frozen config dataclass from a mapping, rejecting unknown keys by name."""
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise GuidanceConfigError(f"{prefix}{unknown[0]}: unknown parameter (known: {', '.join(sorted(names))})")
+    return cls(**values)
