@@ -1,0 +1,392 @@
+"""Thin MAVSDK 4 adapter: one ``Mavsdk`` instance per vehicle, one ``udpin`` connection each.
+
+Design (measured facts in /work/shared/notes/mavsdk-px4.md):
+
+- Telemetry: the native binding's callbacks run on MAVSDK's callback thread. They only assign the newest
+  value into plain attributes (atomic under the GIL), so there is no per-message hop into the event loop
+  and no unbounded queue (notes §8.5). Only status *changes* (mode, armed, in_air, connection) are
+  handed to the loop, to be logged and acted on.
+- Setpoints: the sync ``set_*`` of the native plugin is non-blocking (10-60 µs), so it is called straight
+  from the event loop (notes §9); the asyncio wrapper's executor hop is avoided.
+- Commands (arm, takeoff, offboard start/stop, land, params, geofence) block for up to 2-3 s under loss,
+  so they run in a thread pool, with an explicit retry and overall-timeout policy. A TIMEOUT does not
+  mean "not executed" (notes §5), so every command used here is idempotent at the vehicle.
+- Flight mode is read from telemetry (the heartbeat), never from ``offboard.is_active`` (notes §8.2).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mavsdk.asyncio import Configuration, ComponentType, Mavsdk, System
+from mavsdk.plugins.action import Action
+from mavsdk.plugins.geofence import FenceType, Geofence, GeofenceData, Point, Polygon
+from mavsdk.plugins.offboard import AccelerationNed, Attitude, Offboard, PositionNedYaw, VelocityNedYaw
+from mavsdk.plugins.param import Param
+from mavsdk.plugins.telemetry import FlightMode, Telemetry
+
+from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.link.geo import GeoPoint, ned_to_global
+
+FloatArray = NDArray[np.float64]
+
+# Results worth retrying: the command may simply have been lost or the vehicle was not ready yet.
+_RETRYABLE = {"TIMEOUT", "BUSY", "COMMAND_DENIED", "CONNECTION_ERROR", "NO_SYSTEM", "UNKNOWN", "FAILED"}
+
+
+class VehicleError(RuntimeError):
+    """A vehicle did not do what was asked in time; the message names the vehicle and the step."""
+
+
+@dataclass(frozen=True)
+class CommandPolicy:
+    """Retry policy for blocking MAVSDK commands (wall seconds: this is where a network waits)."""
+
+    attempts: int = 4
+    timeout_s: float = 15.0  # overall budget for one command, including retries
+    backoff_s: float = 0.3
+
+
+@dataclass(frozen=True)
+class TelemetrySnapshot:
+    """The newest telemetry of one vehicle as MAVSDK delivered it, with its arrival time (wall)."""
+
+    position_ned_m: FloatArray
+    velocity_ned_mps: FloatArray
+    attitude_q_wxyz: FloatArray
+    position_wall_s: float  # time.monotonic() when the position arrived; -inf if never
+    vehicle_time_s: float  # the vehicle's own clock from ATTITUDE_QUATERNION (sim time since its boot)
+    flight_mode: str
+    armed: bool
+    in_air: bool
+    connected: bool
+
+
+class MavsdkVehicle:
+    """One vehicle seen through MAVSDK. Create, ``await connect()``, use, ``close()``."""
+
+    def __init__(
+        self,
+        name: str,
+        url: str,
+        executor: Executor | None = None,
+        policy: CommandPolicy = CommandPolicy(),
+        on_status_change: Callable[["MavsdkVehicle", str, Any], None] | None = None,
+    ) -> None:
+        self.name = name
+        self.url = url
+        self.policy = policy
+        self._executor = executor
+        self._on_status_change = on_status_change
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._mavsdk: Mavsdk | None = None
+        self._system: System | None = None
+        self._telemetry: Telemetry | None = None
+        self._action: Action | None = None
+        self._offboard: Offboard | None = None
+        self._param: Param | None = None
+        self._geofence: Geofence | None = None
+        self._subs: list[tuple[Any, str, Any]] = []
+        # latest-value holders (written on MAVSDK's callback thread)
+        self._pos = np.full(3, np.nan)
+        self._vel = np.full(3, np.nan)
+        self._q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._pos_wall_s = -math.inf
+        self._vehicle_time_s = math.nan
+        self.flight_mode = "UNKNOWN"
+        self.armed = False
+        self.in_air = False
+        self.connected = False
+        self.health_ok = False
+        self.armable = False
+        self.status_texts: list[str] = []
+        self.setpoints_sent = 0
+
+    # ------------------------------------------------------------------ connection
+    async def connect(self, timeout_s: float = 20.0) -> None:
+        """Open the connection and wait for the autopilot's heartbeat (VehicleError on timeout)."""
+        self._loop = asyncio.get_running_loop()
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        self._mavsdk = Mavsdk(config)
+        await self._mavsdk.add_any_connection(self.url)
+        system = await self._mavsdk.first_autopilot(timeout_s=timeout_s)
+        if system is None:
+            raise VehicleError(f"vehicle {self.name!r}: no autopilot heartbeat on {self.url} within {timeout_s:.0f} s")
+        self._system = system
+        raw = system._system
+        self._telemetry = Telemetry(raw)
+        self._action = Action(raw)
+        self._offboard = Offboard(raw)
+        self._param = Param(raw)
+        self._geofence = Geofence(raw)
+        self.connected = True
+        self._subscribe()
+
+    def _subscribe(self) -> None:
+        tel = self._telemetry
+        assert tel is not None
+
+        def pos_vel(data: Any, _ud: Any = None) -> None:
+            p, v = data.position, data.velocity
+            self._pos = np.array((p.north_m, p.east_m, p.down_m))
+            self._vel = np.array((v.north_m_s, v.east_m_s, v.down_m_s))
+            self._pos_wall_s = time.monotonic()
+
+        def quat(data: Any, _ud: Any = None) -> None:
+            self._q = np.array((data.w, data.x, data.y, data.z))
+            self._vehicle_time_s = data.timestamp_us * 1e-6
+
+        def mode(data: Any, _ud: Any = None) -> None:
+            self._set_status("flight_mode", FlightMode(data).name)
+
+        def armed(data: Any, _ud: Any = None) -> None:
+            self._set_status("armed", bool(data))
+
+        def in_air(data: Any, _ud: Any = None) -> None:
+            self._set_status("in_air", bool(data))
+
+        def health(data: Any, _ud: Any = None) -> None:
+            self.armable = bool(data.is_armable)
+            self.health_ok = bool(
+                data.is_gyrometer_calibration_ok and data.is_accelerometer_calibration_ok
+                and data.is_magnetometer_calibration_ok and data.is_local_position_ok
+                and data.is_global_position_ok and data.is_home_position_ok
+            )  # fmt: skip
+
+        def status_text(data: Any, _ud: Any = None) -> None:
+            text = f"{getattr(data.type, 'name', data.type)}: {data.text}"
+            self.status_texts.append(text)
+            self._notify("status_text", text)
+
+        for attr, cb in (
+            ("position_velocity_ned", pos_vel),
+            ("attitude_quaternion", quat),
+            ("flight_mode", mode),
+            ("armed", armed),
+            ("in_air", in_air),
+            ("health", health),
+            ("status_text", status_text),
+        ):
+            handle = getattr(tel, f"subscribe_{attr}")(cb)
+            self._subs.append((tel, attr, handle))
+
+        def conn(connected: bool, _ud: Any = None) -> None:
+            self._set_status("connected", bool(connected))
+
+        assert self._system is not None
+        handle = self._system._system.subscribe_is_connected(conn)
+        self._subs.append((self._system._system, "is_connected", handle))
+
+    def _set_status(self, key: str, value: Any) -> None:
+        if getattr(self, key) == value:
+            return
+        setattr(self, key, value)
+        self._notify(key, value)
+
+    def _notify(self, key: str, value: Any) -> None:
+        if self._on_status_change is not None and self._loop is not None and not self._loop.is_closed():
+            try:
+                self._loop.call_soon_threadsafe(self._on_status_change, self, key, value)
+            except RuntimeError:  # loop closed while shutting down
+                pass
+
+    # ------------------------------------------------------------------ telemetry
+    def snapshot(self) -> TelemetrySnapshot:
+        return TelemetrySnapshot(
+            position_ned_m=self._pos,
+            velocity_ned_mps=self._vel,
+            attitude_q_wxyz=self._q,
+            position_wall_s=self._pos_wall_s,
+            vehicle_time_s=self._vehicle_time_s,
+            flight_mode=self.flight_mode,
+            armed=self.armed,
+            in_air=self.in_air,
+            connected=self.connected,
+        )
+
+    @property
+    def position_ned_m(self) -> FloatArray:
+        return self._pos
+
+    @property
+    def velocity_ned_mps(self) -> FloatArray:
+        return self._vel
+
+    def telemetry_age_wall_s(self) -> float:
+        return time.monotonic() - self._pos_wall_s
+
+    # ------------------------------------------------------------------ blocking commands
+    async def _run(self, what: str, fn: Callable[[], Any], policy: CommandPolicy | None = None) -> Any:
+        """Run a blocking MAVSDK call in the pool with retries; VehicleError names vehicle and command."""
+        pol = policy or self.policy
+        loop = asyncio.get_running_loop()
+        deadline = time.monotonic() + pol.timeout_s
+        last: BaseException | None = None
+        for attempt in range(1, pol.attempts + 1):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                return await asyncio.wait_for(loop.run_in_executor(self._executor, fn), timeout=remaining)
+            except asyncio.TimeoutError as exc:
+                last = exc
+                break
+            except Exception as exc:  # MAVSDK raises its own *Error types with a .result
+                last = exc
+                result = getattr(getattr(exc, "result", None), "name", "")
+                if result not in _RETRYABLE:
+                    break
+                await asyncio.sleep(pol.backoff_s * attempt)
+        raise VehicleError(f"vehicle {self.name!r}: {what} failed after retries: {last!r}")
+
+    async def wait_until(self, what: str, predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.05) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise VehicleError(f"vehicle {self.name!r}: timed out after {timeout_s:.0f} s waiting for {what}")
+            await asyncio.sleep(poll_s)
+
+    async def wait_healthy(self, timeout_s: float = 30.0) -> None:
+        """Wait for health_all_ok and is_armable (real PX4 SITL needs 10-20 s after boot)."""
+        await self.wait_until("health (health_all_ok and is_armable)", lambda: self.health_ok and self.armable, timeout_s)
+
+    async def set_param_int(self, name: str, value: int) -> None:
+        assert self._param is not None
+        await self._run(f"set parameter {name}={value}", lambda: self._param.set_param_int(name, int(value)))
+
+    async def set_param_float(self, name: str, value: float) -> None:
+        assert self._param is not None
+        await self._run(f"set parameter {name}={value}", lambda: self._param.set_param_float(name, float(value)))
+
+    async def get_param_float(self, name: str) -> float:
+        assert self._param is not None
+        return float(await self._run(f"get parameter {name}", lambda: self._param.get_param_float(name)))
+
+    async def get_param_int(self, name: str) -> int:
+        assert self._param is not None
+        return int(await self._run(f"get parameter {name}", lambda: self._param.get_param_int(name)))
+
+    async def upload_geofence(self, volume: EngagementVolume, home: GeoPoint) -> None:
+        """The volume's horizontal rectangle as an inclusion polygon; its ceiling as GF_MAX_VER_DIST."""
+        assert self._geofence is not None
+        lo, hi = volume.lower, volume.upper
+        corners = [(lo[0], lo[1]), (lo[0], hi[1]), (hi[0], hi[1]), (hi[0], lo[1])]
+        points = []
+        for n, e in corners:
+            lat, lon, _ = ned_to_global(home, float(n), float(e), 0.0)
+            points.append(Point(latitude_deg=lat, longitude_deg=lon))
+        data = GeofenceData(polygons=[Polygon(points=points, fence_type=FenceType.INCLUSION)], circles=[])
+        await self._run("geofence upload", lambda: self._geofence.upload_geofence(data))
+        await self.set_param_float("GF_MAX_VER_DIST", float(-lo[2]))
+
+    async def arm(self, timeout_s: float = 10.0) -> None:
+        assert self._action is not None
+        await self._run("arm", self._action.arm)
+        await self.wait_until("armed telemetry", lambda: self.armed, timeout_s)
+
+    async def takeoff(self, altitude_m: float, timeout_s: float = 30.0, tolerance_m: float = 0.5) -> None:
+        """Take off (vehicle climbs to MIS_TAKEOFF_ALT, set here) and wait until the altitude is reached."""
+        assert self._action is not None
+        await self.set_param_float("MIS_TAKEOFF_ALT", float(altitude_m))
+        await self._run("takeoff", self._action.takeoff)
+        await self.wait_until(
+            f"takeoff to {altitude_m:.1f} m",
+            lambda: self.in_air and -float(self._pos[2]) > altitude_m - tolerance_m,
+            timeout_s,
+        )
+
+    async def start_offboard(self, position_ned_m: Iterable[float], yaw_rad: float = 0.0, timeout_s: float = 10.0) -> None:
+        """Stream a position setpoint first (PX4 needs the stream before the switch), then start offboard
+        and wait until telemetry reports OFFBOARD."""
+        assert self._offboard is not None
+        p = [float(x) for x in position_ned_m]
+        self.send_position(p, yaw_rad)
+        await asyncio.sleep(0.3)
+        self.send_position(p, yaw_rad)
+        await self._run("offboard start", self._offboard.start)
+        await self.wait_until("flight mode OFFBOARD", lambda: self.flight_mode == "OFFBOARD", timeout_s)
+
+    async def stop_offboard(self) -> None:
+        assert self._offboard is not None
+        await self._run("offboard stop", self._offboard.stop, CommandPolicy(attempts=2, timeout_s=5.0))
+
+    async def hold(self) -> None:
+        assert self._action is not None
+        await self._run("hold", self._action.hold, CommandPolicy(attempts=2, timeout_s=5.0))
+
+    async def land(self, timeout_s: float = 60.0, wait: bool = True) -> None:
+        """Land and (if ``wait``) wait until the vehicle reports on ground and disarmed (PX4 auto-disarm)."""
+        assert self._action is not None
+        await self._run("land", self._action.land, CommandPolicy(attempts=3, timeout_s=8.0))
+        if wait:
+            await self.wait_until("landing and auto-disarm", lambda: not self.in_air and not self.armed, timeout_s)
+
+    async def disarm(self) -> None:
+        assert self._action is not None
+        await self._run("disarm", self._action.disarm, CommandPolicy(attempts=2, timeout_s=5.0))
+
+    # ------------------------------------------------------------------ setpoints (non-blocking, on the loop)
+    def send_position(self, position_ned_m: Iterable[float], yaw_rad: float = 0.0) -> None:
+        assert self._offboard is not None
+        n, e, d = (float(x) for x in position_ned_m)
+        self._offboard.set_position_ned(PositionNedYaw(n, e, d, math.degrees(yaw_rad)))
+        self.setpoints_sent += 1
+
+    def send_position_velocity_acceleration(
+        self, position_ned_m: FloatArray, velocity_ned_mps: FloatArray, acceleration_ned_mps2: FloatArray, yaw_rad: float
+    ) -> None:
+        assert self._offboard is not None
+        yaw_deg = math.degrees(yaw_rad)
+        p, v, a = position_ned_m, velocity_ned_mps, acceleration_ned_mps2
+        self._offboard.set_position_velocity_acceleration_ned(
+            PositionNedYaw(float(p[0]), float(p[1]), float(p[2]), yaw_deg),
+            VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw_deg),
+            AccelerationNed(float(a[0]), float(a[1]), float(a[2])),
+        )
+        self.setpoints_sent += 1
+
+    def send_acceleration(self, acceleration_ned_mps2: FloatArray) -> None:
+        assert self._offboard is not None
+        a = acceleration_ned_mps2
+        self._offboard.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
+        self.setpoints_sent += 1
+
+    def send_attitude(self, roll_rad: float, pitch_rad: float, yaw_rad: float, thrust_normalised: float) -> None:
+        assert self._offboard is not None
+        self._offboard.set_attitude(
+            Attitude(math.degrees(roll_rad), math.degrees(pitch_rad), math.degrees(yaw_rad), float(thrust_normalised))
+        )
+        self.setpoints_sent += 1
+
+    # ------------------------------------------------------------------ teardown
+    def close(self) -> None:
+        """Unsubscribe and destroy the Mavsdk instance (stops MAVSDK's setpoint re-sending). Idempotent."""
+        self._on_status_change = None
+        for obj, attr, handle in self._subs:
+            try:
+                getattr(obj, f"unsubscribe_{attr}")(handle)
+            except Exception:
+                pass
+        self._subs.clear()
+        for plugin in (self._offboard, self._action, self._telemetry, self._param, self._geofence):
+            if plugin is not None:
+                try:
+                    plugin.destroy()
+                except Exception:
+                    pass
+        self._offboard = self._action = self._telemetry = self._param = self._geofence = None
+        if self._mavsdk is not None:
+            try:
+                self._mavsdk.destroy()
+            except Exception:
+                pass
+            self._mavsdk = None
+        self.connected = False
