@@ -35,3 +35,14 @@ __all__ = [
     "opponent",
     "scoreboard_from_events",
 ]
+
+from sitl_peg.game.match import (  # noqa: E402
+    BreachReport,
+    Referee,
+    RefereePhase,
+    RefereeUpdate,
+    Reposition,
+    RepositionKind,
+)
+
+__all__ += ["BreachReport", "Referee", "RefereePhase", "RefereeUpdate", "Reposition", "RepositionKind"]
