@@ -92,6 +92,7 @@ MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("side", "string", False),  # "" when the event has no side (e.g. a void game)
         ("detail", "string", False),
         ("t_s", "double", False),
+        ("vehicle", "string", False),  # the breaching vehicle of a breach event, else ""
     ],
     "Breach": [
         ("vehicle", "string", False),

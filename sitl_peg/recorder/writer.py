@@ -30,7 +30,7 @@ import threading
 import time
 import weakref
 from pathlib import Path
-from typing import IO, Any, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -283,9 +283,14 @@ class RunRecorder:
         speed_factor: float,
         software_versions: Mapping[str, str],
         command_line: Sequence[str],
+        scoring_rules: Any = None,
     ) -> None:
         """Everything needed to reproduce the run from the log alone: metadata ``run_info`` plus attachments
-        ``mission.toml`` and ``airframes/<vehicle>.toml`` (``airframes`` maps vehicle name -> airframe TOML text)."""
+        ``mission.toml`` and ``airframes/<vehicle>.toml`` (``airframes`` maps vehicle name -> airframe TOML text).
+
+        ``scoring_rules`` (a :class:`~sitl_peg.game.ScoringRules` or its ``to_dict()``) lets
+        :func:`~sitl_peg.recorder.summary.reconstruct_scoreboard` fold the score events without re-parsing the
+        mission."""
         if not isinstance(mission_toml, str):
             raise RecorderError("mission_toml must be the mission file's text")
         for k, v in airframes.items():
@@ -302,6 +307,9 @@ class RunRecorder:
             "command_line": json.dumps(list(command_line)),
             "mission_toml": mission_toml,
         }
+        if scoring_rules is not None:
+            rules = scoring_rules.to_dict() if hasattr(scoring_rules, "to_dict") else dict(scoring_rules)
+            info["scoring_rules"] = json.dumps(rules, sort_keys=True, default=_json_default)
         ns = self.wall_epoch_ns
         with self._lock:
             if self.closed:
@@ -519,18 +527,33 @@ class RunRecorder:
         )
         self._write("/game/state", msg, t_s)
 
-    def score_event(self, t_s: float, kind: str, side: str | None, detail: str) -> None:
-        """``/game/score_events`` (replayed by :func:`reconstruct_scoreboard`); game/set/match events and voids
-        also appear on ``/events``."""
-        if not isinstance(kind, str) or not kind:
+    def score_event(
+        self, t_s: float, kind: Any, side: Any, detail: str, vehicle: str | None = None
+    ) -> None:
+        """``/game/score_events`` (folded back by :func:`~sitl_peg.recorder.summary.reconstruct_scoreboard`);
+        everything but time-points also appears on ``/events``. ``kind``/``side`` may be strings or the game
+        layer's enums (``ScoreEventKind``, ``Role``)."""
+        kind_s = getattr(kind, "value", kind)
+        side_s = getattr(side, "value", side)
+        if not isinstance(kind_s, str) or not kind_s:
             raise RecorderError(f"kind must be a non-empty string, got {kind!r}")
-        if side is not None and not isinstance(side, str):
+        if side_s is not None and not isinstance(side_s, str):
             raise RecorderError(f"side must be a string or None, got {side!r}")
-        self._write("/game/score_events",
-                    S.ScoreEvent(kind=kind, side=side or "", detail=str(detail), t_s=float(t_s)), t_s)
-        if kind != "time_point":
-            who = f" ({side})" if side else ""
-            self.event(t_s, f"score: {kind}{who} {detail}".rstrip(), "info", "referee")
+        if vehicle is not None:
+            self._vehicle(vehicle)
+        self._write(
+            "/game/score_events",
+            S.ScoreEvent(kind=kind_s, side=side_s or "", detail=str(detail), t_s=float(t_s), vehicle=vehicle or ""),
+            t_s,
+        )
+        if kind_s != "time_point":
+            who = f" ({side_s})" if side_s else ""
+            self.event(t_s, f"score: {kind_s}{who} {detail}".rstrip(), "info", "referee")
+
+    def score_events(self, events: Iterable[Any]) -> None:
+        """Record a batch of the game layer's ``ScoreEvent`` objects (as returned by ``MatchScore``/``Referee``)."""
+        for ev in events:
+            self.score_event(ev.t_s, ev.kind, ev.side, ev.detail, getattr(ev, "vehicle", None))
 
     def breach(self, t_s: float, vehicle: str, depth_m: float, action: str) -> None:
         """``/game/breaches`` and a warning on ``/events``."""
@@ -588,5 +611,23 @@ def _json_default(o: Any) -> Any:
 
 
 def scoreboard_fields(snapshot: Mapping[str, Any]) -> dict[str, Any]:
-    """The flat, plottable GameState fields taken from a scoreboard snapshot (missing keys are left at 0)."""
-    return {}
+    """The flat, plottable GameState fields of a ``MatchScore.snapshot()`` (layout of ``sitl_peg.game.scoring``);
+    keys the snapshot lacks stay at their zero value, and the whole snapshot is kept as JSON anyway."""
+
+    def side_counts(key: str) -> tuple[int, int]:
+        d = snapshot.get(key) or {}
+        if not isinstance(d, Mapping):
+            raise RecorderError(f"snapshot[{key!r}] must map side -> count, got {d!r}")
+        return int(d.get("pursuer", 0)), int(d.get("evader", 0))
+
+    points, games, sets = side_counts("points"), side_counts("games"), side_counts("sets")
+    winner = snapshot.get("winner")
+    return {
+        "set_number": int(snapshot.get("set", 0) or 0),
+        "game_number": int(snapshot.get("game", 0) or 0),
+        "pursuer_time_points": points[0], "evader_time_points": points[1],
+        "pursuer_game_points": games[0], "evader_game_points": games[1],
+        "pursuer_sets": sets[0], "evader_sets": sets[1],
+        "is_over": bool(snapshot.get("is_over", False)),
+        "winner": "" if winner is None else str(getattr(winner, "value", winner)),
+    }

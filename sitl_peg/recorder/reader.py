@@ -1,0 +1,213 @@
+"""Reading flight logs, including damaged ones.
+
+:func:`scan` walks the file record by record (never trusting the footer or summary, which a killed writer never
+wrote), checks every chunk's CRC on its own and skips a bad chunk instead of giving up, and stops cleanly where a
+truncated file ends. :class:`FlightLog` decodes the messages with the protobuf schemas stored in the file itself,
+so any log can be read without this package's schema table.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema, Statistics
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+
+class LogReadError(ValueError):
+    """The file is not an MCAP log at all (as opposed to a damaged one, which is salvaged)."""
+
+
+@dataclass(frozen=True)
+class RawMessage:
+    channel_id: int
+    log_time_ns: int
+    data: bytes
+
+
+@dataclass
+class LogScan:
+    """Everything one pass over the file found, plus what went wrong where."""
+
+    path: Path
+    file_size: int
+    profile: str = ""
+    library: str = ""
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    messages: list[RawMessage] = field(default_factory=list)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+    chunks_ok: int = 0
+    chunks_bad: list[str] = field(default_factory=list)  # one reason per chunk that failed CRC/decompression
+    compression: set[str] = field(default_factory=set)
+    data_end: bool = False
+    footer: bool = False
+    statistics: Statistics | None = None
+    truncated_at: int | None = None  # byte offset of the first unreadable record, None if read to the end
+    error: str | None = None
+
+    @property
+    def intact(self) -> bool:
+        return self.footer and self.data_end and not self.chunks_bad and self.truncated_at is None
+
+    def topic(self, channel_id: int) -> str:
+        return self.channels[channel_id].topic
+
+    def counts_by_topic(self) -> dict[str, int]:
+        counts: dict[str, int] = defaultdict(int)
+        for m in self.messages:
+            counts[self.channels[m.channel_id].topic] += 1
+        return dict(sorted(counts.items()))
+
+
+def scan(path: str | Path) -> LogScan:
+    """Read every record that can be read; never raises for damage (see ``LogScan.error``), only for a file
+    that is missing or not MCAP at all."""
+    p = Path(path)
+    if not p.is_file():
+        raise LogReadError(f"{p}: no such log file")
+    result = LogScan(path=p, file_size=p.stat().st_size)
+    with open(p, "rb") as f:
+        magic = f.read(8)
+        if magic != b"\x89MCAP0\r\n":
+            raise LogReadError(f"{p}: not an MCAP file (bad magic {magic!r})")
+        f.seek(0)
+        reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=False,
+                              record_size_limit=max(result.file_size, 1))
+        last_good = 8
+        try:
+            for record in reader.records:
+                _take(result, record)
+                last_good = f.tell()
+        except (McapError, struct.error, ValueError, EOFError, MemoryError) as e:
+            result.truncated_at = last_good
+            result.error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+    result.messages.sort(key=lambda m: m.log_time_ns)
+    return result
+
+
+def _take(result: LogScan, record: Any) -> None:
+    if isinstance(record, Chunk):
+        try:
+            inner = breakup_chunk(record, validate_crc=True)
+        except Exception as e:  # CRC mismatch, corrupt zstd frame, ...
+            result.chunks_bad.append(f"chunk {record.message_start_time}-{record.message_end_time}: {e}")
+            return
+        result.chunks_ok += 1
+        result.compression.add(record.compression or "none")
+        for r in inner:
+            _take(result, r)
+    elif isinstance(record, Message):
+        result.messages.append(RawMessage(record.channel_id, record.log_time, record.data))
+    elif isinstance(record, Schema):
+        result.schemas[record.id] = record
+    elif isinstance(record, Channel):
+        result.channels.setdefault(record.id, record)
+    elif isinstance(record, Metadata):
+        result.metadata[record.name] = dict(record.metadata)
+    elif isinstance(record, Attachment):
+        result.attachments[record.name] = bytes(record.data)
+    elif isinstance(record, Header):
+        result.profile, result.library = record.profile, record.library
+    elif isinstance(record, DataEnd):
+        result.data_end = True
+    elif isinstance(record, Footer):
+        result.footer = True
+    elif isinstance(record, Statistics):
+        result.statistics = record
+
+
+class _Decoders:
+    """Message classes built from the FileDescriptorSets stored in the log (one private pool per log)."""
+
+    def __init__(self, schemas: dict[int, Schema]) -> None:
+        self._pool = descriptor_pool.DescriptorPool()
+        self._added: set[str] = set()
+        self._classes: dict[int, Any] = {}
+        for sid, schema in schemas.items():
+            if schema.encoding != "protobuf":
+                continue
+            fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+            for fdp in fds.file:
+                if fdp.name not in self._added:
+                    self._pool.Add(fdp)
+                    self._added.add(fdp.name)
+            self._classes[sid] = message_factory.GetMessageClass(self._pool.FindMessageTypeByName(schema.name))
+
+    def decode(self, schema_id: int, data: bytes) -> Any:
+        cls = self._classes.get(schema_id)
+        if cls is None:
+            raise LogReadError(f"schema id {schema_id} is not a protobuf schema in this log")
+        return cls.FromString(data)
+
+
+class FlightLog:
+    """A decoded flight log. ``messages(topic)`` gives ``[(t_s, message)]`` in time order, with ``t_s`` the sim
+    time (log time minus the run's ``wall_epoch_ns``)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.scan = scan(path)
+        self.path = self.scan.path
+        info = self.scan.metadata.get("run_info", {})
+        if "wall_epoch_ns" in info:
+            self.wall_epoch_ns = int(info["wall_epoch_ns"])
+        else:  # a log cut before run info: fall back to the first message (the writer's t=0 /tf record)
+            self.wall_epoch_ns = self.scan.messages[0].log_time_ns if self.scan.messages else 0
+        self._decoders = _Decoders(self.scan.schemas)
+        self._by_topic: dict[str, list[RawMessage]] = defaultdict(list)
+        for m in self.scan.messages:
+            ch = self.scan.channels.get(m.channel_id)
+            if ch is not None:
+                self._by_topic[ch.topic].append(m)
+        self._cache: dict[str, list[tuple[float, Any]]] = {}
+
+    @property
+    def run_info(self) -> dict[str, str]:
+        return dict(self.scan.metadata.get("run_info", {}))
+
+    @property
+    def result(self) -> dict[str, Any] | None:
+        meta = self.scan.metadata.get("result")
+        return json.loads(meta["result_json"]) if meta and "result_json" in meta else None
+
+    def topics(self) -> dict[str, int]:
+        return {t: len(v) for t, v in sorted(self._by_topic.items())}
+
+    def schema_name(self, topic: str) -> str:
+        msgs = self._by_topic.get(topic)
+        for ch in self.scan.channels.values():
+            if ch.topic == topic:
+                return self.scan.schemas[ch.schema_id].name
+        raise KeyError(f"{topic} not in log" if not msgs else topic)
+
+    def vehicles(self) -> list[str]:
+        """Vehicle names, from topics ``/<vehicle>/...`` (excluding ``/game`` and ``/events``)."""
+        names = {t.split("/")[1] for t in self._by_topic if t.count("/") >= 2 and not t.startswith("/game/")}
+        return sorted(names)
+
+    def t_s(self, log_time_ns: int) -> float:
+        return (log_time_ns - self.wall_epoch_ns) * 1e-9
+
+    def messages(self, topic: str) -> list[tuple[float, Any]]:
+        cached = self._cache.get(topic)
+        if cached is not None:
+            return cached
+        out = []
+        for m in self._by_topic.get(topic, []):
+            ch = self.scan.channels[m.channel_id]
+            out.append((self.t_s(m.log_time_ns), self._decoders.decode(ch.schema_id, m.data)))
+        self._cache[topic] = out
+        return out
+
+    def iter_all(self) -> Iterator[tuple[str, float, Any]]:
+        for m in self.scan.messages:
+            ch = self.scan.channels[m.channel_id]
+            yield ch.topic, self.t_s(m.log_time_ns), self._decoders.decode(ch.schema_id, m.data)
