@@ -1,0 +1,717 @@
+"""Mission files (TOML): schema, validation, overrides, and the random start positions of every set.
+
+A mission declares the engagement volume around a home location, the vehicles (airframe, role, guidance),
+the scoring rules (:class:`sitl_peg.game.ScoringRules`), rates, time limits, the start-position
+distribution and the breach rule. :func:`load_mission` validates everything before anything starts; every
+problem raises :class:`MissionError` naming the file, the field path (``vehicles[1].guidance.level_k``)
+and the reason.
+
+Schema (``*`` = required; the rest defaults as shown)::
+
+    [mission]             name*, description = "", seed* (int >= 0)
+    [home]                lat_deg*, lon_deg*, alt_m_amsl*
+    [volume]              min_ned_m*, max_ned_m* (3 numbers each; the box must lie at or above home: max z <= 0)
+    [scoring]             time_point_period_s*, capture_radius_m*, time_points_per_game*, set_win_lead = 2,
+                          set_win_games = 3, sets_per_match = 5, sets_to_win_match = 3,
+                          after_match_decided = "stop" | "play_out"
+    [rates]               control_hz = 10, setpoint_hz = 50 (>= control_hz), telemetry_hz = 50
+    [limits]              game_time_limit_s, match_time_limit_s (absent = no limit), takeoff_timeout_s = 30,
+                          reposition_timeout_s = 30
+    [initial_conditions]  margin_m = 1.0, min_separation_m = 1.0, min_pursuer_evader_distance_m = 0,
+                          resample = "per_set" | "per_game", max_attempts = 10000
+    [breach]              rule = "game_point_to_opponent" | "time_points_penalty" | "ignore",
+                          penalty_time_points = 0, applies_to = "all" | "pursuers" | "evader",
+                          tolerance_m = 0, rearm_margin_m = 0.1
+    [[vehicles]]          name*, role* ("pursuer" | "evader"), airframe* (file name, see below)
+    [vehicles.guidance]   kind*, then the guidance's own parameters (checked by the guidance factory)
+
+Airframe paths are tried relative to the mission file's folder, then the repository's ``vehicle_models/``,
+then the repository root. Exactly one evader, at least one pursuer, unique names.
+
+Start positions (thesis 4.1: random at the start of every set, inside the PEG hall): uniform in the volume
+shrunk by ``margin_m``, every pair at least ``min_separation_m`` apart and every pursuer at least
+``min_pursuer_evader_distance_m`` from the evader, by rejection sampling. Seeded from ``(seed, set_index)``
+(``resample = "per_set"``: every game of a set restarts from the set's positions) or
+``(seed, set_index, game_index)`` (``"per_game"``). A mission only loads if every set of the match can be
+placed within ``max_attempts``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_peg.game.match import Referee
+from sitl_peg.game.scoring import ScoringRules, ScoringRulesError
+from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance.base import Role
+
+FloatArray = NDArray[np.float64]
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+VEHICLE_MODELS_DIR = REPO_ROOT / "vehicle_models"
+MISSIONS_DIR = REPO_ROOT / "missions"
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # used in file names and log topics
+_KEY_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+_REQUIRED = object()
+
+
+class MissionError(ValueError):
+    """A wrong mission: ``source`` (file), ``field`` (path such as ``vehicles[1].guidance.level_k``), ``reason``."""
+
+    def __init__(self, source: str, field: str, reason: str) -> None:
+        super().__init__(f"{source}: {field}: {reason}" if field else f"{source}: {reason}")
+        self.source = source
+        self.field = field
+        self.reason = reason
+
+
+# ----- the mission ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Home:
+    """Geodetic origin of the local NED frame (the vehicles' home)."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m_amsl: float
+
+
+@dataclass(frozen=True)
+class Rates:
+    control_hz: float = 10.0  # replanning rate of every guidance agent
+    setpoint_hz: float = 50.0  # offboard setpoint stream
+    telemetry_hz: float = 50.0  # requested telemetry rate
+
+
+@dataclass(frozen=True)
+class Limits:
+    game_time_limit_s: float | None = None
+    match_time_limit_s: float | None = None
+    takeoff_timeout_s: float = 30.0
+    reposition_timeout_s: float = 30.0
+
+
+@dataclass(frozen=True)
+class InitialConditions:
+    margin_m: float = 1.0
+    min_separation_m: float = 1.0
+    min_pursuer_evader_distance_m: float = 0.0
+    resample: str = "per_set"  # "per_set" | "per_game"
+    max_attempts: int = 10000
+
+
+@dataclass(frozen=True)
+class GuidanceSpec:
+    """Which guidance law flies the vehicle and its parameters, as written (the factory validates them)."""
+
+    kind: str
+    params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    name: str
+    role: Role
+    airframe_file: str  # as written in the mission
+    airframe_path: Path  # resolved
+    guidance: GuidanceSpec
+    airframe: Any = field(default=None, compare=False, repr=False)  # sitl_peg.airframe.Airframe
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    description: str
+    seed: int
+    home: Home
+    volume: EngagementVolume
+    scoring: ScoringRules
+    rates: Rates
+    limits: Limits
+    initial_conditions: InitialConditions
+    vehicles: tuple[VehicleSpec, ...]
+    source: str = field(default="<mapping>", compare=False)
+    base_dir: Path = field(default=MISSIONS_DIR, compare=False)
+    source_text: str | None = field(default=None, compare=False, repr=False)  # the file as read
+
+    @property
+    def roles(self) -> dict[str, Role]:
+        """Vehicle name -> role, in mission order."""
+        return {v.name: v.role for v in self.vehicles}
+
+    @property
+    def evader(self) -> VehicleSpec:
+        return next(v for v in self.vehicles if v.role is Role.EVADER)
+
+    @property
+    def pursuers(self) -> tuple[VehicleSpec, ...]:
+        return tuple(v for v in self.vehicles if v.role is Role.PURSUER)
+
+    def vehicle(self, name: str) -> VehicleSpec:
+        for v in self.vehicles:
+            if v.name == name:
+                return v
+        raise KeyError(f"no vehicle {name!r} in mission {self.name!r}; vehicles: {[v.name for v in self.vehicles]}")
+
+    def make_referee(self) -> Referee:
+        """A fresh :class:`~sitl_peg.game.match.Referee` for this mission's rules, volume and roles."""
+        return Referee(self.scoring, self.volume, self.roles)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The mission as a TOML-shaped dict with every default written out (absent = no limit)."""
+        rules = self.scoring
+        d: dict[str, Any] = {
+            "mission": {"name": self.name, "description": self.description, "seed": self.seed},
+            "home": {"lat_deg": self.home.lat_deg, "lon_deg": self.home.lon_deg, "alt_m_amsl": self.home.alt_m_amsl},
+            "volume": {"min_ned_m": list(map(float, self.volume.min_ned_m)), "max_ned_m": list(map(float, self.volume.max_ned_m))},
+            "scoring": {k: getattr(rules, k) for k in _SCORING_KEYS},
+            "rates": {"control_hz": self.rates.control_hz, "setpoint_hz": self.rates.setpoint_hz, "telemetry_hz": self.rates.telemetry_hz},
+            "limits": {
+                k: v
+                for k, v in (
+                    ("game_time_limit_s", self.limits.game_time_limit_s),
+                    ("match_time_limit_s", self.limits.match_time_limit_s),
+                    ("takeoff_timeout_s", self.limits.takeoff_timeout_s),
+                    ("reposition_timeout_s", self.limits.reposition_timeout_s),
+                )
+                if v is not None
+            },
+            "initial_conditions": {
+                "margin_m": self.initial_conditions.margin_m,
+                "min_separation_m": self.initial_conditions.min_separation_m,
+                "min_pursuer_evader_distance_m": self.initial_conditions.min_pursuer_evader_distance_m,
+                "resample": self.initial_conditions.resample,
+                "max_attempts": self.initial_conditions.max_attempts,
+            },
+            "breach": {toml_key: getattr(rules, attr) for toml_key, attr in _BREACH_KEYS.items()},
+            "vehicles": [
+                {
+                    "name": v.name,
+                    "role": v.role.value,
+                    "airframe": v.airframe_file,
+                    "guidance": {"kind": v.guidance.kind, **_thaw(v.guidance.params)},
+                }
+                for v in self.vehicles
+            ],
+        }
+        for table in ("scoring", "breach"):
+            d[table] = {k: (v.value if hasattr(v, "value") else v) for k, v in d[table].items()}
+        return d
+
+    def to_toml(self) -> str:
+        """TOML text that loads back to an equal mission (for logs: a run is reproducible from it)."""
+        header = f"# sitl-peg mission {self.name!r} (resolved from {self.source})\n"
+        return header + dumps_toml(self.to_dict())
+
+    def with_overrides(self, seed: int | None = None, values: Mapping[str, Any] | None = None) -> Mission:
+        """A re-validated copy with ``seed`` and/or field paths replaced, e.g.
+        ``{"scoring.time_points_per_game": 10, "vehicles[0].guidance.level_k": 2}``."""
+        d = self.to_dict()
+        changes: dict[str, Any] = dict(values or {})
+        if seed is not None:
+            changes["mission.seed"] = seed
+        for path, value in changes.items():
+            _set_path(d, path, value, self.source)
+        return parse_mission(d, source=f"{self.source} (overridden: {', '.join(changes)})", base_dir=self.base_dir)
+
+
+_SCORING_KEYS = (
+    "time_point_period_s",
+    "capture_radius_m",
+    "time_points_per_game",
+    "set_win_lead",
+    "set_win_games",
+    "sets_per_match",
+    "sets_to_win_match",
+    "after_match_decided",
+)
+_BREACH_KEYS = {  # TOML key in [breach] -> ScoringRules attribute
+    "rule": "breach_rule",
+    "penalty_time_points": "breach_penalty_time_points",
+    "applies_to": "breach_applies_to",
+    "tolerance_m": "breach_tolerance_m",
+    "rearm_margin_m": "breach_rearm_margin_m",
+}
+_RULES_FIELD_TO_PATH = {
+    **{k: f"scoring.{k}" for k in _SCORING_KEYS},
+    **{attr: f"breach.{k}" for k, attr in _BREACH_KEYS.items()},
+    "game_time_limit_s": "limits.game_time_limit_s",
+    "match_time_limit_s": "limits.match_time_limit_s",
+}
+
+
+def _thaw(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {k: _thaw(v) for k, v in value.items()}
+    if isinstance(value, tuple):
+        return [_thaw(v) for v in value]
+    return value
+
+
+def _freeze(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return MappingProxyType({k: _freeze(v) for k, v in value.items()})
+    if isinstance(value, list):
+        return tuple(_freeze(v) for v in value)
+    return value
+
+
+# ----- reading -----------------------------------------------------------------------------------------
+class _Table:
+    """One TOML table being read: typed getters that name the field path, and an unknown-key check."""
+
+    def __init__(self, data: Any, path: str, source: str) -> None:
+        if not isinstance(data, Mapping):
+            raise MissionError(source, path, f"must be a table, got {type(data).__name__}")
+        self.data, self.path, self.source = data, path, source
+        self.seen: set[str] = set()
+
+    def fail(self, key: str, reason: str) -> MissionError:
+        return MissionError(self.source, f"{self.path}.{key}" if self.path else key, reason)
+
+    def raw(self, key: str, default: Any = _REQUIRED) -> Any:
+        self.seen.add(key)
+        if key not in self.data:
+            if default is _REQUIRED:
+                raise self.fail(key, "is missing")
+            return default
+        return self.data[key]
+
+    def number(
+        self, key: str, default: Any = _REQUIRED, *, lo: float | None = None, hi: float | None = None,
+        lo_open: bool = False,
+    ) -> Any:
+        v = self.raw(key, default)
+        if v is None or (v is default and key not in self.data):
+            return v
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise self.fail(key, f"must be a number, got {v!r}")
+        if not math.isfinite(v):
+            raise self.fail(key, f"must be finite, got {v!r}")
+        if lo is not None and (v < lo or (lo_open and v == lo)):
+            raise self.fail(key, f"must be {'>' if lo_open else '>='} {lo}, got {v!r}")
+        if hi is not None and v > hi:
+            raise self.fail(key, f"must be <= {hi}, got {v!r}")
+        return float(v)
+
+    def integer(self, key: str, default: Any = _REQUIRED, *, lo: int | None = None) -> Any:
+        v = self.raw(key, default)
+        if v is default and key not in self.data:
+            return v
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.fail(key, f"must be an integer, got {v!r}")
+        if lo is not None and v < lo:
+            raise self.fail(key, f"must be >= {lo}, got {v!r}")
+        return v
+
+    def string(self, key: str, default: Any = _REQUIRED, *, choices: tuple[str, ...] | None = None) -> Any:
+        v = self.raw(key, default)
+        if not isinstance(v, str):
+            raise self.fail(key, f"must be a string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise self.fail(key, f"must be one of {', '.join(map(repr, choices))}, got {v!r}")
+        return v
+
+    def vec3(self, key: str) -> tuple[float, float, float]:
+        v = self.raw(key)
+        if not isinstance(v, list) or len(v) != 3:
+            raise self.fail(key, f"must be a list of 3 numbers, got {v!r}")
+        for i, x in enumerate(v):
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+                raise self.fail(f"{key}[{i}]", f"must be a finite number, got {x!r}")
+        return (float(v[0]), float(v[1]), float(v[2]))
+
+    def table(self, key: str, *, required: bool = True) -> _Table:
+        v = self.raw(key, _REQUIRED if required else {})
+        return _Table(v, f"{self.path}.{key}" if self.path else key, self.source)
+
+    def done(self) -> None:
+        unknown = [k for k in self.data if k not in self.seen]
+        if unknown:
+            known = ", ".join(sorted(self.seen))
+            raise self.fail(str(unknown[0]), f"unknown key (known here: {known})")
+
+
+def load_mission(path: str | Path, *, check_guidance: bool = True) -> Mission:
+    """Read and validate a mission file. ``check_guidance`` also builds every vehicle's guidance through
+    ``sitl_peg.guidance.build_guidance`` (when available) so that bad guidance parameters are reported here."""
+    p = Path(path)
+    source = str(p)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MissionError(source, "", "mission file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MissionError(source, "", f"cannot read mission file ({exc})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise MissionError(source, "", f"not valid TOML ({exc})") from None
+    return parse_mission(data, source=source, base_dir=p.resolve().parent, check_guidance=check_guidance,
+                         source_text=text)
+
+
+def parse_mission(
+    data: Mapping[str, Any],
+    *,
+    source: str = "<mapping>",
+    base_dir: str | Path | None = None,
+    check_guidance: bool = True,
+    source_text: str | None = None,
+) -> Mission:
+    """Validate a TOML-shaped mapping (e.g. written by a test or a Monte Carlo campaign) into a Mission."""
+    base = Path(base_dir) if base_dir is not None else MISSIONS_DIR
+    top = _Table(data, "", source)
+
+    m = top.table("mission")
+    name = m.string("name")
+    if not _NAME_RE.match(name):
+        raise m.fail("name", f"must be letters, digits, '_', '-' or '.' (it names log files), got {name!r}")
+    description = m.string("description", "")
+    seed = m.integer("seed", lo=0)
+    m.done()
+
+    h = top.table("home")
+    home = Home(
+        lat_deg=h.number("lat_deg", lo=-90.0, hi=90.0),
+        lon_deg=h.number("lon_deg", lo=-180.0, hi=180.0),
+        alt_m_amsl=h.number("alt_m_amsl", lo=-500.0, hi=9000.0),
+    )
+    h.done()
+
+    vt = top.table("volume")
+    lo_ned, hi_ned = vt.vec3("min_ned_m"), vt.vec3("max_ned_m")
+    vt.done()
+    for axis, (a, b) in enumerate(zip(lo_ned, hi_ned)):
+        if b <= a:
+            raise vt.fail("max_ned_m", f"axis {'NED'[axis]}: max {b} must exceed min {a}")
+    if hi_ned[2] > 0.0:
+        raise vt.fail("max_ned_m", f"z max {hi_ned[2]} is below home (NED z is down): the box must have max z <= 0")
+    volume = EngagementVolume(lo_ned, hi_ned)
+
+    sc = top.table("scoring")
+    scoring_kwargs: dict[str, Any] = {
+        "time_point_period_s": sc.number("time_point_period_s"),
+        "capture_radius_m": sc.number("capture_radius_m"),
+        "time_points_per_game": sc.integer("time_points_per_game"),
+        "set_win_lead": sc.integer("set_win_lead", 2),
+        "set_win_games": sc.integer("set_win_games", 3),
+        "sets_per_match": sc.integer("sets_per_match", 5),
+        "sets_to_win_match": sc.integer("sets_to_win_match", 3),
+        "after_match_decided": sc.string("after_match_decided", "stop"),
+    }
+    sc.done()
+
+    rt = top.table("rates", required=False)
+    rates = Rates(
+        control_hz=rt.number("control_hz", 10.0, lo=0.0, hi=1000.0, lo_open=True),
+        setpoint_hz=rt.number("setpoint_hz", 50.0, lo=0.0, hi=1000.0, lo_open=True),
+        telemetry_hz=rt.number("telemetry_hz", 50.0, lo=0.0, hi=1000.0, lo_open=True),
+    )
+    rt.done()
+    if rates.setpoint_hz < rates.control_hz:
+        raise rt.fail("setpoint_hz", f"{rates.setpoint_hz} Hz must be >= control_hz ({rates.control_hz} Hz)")
+
+    lt = top.table("limits", required=False)
+    limits = Limits(
+        game_time_limit_s=lt.number("game_time_limit_s", None, lo=0.0, lo_open=True),
+        match_time_limit_s=lt.number("match_time_limit_s", None, lo=0.0, lo_open=True),
+        takeoff_timeout_s=lt.number("takeoff_timeout_s", 30.0, lo=0.0, lo_open=True),
+        reposition_timeout_s=lt.number("reposition_timeout_s", 30.0, lo=0.0, lo_open=True),
+    )
+    lt.done()
+
+    bt = top.table("breach", required=False)
+    breach_kwargs = {
+        "breach_rule": bt.string("rule", "game_point_to_opponent"),
+        "breach_penalty_time_points": bt.integer("penalty_time_points", 0),
+        "breach_applies_to": bt.string("applies_to", "all"),
+        "breach_tolerance_m": bt.number("tolerance_m", 0.0),
+        "breach_rearm_margin_m": bt.number("rearm_margin_m", 0.1),
+    }
+    bt.done()
+    try:
+        scoring = ScoringRules(
+            **scoring_kwargs,
+            **breach_kwargs,
+            game_time_limit_s=limits.game_time_limit_s,
+            match_time_limit_s=limits.match_time_limit_s,
+        )
+    except ScoringRulesError as exc:
+        raise MissionError(source, _RULES_FIELD_TO_PATH.get(exc.field, exc.field), exc.reason) from None
+    half_min_side = float(np.min(volume.size_m)) / 2.0
+    if scoring.breach_rearm_margin_m >= half_min_side:
+        raise bt.fail("rearm_margin_m", f"{scoring.breach_rearm_margin_m} m leaves no room inside the volume "
+                      f"(half its smallest side is {half_min_side} m)")
+
+    it = top.table("initial_conditions", required=False)
+    ic = InitialConditions(
+        margin_m=it.number("margin_m", 1.0, lo=0.0),
+        min_separation_m=it.number("min_separation_m", 1.0, lo=0.0),
+        min_pursuer_evader_distance_m=it.number("min_pursuer_evader_distance_m", 0.0, lo=0.0),
+        resample=it.string("resample", "per_set", choices=("per_set", "per_game")),
+        max_attempts=it.integer("max_attempts", 10000, lo=1),
+    )
+    if ic.margin_m >= half_min_side:
+        raise it.fail("margin_m", f"{ic.margin_m} m leaves no room inside the volume (half its smallest side is {half_min_side} m)")
+    inner_diag = float(np.linalg.norm(volume.size_m - 2.0 * ic.margin_m))
+    if ic.min_pursuer_evader_distance_m > inner_diag:
+        raise it.fail("min_pursuer_evader_distance_m",
+                      f"{ic.min_pursuer_evader_distance_m} m exceeds the longest distance inside the start box ({inner_diag:.2f} m)")
+    if ic.min_separation_m > inner_diag:
+        raise it.fail("min_separation_m",
+                      f"{ic.min_separation_m} m exceeds the longest distance inside the start box ({inner_diag:.2f} m)")
+
+    raw_vehicles = top.raw("vehicles")
+    if not isinstance(raw_vehicles, list) or not raw_vehicles:
+        raise MissionError(source, "vehicles", "must be a non-empty array of tables ([[vehicles]])")
+    vehicles = tuple(_parse_vehicle(raw, i, source, base) for i, raw in enumerate(raw_vehicles))
+    names = [v.name for v in vehicles]
+    for i, n in enumerate(names):
+        if n in names[:i]:
+            raise MissionError(source, f"vehicles[{i}].name", f"duplicate vehicle name {n!r}")
+    evaders = [i for i, v in enumerate(vehicles) if v.role is Role.EVADER]
+    if len(evaders) != 1:
+        raise MissionError(source, "vehicles", f"needs exactly one evader, found {len(evaders)}")
+    if len(evaders) == len(vehicles):
+        raise MissionError(source, "vehicles", "needs at least one pursuer, found none")
+    top.done()
+
+    mission = Mission(
+        name=name, description=description, seed=seed, home=home, volume=volume, scoring=scoring, rates=rates,
+        limits=limits, initial_conditions=ic, vehicles=vehicles, source=source, base_dir=base, source_text=source_text,
+    )
+    # Every set of the match must be placeable at this seed (and the first games in "per_game" mode).
+    games = 1 if ic.resample == "per_set" else scoring.set_win_games * 2 - 1
+    for set_index in range(scoring.sets_per_match):
+        for game_index in range(games):
+            sample_initial_positions(mission, set_index, game_index)
+    if check_guidance:
+        _check_guidance(mission)
+    return mission
+
+
+def _parse_vehicle(raw: Any, i: int, source: str, base: Path) -> VehicleSpec:
+    t = _Table(raw, f"vehicles[{i}]", source)
+    name = t.string("name")
+    if not _NAME_RE.match(name):
+        raise t.fail("name", f"must be letters, digits, '_', '-' or '.' (it names log topics), got {name!r}")
+    role = Role(t.string("role", choices=tuple(r.value for r in Role)))
+    airframe_file = t.string("airframe")
+    gt = t.table("guidance")
+    kind = gt.string("kind")
+    if not kind:
+        raise gt.fail("kind", "must not be empty")
+    params: dict[str, Any] = {}
+    for key, value in gt.data.items():
+        if key == "kind":
+            continue
+        gt.seen.add(key)
+        _check_param(value, f"{gt.path}.{key}", source)
+        params[key] = value
+    gt.done()
+    t.done()
+    path = _resolve_airframe(airframe_file, base)
+    if path is None:
+        tried = ", ".join(str(p) for p in _airframe_candidates(airframe_file, base))
+        raise MissionError(source, f"vehicles[{i}].airframe", f"file {airframe_file!r} not found (tried {tried})")
+    airframe = _load_airframe(path, source, f"vehicles[{i}].airframe")
+    return VehicleSpec(name, role, airframe_file, path, GuidanceSpec(kind, _freeze(params)), airframe)
+
+
+def _check_param(value: Any, path: str, source: str) -> None:
+    """Guidance parameters are TOML scalars, arrays of them or tables; no NaN/inf numbers."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise MissionError(source, path, f"must be finite, got {value!r}")
+    if isinstance(value, list):
+        for j, v in enumerate(value):
+            _check_param(v, f"{path}[{j}]", source)
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            _check_param(v, f"{path}.{k}", source)
+    elif not isinstance(value, (bool, int, float, str)):
+        raise MissionError(source, path, f"unsupported value {value!r} ({type(value).__name__})")
+
+
+def _airframe_candidates(name: str, base: Path) -> list[Path]:
+    p = Path(name)
+    if p.is_absolute():
+        return [p]
+    return [base / p, VEHICLE_MODELS_DIR / p, REPO_ROOT / p]
+
+
+def _resolve_airframe(name: str, base: Path) -> Path | None:
+    for candidate in _airframe_candidates(name, base):
+        if candidate.is_file():
+            return candidate.resolve()
+    return None
+
+
+def _load_airframe(path: Path, source: str, field_path: str) -> Any:
+    from sitl_peg.airframe import AirframeError, load_airframe
+
+    try:
+        return load_airframe(path)
+    except AirframeError as exc:
+        raise MissionError(source, field_path, str(exc)) from None
+
+
+def _check_guidance(mission: Mission) -> None:
+    """Build each guidance once (cheap) so bad parameters fail at load time, naming the parameter."""
+    try:
+        from sitl_peg.guidance import build_guidance  # type: ignore[attr-defined]
+    except ImportError:
+        return  # guidance factory not available in this build: the orchestrator will build and report
+    for i, v in enumerate(mission.vehicles):
+        try:
+            build_guidance(v.guidance.kind, v.role, _thaw(v.guidance.params), v.airframe, mission.volume, name=v.name)
+        except (ValueError, TypeError, KeyError) as exc:
+            msg = str(exc)
+            head = msg.split(":", 1)[0].strip()
+            key = head.rsplit(".", 1)[-1]
+            if key == "kind" or key in v.guidance.params:
+                raise MissionError(mission.source, f"vehicles[{i}].guidance.{key}", msg) from None
+            raise MissionError(mission.source, f"vehicles[{i}].guidance", msg) from None
+
+
+# ----- start positions ---------------------------------------------------------------------------------
+def sample_initial_positions(
+    mission: Mission,
+    set_index: int,
+    game_index: int = 0,
+    *,
+    seed: int | None = None,
+    rng: np.random.Generator | None = None,
+) -> dict[str, FloatArray]:
+    """Random start positions (NED m) for every vehicle, deterministic in ``(seed or mission.seed, set_index)``
+    (and ``game_index`` when ``resample = "per_game"``). Passing ``rng`` uses that generator instead."""
+    ic = mission.initial_conditions
+    if isinstance(set_index, bool) or not isinstance(set_index, (int, np.integer)) or set_index < 0:
+        raise ValueError(f"set_index: expected an integer >= 0, got {set_index!r}")
+    if isinstance(game_index, bool) or not isinstance(game_index, (int, np.integer)) or game_index < 0:
+        raise ValueError(f"game_index: expected an integer >= 0, got {game_index!r}")
+    if rng is None:
+        base = mission.seed if seed is None else seed
+        if isinstance(base, bool) or not isinstance(base, (int, np.integer)) or base < 0:
+            raise ValueError(f"seed: expected an integer >= 0, got {base!r}")
+        entropy = [int(base), int(set_index)] + ([int(game_index)] if ic.resample == "per_game" else [])
+        rng = np.random.default_rng(np.random.SeedSequence(entropy))
+    names = [v.name for v in mission.vehicles]
+    n = len(names)
+    lo = mission.volume.lower + ic.margin_m
+    hi = mission.volume.upper - ic.margin_m
+    is_pursuer = np.array([v.role is Role.PURSUER for v in mission.vehicles])
+    is_evader = ~is_pursuer
+    # pair (i, j) constraint: separation for every pair, the larger pursuer-evader distance for mixed pairs
+    pair_min = np.full((n, n), ic.min_separation_m)
+    mixed = np.outer(is_pursuer, is_evader) | np.outer(is_evader, is_pursuer)
+    pair_min[mixed] = max(ic.min_separation_m, ic.min_pursuer_evader_distance_m)
+    iu = np.triu_indices(n, k=1)
+    need = pair_min[iu]
+    batch = 256
+    tried = 0
+    while tried < ic.max_attempts:
+        b = min(batch, ic.max_attempts - tried)
+        pts = lo + (hi - lo) * rng.random((b, n, 3))
+        diff = pts[:, :, None, :] - pts[:, None, :, :]
+        dist = np.sqrt(np.einsum("bijk,bijk->bij", diff, diff))[:, iu[0], iu[1]]
+        ok = np.all(dist >= need, axis=1)
+        if np.any(ok):
+            first = int(np.argmax(ok))
+            return {name: pts[first, k].copy() for k, name in enumerate(names)}
+        tried += b
+    raise MissionError(
+        mission.source,
+        "initial_conditions",
+        f"could not place {n} vehicles in {ic.max_attempts} attempts (set {set_index}): margin {ic.margin_m} m, "
+        f"min separation {ic.min_separation_m} m, min pursuer-evader distance {ic.min_pursuer_evader_distance_m} m "
+        "are too demanding for the volume (or raise max_attempts)",
+    )
+
+
+# ----- small TOML writer (tomllib only reads) ----------------------------------------------------------
+def _toml_key(key: str) -> str:
+    return key if _KEY_RE.match(key) else json.dumps(key)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+        text = repr(value)
+        return text if any(c in text for c in ".eE") else text + ".0"
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as TOML")
+
+
+def dumps_toml(data: Mapping[str, Any]) -> str:
+    """Serialise nested dicts / arrays of tables / scalars as TOML (enough for mission files)."""
+    lines: list[str] = []
+
+    def is_table_array(v: Any) -> bool:
+        return isinstance(v, (list, tuple)) and bool(v) and all(isinstance(x, Mapping) for x in v)
+
+    def emit(table: Mapping[str, Any], prefix: str) -> None:
+        for k, v in table.items():
+            if not isinstance(v, Mapping) and not is_table_array(v):
+                lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        for k, v in table.items():
+            name = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
+            if isinstance(v, Mapping):
+                lines.extend(["", f"[{name}]"])
+                emit(v, name)
+            elif is_table_array(v):
+                for item in v:
+                    lines.extend(["", f"[[{name}]]"])
+                    emit(item, name)
+
+    emit(data, "")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+_PATH_PART = re.compile(r"^([A-Za-z0-9_-]+)(?:\[(\d+)\])?$")
+
+
+def _set_path(d: dict[str, Any], path: str, value: Any, source: str) -> None:
+    """Set ``a.b[2].c`` in a nested dict/list structure (creating missing tables, never list items)."""
+    parts = path.split(".")
+    node: Any = d
+    for depth, part in enumerate(parts):
+        m = _PATH_PART.match(part)
+        if not m:
+            raise MissionError(source, path, f"override path part {part!r} is not 'key' or 'key[index]'")
+        key, index = m.group(1), m.group(2)
+        last = depth == len(parts) - 1
+        if index is None:
+            if last:
+                node[key] = value
+                return
+            node = node.setdefault(key, {})
+        else:
+            seq = node.get(key)
+            if not isinstance(seq, list) or int(index) >= len(seq):
+                raise MissionError(source, path, f"override index {index} out of range for {key}")
+            if last:
+                seq[int(index)] = value
+                return
+            node = seq[int(index)]
+        if not isinstance(node, dict):
+            raise MissionError(source, path, f"override path goes through a non-table at {part!r}")
+
