@@ -26,7 +26,7 @@ from sitl_peg.rotations import GRAVITY_MPS2, attitude_from_thrust_direction
 
 DEFAULT_VOLUME = EngagementVolume((-10.0, -10.0, -12.0), (10.0, 10.0, -2.0))
 DEFAULT_RULES = ScoringRules(
-    time_point_period_s=0.1, capture_radius_m=1.5, time_points_per_game=30, set_win_lead=2, set_win_games=3,
+    time_point_period_s=0.1, capture_radius_m=3.0, time_points_per_game=20, set_win_lead=2, set_win_games=3,
     sets_per_match=5, sets_to_win_match=3,
 )
 MISSION_TOML = """[mission]
