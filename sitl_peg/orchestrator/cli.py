@@ -1,0 +1,67 @@
+"""``sitl-peg run MISSION.toml``: fly a scored pursuit-evasion match through MAVSDK."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sitl-peg run",
+        description="Start one vehicle process per mission vehicle (or connect to running autopilots), fly the "
+        "match through MAVSDK offboard control, score it, log it to MCAP.",
+    )
+    p.add_argument("mission", type=Path, help="mission TOML file, e.g. missions/one_vs_one.toml")
+    p.add_argument("--speed-factor", type=float, default=1.0, help="sim seconds per wall second for every vehicle (default 1)")
+    p.add_argument("--seed", type=int, default=None, help="override the mission's seed (start positions)")
+    p.add_argument("--log-dir", type=Path, default=Path("logs"), help="where the MCAP log and result JSON go")
+    p.add_argument(
+        "--connect", nargs="+", metavar="URL", default=None,
+        help="fly against running autopilots instead of starting vehicles: one MAVSDK URL per vehicle in mission "
+        "order, e.g. udpin://0.0.0.0:14540 udpin://0.0.0.0:14541",
+    )  # fmt: skip
+    p.add_argument("--view", action="store_true", help="stream live to a Rerun viewer")
+    p.add_argument("--save-rrd", action="store_true", help="also convert the log to a Rerun .rrd at the end")
+    p.add_argument("--quiet", action="store_true", help="no live scoreboard (the final table is still printed)")
+    p.add_argument(
+        "--setpoint-mode", default=None,
+        choices=("position_velocity_acceleration", "acceleration", "attitude"),
+        help="override the mission's offboard setpoint type",
+    )  # fmt: skip
+    p.add_argument("--worker", default="process", choices=("process", "thread"), help="where guidance solves run")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from sitl_peg.orchestrator.api import MissionLoadError, run_match
+
+    if not (args.speed_factor > 0):
+        print(f"sitl-peg run: --speed-factor must be > 0, got {args.speed_factor}", file=sys.stderr)
+        return 2
+    try:
+        result = run_match(
+            args.mission,
+            speed_factor=args.speed_factor,
+            seed=args.seed,
+            log_dir=args.log_dir,
+            connect=args.connect,
+            view=args.view,
+            save_rrd=args.save_rrd,
+            quiet=args.quiet,
+            setpoint_mode=args.setpoint_mode,
+            worker_mode=args.worker,
+            command_line=["sitl-peg", "run", *(argv if argv is not None else sys.argv[1:])],
+        )
+    except MissionLoadError as exc:
+        print(f"sitl-peg run: {exc}", file=sys.stderr)
+        return 2
+    if result.end_reason.startswith("interrupted"):
+        return 130
+    return 1 if result.aborted else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

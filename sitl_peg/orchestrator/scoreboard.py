@@ -1,0 +1,124 @@
+"""Terminal scoreboard: one live status line (redrawn in place on a TTY, a line every few seconds
+otherwise), event messages, and the final table. Pure formatting over the referee's snapshot."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any, Mapping, Sequence, TextIO
+
+from sitl_peg.guidance.base import Role
+
+
+def _f(x: Any, fmt: str = ".1f") -> str:
+    if isinstance(x, (int, float)) and not isinstance(x, bool):
+        return "-" if (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
+    return str(x)
+
+
+def format_status_line(
+    t_s: float, snap: Mapping[str, Any], distances_m: Mapping[str, float], solver: Mapping[str, Mapping[str, Any]]
+) -> str:
+    """``t  set/game  points  games  sets  distances  solver health`` in one line."""
+    pts, games, sets = snap.get("points", {}), snap.get("games", {}), snap.get("sets", {})
+    dist = " ".join(f"{n}:{_f(d)}m" for n, d in distances_m.items())
+    health = " ".join(
+        f"{n}:{s.get('status', '-')}/{_f(s.get('solve_ms_p50', math.nan))}ms/fb{s.get('fallbacks', 0)}"
+        for n, s in solver.items()
+    )
+    return (
+        f"t={t_s:7.1f}s set {snap.get('set', '-')} game {snap.get('game', '-')} | "
+        f"points P{pts.get('pursuer', 0)}-E{pts.get('evader', 0)} "
+        f"games P{games.get('pursuer', 0)}-E{games.get('evader', 0)} "
+        f"sets P{sets.get('pursuer', 0)}-E{sets.get('evader', 0)} | d {dist} | {health}"
+    )
+
+
+def format_final_table(result: Any) -> str:
+    """The final table: score, outcome, and per-vehicle solver/schedule statistics."""
+    snap = result.scoreboard
+    lines = [
+        f"== {result.mission}: winner {snap.get('winner') or 'none'} ({result.end_reason})"
+        + ("  [ABORTED]" if result.aborted else ""),
+        f"sets      pursuer {snap['sets']['pursuer']}  evader {snap['sets']['evader']}",
+        f"games     played {snap.get('games_played', 0)}  voided {snap.get('games_voided', 0)}",
+        f"points    pursuer {snap['time_points_total']['pursuer']}  evader {snap['time_points_total']['evader']}"
+        f"  (total time-points)",
+        f"breaches  pursuer {snap['breaches']['pursuer']}  evader {snap['breaches']['evader']}",
+    ]
+    for i, s in enumerate(snap.get("set_history", []), 1):
+        lines.append(f"set {i}: {s}")
+    header = f"{'vehicle':<14}{'role':<9}{'decisions':>10}{'fallbk':>7}{'fail':>5}{'solve p50':>10}{'p99 ms':>8}{'sp p99 ms':>10}"
+    lines.append(header)
+    for name, v in result.vehicles.items():
+        lines.append(
+            f"{name:<14}{v['role']:<9}{v['decisions']:>10}{v['fallbacks']:>7}{v['failures']:>5}"
+            f"{_f(v['solve_ms_p50'], '.2f'):>10}{_f(v['solve_ms_p99'], '.2f'):>8}{_f(v['setpoint_period_ms_p99'], '.1f'):>10}"
+        )
+    if result.faults:
+        lines.append("faults: " + "; ".join(f"{f['t_s']:.1f}s {f['reason']}" for f in result.faults))
+    lines.append(f"sim {result.sim_duration_s:.1f} s in {result.wall_duration_s:.1f} s wall")
+    if result.log_path:
+        lines.append(f"log: {result.log_path}")
+    if result.result_path:
+        lines.append(f"result: {result.result_path}")
+    return "\n".join(lines)
+
+
+class Scoreboard:
+    def __init__(
+        self,
+        mission: str,
+        names: Sequence[str],
+        roles: Mapping[str, Role],
+        quiet: bool = False,
+        stream: TextIO | None = None,
+        refresh_wall_s: float = 0.5,
+    ) -> None:
+        self.mission = mission
+        self.names = list(names)
+        self.roles = dict(roles)
+        self.quiet = quiet
+        self.stream = stream or sys.stdout
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.refresh_wall_s = refresh_wall_s if self.tty else 5.0
+        self._last_draw = -math.inf
+        self._line_open = False
+        self.last_line = ""
+
+    def _write(self, text: str) -> None:
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except (ValueError, OSError):  # stream closed at shutdown
+            pass
+
+    def update(
+        self, t_s: float, snap: Mapping[str, Any], distances_m: Mapping[str, float], solver: Mapping[str, Mapping[str, Any]]
+    ) -> None:
+        self.last_line = format_status_line(t_s, snap, distances_m, solver)
+        if self.quiet:
+            return
+        now = time.monotonic()
+        if now - self._last_draw < self.refresh_wall_s:
+            return
+        self._last_draw = now
+        if self.tty:
+            self._write("\r\x1b[2K" + self.last_line)
+            self._line_open = True
+        else:
+            self._write(self.last_line + "\n")
+
+    def message(self, text: str, level: str = "info") -> None:
+        if self.quiet and level == "info":
+            return
+        prefix = "" if level == "info" else f"{level.upper()}: "
+        self._write(("\r\x1b[2K" if self._line_open else "") + prefix + text + "\n")
+        self._line_open = False
+
+    def final(self, result: Any) -> None:
+        if self._line_open:
+            self._write("\n")
+            self._line_open = False
+        self._write(format_final_table(result) + "\n")
