@@ -1,0 +1,232 @@
+"""Orchestrator pieces that need no vehicle process: truth-stream parsing, schedules, guidance workers,
+fleet launch validation, scoreboard formatting."""
+
+from __future__ import annotations
+
+import asyncio
+import importlib.util
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl_peg.guidance.base import GuidanceDecision, Plan, PointMassState, Role, SolverStats
+from sitl_peg.link.geo import GeoPoint, ned_to_global
+from sitl_peg.orchestrator.agent import GuidanceWorker, SimClock, Ticker
+from sitl_peg.orchestrator.fleet import VehicleLaunch, free_udp_ports
+from sitl_peg.orchestrator.scoreboard import format_status_line
+from sitl_peg.orchestrator.truth import TruthParser
+
+REPO = Path(__file__).resolve().parent.parent
+HOME = GeoPoint(41.105, 29.025, 80.0)
+
+
+def load_scripted_evader_module():
+    spec = importlib.util.spec_from_file_location("scripted_evader", REPO / "missions" / "scripted_evader.py")
+    assert spec and spec.loader
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["scripted_evader"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _hil_bytes(t_s: float, pos: tuple[float, float, float], vel: tuple[float, float, float], q, rates, sysid: int = 1) -> bytes:
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    lat, lon, alt = ned_to_global(HOME, *pos)
+    msg = mavlink2.MAVLink_hil_state_quaternion_message(
+        int(t_s * 1e6), list(q), rates[0], rates[1], rates[2],
+        int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+        int(round(vel[0] * 100)), int(round(vel[1] * 100)), int(round(vel[2] * 100)),
+        0, 0, 0, 0, 0,
+    )  # fmt: skip
+    return msg.pack(mav)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.tuples(*[st.floats(-500, 500)] * 3),
+    st.tuples(*[st.floats(-30, 30)] * 3),
+    st.floats(0, 1e5),
+)
+def test_truth_parser_recovers_ned_state_from_hil_state_quaternion(pos, vel, t_s):
+    q = np.array([0.9, 0.1, -0.2, 0.3])
+    q /= np.linalg.norm(q)
+    parser = TruthParser(HOME)
+    samples = parser.feed(_hil_bytes(t_s, pos, vel, q, (0.1, -0.2, 0.3)))
+    assert len(samples) == 1
+    s = samples[0]
+    # degE7 quantisation is ~1.1 cm, mm altitude, cm/s velocity
+    assert np.allclose(s.position_ned_m, pos, atol=0.03)
+    assert np.allclose(s.velocity_ned_mps, vel, atol=0.006)
+    assert np.allclose(s.attitude_q_wxyz, q, atol=1e-6)
+    assert s.vehicle_time_s == pytest.approx(t_s, abs=1e-6)
+
+
+def test_truth_parser_prefers_exact_local_position_on_the_truth_link():
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    local = mavlink2.MAVLink_local_position_ned_message(1500, 1.2345, -2.5, -3.25, 0.0, 0.0, 0.0).pack(mav)
+    parser = TruthParser(HOME)
+    samples = parser.feed(local + _hil_bytes(1.5, (1.2, -2.5, -3.2), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0)))
+    assert np.allclose(samples[0].position_ned_m, (1.2345, -2.5, -3.25))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.binary(max_size=600))
+def test_truth_parser_never_raises_on_garbage(data):
+    parser = TruthParser(HOME)
+    out = parser.feed(data)
+    for s in out:  # if random bytes happen to form a valid message, it must be finite
+        assert np.all(np.isfinite(s.position_ned_m))
+
+
+def test_free_udp_ports_are_distinct_and_bindable():
+    import socket
+
+    ports = free_udp_ports(6)
+    assert len(set(ports)) == 6
+    for p in ports:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", p))
+        s.close()
+
+
+def test_vehicle_launch_command_uses_chosen_ports_and_rejects_bad_input():
+    launch = VehicleLaunch("p1", Path("vehicle_models/x500.toml"), 2, 41.0, 29.0, 80.0, 3.0, start_ned_m=(1.0, 2.0, 0.0))
+    with pytest.raises(ValueError, match="choose ports first"):
+        launch.command()
+    chosen = launch.with_free_ports()
+    cmd = chosen.command("python")
+    assert cmd[:4] == ["python", "-m", "sitl_peg.cli", "vehicle"]
+    assert cmd[cmd.index("--api-port") + 1] == str(chosen.api_port)
+    assert cmd[cmd.index("--truth-port") + 1] == str(chosen.truth_port)
+    assert cmd[cmd.index("--instance") + 1] == "2"
+    assert "--start-ned=1.0,2.0,0.0" in cmd
+    assert chosen.mavsdk_url == f"udpin://127.0.0.1:{chosen.api_port}"
+    with pytest.raises(ValueError, match="instance"):
+        VehicleLaunch("bad", Path("x.toml"), -1, 0, 0, 0, 1.0)
+    with pytest.raises(ValueError, match="speed_factor"):
+        VehicleLaunch("bad", Path("x.toml"), 0, 0, 0, 0, 0.0)
+
+
+def test_sim_clock_scales_wall_time():
+    clock = SimClock(4.0, start_wall_s=time.monotonic() - 2.0)
+    assert clock.now() == pytest.approx(8.0, abs=0.2)
+    assert clock.wall_period(0.02) == pytest.approx(0.005)
+    with pytest.raises(ValueError, match="speed_factor"):
+        SimClock(0.0)
+
+
+def test_ticker_keeps_its_average_rate_and_reanchors_after_a_stall():
+    async def go() -> Ticker:
+        t = Ticker(0.01)
+        for i in range(40):
+            await t.wait()
+            if i == 20:
+                time.sleep(0.1)  # a stall of 10 periods
+        return t
+
+    t = asyncio.run(go())
+    assert t.ticks == 40
+    assert t.missed >= 5  # the stall is counted, not replayed as a burst of ticks
+    periods = sorted(t.periods_wall_s)
+    assert periods[len(periods) // 2] == pytest.approx(0.01, abs=0.008)
+
+
+class _BusyPursuer:
+    """A real (if simple) guidance that burns CPU in Python like a level-k loop and counts its calls."""
+
+    role = Role.PURSUER
+
+    def __init__(self, busy_s: float) -> None:
+        self.busy_s = busy_s
+        self.calls = 0
+
+    def reset(self) -> None:
+        self.calls = 0
+
+    def decide(self, t_s, own, opponents, teammate_plans):
+        self.calls += 1
+        end = time.perf_counter() + self.busy_s
+        x = 0
+        while time.perf_counter() < end:  # hold the GIL, as pure-Python work does
+            x += 1
+        target = opponents[0].position_ned_m if opponents else own.position_ned_m
+        pos = np.stack([own.position_ned_m, target])
+        vel = np.zeros((2, 3))
+        u = np.array([[0.0, 0.0, -9.80665]])
+        plan = Plan(t_s, 0.1, pos, vel, u)
+        return GuidanceDecision(u[0] * 0, np.array([1.0, 0, 0, 0]), 0.5, plan, SolverStats("solved", iterations=self.calls))
+
+
+def test_process_worker_keeps_guidance_memory_and_does_not_stall_the_loop():
+    own = PointMassState(np.zeros(3), np.zeros(3))
+    opp = PointMassState(np.array([5.0, 0.0, -3.0]), np.zeros(3))
+
+    async def go() -> tuple[list[int], int, int]:
+        worker = GuidanceWorker(_BusyPursuer(0.3), mode="process")
+        worker.start()
+        assert worker.pid != os.getpid()
+        ticks = 0
+
+        async def stream() -> None:
+            nonlocal ticks
+            t = Ticker(0.02)
+            while True:
+                await t.wait()
+                ticks += 1
+
+        task = asyncio.create_task(stream())
+        iters = []
+        for i in range(3):
+            d, solve_s = await worker.decide(float(i), own, [opp], [])
+            iters.append(d.stats.iterations)
+            assert solve_s >= 0.29
+        await worker.reset()
+        d, _ = await worker.decide(4.0, own, [opp], [])
+        iters.append(d.stats.iterations)
+        task.cancel()
+        worker.close()
+        return iters, ticks, worker.pid or 0
+
+    iters, ticks, _ = asyncio.run(go())
+    assert iters == [1, 2, 3, 1]  # memory persists in the worker; reset() reaches it
+    # 4 decisions x 0.3 s of GIL-holding work = 1.2 s; a 50 Hz stream on the loop kept ticking meanwhile
+    assert ticks >= 20
+
+
+def test_scripted_evader_flies_a_consistent_figure_eight():
+    mod = load_scripted_evader_module()
+    ev = mod.FigureEightEvader(amplitude_m=3.0, period_s=8.0, horizon_steps=20, dt_s=0.1)
+    start = np.array([1.0, -2.0, -5.0])
+    d = ev.decide(10.0, PointMassState(start, np.zeros(3)), [], [])
+    plan = d.plan
+    assert np.allclose(plan.positions_ned_m[0], start)
+    # the plan obeys its own dynamics: v_dot = u + g e3 (trapezoid on the exact curve, small dt)
+    acc = plan.specific_thrust_ned_mps2 + np.array([0, 0, 9.80665])
+    dv = np.diff(plan.velocities_ned_mps, axis=0)
+    assert np.allclose(dv, acc * 0.1, atol=0.05)
+    dp = np.diff(plan.positions_ned_m, axis=0)
+    assert np.allclose(dp, 0.05 * (plan.velocities_ned_mps[1:] + plan.velocities_ned_mps[:-1]), atol=0.01)
+    # a later call continues the same curve; reset() re-anchors at the new position
+    d2 = ev.decide(12.0, PointMassState(plan.positions_ned_m[-1], np.zeros(3)), [], [])
+    assert np.allclose(d2.plan.positions_ned_m[0], plan.positions_ned_m[-1], atol=1e-9)
+    ev.reset()
+    here = np.array([0.0, 0.0, -4.0])
+    assert np.allclose(ev.decide(20.0, PointMassState(here, np.zeros(3)), [], []).plan.positions_ned_m[0], here)
+    with pytest.raises(ValueError, match="period_s"):
+        mod.FigureEightEvader(period_s=0.0)
+
+
+def test_status_line_shows_score_distances_and_solver_health():
+    snap = {"set": 1, "game": 2, "points": {"pursuer": 3, "evader": 4}, "games": {"pursuer": 1, "evader": 0},
+            "sets": {"pursuer": 0, "evader": 0}}  # fmt: skip
+    line = format_status_line(12.34, snap, {"p1": 2.5}, {"p1": {"status": "solved", "solve_ms_p50": 1.25, "fallbacks": 2}})
+    assert "set 1 game 2" in line and "points P3-E4" in line and "games P1-E0" in line
+    assert "p1:2.5m" in line and "p1:solved/1.2ms/fb2" in line
+    assert math.isfinite(12.34)
