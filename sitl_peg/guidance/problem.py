@@ -303,3 +303,48 @@ def config_from_mapping(cls: type, values: dict[str, Any], prefix: str = "") -> 
     if unknown:
         raise GuidanceConfigError(f"{prefix}{unknown[0]}: unknown parameter (known: {', '.join(sorted(names))})")
     return cls(**values)
+
+
+def saturate_thrust(u_ned_mps2: FloatArray, limits: VehicleLimits) -> FloatArray:
+    """Map any specific thrust into the true (non-convex) thrust set of thesis Problem 1:
+    ``u_min <= ||u|| <= u_max`` and ``angle(u, -e3) <= theta_max``.
+
+    The upward component has priority (as in PX4's thrust limiter): it is clipped to
+    ``[u_min cos(theta_max), u_max]``, the horizontal part gets what the tilt cone and ``u_max`` leave, and a
+    result shorter than ``u_min`` is stretched radially (the cone is scale invariant, so the tilt is kept).
+    Non-finite input gives hover, the one command that is always safe to hold.
+    """
+    u = np.asarray(u_ned_mps2, dtype=float)
+    if u.shape != (3,) or not np.all(np.isfinite(u)):
+        return hover_input()
+    up = min(max(-float(u[2]), limits.u_min_mps2 * limits.cos_tilt), limits.u_max_mps2)
+    h = u[:2].copy()
+    h_norm = math.hypot(h[0], h[1])
+    h_cap = min(up * math.tan(limits.max_tilt_rad), math.sqrt(max(limits.u_max_mps2**2 - up * up, 0.0)))
+    if h_norm > h_cap:
+        h *= h_cap / h_norm
+    out = np.array([h[0], h[1], -up])
+    n = float(np.linalg.norm(out))
+    if n < limits.u_min_mps2:
+        out *= limits.u_min_mps2 / n
+    return out
+
+
+def tighten_thrust(inputs_ned_mps2: FloatArray, limits: VehicleLimits) -> tuple[FloatArray, float]:
+    """Repair step for a non-tight relaxation: stretch every ``||u_k|| < u_min`` radially to ``u_min``.
+
+    In the relaxed problem ``||u_k|| <= Gamma_k`` and ``Gamma_k cos(theta_max) <= -e3' u_k``, so a short u_k
+    still points inside the tilt cone and the stretched input satisfies the original constraints exactly.
+    Returns the repaired inputs and the largest shortfall ``u_min - ||u_k||`` found (0 when tight).
+    """
+    U = np.array(inputs_ned_mps2, dtype=float)
+    norms = np.linalg.norm(U, axis=1)
+    short = norms < limits.u_min_mps2
+    shortfall = float(np.max(limits.u_min_mps2 - norms[short])) if np.any(short) else 0.0
+    if np.any(short):
+        scale = limits.u_min_mps2 / np.maximum(norms[short], 1e-9)
+        U[short] *= scale[:, None]
+        # a numerically zero input has no direction: hover (inside the set) instead
+        tiny = norms < 1e-9
+        U[tiny] = hover_input()
+    return U, shortfall

@@ -1,0 +1,107 @@
+"""The evader's MPC: maximise the distance to the pursuers' predicted positions, a non-convex objective,
+by minorize-maximize (successive linearisation with a trust region).
+
+True objective (to be maximised) over a dynamically feasible plan z:
+
+    F(z) = sum_k w_k min_j ||r_k - p_j,k||  -  r sum_k ||Delta u_k||^2  -  (Gamma and slack penalties)
+
+Every norm is convex, so about the previous plan rbar, ``||r_k - p_j,k|| >= n_jk' (r_k - p_j,k)`` with
+``n_jk = (rbar_k - p_j,k) / ||rbar_k - p_j,k||``, with equality at rbar. Replacing the distances by these
+linear minorants (the min of them through an epigraph variable) gives a concave surrogate G(z | rbar) with
+``G <= F`` everywhere and ``G(rbar | rbar) = F(rbar)``. Maximising G over the convex feasible set (an SOCP on
+the same template as the pursuer) therefore never decreases F once rbar is itself a feasible plan:
+``F(z+) >= G(z+ | rbar) >= G(rbar | rbar) = F(rbar)``. The trust region ``|r_k - rbar_k| <= rho`` keeps each
+step where the linearisation is informative; it contains rbar, so the argument holds. The volume keeps the
+evader honest: its soft bounds carry an exact penalty far above the unit gradient of the distance.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance.problem import MpcConfig, VehicleLimits
+from sitl_peg.guidance.socp import PlanOutcome, SocpSolution, SocpTemplate
+
+FloatArray = NDArray[np.float64]
+
+
+def true_objective(solution: SocpSolution, template: SocpTemplate, pursuers_ned_m: FloatArray) -> float:
+    """F(z) above for a solved evader plan, up to a constant independent of z (``r ||u_last||^2``).
+
+    Clarabel's objective is ``-sum w_k t_k + C(z)`` with C the control and penalty costs; replacing the
+    epigraph values t_k by the true smallest distances d_k gives ``F = -obj + sum_k w_k (d_k - t_k)``.
+    """
+    P = np.asarray(pursuers_ned_m, float).reshape(-1, template.N, 3)
+    d = np.min(np.linalg.norm(P - solution.positions_ned_m[1:][None], axis=2), axis=0)
+    w = template.step_weights
+    return -solution.objective + float(np.sum(w * (d - solution.epigraph)))
+
+
+class EvaderPlanner:
+    """Plans for one evader facing M pursuers (templates per M, built on first use)."""
+
+    def __init__(self, config: MpcConfig, limits: VehicleLimits, volume: EngagementVolume) -> None:
+        self.config, self.limits, self.volume = config, limits, volume
+        self._templates: dict[int, SocpTemplate] = {}
+
+    def template(self, n_pursuers: int) -> SocpTemplate:
+        tpl = self._templates.get(n_pursuers)
+        if tpl is None:
+            tpl = SocpTemplate(self.config, self.limits, self.volume, mode="evade", n_targets=n_pursuers)
+            self._templates[n_pursuers] = tpl
+        return tpl
+
+    def plan(
+        self,
+        x0: FloatArray,
+        u_last: FloatArray,
+        pursuers_ned_m: FloatArray,
+        initial_guess_ned_m: FloatArray,
+        iterations: int = 3,
+        trust_radius_m: float = 3.0,
+        tolerance: float = 1e-3,
+        deadline_s: float | None = None,
+    ) -> PlanOutcome:
+        """Maximise distance to ``pursuers_ned_m`` (M, N, 3) starting from ``initial_guess_ned_m`` (N, 3), which
+        should be a dynamically feasible plan from x0 (e.g. the previous plan re-propagated, or the
+        constant-velocity rollout). Stops after ``iterations`` MM steps, when F improves by less than
+        ``tolerance`` (relative), or at the deadline. ``objective_history`` holds F after each step."""
+        deadline = time.perf_counter() + self.config.time_budget_s if deadline_s is None else deadline_s
+        P = np.asarray(pursuers_ned_m, float)
+        tpl = self.template(P.shape[0])
+        rbar = np.asarray(initial_guess_ned_m, float)
+        best: SocpSolution | None = None
+        history: list[float] = []
+        solves = ipm = 0
+        t_solver = 0.0
+        for _ in range(max(1, iterations)):
+            remaining = deadline - time.perf_counter()
+            if best is not None and remaining <= 1e-3:
+                break
+            sol = tpl.solve(
+                x0,
+                u_last,
+                targets_ned_m=P,
+                linearisation_ned_m=rbar,
+                trust_radius_m=trust_radius_m,
+                time_limit_s=max(1e-3, remaining),
+            )
+            solves += 1
+            ipm += sol.iterations
+            t_solver += sol.solve_time_s
+            if not sol.ok:
+                break
+            f = true_objective(sol, tpl, P)
+            improved = not history or f - history[-1] > tolerance * max(1.0, abs(history[-1]))
+            history.append(f)
+            best = sol
+            rbar = sol.positions_ned_m[1:]
+            if not improved:
+                break
+        if best is None:
+            return PlanOutcome(sol, solves, ipm, t_solver)
+        return PlanOutcome(best, solves, ipm, t_solver, objective_history=tuple(history))

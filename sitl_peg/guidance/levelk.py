@@ -1,0 +1,392 @@
+"""Game-theoretic level-k guidance (thesis Algorithms 1 and 2) on the convex MPC: the ``"levelk_mpc"`` law.
+
+Pursuer (Algorithm 1), decentralised for N pursuers vs one evader:
+  level 0: predict the evader at constant velocity and plan against it (keep-out from teammates' last
+  broadcast plans); level l = 1..k: predict the evader's best response (:class:`EvaderPlanner`) to this
+  pursuer's level l-1 plan together with the teammates' plans, then plan against that prediction.
+Evader (Algorithm 2), the mirror: level 0 plans against constant-velocity pursuers; level l predicts each
+pursuer's tracking response to the evader's level l-1 plan (from that pursuer's observed state), then
+re-plans against all of them.
+
+Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
+completed level is used and reported in ``SolverStats.level_k``. Failure is never garbage: invalid inputs
+(non-finite state, implausible speed, far outside the volume) and failed solves give a flagged fallback,
+the previous plan shifted and re-propagated from the measured state, else a braking command.
+Constant-velocity predictions are clamped to the engagement volume: the opponent cannot leave it without
+losing the game, so a prediction through the wall is not sound.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance.base import GuidanceDecision, Plan, PointMassState, Role, SolverStats
+from sitl_peg.guidance.evader import EvaderPlanner
+from sitl_peg.guidance.problem import (
+    YAW_MODES,
+    GuidanceConfigError,
+    MpcConfig,
+    VehicleLimits,
+    hover_input,
+    make_discretisation,
+    saturate_thrust,
+    tighten_thrust,
+)
+from sitl_peg.guidance.pursuer import PursuerPlanner
+from sitl_peg.guidance.setpoint import braking_plan, choose_yaw_rad, make_decision
+from sitl_peg.guidance.socp import PlanOutcome, SocpSolution
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class LevelKConfig:
+    """Game-level tuning of the level-k law (the MPC itself is :class:`MpcConfig`)."""
+
+    level_k: int = 1
+    keepout_separation_m: float = 2.0
+    keepout_max_iterations: int = 4
+    keepout_tolerance_m: float = 0.05
+    trust_region_m: float = 3.0
+    evader_iterations: int = 3
+    prediction_iterations: int = 1
+    evader_tolerance: float = 1e-3
+    yaw_mode: str = "velocity"
+    fixed_yaw_rad: float = 0.0
+    thrust_margin: float = 0.85
+    max_plausible_speed_mps: float = 60.0
+    max_plausible_breach_m: float = 100.0
+    braking_gain_per_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        def integer(name: str, lo: int, hi: int) -> None:
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise GuidanceConfigError(f"{name}: must be an integer in [{lo}, {hi}], got {v!r}")
+
+        def number(name: str, lo: float, positive: bool = True) -> None:
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(float(v)):
+                raise GuidanceConfigError(f"{name}: must be a finite number, got {v!r}")
+            if v < lo or (positive and v <= lo):
+                raise GuidanceConfigError(f"{name}: must be {'>' if positive else '>='} {lo}, got {v!r}")
+
+        integer("level_k", 0, 5)
+        integer("keepout_max_iterations", 1, 50)
+        integer("evader_iterations", 1, 50)
+        integer("prediction_iterations", 1, 50)
+        number("keepout_separation_m", 0.0, positive=False)
+        number("keepout_tolerance_m", 0.0)
+        number("trust_region_m", 0.0)
+        number("evader_tolerance", 0.0, positive=False)
+        number("fixed_yaw_rad", -1e9, positive=False)
+        number("max_plausible_speed_mps", 0.0)
+        number("max_plausible_breach_m", 0.0)
+        number("braking_gain_per_s", 0.0)
+        number("thrust_margin", 0.0)
+        if self.thrust_margin > 1.0:
+            raise GuidanceConfigError(f"thrust_margin: must be in (0, 1], got {self.thrust_margin!r}")
+        if self.yaw_mode not in YAW_MODES:
+            raise GuidanceConfigError(f"yaw_mode: must be one of {YAW_MODES}, got {self.yaw_mode!r}")
+
+
+def constant_velocity_prediction(
+    state: PointMassState, horizon_steps: int, dt_s: float, volume: EngagementVolume | None
+) -> FloatArray:
+    """Positions (N+1, 3) at k = 0..N of a vehicle holding its velocity, clamped to the volume."""
+    k = np.arange(horizon_steps + 1)[:, None] * dt_s
+    p = np.asarray(state.position_ned_m, float)[None] + k * np.asarray(state.velocity_ned_mps, float)[None]
+    return p if volume is None else np.clip(p, volume.lower, volume.upper)
+
+
+def _finite_state(s: PointMassState) -> bool:
+    p, v = np.asarray(s.position_ned_m, float), np.asarray(s.velocity_ned_mps, float)
+    return p.shape == (3,) and v.shape == (3,) and bool(np.all(np.isfinite(p)) and np.all(np.isfinite(v)))
+
+
+class LevelKGuidance:
+    """Level-k convex-MPC guidance for one vehicle (pursuer or evader). Implements ``Guidance``.
+
+    ``opponent_limits`` models what the opponent can do (defaults to this vehicle's own limits).
+    Memory: the last plan (for the shifted-plan fallback and warm linearisation) and the last applied input
+    (for ``Delta u_0``).
+    """
+
+    def __init__(
+        self,
+        role: Role,
+        mpc: MpcConfig,
+        game: LevelKConfig,
+        limits: VehicleLimits,
+        volume: EngagementVolume,
+        opponent_limits: VehicleLimits | None = None,
+        name: str = "",
+    ) -> None:
+        self.role, self.mpc, self.game, self.limits, self.volume, self.name = role, mpc, game, limits, volume, name
+        self.opponent_limits = opponent_limits or limits
+        self.disc = make_discretisation(mpc.discretisation, mpc.dt_s)
+        self._own_pursuer = PursuerPlanner(mpc, limits, volume) if role is Role.PURSUER else None
+        self._own_evader = EvaderPlanner(mpc, limits, volume) if role is Role.EVADER else None
+        self._opp_pursuer = PursuerPlanner(mpc, self.opponent_limits, volume) if role is Role.EVADER else None
+        self._opp_evader = EvaderPlanner(mpc, self.opponent_limits, volume) if role is Role.PURSUER else None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the memory (a new set of the game, a reposition)."""
+        self._last_plan: Plan | None = None
+        self._last_inputs: FloatArray | None = None
+        self._last_u = hover_input()
+        self._last_yaw = 0.0
+        self._last_position = self.volume.centre_ned_m
+
+    # ------------------------------------------------------------------ helpers
+    def _grid(self, t_s: float) -> FloatArray:
+        return t_s + self.mpc.dt_s * np.arange(1, self.mpc.horizon_steps + 1)
+
+    def _sample_plans(self, plans: Sequence[Plan], t_s: float) -> FloatArray:
+        """Teammates' broadcast plans at this vehicle's k = 1..N (clamped at the plans' ends)."""
+        out = []
+        for plan in plans:
+            pts = np.array([plan.sample(t)[0] for t in self._grid(t_s)])
+            if np.all(np.isfinite(pts)):
+                out.append(pts)
+        return np.array(out).reshape(len(out), self.mpc.horizon_steps, 3)
+
+    def _plan_from(self, t_s: float, x0: FloatArray, sol: SocpSolution) -> tuple[Plan, float]:
+        """Repair a non-tight relaxation (stretch ``||u_k|| < u_min``), re-propagate from x0, make a Plan."""
+        U, _ = tighten_thrust(sol.inputs, self.limits)
+        X = self.disc.propagate(x0, U)
+        N = self.mpc.horizon_steps
+        plan = Plan(t_s, self.mpc.dt_s, X[:, :3].copy(), X[:, 3:].copy(), U[:N].copy())
+        return plan, sol.relaxation_gap_mps2
+
+    def _prediction_plan(self, t_s: float, first: FloatArray, positions: FloatArray) -> Plan:
+        """An opponent prediction (positions at k = 1..N) as a Plan; velocities by finite differences."""
+        P = np.vstack([first[None], positions])
+        V = np.gradient(P, self.mpc.dt_s, axis=0)
+        A = np.diff(V, axis=0) / self.mpc.dt_s
+        return Plan(t_s, self.mpc.dt_s, P, V, A - np.array([0.0, 0.0, 9.80665]))
+
+    def _fallback(self, t_s: float, own: PointMassState, reason: str, t_start: float, opponents: Sequence[PointMassState]) -> GuidanceDecision:
+        """Previous plan shifted to now and re-propagated from the measured state, else braking."""
+        N = self.mpc.horizon_steps
+        plan: Plan | None = None
+        kind = "braking"
+        if self._last_plan is not None and self._last_inputs is not None and _finite_state(own):
+            shift = int(round((t_s - self._last_plan.t0_s) / self.mpc.dt_s))
+            if 0 <= shift < N:
+                U = self._last_inputs[shift:]
+                pad = np.repeat(U[-1:], self._last_inputs.shape[0] - U.shape[0], axis=0)
+                U = np.array([saturate_thrust(u, self.limits) for u in np.vstack([U, pad])])
+                x0 = np.concatenate([own.position_ned_m, own.velocity_ned_mps])
+                X = self.disc.propagate(x0, U)
+                if np.all(np.isfinite(X)):
+                    plan = Plan(t_s, self.mpc.dt_s, X[:, :3].copy(), X[:, 3:].copy(), U[:N].copy())
+                    kind = "shifted_plan"
+                    self._last_inputs = U
+        if plan is None:
+            pos = own.position_ned_m if _finite_state(own) else self._last_position
+            vel = own.velocity_ned_mps if _finite_state(own) else np.zeros(3)
+            plan = braking_plan(t_s, pos, vel, self.limits, self.volume, self.disc, N, self.game.braking_gain_per_s)
+            self._last_inputs = None
+        stats = SolverStats(
+            status=reason if reason.startswith("fallback") else f"fallback:{reason}",
+            solve_time_s=time.perf_counter() - t_start,
+            fallback=kind,
+            level_k=0,
+            solves=0,
+        )
+        return self._finish(t_s, plan, stats, (), opponents, keep_plan=kind == "shifted_plan")
+
+    def _finish(
+        self,
+        t_s: float,
+        plan: Plan,
+        stats: SolverStats,
+        predictions: Sequence[Plan],
+        opponents: Sequence[PointMassState],
+        keep_plan: bool = True,
+    ) -> GuidanceDecision:
+        yaw = choose_yaw_rad(
+            self.game.yaw_mode,
+            plan.positions_ned_m[0],
+            plan.velocities_ned_mps[min(1, plan.horizon_steps)],
+            [o.position_ned_m for o in opponents],
+            self._last_yaw,
+            self.game.fixed_yaw_rad,
+        )
+        decision = make_decision(plan, stats, self.limits, yaw, predictions)
+        self._last_yaw = yaw
+        self._last_u = decision.acceleration_ned_mps2 - np.array([0.0, 0.0, 9.80665])
+        if np.all(np.isfinite(plan.positions_ned_m[0])):
+            self._last_position = plan.positions_ned_m[0].copy()
+        self._last_plan = plan if keep_plan else None
+        return decision
+
+    # ------------------------------------------------------------------ decide
+    def decide(
+        self,
+        t_s: float,
+        own: PointMassState,
+        opponents: Sequence[PointMassState],
+        teammate_plans: Sequence[Plan] = (),
+    ) -> GuidanceDecision:
+        t_start = time.perf_counter()
+        deadline = t_start + self.mpc.time_budget_s
+        if not math.isfinite(t_s):
+            return self._fallback(0.0 if self._last_plan is None else self._last_plan.t0_s, own, "invalid_time", t_start, ())
+        if not _finite_state(own):
+            return self._fallback(t_s, own, "invalid_own_state", t_start, ())
+        if float(np.linalg.norm(own.velocity_ned_mps)) > self.game.max_plausible_speed_mps:
+            return self._fallback(t_s, own, "implausible_speed", t_start, ())
+        if self.volume.breach_depth_m(own.position_ned_m) > self.game.max_plausible_breach_m:
+            return self._fallback(t_s, own, "far_outside_volume", t_start, ())
+        valid_opps = [
+            o
+            for o in opponents
+            if _finite_state(o) and float(np.linalg.norm(o.velocity_ned_mps)) <= self.game.max_plausible_speed_mps
+        ]
+        if not valid_opps:
+            return self._fallback(t_s, own, "no_valid_opponent", t_start, ())
+        x0 = np.concatenate([np.asarray(own.position_ned_m, float), np.asarray(own.velocity_ned_mps, float)])
+        if self.role is Role.PURSUER:
+            result = self._decide_pursuer(t_s, x0, valid_opps[0], teammate_plans, deadline)
+        else:
+            result = self._decide_evader(t_s, x0, valid_opps, deadline)
+        final, predictions, level, totals = result
+        if final is None or not final.ok:
+            return self._fallback(t_s, own, final.solution.status if final is not None else "no_solution", t_start, valid_opps)
+        plan, gap = self._plan_from(t_s, x0, final.solution)
+        stats = SolverStats(
+            status=final.solution.status,
+            iterations=totals[1],
+            solve_time_s=time.perf_counter() - t_start,
+            fallback=None,
+            level_k=level,
+            keepout_iterations=final.keepout_iterations,
+            relaxation_gap_mps2=gap,
+            solves=totals[0],
+        )
+        U_full, _ = tighten_thrust(final.solution.inputs, self.limits)
+        decision = self._finish(t_s, plan, stats, predictions, valid_opps)
+        self._last_inputs = U_full
+        return decision
+
+    def _decide_pursuer(
+        self, t_s: float, x0: FloatArray, evader: PointMassState, teammate_plans: Sequence[Plan], deadline: float
+    ) -> tuple[PlanOutcome | None, list[Plan], int, tuple[int, int, float]]:
+        assert self._own_pursuer is not None and self._opp_evader is not None
+        N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
+        mates = self._sample_plans(teammate_plans, t_s)
+        e_x0 = np.concatenate([evader.position_ned_m, evader.velocity_ned_mps])
+        e_pred = constant_velocity_prediction(evader, N, dt, self.volume)[1:]
+        # the evader's hover rollout (unclamped constant velocity) is dynamically feasible: the MM start
+        e_rollout = self.disc.propagate(e_x0, np.tile(hover_input(), (self.mpc.n_input_nodes, 1)))[1:, :3]
+        totals = [0, 0, 0.0]
+
+        def own_plan(reference: FloatArray) -> PlanOutcome:
+            out = self._own_pursuer.plan(
+                x0, self._last_u, reference, mates, g.keepout_separation_m, g.trust_region_m,
+                g.keepout_max_iterations, g.keepout_tolerance_m, deadline,
+            )
+            totals[0] += out.solves
+            totals[1] += out.ipm_iterations
+            totals[2] += out.solve_time_s
+            return out
+
+        best = own_plan(e_pred)
+        if not best.ok:
+            return best, [], 0, tuple(totals)  # type: ignore[return-value]
+        best_pred, level = e_pred, 0
+        e_guess = e_rollout
+        for lvl in range(1, g.level_k + 1):
+            if time.perf_counter() > deadline - 2e-3:
+                break
+            pursuers = np.concatenate([best.solution.positions_ned_m[None, 1:], mates], axis=0)
+            br = self._opp_evader.plan(
+                e_x0, hover_input(), pursuers, e_guess, g.prediction_iterations, g.trust_region_m, g.evader_tolerance, deadline
+            )
+            totals[0] += br.solves
+            totals[1] += br.ipm_iterations
+            totals[2] += br.solve_time_s
+            if not br.ok:
+                break
+            cand = own_plan(br.solution.positions_ned_m[1:])
+            if not cand.ok:
+                break
+            best, best_pred, level = cand, br.solution.positions_ned_m[1:], lvl
+            e_guess = best_pred
+        pred_plan = self._prediction_plan(t_s, np.asarray(evader.position_ned_m, float), best_pred)
+        return best, [pred_plan], level, tuple(totals)  # type: ignore[return-value]
+
+    def _decide_evader(
+        self, t_s: float, x0: FloatArray, pursuers: Sequence[PointMassState], deadline: float
+    ) -> tuple[PlanOutcome | None, list[Plan], int, tuple[int, int, float]]:
+        assert self._own_evader is not None and self._opp_pursuer is not None
+        N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
+        preds = np.array([constant_velocity_prediction(p, N, dt, self.volume)[1:] for p in pursuers])
+        guess = self._initial_guess(t_s, x0)
+        totals = [0, 0, 0.0]
+
+        def own_plan(targets: FloatArray, start: FloatArray, iterations: int) -> PlanOutcome:
+            out = self._own_evader.plan(
+                x0, self._last_u, targets, start, iterations, g.trust_region_m, g.evader_tolerance, deadline
+            )
+            totals[0] += out.solves
+            totals[1] += out.ipm_iterations
+            totals[2] += out.solve_time_s
+            return out
+
+        best = own_plan(preds, guess, g.evader_iterations if g.level_k == 0 else g.prediction_iterations)
+        if not best.ok:
+            return best, [], 0, tuple(totals)  # type: ignore[return-value]
+        best_preds, level = preds, 0
+        for lvl in range(1, g.level_k + 1):
+            if time.perf_counter() > deadline - 2e-3:
+                break
+            responses = []
+            for p in pursuers:
+                p_x0 = np.concatenate([p.position_ned_m, p.velocity_ned_mps])
+                out = self._opp_pursuer.plan(p_x0, hover_input(), best.solution.positions_ned_m[1:], deadline_s=deadline)
+                totals[0] += out.solves
+                totals[1] += out.ipm_iterations
+                totals[2] += out.solve_time_s
+                if not out.ok:
+                    break
+                responses.append(out.solution.positions_ned_m[1:])
+            if len(responses) != len(pursuers):
+                break
+            targets = np.array(responses)
+            iters = g.evader_iterations if lvl == g.level_k else g.prediction_iterations
+            cand = own_plan(targets, best.solution.positions_ned_m[1:], iters)
+            if not cand.ok:
+                break
+            best, best_preds, level = cand, targets, lvl
+        pred_plans = [
+            self._prediction_plan(t_s, np.asarray(p.position_ned_m, float), best_preds[j]) for j, p in enumerate(pursuers)
+        ]
+        return best, pred_plans, level, tuple(totals)  # type: ignore[return-value]
+
+    def _initial_guess(self, t_s: float, x0: FloatArray) -> FloatArray:
+        """A dynamically feasible start for the evader's MM iterations: the previous inputs shifted and
+        re-propagated from x0, else the hover (constant-velocity) rollout."""
+        nu = self.mpc.n_input_nodes
+        U = np.tile(hover_input(), (nu, 1))
+        if self._last_plan is not None and self._last_inputs is not None:
+            shift = int(round((t_s - self._last_plan.t0_s) / self.mpc.dt_s))
+            if 0 <= shift < self.mpc.horizon_steps:
+                tail = self._last_inputs[shift:]
+                U = np.vstack([tail, np.repeat(tail[-1:], nu - tail.shape[0], axis=0)])
+        return self.disc.propagate(x0, U)[1:, :3]
+
+
+def with_overrides(limits: VehicleLimits, overrides: dict[str, float]) -> VehicleLimits:
+    """Limits with some fields replaced (mission-file overrides), validated again."""
+    return replace(limits, **overrides) if overrides else limits

@@ -1,0 +1,487 @@
+"""The convexified MPC (thesis Problem 2) as a second-order cone program on Clarabel's native API.
+
+One :class:`SocpTemplate` holds one problem *shape* (horizon, scheme, mode, number of opponents and
+teammates): the sparse matrices P and A and the cone list are assembled once, with index maps to the few
+entries that change between decisions. Each :meth:`SocpTemplate.solve` writes the new data into q, b and the
+varying entries of A (linearisation normals) with vectorised numpy and calls ``DefaultSolver.update``
+(which requires ``presolve_enable=False``; clarabel 0.11 has no primal/dual warm start), so no modelling
+layer or re-factorisation of the structure runs in the loop.
+
+Decision vector z (in this order): states x_k = (r_k, v_k) for k = 0..N, input nodes u_k, thrust slacks
+Gamma_k, volume slacks s_k and speed slacks sigma_k (k = 1..N, one per step shared by the axes), then the
+optional keep-out slacks and the evader's distance epigraph variables t_k.
+
+Constraints (Clarabel form A z + s = b, s in K):
+
+- zero cone: x_0 = measured state; the discretised dynamics (implicit two-node form of
+  :class:`~sitl_peg.guidance.problem.Discretisation`);
+- non-negative cone: u_min <= Gamma_k <= u_max; tilt ``Gamma_k cos(theta_max) + e3' u_k <= 0`` (NED form of
+  the thesis's z-up cone); soft volume ``lo + margin - s_k <= r_k <= hi - margin + s_k``; soft vertical
+  speed; slacks >= 0; keep-out half-spaces ``n' (r_k - p_jk) >= d - s_ko,k``; trust region
+  ``|r_k - rbar_k|_inf <= rho``; evader epigraph ``t_k <= n_jk' (r_k - p_jk)``;
+- second-order cones: ``||u_k|| <= Gamma_k`` and ``||v_xy,k|| <= v_max + sigma_k``.
+
+Objective: thesis eq. 3.3 (``sum w_k q ||r_k - p_k||^2 + r ||Delta u_k||^2`` with ``Delta u_0 = u_0 - u_last``)
+for tracking, or ``-sum w_k q t_k + r ||Delta u||^2`` for evasion, plus ``gamma_weight sum Gamma_k`` and
+linear + quadratic slack penalties (exact penalties: large enough that slacks stay 0 whenever the hard
+problem is feasible).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance.problem import MpcConfig, VehicleLimits, make_discretisation
+
+FloatArray = NDArray[np.float64]
+
+_STATUS_NAMES = {
+    clarabel.SolverStatus.Solved: "solved",
+    clarabel.SolverStatus.AlmostSolved: "solved_inaccurate",
+    clarabel.SolverStatus.PrimalInfeasible: "infeasible",
+    clarabel.SolverStatus.AlmostPrimalInfeasible: "infeasible",
+    clarabel.SolverStatus.DualInfeasible: "unbounded",
+    clarabel.SolverStatus.AlmostDualInfeasible: "unbounded",
+    clarabel.SolverStatus.MaxIterations: "max_iterations",
+    clarabel.SolverStatus.MaxTime: "time_limit",
+    clarabel.SolverStatus.NumericalError: "numerical_error",
+    clarabel.SolverStatus.InsufficientProgress: "insufficient_progress",
+}
+ACCEPTED_STATUSES = ("solved", "solved_inaccurate")
+_RETRY_STATUSES = ("numerical_error", "insufficient_progress", "max_iterations")
+
+
+@dataclass(frozen=True)
+class SocpSolution:
+    """One cone program's answer. Arrays are meaningful only when ``ok``."""
+
+    status: str
+    ok: bool
+    states: FloatArray  # (N+1, 6): r, v
+    inputs: FloatArray  # (n_input_nodes, 3)
+    gamma: FloatArray  # (n_input_nodes,)
+    iterations: int
+    solve_time_s: float
+    objective: float
+    relaxation_gap_mps2: float  # max_k Gamma_k - ||u_k||
+    max_volume_slack_m: float
+    max_speed_slack_mps: float
+    max_keepout_slack_m: float
+    epigraph: FloatArray = field(default_factory=lambda: np.zeros(0))  # evader: t_k, k = 1..N
+
+    @property
+    def positions_ned_m(self) -> FloatArray:
+        return self.states[:, :3]
+
+    @property
+    def velocities_ned_mps(self) -> FloatArray:
+        return self.states[:, 3:]
+
+
+class _Triplets:
+    """COO builder that remembers where each entry lands in the final CSC data array."""
+
+    def __init__(self) -> None:
+        self.rows: list[int] = []
+        self.cols: list[int] = []
+        self.vals: list[float] = []
+
+    def add(self, row: int, col: int, val: float) -> int:
+        self.rows.append(row)
+        self.cols.append(col)
+        self.vals.append(val)
+        return len(self.vals) - 1
+
+    def to_csc(self, shape: tuple[int, int]) -> tuple[sp.csc_matrix, NDArray[np.int64]]:
+        """CSC matrix with every added entry kept (even zeros), and entry id -> position in ``data``."""
+        rows = np.asarray(self.rows, dtype=np.int64)
+        cols = np.asarray(self.cols, dtype=np.int64)
+        vals = np.asarray(self.vals, dtype=float)
+        order = np.lexsort((rows, cols))
+        if np.any((np.diff(cols[order]) == 0) & (np.diff(rows[order]) == 0)):
+            raise AssertionError("duplicate sparse entry in SOCP assembly")
+        indptr = np.zeros(shape[1] + 1, dtype=np.int64)
+        np.add.at(indptr, cols + 1, 1)
+        indptr = np.cumsum(indptr)
+        mat = sp.csc_matrix((vals[order], rows[order], indptr), shape=shape)
+        position = np.empty_like(order)
+        position[order] = np.arange(order.size)
+        return mat, position
+
+
+class SocpTemplate:
+    """A pursuer ("track") or evader ("evade") MPC problem of fixed shape on one Clarabel solver.
+
+    ``n_targets`` opponents enter the evader's epigraph (one row per opponent and step); ``n_keepout``
+    teammates get keep-out half-spaces; ``trust_region`` adds ``|r_k - rbar_k|_inf <= rho`` rows.
+    """
+
+    def __init__(
+        self,
+        config: MpcConfig,
+        limits: VehicleLimits,
+        volume: EngagementVolume,
+        mode: str = "track",
+        n_targets: int = 1,
+        n_keepout: int = 0,
+        trust_region: bool = False,
+    ) -> None:
+        if mode not in ("track", "evade"):
+            raise ValueError(f"mode: must be 'track' or 'evade', got {mode!r}")
+        if mode == "evade" and n_targets < 1:
+            raise ValueError("n_targets: an evader needs at least one opponent")
+        self.config, self.limits, self.volume, self.mode = config, limits, volume, mode
+        self.n_targets = n_targets if mode == "evade" else 0
+        self.n_keepout = int(n_keepout)
+        self.trust_region = bool(trust_region or mode == "evade")
+        self.disc = make_discretisation(config.discretisation, config.dt_s)
+        self._assemble()
+        self._solver: clarabel.DefaultSolver | None = None
+
+    # ------------------------------------------------------------------ assembly
+    def _assemble(self) -> None:
+        cfg, lim, disc = self.config, self.limits, self.disc
+        N, nu = cfg.horizon_steps, cfg.n_input_nodes
+        self.N, self.nu = N, nu
+        nx = 6 * (N + 1)
+        o_u = nx
+        o_g = o_u + 3 * nu
+        o_sv = o_g + nu
+        o_ss = o_sv + N
+        o_sk = o_ss + N
+        o_t = o_sk + (N if self.n_keepout else 0)
+        n = o_t + (N if self.mode == "evade" else 0)
+        self.n_var = n
+        self._o = {"u": o_u, "g": o_g, "sv": o_sv, "ss": o_ss, "sk": o_sk, "t": o_t}
+        ks = np.arange(1, N + 1)  # steps with a free state
+        self._r_idx = (6 * ks[:, None] + np.arange(3)[None, :])  # (N, 3) indices of r_1..r_N
+
+        # ---- objective: P (upper triangle) and constant part of q
+        Pt = _Triplets()
+        q0 = np.zeros(n)
+        w = np.full(N, cfg.q_weight)
+        w[-1] *= cfg.terminal_weight
+        self._w = w
+        self.step_weights = w  # w_k for k = 1..N (read-only use)
+        if self.mode == "track":
+            for k in range(N):
+                for i in range(3):
+                    j = self._r_idx[k, i]
+                    Pt.add(j, j, 2.0 * w[k])
+        else:
+            q0[o_t : o_t + N] = -w
+        # r sum ||u_k - u_{k-1}||^2, u_{-1} = u_last (linear term set per solve)
+        rw = cfg.r_weight
+        for k in range(nu):
+            diag = 2.0 * rw * (2.0 if k < nu - 1 else 1.0)
+            for i in range(3):
+                j = o_u + 3 * k + i
+                Pt.add(j, j, diag)
+                if k + 1 < nu:
+                    Pt.add(j, j + 3, -2.0 * rw)
+        q0[o_g : o_g + nu] = cfg.gamma_weight
+        slack_weights = [(o_sv, cfg.volume_slack_weight), (o_ss, cfg.speed_slack_weight)]
+        if self.n_keepout:
+            slack_weights.append((o_sk, cfg.keepout_slack_weight))
+        for off, lin in slack_weights:
+            q0[off : off + N] = lin
+            for k in range(N):
+                Pt.add(off + k, off + k, 2.0 * cfg.slack_quadratic_weight)
+        self._P, _ = Pt.to_csc((n, n))
+        self._q0 = q0
+
+        # ---- constraints
+        At = _Triplets()
+        b0: list[float] = []
+        row = 0
+
+        def new_row(bval: float) -> int:
+            nonlocal row
+            b0.append(bval)
+            row += 1
+            return row - 1
+
+        # zero cone: initial state (b set per solve) and dynamics
+        self._row_x0 = row
+        for i in range(6):
+            At.add(new_row(0.0), i, 1.0)
+        for k in range(N):
+            for i in range(6):
+                rr = new_row(float(disc.c[i]))
+                for j in range(6):
+                    if disc.E_next[i, j] != 0.0:
+                        At.add(rr, 6 * (k + 1) + j, float(disc.E_next[i, j]))
+                    if disc.E_now[i, j] != 0.0:
+                        At.add(rr, 6 * k + j, float(disc.E_now[i, j]))
+                for j in range(3):
+                    if disc.G_now[i, j] != 0.0:
+                        At.add(rr, o_u + 3 * k + j, float(disc.G_now[i, j]))
+                    if disc.G_next[i, j] != 0.0:
+                        At.add(rr, o_u + 3 * (k + 1) + j, float(disc.G_next[i, j]))
+        n_zero = row
+
+        # non-negative cone
+        cos_t = lim.cos_tilt
+        for k in range(nu):
+            At.add(new_row(lim.u_max_mps2), o_g + k, 1.0)
+            At.add(new_row(-lim.u_min_mps2), o_g + k, -1.0)
+            rr = new_row(0.0)
+            At.add(rr, o_g + k, cos_t)
+            At.add(rr, o_u + 3 * k + 2, 1.0)
+        lo = volume_lo = self.volume.lower + cfg.volume_margin_m
+        hi = self.volume.upper - cfg.volume_margin_m
+        # a margin wider than half the box would invert it: fall back to the centre plane
+        centre = self.volume.centre_ned_m
+        lo = np.where(volume_lo < hi, volume_lo, centre)
+        hi = np.where(volume_lo < hi, hi, centre)
+        for k in range(N):
+            for i in range(3):
+                rr = new_row(float(hi[i]))
+                At.add(rr, self._r_idx[k, i], 1.0)
+                At.add(rr, o_sv + k, -1.0)
+                rr = new_row(float(-lo[i]))
+                At.add(rr, self._r_idx[k, i], -1.0)
+                At.add(rr, o_sv + k, -1.0)
+            vz = 6 * (k + 1) + 5
+            rr = new_row(lim.max_descent_speed_mps)
+            At.add(rr, vz, 1.0)
+            At.add(rr, o_ss + k, -1.0)
+            rr = new_row(lim.max_climb_speed_mps)
+            At.add(rr, vz, -1.0)
+            At.add(rr, o_ss + k, -1.0)
+        slack_offsets = [o_sv, o_ss] + ([o_sk] if self.n_keepout else [])
+        for off in slack_offsets:
+            for k in range(N):
+                At.add(new_row(0.0), off + k, -1.0)
+        # keep-out: -n' r_k - s_ko,k <= -(d + n' p)   (normals and b per solve; inactive rows: n = 0, b = 0)
+        self._ko_rows = np.zeros((self.n_keepout, N), dtype=np.int64)
+        self._ko_entries = np.zeros((self.n_keepout, N, 3), dtype=np.int64)
+        for j in range(self.n_keepout):
+            for k in range(N):
+                rr = new_row(0.0)
+                self._ko_rows[j, k] = rr
+                for i in range(3):
+                    self._ko_entries[j, k, i] = At.add(rr, self._r_idx[k, i], 0.0)
+                At.add(rr, o_sk + k, -1.0)
+        # trust region around rbar (b per solve)
+        self._tr_rows = np.zeros((N, 3, 2), dtype=np.int64)
+        if self.trust_region:
+            for k in range(N):
+                for i in range(3):
+                    rr = new_row(0.0)
+                    At.add(rr, self._r_idx[k, i], 1.0)
+                    self._tr_rows[k, i, 0] = rr
+                    rr = new_row(0.0)
+                    At.add(rr, self._r_idx[k, i], -1.0)
+                    self._tr_rows[k, i, 1] = rr
+        # evader epigraph: t_k - n' r_k <= -n' p
+        self._ep_rows = np.zeros((self.n_targets, N), dtype=np.int64)
+        self._ep_entries = np.zeros((self.n_targets, N, 3), dtype=np.int64)
+        for j in range(self.n_targets):
+            for k in range(N):
+                rr = new_row(0.0)
+                self._ep_rows[j, k] = rr
+                At.add(rr, o_t + k, 1.0)
+                for i in range(3):
+                    self._ep_entries[j, k, i] = At.add(rr, self._r_idx[k, i], 0.0)
+        n_nonneg = row - n_zero
+
+        # second-order cones
+        cones: list[object] = [clarabel.ZeroConeT(n_zero), clarabel.NonnegativeConeT(n_nonneg)]
+        for k in range(nu):
+            At.add(new_row(0.0), o_g + k, -1.0)
+            for i in range(3):
+                At.add(new_row(0.0), o_u + 3 * k + i, -1.0)
+            cones.append(clarabel.SecondOrderConeT(4))
+        for k in range(N):
+            At.add(new_row(lim.max_horizontal_speed_mps), o_ss + k, -1.0)
+            for i in range(2):
+                At.add(new_row(0.0), 6 * (k + 1) + 3 + i, -1.0)
+            cones.append(clarabel.SecondOrderConeT(3))
+
+        self.n_con = row
+        self._A, pos = At.to_csc((row, n))
+        self._ko_data = pos[self._ko_entries] if self.n_keepout else np.zeros((0, N, 3), dtype=np.int64)
+        self._ep_data = pos[self._ep_entries] if self.n_targets else np.zeros((0, N, 3), dtype=np.int64)
+        self._A_data = self._A.data.copy()
+        self._b0 = np.asarray(b0, dtype=float)
+        self._cones = cones
+
+    # ------------------------------------------------------------------ solving
+    def _settings(self, time_limit_s: float, refine: bool = False) -> clarabel.DefaultSettings:
+        """Solver settings. Iterative refinement of the KKT solves is off by default: measured on this
+        problem it halves the solve time (1.7 -> 1.0 ms at N = 20) and moves the optimum by < 1e-6; a solve
+        that ends in a numerical failure is retried once with refinement on."""
+        s = clarabel.DefaultSettings()
+        s.verbose = False
+        s.presolve_enable = False  # required for DefaultSolver.update
+        s.max_iter = self.config.max_solver_iterations
+        s.time_limit = max(1e-4, float(time_limit_s))
+        s.iterative_refinement_enable = refine
+        return s
+
+    def solve(
+        self,
+        x0: FloatArray,
+        u_last: FloatArray,
+        reference_ned_m: FloatArray | None = None,
+        targets_ned_m: FloatArray | None = None,
+        linearisation_ned_m: FloatArray | None = None,
+        keepout_plans_ned_m: FloatArray | None = None,
+        keepout_separation_m: float = 0.0,
+        trust_radius_m: float = 5.0,
+        time_limit_s: float | None = None,
+    ) -> SocpSolution:
+        """Solve for the measured state ``x0`` (6,) and the last applied input ``u_last`` (3,).
+
+        track: ``reference_ned_m`` (N, 3) is the opponent's predicted position at k = 1..N.
+        evade: ``targets_ned_m`` (n_targets, N, 3) are the pursuers' predicted positions.
+        ``linearisation_ned_m`` (N, 3) is rbar: the previous iterate about which the distance (evader) and
+        keep-out normals are taken and around which the trust region is centred.
+        ``keepout_plans_ned_m`` (n_keepout, N, 3) are teammates' broadcast positions at k = 1..N.
+        """
+        N = self.N
+        x0 = np.asarray(x0, float)
+        u_last = np.asarray(u_last, float)
+        q = self._q0.copy()
+        b = self._b0.copy()
+        A_data = self._A_data  # entries not touched below keep their assembled values
+        b[self._row_x0 : self._row_x0 + 6] = x0
+        q[self._o["u"] : self._o["u"] + 3] += -2.0 * self.config.r_weight * u_last
+        rbar = None if linearisation_ned_m is None else np.asarray(linearisation_ned_m, float)
+        if self.mode == "track":
+            if reference_ned_m is None:
+                raise ValueError("reference_ned_m: a tracking problem needs the opponent's predicted positions")
+            ref = np.asarray(reference_ned_m, float)
+            q[self._r_idx] = -2.0 * self._w[:, None] * ref
+        else:
+            if targets_ned_m is None or rbar is None:
+                raise ValueError("targets_ned_m, linearisation_ned_m: an evasion problem needs both")
+            P_t = np.asarray(targets_ned_m, float).reshape(self.n_targets, N, 3)
+            nrm = _unit_normals(rbar[None, :, :] - P_t, fallback=rbar[None, :, :] - self.volume.centre_ned_m)
+            A_data[self._ep_data] = -nrm
+            b[self._ep_rows] = -np.einsum("jki,jki->jk", nrm, P_t)
+        if self.n_keepout:
+            if keepout_plans_ned_m is None or rbar is None:
+                raise ValueError("keepout_plans_ned_m, linearisation_ned_m: keep-out needs teammates' plans and rbar")
+            Pk = np.asarray(keepout_plans_ned_m, float).reshape(self.n_keepout, N, 3)
+            diff = rbar[None, :, :] - Pk
+            nrm = _unit_normals(diff, fallback=np.broadcast_to(x0[:3], diff.shape) - Pk[:, :1, :])
+            active = np.linalg.norm(diff, axis=2) < keepout_separation_m + 2.0 * trust_radius_m + 1.0
+            nrm = np.where(active[:, :, None], nrm, 0.0)
+            A_data[self._ko_data] = -nrm
+            b[self._ko_rows] = np.where(active, -(keepout_separation_m + np.einsum("jki,jki->jk", nrm, Pk)), 0.0)
+        if self.trust_region:
+            if rbar is None:
+                raise ValueError("linearisation_ned_m: the trust region needs a centre")
+            b[self._tr_rows[:, :, 0]] = rbar + trust_radius_m
+            b[self._tr_rows[:, :, 1]] = -rbar + trust_radius_m
+        budget = self.config.time_budget_s if time_limit_s is None else time_limit_s
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(b)) and np.all(np.isfinite(A_data))):
+            return self._failed("invalid_input")
+        t_start = time.perf_counter()
+        if self._solver is None:
+            A = self._A.copy()
+            A.data = A_data.copy()
+            self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._cones, self._settings(budget))
+        else:
+            self._solver.update(q=q, b=b, A=A_data)
+            self._solver.update(settings=self._settings(budget))
+        sol = self._solver.solve()
+        status = _STATUS_NAMES.get(sol.status, str(sol.status))
+        if status in _RETRY_STATUSES:
+            remaining = budget - (time.perf_counter() - t_start)
+            if remaining > 1e-4:
+                self._solver.update(settings=self._settings(remaining, refine=True))
+                sol = self._solver.solve()
+                status = _STATUS_NAMES.get(sol.status, str(sol.status))
+        wall = time.perf_counter() - t_start
+        z = np.asarray(sol.x, dtype=float)
+        ok = status in ACCEPTED_STATUSES and z.shape == (self.n_var,) and bool(np.all(np.isfinite(z)))
+        if not ok:
+            return self._failed(status, int(sol.iterations), wall)
+        o = self._o
+        X = z[: 6 * (N + 1)].reshape(N + 1, 6)
+        U = z[o["u"] : o["u"] + 3 * self.nu].reshape(self.nu, 3)
+        G = z[o["g"] : o["g"] + self.nu]
+        gap = float(np.max(G - np.linalg.norm(U, axis=1)))
+        return SocpSolution(
+            status=status,
+            ok=True,
+            states=X,
+            inputs=U,
+            gamma=G,
+            iterations=int(sol.iterations),
+            solve_time_s=wall,
+            objective=float(sol.obj_val),
+            relaxation_gap_mps2=max(0.0, gap),
+            max_volume_slack_m=float(np.max(z[o["sv"] : o["sv"] + N])),
+            max_speed_slack_mps=float(np.max(z[o["ss"] : o["ss"] + N])),
+            max_keepout_slack_m=float(np.max(z[o["sk"] : o["sk"] + N])) if self.n_keepout else 0.0,
+            epigraph=z[o["t"] : o["t"] + N].copy() if self.mode == "evade" else np.zeros(0),
+        )
+
+    def _failed(self, status: str, iterations: int = 0, wall: float = 0.0) -> SocpSolution:
+        N, nu = self.N, self.nu
+        nan = math.nan
+        return SocpSolution(
+            status=status,
+            ok=False,
+            states=np.full((N + 1, 6), nan),
+            inputs=np.full((nu, 3), nan),
+            gamma=np.full(nu, nan),
+            iterations=iterations,
+            solve_time_s=wall,
+            objective=nan,
+            relaxation_gap_mps2=0.0,
+            max_volume_slack_m=nan,
+            max_speed_slack_mps=nan,
+            max_keepout_slack_m=nan,
+        )
+
+
+def _unit_normals(diff: FloatArray, fallback: FloatArray) -> FloatArray:
+    """diff / ||diff|| row-wise; where diff ~ 0 use the fallback direction (any unit vector keeps the
+    linearisation ``||x|| >= n' x`` a valid lower bound), and east if that is degenerate too."""
+    d = np.asarray(diff, float)
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    fb = np.broadcast_to(np.asarray(fallback, float), d.shape)
+    fn = np.linalg.norm(fb, axis=-1, keepdims=True)
+    east = np.zeros_like(d)
+    east[..., 1] = 1.0
+    safe_fb = np.where(fn > 1e-9, fb / np.maximum(fn, 1e-12), east)
+    return np.where(n > 1e-9, d / np.maximum(n, 1e-12), safe_fb)
+
+
+@dataclass(frozen=True)
+class PlanOutcome:
+    """The result of one planning stage (possibly several cone programs: keep-out or evader iterations)."""
+
+    solution: SocpSolution
+    solves: int
+    ipm_iterations: int
+    solve_time_s: float
+    keepout_iterations: int = 0
+    objective_history: tuple[float, ...] = ()
+
+    @property
+    def ok(self) -> bool:
+        return self.solution.ok
+
+
+def combine(first: PlanOutcome, *rest: PlanOutcome) -> tuple[int, int, float]:
+    """Total (solves, IPM iterations, solver time) over several stages."""
+    items = (first, *rest)
+    return (
+        sum(o.solves for o in items),
+        sum(o.ipm_iterations for o in items),
+        sum(o.solve_time_s for o in items),
+    )
