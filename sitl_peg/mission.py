@@ -580,7 +580,8 @@ def _check_guidance(mission: Mission) -> None:
             head = msg.split(":", 1)[0].strip()
             key = head.rsplit(".", 1)[-1]
             if key == "kind" or key in v.guidance.params:
-                raise MissionError(mission.source, f"vehicles[{i}].guidance.{key}", msg) from None
+                reason = msg.split(":", 1)[1].strip() if ":" in msg else msg
+                raise MissionError(mission.source, f"vehicles[{i}].guidance.{key}", reason) from None
             raise MissionError(mission.source, f"vehicles[{i}].guidance", msg) from None
 
 

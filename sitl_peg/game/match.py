@@ -132,6 +132,11 @@ class Referee:
         return self._pending
 
     @property
+    def last_t_s(self) -> float:
+        """Sim time of the latest call (-inf before any): later calls must not be earlier."""
+        return self._last_t_s
+
+    @property
     def game_start_s(self) -> float | None:
         return self._game_t0_s if self._phase is RefereePhase.PLAYING else None
 
