@@ -239,6 +239,7 @@ class MatchRunner:
             speed_factor=float(self.options.speed_factor),
             software_versions=versions,
             command_line=self.command_line or list(sys.argv),
+            scoring_rules=self.mission.scoring,
         )
         self.recorder.volume(0.0, self.mission.volume)
         if self.options.view:
@@ -472,8 +473,7 @@ class MatchRunner:
         if rec is not None and not rec.closed:
             if up.distances_m:
                 rec.game_state(up.t_s, snap, up.distances_m)
-            for ev in up.events:
-                rec.score_event(ev.t_s, ev.kind.value, ev.side.value if ev.side else None, ev.detail)
+            rec.score_events(up.events)
             for b in up.breaches:
                 rec.breach(b.t_s, b.vehicle, b.depth_m, b.action)
         for b in up.breaches:
