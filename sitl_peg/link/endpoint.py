@@ -164,14 +164,20 @@ class MavlinkEndpoint:
 
     def send(self, msg: Any) -> None:
         """Encode with this vehicle's sysid/compid and the running sequence number, send to the peer."""
-        if self.peer is None:
+        self.send_many([msg])
+
+    def send_many(self, msgs: list[Any]) -> None:
+        """Several frames in one datagram (one syscall); MAVLink receivers parse frame after frame."""
+        if self.peer is None or not msgs:
             return
         tx = self._tx
-        buf = msg.pack(tx)
-        tx.seq = (tx.seq + 1) % 256
+        parts = []
+        for msg in msgs:
+            parts.append(msg.pack(tx))
+            tx.seq = (tx.seq + 1) % 256
         try:
-            self.sock.sendto(buf, self.peer)
-            self.messages_out += 1
+            self.sock.sendto(b"".join(parts), self.peer)
+            self.messages_out += len(msgs)
         except OSError as exc:
             if exc.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
                 self.counters.socket_error += 1

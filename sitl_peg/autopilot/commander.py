@@ -1,0 +1,715 @@
+"""The vehicle's commander: flight modes, arming, failsafes, geofence and battery, with PX4 semantics.
+
+Pure logic, no I/O and no clocks of its own: every method takes the simulated time ``t_s``. Each physics
+step the vehicle calls :meth:`Commander.update`, which returns the setpoint the control cascade must track,
+or ``None`` when the motors must be stopped (disarmed, or armed but idling on the ground).
+
+Modes and their PX4 custom_mode encoding (``(main << 16) | (sub << 24)``) are in :class:`FlightMode`.
+Failsafe choices (documented where PX4 needs a pilot):
+
+* offboard loss (no setpoint for COM_OF_LOSS_T) -> COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized
+  all need RC sticks, which a simulated vehicle never has, so they fall back to HOLD (PX4 would walk its
+  mode-fallback chain; with no RC that ends in a loiter or RC-loss action). 3 Return, 4 Land, 5 Hold,
+  6 Terminate (motors off), 7 Disarm.
+* geofence breach -> GF_ACTION: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land.
+* auto-disarm COM_DISARM_LAND s after a landing is detected, COM_DISARM_PRFLT s after arming without
+  taking off (either disabled when <= 0).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_peg.autopilot.params import ParamSpec, ParamTable, ParamType
+from sitl_peg.autopilot.setpoints import AttitudeSetpoint, Setpoint, TrajectorySetpoint
+from sitl_peg.rotations import quat_to_euler_zyx
+
+FloatArray = NDArray[np.float64]
+
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that skips the checks
+
+
+class ParamReader(Protocol):
+    def get(self, name: str) -> float: ...
+
+
+# Parameters the commander reads beyond the shared table (PX4 names and defaults).
+COMMANDER_PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("MPC_LAND_ALT1", ParamType.FLOAT, 10.0, 0.0, 122.0,
+              "Height above home below which the landing descent slows from MPC_Z_VEL_MAX_DN", "m"),
+    ParamSpec("MPC_LAND_ALT2", ParamType.FLOAT, 5.0, 0.0, 122.0,
+              "Height above home below which the landing descent is MPC_LAND_SPEED", "m"),
+)  # fmt: skip
+
+
+def add_commander_params(table: ParamTable) -> None:
+    """Append the commander's own parameters to a table that lacks them (idempotent)."""
+    for spec in COMMANDER_PARAMS:
+        if spec.name not in table:
+            table.add(spec)
+
+
+class FlightMode(enum.Enum):
+    """PX4 (main mode, sub mode) pairs, as MAVSDK decodes them from HEARTBEAT.custom_mode."""
+
+    MANUAL = (1, 0)
+    ALTCTL = (2, 0)
+    POSCTL = (3, 0)
+    TAKEOFF = (4, 2)
+    HOLD = (4, 3)
+    MISSION = (4, 4)
+    RETURN_TO_LAUNCH = (4, 5)
+    LAND = (4, 6)
+    ACRO = (5, 0)
+    OFFBOARD = (6, 0)
+    STABILIZED = (7, 0)
+
+    @property
+    def custom_mode(self) -> int:
+        main, sub = self.value
+        return (main << 16) | (sub << 24)
+
+    @classmethod
+    def from_main_sub(cls, main: int, sub: int) -> "FlightMode | None":
+        for mode in cls:
+            if mode.value == (main, sub):
+                return mode
+        if main == 4 and sub == 0:  # AUTO without a sub mode: PX4 treats it as LOITER
+            return cls.HOLD
+        return None
+
+
+SUPPORTED_MODES = frozenset({FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.RETURN_TO_LAUNCH, FlightMode.LAND, FlightMode.OFFBOARD})
+
+
+class LandedState(enum.IntEnum):
+    """MAV_LANDED_STATE."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class CommandResult(enum.IntEnum):
+    """MAV_RESULT."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+class Severity(enum.IntEnum):
+    """MAV_SEVERITY of STATUSTEXT."""
+
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+
+
+class FenceBreach(enum.IntEnum):
+    """FENCE_BREACH of FENCE_STATUS."""
+
+    NONE = 0
+    MINALT = 1
+    MAXALT = 2
+    BOUNDARY = 3
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """A command's result plus the reason a user reads when it is not ACCEPTED."""
+
+    result: CommandResult
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.result == CommandResult.ACCEPTED
+
+
+ACCEPTED = Outcome(CommandResult.ACCEPTED)
+
+
+# ---------------------------------------------------------------------------------------------- geofence
+@dataclass(frozen=True)
+class FencePolygon:
+    """Polygon fence in the local frame: (north_m, east_m) vertices, inclusion or exclusion."""
+
+    vertices_ne_m: tuple[tuple[float, float], ...]
+    inclusion: bool
+
+    def __post_init__(self) -> None:
+        if len(self.vertices_ne_m) < 3:
+            raise ValueError(f"fence polygon needs at least 3 vertices, got {len(self.vertices_ne_m)}")
+        for v in self.vertices_ne_m:
+            if len(v) != 2 or not all(math.isfinite(c) for c in v):
+                raise ValueError(f"fence polygon vertex {v!r} must be two finite numbers")
+
+    def contains(self, north_m: float, east_m: float) -> bool:
+        """Even-odd ray casting (vertices on the boundary count as either)."""
+        inside = False
+        pts = self.vertices_ne_m
+        j = len(pts) - 1
+        for i in range(len(pts)):
+            ni, ei = pts[i]
+            nj, ej = pts[j]
+            if (ei > east_m) != (ej > east_m):
+                n_cross = ni + (east_m - ei) * (nj - ni) / (ej - ei)
+                if north_m < n_cross:
+                    inside = not inside
+            j = i
+        return inside
+
+
+@dataclass(frozen=True)
+class FenceCircle:
+    """Circular fence in the local frame."""
+
+    centre_ne_m: tuple[float, float]
+    radius_m: float
+    inclusion: bool
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.radius_m) and self.radius_m > 0):
+            raise ValueError(f"fence circle radius_m must be finite and > 0, got {self.radius_m!r}")
+        if not all(math.isfinite(c) for c in self.centre_ne_m):
+            raise ValueError(f"fence circle centre {self.centre_ne_m!r} must be finite")
+
+    def contains(self, north_m: float, east_m: float) -> bool:
+        dn, de = north_m - self.centre_ne_m[0], east_m - self.centre_ne_m[1]
+        return dn * dn + de * de <= self.radius_m * self.radius_m
+
+
+@dataclass(frozen=True)
+class Geofence:
+    """PX4 semantics: inside at least one inclusion area (if any exist) and outside every exclusion area."""
+
+    polygons: tuple[FencePolygon, ...] = ()
+    circles: tuple[FenceCircle, ...] = ()
+
+    @property
+    def empty(self) -> bool:
+        return not self.polygons and not self.circles
+
+    def violation(self, north_m: float, east_m: float) -> str | None:
+        areas = (*self.polygons, *self.circles)
+        inclusions = [a for a in areas if a.inclusion]
+        if inclusions and not any(a.contains(north_m, east_m) for a in inclusions):
+            return "outside the inclusion fence"
+        for a in areas:
+            if not a.inclusion and a.contains(north_m, east_m):
+                return "inside an exclusion fence"
+        return None
+
+
+# ----------------------------------------------------------------------------------------------- battery
+@dataclass
+class BatteryModel:
+    """Coulomb-counting pack: current from thrust (rotor power ~ thrust^1.5), linear open-circuit voltage
+    per cell in the state of charge, and a sag of ``internal_resistance_ohm`` times the current."""
+
+    cells: int
+    capacity_mah: float
+    cell_full_v: float
+    cell_empty_v: float
+    idle_current_a: float
+    hover_current_a: float
+    hover_thrust_sum: float  # sum of squared motor commands in hover (thrust is quadratic in the command)
+    internal_resistance_ohm: float = 0.02
+    consumed_mah: float = 0.0
+    current_a: float = 0.0
+
+    @property
+    def remaining(self) -> float:
+        """State of charge in [0, 1]."""
+        return max(0.0, 1.0 - self.consumed_mah / self.capacity_mah)
+
+    @property
+    def voltage_v(self) -> float:
+        ocv = self.cells * (self.cell_empty_v + (self.cell_full_v - self.cell_empty_v) * self.remaining)
+        return max(0.0, ocv - self.current_a * self.internal_resistance_ohm)
+
+    @property
+    def cell_voltage_v(self) -> float:
+        return self.voltage_v / self.cells
+
+    def update(self, motor_commands: FloatArray | None, armed: bool, dt_s: float) -> None:
+        if not armed:
+            self.current_a = 0.0
+            return
+        if motor_commands is None:
+            self.current_a = self.idle_current_a
+        else:
+            thrust_sum = sum(float(c) * float(c) for c in motor_commands)
+            ratio = max(0.0, thrust_sum / self.hover_thrust_sum)
+            self.current_a = self.idle_current_a + (self.hover_current_a - self.idle_current_a) * ratio**1.5
+        self.consumed_mah += self.current_a * dt_s / 3.6
+
+
+# --------------------------------------------------------------------------------------------- commander
+@dataclass
+class _Event:
+    severity: Severity
+    text: str
+
+
+@dataclass
+class FenceStatus:
+    breached: bool = False
+    breach_count: int = 0
+    breach_type: FenceBreach = FenceBreach.NONE
+    breach_time_s: float = 0.0
+
+
+@dataclass
+class _OffboardInput:
+    setpoint: Setpoint | None = None
+    time_s: float = -math.inf
+
+
+@dataclass
+class Commander:
+    """Flight-mode state machine over a live parameter table. See the module docstring for semantics.
+
+    ``home_position_ned_m`` is where the vehicle boots on the ground (the local frame's ground level there is
+    the takeoff/landing reference); it is reset to the current position on arming, as PX4 does.
+    """
+
+    params: ParamReader
+    battery: BatteryModel
+    home_position_ned_m: FloatArray
+    mode: FlightMode = FlightMode.HOLD
+    armed: bool = False
+    geofence: Geofence = field(default_factory=Geofence)
+    fence_status: FenceStatus = field(default_factory=FenceStatus)
+
+    def __post_init__(self) -> None:
+        self.home_position_ned_m = np.array(self.home_position_ned_m, dtype=float)
+        self.home_yaw_rad = 0.0
+        self._offboard = _OffboardInput()
+        self._events: list[_Event] = []
+        self._in_air = False
+        self._landed_since_s: float | None = None  # time the current landing was detected
+        self._armed_at_s = 0.0
+        self._took_off_since_arming = False
+        self._hold_sp: TrajectorySetpoint | None = None
+        self._target_sp = TrajectorySetpoint()  # reused for moving setpoints
+        self._takeoff_target_z = 0.0
+        self._takeoff_ramp_z = 0.0
+        self._rtl_phase = ""
+        self._rtl_alt_z = 0.0
+        self._land_xy = np.zeros(2)
+        self._still_since_s: float | None = None
+        self._next_fence_check_s = 0.0
+        self._battery_warned = 0  # 0 none, 1 low, 2 critical
+        self.failsafe_active = False
+        self.last_yaw_rad = 0.0
+        self.last_position_ned_m = np.array(self.home_position_ned_m, dtype=float)
+        self.last_velocity_ned_mps = np.zeros(3)
+
+    # ------------------------------------------------------------------------------------ queries
+    @property
+    def in_air(self) -> bool:
+        return self._in_air
+
+    @property
+    def landed_state(self) -> LandedState:
+        if not self._in_air:
+            return LandedState.ON_GROUND
+        if self.mode == FlightMode.TAKEOFF:
+            return LandedState.TAKEOFF
+        if self.mode == FlightMode.LAND or (self.mode == FlightMode.RETURN_TO_LAUNCH and self._rtl_phase == "land"):
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    def drain_events(self) -> list[tuple[Severity, str]]:
+        """Status messages since the last call (the link sends them as STATUSTEXT)."""
+        out = [(e.severity, e.text) for e in self._events]
+        self._events.clear()
+        return out
+
+    def _emit(self, severity: Severity, text: str) -> None:
+        self._events.append(_Event(severity, text))
+        if len(self._events) > 64:  # nobody drains: keep the newest
+            del self._events[0]
+
+    def _p(self, name: str) -> float:
+        return float(self.params.get(name))
+
+    def _ground_z(self) -> float:
+        return float(self.home_position_ned_m[2])
+
+    # ----------------------------------------------------------------------------------- commands
+    def arm(self, t_s: float, force: bool = False) -> Outcome:
+        """MAV_CMD_COMPONENT_ARM_DISARM param1 = 1. Checks are skipped when forced."""
+        if self.armed:
+            return ACCEPTED
+        if not force:
+            if self._in_air:
+                return self._deny("Arming denied: vehicle not landed")
+            if self.mode not in (FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.OFFBOARD):
+                return self._deny(f"Arming denied: not possible in {self.mode.name} mode")
+            if self.mode == FlightMode.OFFBOARD and not self._offboard_fresh(t_s):
+                return self._deny("Arming denied: no offboard setpoint stream")
+            if self.battery.remaining < self._p("BAT_CRIT_THR"):
+                return self._deny(f"Arming denied: battery {self.battery.remaining:.0%} below critical threshold")
+            where = self.geofence.violation(float(self.last_position_ned_m[0]), float(self.last_position_ned_m[1]))
+            if where is not None:
+                return self._deny(f"Arming denied: {where}")
+        self.armed = True
+        self._armed_at_s = t_s
+        self._took_off_since_arming = self._in_air
+        self._landed_since_s = None
+        if not self._in_air:
+            self.home_position_ned_m = np.array(self.last_position_ned_m, dtype=float)
+            self.home_yaw_rad = self.last_yaw_rad
+        self._emit(Severity.INFO, "Armed" + (" (forced)" if force else ""))
+        if self.mode == FlightMode.TAKEOFF:
+            self._start_takeoff(None)
+        return ACCEPTED
+
+    def disarm(self, t_s: float, force: bool = False, reason: str = "") -> Outcome:
+        """MAV_CMD_COMPONENT_ARM_DISARM param1 = 0. In the air only when forced (the vehicle falls)."""
+        if not self.armed:
+            return ACCEPTED
+        if self._in_air and not force:
+            return self._deny("Disarming denied: not landed")
+        self.armed = False
+        self._hold_sp = None
+        self._landed_since_s = None
+        self._emit(Severity.INFO, "Disarmed" + (f" ({reason})" if reason else " (forced)" if force else ""))
+        if self.mode in (FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RETURN_TO_LAUNCH):
+            self.mode = FlightMode.HOLD
+        return ACCEPTED
+
+    def set_mode(self, mode: FlightMode, t_s: float) -> Outcome:
+        """MAV_CMD_DO_SET_MODE; idempotent (re-entering the current mode keeps its state)."""
+        if mode == self.mode and mode != FlightMode.TAKEOFF:
+            return ACCEPTED
+        if mode not in SUPPORTED_MODES:
+            return Outcome(CommandResult.DENIED, f"{mode.name} mode not available (no RC / no mission)")
+        if mode == FlightMode.OFFBOARD:
+            if not self._offboard_fresh(t_s):
+                return self._deny("Offboard denied: no setpoint stream (send setpoints first)")
+            self._enter(FlightMode.OFFBOARD)
+            return ACCEPTED
+        if mode == FlightMode.TAKEOFF:
+            return self.takeoff(t_s, None)
+        if mode == FlightMode.LAND:
+            return self.land(t_s)
+        if mode == FlightMode.RETURN_TO_LAUNCH:
+            return self.return_to_launch(t_s)
+        self._enter(mode)
+        return ACCEPTED
+
+    def takeoff(self, t_s: float, altitude_amsl_m: float | None, home_alt_amsl_m: float | None = None) -> Outcome:
+        """MAV_CMD_NAV_TAKEOFF: climb to param7 (AMSL, when finite) or MIS_TAKEOFF_ALT above home, then HOLD.
+
+        Accepted while disarmed too (PX4 switches the mode; the vehicle lifts off once armed)."""
+        height_m: float | None = None
+        if altitude_amsl_m is not None:
+            if home_alt_amsl_m is None or not math.isfinite(altitude_amsl_m):
+                return self._deny("Takeoff denied: altitude not finite")
+            height_m = altitude_amsl_m - home_alt_amsl_m
+            if not 0.5 <= height_m <= 1000.0:
+                return self._deny(f"Takeoff denied: altitude {height_m:.1f} m above home outside 0.5..1000 m")
+        self.mode = FlightMode.TAKEOFF
+        self.failsafe_active = False
+        self._start_takeoff(height_m)
+        return ACCEPTED
+
+    def land(self, t_s: float) -> Outcome:
+        self._enter(FlightMode.LAND)
+        return ACCEPTED
+
+    def return_to_launch(self, t_s: float) -> Outcome:
+        if not self._in_air:
+            return self._deny("Return denied: vehicle not in air")
+        self._enter(FlightMode.RETURN_TO_LAUNCH)
+        return ACCEPTED
+
+    def terminate(self, t_s: float, reason: str) -> None:
+        """Flight termination: motors off now, whatever the state."""
+        self._emit(Severity.EMERGENCY, f"Flight termination: {reason}")
+        self.disarm(t_s, force=True, reason=f"terminated: {reason}")
+
+    def offboard_setpoint(self, setpoint: Setpoint, t_s: float) -> None:
+        """A valid offboard setpoint arrived (in any mode: PX4 needs the stream before OFFBOARD)."""
+        self._offboard.setpoint = setpoint
+        self._offboard.time_s = t_s
+
+    def set_geofence(self, fence: Geofence) -> None:
+        self.geofence = fence
+        self.fence_status = FenceStatus(breach_count=self.fence_status.breach_count)
+
+    def _deny(self, reason: str) -> Outcome:
+        self._emit(Severity.CRITICAL, reason)
+        return Outcome(CommandResult.DENIED, reason)
+
+    def _offboard_fresh(self, t_s: float) -> bool:
+        return self._offboard.setpoint is not None and t_s - self._offboard.time_s <= self._p("COM_OF_LOSS_T")
+
+    # ------------------------------------------------------------------------------ mode entries
+    def _enter(self, mode: FlightMode) -> None:
+        self.mode = mode
+        self.failsafe_active = False
+        pos = self.last_position_ned_m
+        if mode == FlightMode.HOLD:
+            self._hold_sp = TrajectorySetpoint(
+                position_ned_m=np.array(pos, dtype=float), yaw_rad=self.last_yaw_rad
+            )
+        elif mode == FlightMode.LAND:
+            self._land_xy = np.array(pos[:2], dtype=float)
+            self._still_since_s = None
+        elif mode == FlightMode.RETURN_TO_LAUNCH:
+            rtl_z = self._ground_z() - self._p("RTL_RETURN_ALT")
+            self._rtl_alt_z = min(float(pos[2]), rtl_z)  # never descend to the return altitude
+            self._rtl_phase = "climb"
+            self._still_since_s = None
+
+    def _start_takeoff(self, height_m: float | None) -> None:
+        if height_m is None:
+            height_m = self._p("MIS_TAKEOFF_ALT")
+        self._takeoff_target_z = self._ground_z() - height_m
+        self._takeoff_ramp_z = float(self.last_position_ned_m[2])
+        self._hold_sp = TrajectorySetpoint(
+            position_ned_m=np.array([self.last_position_ned_m[0], self.last_position_ned_m[1], self._takeoff_target_z]),
+            yaw_rad=self.last_yaw_rad,
+        )
+
+    def _failsafe(self, action: int, t_s: float, why: str) -> None:
+        """Apply a PX4 failsafe action code of COM_OBL_RC_ACT's enumeration."""
+        names = {0: "Hold", 1: "Hold", 2: "Hold", 3: "Return", 4: "Land", 5: "Hold", 6: "Terminate", 7: "Disarm"}
+        self._emit(Severity.CRITICAL, f"Failsafe: {why}, activating {names.get(action, 'Hold')}")
+        if action == 6:
+            self.terminate(t_s, why)
+        elif action == 7:
+            self.disarm(t_s, force=True, reason=f"failsafe: {why}")
+        elif action == 3 and self._in_air:
+            self._enter(FlightMode.RETURN_TO_LAUNCH)
+        elif action == 4:
+            self._enter(FlightMode.LAND)
+        else:
+            self._enter(FlightMode.HOLD)
+        self.failsafe_active = True
+
+    # --------------------------------------------------------------------------------- the step
+    def update(
+        self,
+        t_s: float,
+        position_ned_m: FloatArray,
+        velocity_ned_mps: FloatArray,
+        attitude_q_wxyz: FloatArray,
+        ground_contact: bool,
+        dt_s: float,
+    ) -> Setpoint | None:
+        """Advance the state machine one step; the setpoint to track, or None for motors off."""
+        self.last_position_ned_m = position_ned_m
+        self.last_velocity_ned_mps = velocity_ned_mps
+        self.last_yaw_rad = quat_to_euler_zyx(attitude_q_wxyz)[2]
+        self._update_land_detector(t_s, ground_contact, velocity_ned_mps)
+        if self.armed:
+            self._auto_disarm(t_s)
+        if self.armed:
+            self._check_offboard_loss(t_s)
+        if t_s >= self._next_fence_check_s:
+            self._next_fence_check_s = t_s + 0.02
+            self._check_geofence(t_s)
+            self._check_battery()
+        if not self.armed:
+            return None
+        return self._mode_setpoint(t_s, dt_s)
+
+    def _update_land_detector(self, t_s: float, ground_contact: bool, vel: FloatArray) -> None:
+        """In air once the physics leaves the ground while armed; landed on ground contact, or (PX4's land
+        detector) after 1 s of commanding a descent without moving."""
+        if self._in_air:
+            descending = self.mode == FlightMode.LAND or (
+                self.mode == FlightMode.RETURN_TO_LAUNCH and self._rtl_phase == "land"
+            )
+            speed = math.sqrt(float(vel[0]) ** 2 + float(vel[1]) ** 2 + float(vel[2]) ** 2)
+            if descending and speed < 0.15:
+                if self._still_since_s is None:
+                    self._still_since_s = t_s
+            else:
+                self._still_since_s = None
+            stuck = self._still_since_s is not None and t_s - self._still_since_s > 1.0
+            if (ground_contact and (descending or not self.armed or float(vel[2]) >= -0.05)) or stuck:
+                self._in_air = False
+                self._landed_since_s = t_s
+                self._emit(Severity.INFO, "Landing detected")
+        elif not ground_contact and self.armed:
+            self._in_air = True
+            self._took_off_since_arming = True
+            self._landed_since_s = None
+            self._still_since_s = None
+        elif not ground_contact and not self.armed:
+            self._in_air = True  # falling after a forced disarm / termination
+
+    def _auto_disarm(self, t_s: float) -> None:
+        if self._in_air:
+            return
+        if self._took_off_since_arming and self._landed_since_s is not None:
+            delay = self._p("COM_DISARM_LAND")
+            if delay > 0 and t_s - self._landed_since_s >= delay:
+                self.disarm(t_s, reason="auto-disarm after landing")
+        elif not self._took_off_since_arming:
+            delay = self._p("COM_DISARM_PRFLT")
+            if delay > 0 and t_s - self._armed_at_s >= delay:
+                self.disarm(t_s, reason="auto-disarm: no takeoff")
+
+    def _check_offboard_loss(self, t_s: float) -> None:
+        if self.mode == FlightMode.OFFBOARD and not self._offboard_fresh(t_s):
+            self._failsafe(int(self._p("COM_OBL_RC_ACT")), t_s, "offboard signal lost")
+
+    def _check_geofence(self, t_s: float) -> None:
+        pos = self.last_position_ned_m
+        breach = FenceBreach.NONE
+        where = ""
+        height = self._ground_z() - float(pos[2])
+        max_ver = self._p("GF_MAX_VER_DIST")
+        max_hor = self._p("GF_MAX_HOR_DIST")
+        if max_ver > 0 and height > max_ver:
+            breach, where = FenceBreach.MAXALT, f"altitude {height:.1f} m above max {max_ver:.1f} m"
+        else:
+            dn, de = float(pos[0] - self.home_position_ned_m[0]), float(pos[1] - self.home_position_ned_m[1])
+            if max_hor > 0 and math.hypot(dn, de) > max_hor:
+                breach, where = FenceBreach.BOUNDARY, f"{math.hypot(dn, de):.1f} m from home, max {max_hor:.1f} m"
+            else:
+                v = self.geofence.violation(float(pos[0]), float(pos[1]))
+                if v is not None:
+                    breach, where = FenceBreach.BOUNDARY, v
+        status = self.fence_status
+        if breach == FenceBreach.NONE:
+            status.breached = False
+            return
+        if status.breached or not (self.armed and self._in_air):
+            return
+        status.breached = True
+        status.breach_count += 1
+        status.breach_type = breach
+        status.breach_time_s = t_s
+        action = int(self._p("GF_ACTION"))
+        if action == 0:
+            return
+        self._emit(Severity.CRITICAL, f"Geofence breached: {where}")
+        if action == 2:
+            self._enter(FlightMode.HOLD)
+        elif action == 3:
+            self._enter(FlightMode.RETURN_TO_LAUNCH)
+        elif action == 4:
+            self.terminate(t_s, "geofence breached")
+        elif action == 5:
+            self._enter(FlightMode.LAND)
+        self.failsafe_active = action >= 2
+
+    def _check_battery(self) -> None:
+        rem = self.battery.remaining
+        if rem < self._p("BAT_CRIT_THR") and self._battery_warned < 2:
+            self._battery_warned = 2
+            self._emit(Severity.CRITICAL, f"Critical battery level {rem:.0%}")
+        elif rem < self._p("BAT_LOW_THR") and self._battery_warned < 1:
+            self._battery_warned = 1
+            self._emit(Severity.WARNING, f"Low battery level {rem:.0%}")
+
+    def _mode_setpoint(self, t_s: float, dt_s: float) -> Setpoint | None:
+        mode = self.mode
+        if mode == FlightMode.OFFBOARD:
+            return self._offboard.setpoint
+        if mode == FlightMode.TAKEOFF:
+            return self._takeoff_setpoint(dt_s)
+        if mode == FlightMode.LAND:
+            return self._land_setpoint(self._land_xy) if self._in_air else None
+        if mode == FlightMode.RETURN_TO_LAUNCH:
+            return self._rtl_setpoint()
+        # HOLD: idle on the ground, hold the captured position in the air
+        if not self._in_air:
+            return None
+        if self._hold_sp is None:
+            self._enter(FlightMode.HOLD)
+        return self._hold_sp
+
+    def _takeoff_setpoint(self, dt_s: float) -> Setpoint:
+        """Vertical ramp at MPC_TKO_SPEED to the takeoff altitude (velocity feed-forward), then HOLD there."""
+        speed = self._p("MPC_TKO_SPEED")
+        target_z = self._takeoff_target_z
+        self._takeoff_ramp_z = max(target_z, self._takeoff_ramp_z - speed * dt_s)
+        assert self._hold_sp is not None
+        sp = self._target_sp
+        sp.position_ned_m = np.array([self._hold_sp.position_ned_m[0], self._hold_sp.position_ned_m[1], self._takeoff_ramp_z])
+        sp.velocity_ned_mps = np.array([np.nan, np.nan, -speed if self._takeoff_ramp_z > target_z else 0.0])
+        sp.acceleration_ned_mps2 = np.full(3, np.nan)
+        sp.yaw_rad = self._hold_sp.yaw_rad
+        sp.yaw_rate_radps = float("nan")
+        if abs(float(self.last_position_ned_m[2]) - target_z) < 0.1 and self._takeoff_ramp_z <= target_z:
+            self._emit(Severity.INFO, "Takeoff complete")
+            self.mode = FlightMode.HOLD  # hold the takeoff point, not wherever the vehicle is now
+            self._hold_sp = TrajectorySetpoint(
+                position_ned_m=np.array(sp.position_ned_m), yaw_rad=self._hold_sp.yaw_rad
+            )
+        return sp
+
+    def _descent_speed_mps(self) -> float:
+        """PX4: MPC_LAND_SPEED below MPC_LAND_ALT2, the full MPC_Z_VEL_MAX_DN above MPC_LAND_ALT1, linear between."""
+        height = self._ground_z() - float(self.last_position_ned_m[2])
+        slow, fast = self._p("MPC_LAND_SPEED"), self._p("MPC_Z_VEL_MAX_DN")
+        alt1, alt2 = self._p("MPC_LAND_ALT1"), self._p("MPC_LAND_ALT2")
+        if height <= alt2 or alt1 <= alt2:
+            return slow
+        if height >= alt1:
+            return max(slow, fast)
+        a = (height - alt2) / (alt1 - alt2)
+        return slow + a * (max(slow, fast) - slow)
+
+    def _land_setpoint(self, xy: FloatArray) -> Setpoint:
+        sp = self._target_sp
+        sp.position_ned_m = np.array([xy[0], xy[1], np.nan])
+        sp.velocity_ned_mps = np.array([np.nan, np.nan, self._descent_speed_mps()])
+        sp.acceleration_ned_mps2 = np.full(3, np.nan)
+        sp.yaw_rad = float("nan")
+        sp.yaw_rate_radps = 0.0
+        return sp
+
+    def _rtl_setpoint(self) -> Setpoint | None:
+        """Climb to the return altitude, fly home at it, land there."""
+        pos = self.last_position_ned_m
+        home = self.home_position_ned_m
+        if self._rtl_phase == "climb":
+            if float(pos[2]) <= self._rtl_alt_z + 0.3:
+                self._rtl_phase = "return"
+            else:
+                return TrajectorySetpoint(position_ned_m=np.array([pos[0], pos[1], self._rtl_alt_z]), yaw_rad=self.last_yaw_rad)
+        if self._rtl_phase == "return":
+            if math.hypot(float(pos[0] - home[0]), float(pos[1] - home[1])) < 0.5:
+                self._rtl_phase = "land"
+                self._still_since_s = None
+            else:
+                return TrajectorySetpoint(position_ned_m=np.array([home[0], home[1], self._rtl_alt_z]), yaw_rad=float("nan"))
+        if not self._in_air:
+            return None
+        return self._land_setpoint(home[:2])
+
+
+def offboard_setpoint_kind(sp: Setpoint) -> str:
+    """Short label for logs and the debug status: 'position', 'velocity', 'acceleration', 'attitude', 'rates'."""
+    if isinstance(sp, AttitudeSetpoint):
+        return "rates" if sp.attitude_q_wxyz is None else "attitude"
+    if not np.all(np.isnan(sp.position_ned_m)):
+        return "position"
+    if not np.all(np.isnan(sp.velocity_ned_mps)):
+        return "velocity"
+    return "acceleration"

@@ -1,0 +1,673 @@
+"""The vehicle's MAVLink personality: PX4 identity, telemetry streams, command/param/mission protocols.
+
+:class:`AutopilotLink` owns the endpoints (API link to MAVSDK, GCS link, truth link) and translates between
+MAVLink and the commander, the parameter table and the physics state. It never blocks: the vehicle loop
+calls :meth:`AutopilotLink.handle_input` when a socket is readable and :meth:`AutopilotLink.service` once per
+physics step. All MAVLink timestamps (time_boot_ms, time_usec) are simulated time.
+
+Addressing: messages with a target_system/target_component (0 = broadcast) that is not this vehicle are
+counted in ``wrong_target`` and ignored. Replies go to the link the request came from.
+
+Debug: REQUEST_MESSAGE for STATUSTEXT (253) answers with the reject counters as a STATUSTEXT.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl_peg.autopilot.commander import CommandResult, Commander, FlightMode, Geofence, LandedState, Outcome, Severity
+from sitl_peg.autopilot.params import ParamTable, ParamType
+from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
+from sitl_peg.link.fence_mission import FenceMissionServer
+from sitl_peg.link.geo import GeoPoint, global_to_ned, ned_to_global
+from sitl_peg.link.setpoint_decode import SetpointRejected, decode_attitude_target, decode_position_target_local_ned
+from sitl_peg.link.streams import StreamSchedule
+from sitl_peg.rotations import GRAVITY_MPS2, quat_to_euler_zyx
+
+log = logging.getLogger("sitl_peg.link")
+
+# message ids
+M = mavlink
+MSG_HEARTBEAT = M.MAVLINK_MSG_ID_HEARTBEAT
+MSG_SYS_STATUS = M.MAVLINK_MSG_ID_SYS_STATUS
+MSG_ATTITUDE = M.MAVLINK_MSG_ID_ATTITUDE
+MSG_ATTITUDE_QUATERNION = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+MSG_LOCAL_POSITION_NED = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+MSG_GLOBAL_POSITION_INT = M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+MSG_BATTERY_STATUS = M.MAVLINK_MSG_ID_BATTERY_STATUS
+MSG_EXTENDED_SYS_STATE = M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+MSG_HOME_POSITION = M.MAVLINK_MSG_ID_HOME_POSITION
+MSG_ODOMETRY = M.MAVLINK_MSG_ID_ODOMETRY
+MSG_FENCE_STATUS = M.MAVLINK_MSG_ID_FENCE_STATUS
+MSG_AUTOPILOT_VERSION = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+MSG_STATUSTEXT = M.MAVLINK_MSG_ID_STATUSTEXT
+
+# default stream rates (Hz of sim time) per link, like PX4's "onboard" and "normal" mavlink modes
+API_STREAMS_HZ: dict[int, float] = {
+    MSG_HEARTBEAT: 1.0,
+    MSG_SYS_STATUS: 1.0,
+    MSG_EXTENDED_SYS_STATE: 1.0,
+    MSG_BATTERY_STATUS: 1.0,
+    MSG_HOME_POSITION: 0.5,
+    MSG_FENCE_STATUS: 1.0,
+    MSG_LOCAL_POSITION_NED: 50.0,
+    MSG_ATTITUDE_QUATERNION: 50.0,
+    MSG_ATTITUDE: 50.0,
+    MSG_GLOBAL_POSITION_INT: 5.0,
+    MSG_ODOMETRY: 10.0,
+}
+GCS_STREAMS_HZ: dict[int, float] = {
+    MSG_HEARTBEAT: 1.0,
+    MSG_SYS_STATUS: 1.0,
+    MSG_EXTENDED_SYS_STATE: 1.0,
+    MSG_BATTERY_STATUS: 1.0,
+    MSG_HOME_POSITION: 0.5,
+    MSG_FENCE_STATUS: 1.0,
+    MSG_LOCAL_POSITION_NED: 5.0,
+    MSG_ATTITUDE_QUATERNION: 0.0,
+    MSG_ATTITUDE: 10.0,
+    MSG_GLOBAL_POSITION_INT: 5.0,
+    MSG_ODOMETRY: 0.0,
+}
+TRUTH_RATE_HZ = 50.0
+
+# SYS_STATUS sensor bits: gyro, accel, mag, baro, GPS, prearm check (+ geofence, battery when relevant)
+SENSORS_BASE = 0x1 | 0x2 | 0x4 | 0x8 | 0x20
+SENSOR_PREARM = 0x10000000
+SENSOR_GEOFENCE = M.MAV_SYS_STATUS_GEOFENCE
+SENSOR_BATTERY = M.MAV_SYS_STATUS_SENSOR_BATTERY
+
+CAPABILITIES = (
+    M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
+    | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+)
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reports itself as PX4 v1.15.0 release
+
+FORCE_MAGIC = 21196
+
+
+def param_to_wire(value: int | float, ptype: ParamType) -> float:
+    """PX4 'bytewise' encoding: an INT32's bits copied into the float field."""
+    if ptype is ParamType.INT32:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def param_from_wire(raw: float, ptype: ParamType) -> int | float:
+    """Inverse of :func:`param_to_wire`."""
+    if ptype is ParamType.INT32:
+        return struct.unpack("<i", struct.pack("<f", raw))[0]
+    return float(raw)
+
+
+def _clamp_i16(v: float) -> int:
+    return int(max(-32767, min(32767, round(v))))
+
+
+@dataclass
+class _Link:
+    endpoint: MavlinkEndpoint
+    streams: StreamSchedule | None  # None: truth link (fixed content)
+
+
+class AutopilotLink:
+    """See the module docstring. ``state_fn`` returns the current physics state (a RigidBodyState),
+    ``accel_fn`` the NED acceleration (for the truth stream's specific force), ``motors_fn`` the last motor
+    commands in [0, 1]."""
+
+    def __init__(
+        self,
+        *,
+        system_id: int,
+        component_id: int,
+        commander: Commander,
+        params: ParamTable,
+        home: GeoPoint,
+        state_fn: Callable[[], Any],
+        accel_fn: Callable[[], np.ndarray],
+        motors_fn: Callable[[], np.ndarray],
+        api: MavlinkEndpoint,
+        gcs: MavlinkEndpoint | None,
+        truth: MavlinkEndpoint | None,
+        counters: RejectCounters,
+        rate_log: RateLimitedLog | None = None,
+    ) -> None:
+        self.system_id = system_id
+        self.component_id = component_id
+        self.commander = commander
+        self.params = params
+        self.home = home
+        self._state_fn = state_fn
+        self._accel_fn = accel_fn
+        self._motors_fn = motors_fn
+        self.counters = counters
+        self._rate_log = rate_log or RateLimitedLog(log)
+        self.links: list[_Link] = [_Link(api, StreamSchedule(API_STREAMS_HZ))]
+        if gcs is not None:
+            self.links.append(_Link(gcs, StreamSchedule(GCS_STREAMS_HZ, available=set(API_STREAMS_HZ))))
+        self.truth = truth
+        self._next_truth_s = 0.0
+        self.fence = FenceMissionServer(home, self._apply_fence, on_log=lambda m: log.info("%s", m))
+        self.commands_handled = 0
+        self.setpoints_accepted = 0
+        self._t_s = 0.0
+        self._wall_s = 0.0
+        self._pending: dict[int, list[Any]] = {}
+        self.last_setpoint_receive_wall_s = 0.0
+        self.setpoint_observer: Callable[[Any, float], None] | None = None  # bench hook: (msg, receive wall time)
+
+    # ----------------------------------------------------------------------------------- plumbing
+    def fds(self) -> list[int]:
+        return [lk.endpoint.fileno() for lk in self.links]
+
+    def endpoint_for_fd(self, fd: int) -> MavlinkEndpoint | None:
+        for lk in self.links:
+            if lk.endpoint.fileno() == fd:
+                return lk.endpoint
+        return None
+
+    def close(self) -> None:
+        for lk in self.links:
+            lk.endpoint.close()
+        if self.truth is not None:
+            self.truth.close()
+
+    def _queue(self, ep: MavlinkEndpoint, msg: Any) -> None:
+        self._pending.setdefault(id(ep), [ep]).append(msg)
+
+    def _flush(self) -> None:
+        """One datagram per link per step carrying every frame due (MAVSDK parses multi-frame datagrams)."""
+        for entry in self._pending.values():
+            ep = entry[0]
+            ep.send_many(entry[1:])
+        self._pending.clear()
+
+    def _time_boot_ms(self) -> int:
+        return int(self._t_s * 1000.0) & 0xFFFFFFFF
+
+    def _time_usec(self) -> int:
+        return int(self._t_s * 1e6)
+
+    def _targeted_here(self, msg: Any) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        if ts not in (0, self.system_id) or tc not in (0, self.component_id):
+            self.counters.wrong_target += 1
+            return False
+        return True
+
+    def statustext(self, severity: int, text: str) -> None:
+        """Send a STATUSTEXT on every link (PX4 broadcasts them)."""
+        data = text.encode("ascii", "replace")[:50]
+        for lk in self.links:
+            self._queue(lk.endpoint, M.MAVLink_statustext_message(int(severity), data))
+
+    def _apply_fence(self, fence: Geofence) -> None:
+        self.commander.set_geofence(fence)
+
+    # --------------------------------------------------------------------------------------- input
+    def handle_input(self, ep: MavlinkEndpoint, t_s: float, wall_s: float) -> int:
+        """Receive everything pending on ``ep`` and act on it; returns the number of valid messages."""
+        self._t_s, self._wall_s = t_s, wall_s
+        msgs = ep.receive()
+        for msg in msgs:
+            try:
+                self._dispatch(ep, msg)
+            except Exception as exc:  # a handler bug must not take the vehicle down
+                self.counters.invalid_value += 1
+                self._rate_log.warn("handler", f"{ep.name} link: error handling {msg.get_type()}: {exc!r}")
+        self._flush()
+        return len(msgs)
+
+    def _dispatch(self, ep: MavlinkEndpoint, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_GLOBAL_INT"):
+            if self._targeted_here(msg):
+                self._on_setpoint(msg, kind)
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            if self._targeted_here(msg):
+                self._on_command(ep, msg, kind == "COMMAND_INT")
+        elif kind == "PING":
+            if msg.target_system == 0 and msg.target_component == 0:
+                self._queue(ep, M.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
+        elif kind in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"):
+            if self._targeted_here(msg):
+                self._on_param(ep, msg, kind)
+        elif kind.startswith("MISSION_"):
+            if self._targeted_here(msg):
+                self.fence.handle(msg, self._wall_s, lambda out: self._queue(ep, out))
+        elif kind == "SET_MODE":
+            if msg.target_system == self.system_id:
+                self._on_set_mode_msg(msg)
+            else:
+                self.counters.wrong_target += 1
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:  # a request: answer with our (sim) clock in ns, PX4 style
+                self._queue(ep, M.MAVLink_timesync_message(int(self._t_s * 1e9), msg.ts1))
+        # every other valid message (GCS HEARTBEAT, ...) needs no action
+
+    # ----------------------------------------------------------------------------------- setpoints
+    def _on_setpoint(self, msg: Any, kind: str) -> None:
+        st = self._state_fn()
+        try:
+            if kind == "SET_ATTITUDE_TARGET":
+                sp = decode_attitude_target(msg)
+            elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+                yaw = quat_to_euler_zyx(st.attitude_q_wxyz)[2]
+                sp = decode_position_target_local_ned(msg, st.position_ned_m, yaw)
+            else:
+                sp = self._decode_global(msg, st)
+        except SetpointRejected as exc:
+            if exc.unsupported:
+                self.counters.unsupported += 1
+            else:
+                self.counters.invalid_value += 1
+            self._rate_log.warn("setpoint", f"rejected {kind}: {exc}")
+            return
+        self.setpoints_accepted += 1
+        self.commander.offboard_setpoint(sp, self._t_s)
+        if self.setpoint_observer is not None:
+            self.setpoint_observer(msg, self._wall_s)
+
+    def _decode_global(self, msg: Any, st: Any) -> Any:
+        """SET_POSITION_TARGET_GLOBAL_INT: convert lat/lon/alt to the local frame, then decode as LOCAL_NED."""
+        frame = int(msg.coordinate_frame)
+        if frame not in (0, 3, 5, 6):
+            raise SetpointRejected(f"SET_POSITION_TARGET_GLOBAL_INT frame {frame} not supported", unsupported=True)
+        lat, lon, alt = msg.lat_int * 1e-7, msg.lon_int * 1e-7, float(msg.alt)
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
+            raise SetpointRejected(f"lat/lon/alt {lat}, {lon}, {alt} invalid")
+        if frame in (3, 6):  # relative to home
+            alt += self.home.altitude_amsl_m - float(self.commander.home_position_ned_m[2])
+        n, e, d = global_to_ned(self.home, lat, lon, alt)
+
+        class _Local:
+            pass
+
+        loc = _Local()
+        for name in ("type_mask", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate"):
+            setattr(loc, name, getattr(msg, name))
+        loc.x, loc.y, loc.z, loc.coordinate_frame = n, e, d, 1  # type: ignore[attr-defined]
+        return decode_position_target_local_ned(loc, st.position_ned_m, 0.0)
+
+    # ------------------------------------------------------------------------------------ commands
+    def _ack(self, ep: MavlinkEndpoint, msg: Any, command: int, result: int, reason: str = "") -> None:
+        self._queue(ep, M.MAVLink_command_ack_message(command, int(result), 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        if result != CommandResult.ACCEPTED and reason:
+            self._rate_log.warn(f"cmd{command}", f"command {command} -> {CommandResult(result).name}: {reason}")
+
+    def _on_command(self, ep: MavlinkEndpoint, msg: Any, is_int: bool) -> None:
+        self.commands_handled += 1
+        cmd = int(msg.command)
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        if is_int:
+            p += [msg.x * 1e-7, msg.y * 1e-7, msg.z]
+        else:
+            p += [msg.param5, msg.param6, msg.param7]
+        t = self._t_s
+        c = self.commander
+
+        def need_finite(*idx: int) -> bool:
+            bad = [i + 1 for i in idx if not math.isfinite(p[i])]
+            if bad:
+                self.counters.invalid_value += 1
+                self._ack(ep, msg, cmd, CommandResult.DENIED, f"param{bad[0]} not finite")
+                return False
+            return True
+
+        out: Outcome | None = None
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            if not need_finite(0):
+                return
+            force = math.isfinite(p[1]) and int(p[1]) == FORCE_MAGIC
+            if p[0] == 1.0:
+                out = c.arm(t, force=force)
+            elif p[0] == 0.0:
+                out = c.disarm(t, force=force)
+            else:
+                self.counters.invalid_value += 1
+                out = Outcome(CommandResult.DENIED, f"param1={p[0]} must be 0 or 1")
+        elif cmd == M.MAV_CMD_NAV_TAKEOFF:
+            alt = p[6] if math.isfinite(p[6]) else None
+            out = c.takeoff(t, alt, self.home.altitude_amsl_m - float(c.home_position_ned_m[2]))
+        elif cmd == M.MAV_CMD_NAV_LAND:
+            out = c.land(t)
+        elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            out = c.return_to_launch(t)
+        elif cmd == M.MAV_CMD_NAV_LOITER_UNLIM:
+            out = c.set_mode(FlightMode.HOLD, t)
+        elif cmd == M.MAV_CMD_DO_SET_MODE:
+            if not need_finite(0, 1):
+                return
+            out = self._set_mode(int(p[0]), int(p[1]), int(p[2]) if math.isfinite(p[2]) else 0)
+        elif cmd == M.MAV_CMD_DO_FLIGHTTERMINATION:
+            if not need_finite(0):
+                return
+            if p[0] > 0.5:
+                c.terminate(t, "commanded")
+            out = Outcome(CommandResult.ACCEPTED)
+        elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if not need_finite(0, 1):
+                return
+            sched = self._schedule_for(ep)
+            ok = sched is not None and sched.set_interval_us(int(p[0]), float(p[1]), t)
+            out = Outcome(CommandResult.ACCEPTED if ok else CommandResult.DENIED, f"cannot stream message {int(p[0])}")
+        elif cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:
+            if not need_finite(0):
+                return
+            sched = self._schedule_for(ep)
+            mid = int(p[0])
+            if sched is None or not sched.is_available(mid):
+                out = Outcome(CommandResult.DENIED, f"message {mid} not available")
+            else:
+                period = sched.period_s(mid)
+                self._ack(ep, msg, cmd, CommandResult.ACCEPTED)
+                self._queue(ep, M.MAVLink_message_interval_message(mid, -1 if period is None else int(period * 1e6)))
+                return
+        elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
+            if not need_finite(0):
+                return
+            mid = int(p[0])
+            reply = self._build_on_request(mid)
+            if reply is None:
+                out = Outcome(CommandResult.DENIED, f"message {mid} cannot be requested")
+            else:
+                self._ack(ep, msg, cmd, CommandResult.ACCEPTED)
+                for r in reply:
+                    self._queue(ep, r)
+                return
+        elif cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._ack(ep, msg, cmd, CommandResult.ACCEPTED)
+            self._queue(ep, self._autopilot_version())
+            return
+        elif cmd == M.MAV_CMD_GET_HOME_POSITION:
+            self._ack(ep, msg, cmd, CommandResult.ACCEPTED)
+            self._queue(ep, self._home_position())
+            return
+        elif cmd == M.MAV_CMD_DO_SET_HOME:
+            out = self._set_home(p)
+        else:
+            self.counters.unsupported += 1
+            out = Outcome(CommandResult.UNSUPPORTED, "unknown command")
+        self._ack(ep, msg, cmd, out.result, out.reason)
+
+    def _schedule_for(self, ep: MavlinkEndpoint) -> StreamSchedule | None:
+        for lk in self.links:
+            if lk.endpoint is ep:
+                return lk.streams
+        return None
+
+    def _set_mode(self, base_mode: int, main: int, sub: int) -> Outcome:
+        if not base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self.counters.unsupported += 1
+            return Outcome(CommandResult.DENIED, f"base mode {base_mode} without CUSTOM_MODE_ENABLED not supported")
+        mode = FlightMode.from_main_sub(main, sub)
+        if mode is None:
+            self.counters.invalid_value += 1
+            return Outcome(CommandResult.DENIED, f"unknown PX4 mode main={main} sub={sub}")
+        return self.commander.set_mode(mode, self._t_s)
+
+    def _on_set_mode_msg(self, msg: Any) -> None:
+        custom = int(msg.custom_mode)
+        self._set_mode(int(msg.base_mode), (custom >> 16) & 0xFF, (custom >> 24) & 0xFF)
+
+    def _set_home(self, p: list[float]) -> Outcome:
+        c = self.commander
+        if p[0] == 1.0:
+            c.home_position_ned_m = np.array(c.last_position_ned_m, dtype=float)
+            return Outcome(CommandResult.ACCEPTED)
+        if not all(math.isfinite(v) for v in p[4:7]) or not (-90 <= p[4] <= 90 and -180 <= p[5] <= 180):
+            self.counters.invalid_value += 1
+            return Outcome(CommandResult.DENIED, "home lat/lon/alt invalid")
+        c.home_position_ned_m = np.array(global_to_ned(self.home, p[4], p[5], p[6]))
+        return Outcome(CommandResult.ACCEPTED)
+
+    # -------------------------------------------------------------------------------------- params
+    def _param_value(self, name: str) -> Any:
+        spec = self.params.spec(name)
+        value = self.params.get(name)
+        return M.MAVLink_param_value_message(
+            name.encode("ascii"), param_to_wire(value, spec.type), spec.type.value, self.params.count, self.params.index_of(name)
+        )
+
+    def _on_param(self, ep: MavlinkEndpoint, msg: Any, kind: str) -> None:
+        table = self.params
+        if kind == "PARAM_REQUEST_LIST":
+            for name in table.names():
+                self._queue(ep, self._param_value(name))
+                if len(self._pending[id(ep)]) > 40:  # keep datagrams well below the MTU
+                    self._flush()
+            return
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+        name = name.rstrip("\x00")
+        if kind == "PARAM_REQUEST_READ":
+            if msg.param_index >= 0:
+                try:
+                    name = table.name_at(int(msg.param_index))
+                except IndexError:
+                    self.counters.invalid_value += 1
+                    return
+            if name not in table:
+                self.counters.invalid_value += 1
+                self._rate_log.warn("param", f"PARAM_REQUEST_READ for unknown parameter {name!r}")
+                return  # PX4 does not answer unknown names
+            self._queue(ep, self._param_value(name))
+            return
+        # PARAM_SET
+        if name not in table:
+            self.counters.invalid_value += 1
+            self._rate_log.warn("param", f"PARAM_SET for unknown parameter {name!r}")
+            return
+        spec = table.spec(name)
+        try:
+            wire_type = ParamType(int(msg.param_type))
+        except ValueError:
+            wire_type = spec.type
+        value = param_from_wire(float(msg.param_value), wire_type)
+        try:
+            table.set(name, value)
+        except ValueError as exc:
+            self.counters.invalid_value += 1
+            self.statustext(Severity.ERROR, f"param {name}: rejected {value}")
+            self._rate_log.warn("param", f"PARAM_SET rejected: {exc}")
+        self._queue(ep, self._param_value(name))  # echo what is stored (unchanged on rejection), like PX4
+
+    # ---------------------------------------------------------------------------------- telemetry
+    def _build_on_request(self, msgid: int) -> list[Any] | None:
+        if msgid == MSG_AUTOPILOT_VERSION:
+            return [self._autopilot_version()]
+        if msgid == MSG_STATUSTEXT:
+            text = " ".join(f"{k}={v}" for k, v in self.counters.as_dict().items() if v) or "no rejects"
+            return [M.MAVLink_statustext_message(Severity.INFO, ("rejects: " + text).encode()[:50])]
+        msg = self._build(msgid, self._state_fn())
+        return None if msg is None else [msg]
+
+    def _autopilot_version(self) -> Any:
+        uid = 0x5349544C00000000 | self.system_id  # "SITL" + sysid
+        return M.MAVLink_autopilot_version_message(
+            CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18
+        )
+
+    def _home_position(self) -> Any:
+        h = self.commander.home_position_ned_m
+        lat, lon, alt = ned_to_global(self.home, float(h[0]), float(h[1]), float(h[2]))
+        return M.MAVLink_home_position_message(
+            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), float(h[0]), float(h[1]), float(h[2]),
+            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self._time_usec(),
+        )  # fmt: skip
+
+    def _heartbeat(self) -> Any:
+        c = self.commander
+        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if c.armed else 0)
+        if c.mode in (FlightMode.OFFBOARD, FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.LAND, FlightMode.RETURN_TO_LAUNCH):
+            base |= M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED
+            if c.mode != FlightMode.OFFBOARD:
+                base |= M.MAV_MODE_FLAG_AUTO_ENABLED
+        if c.failsafe_active and c.armed:
+            status = M.MAV_STATE_CRITICAL
+        else:
+            status = M.MAV_STATE_ACTIVE if c.armed else M.MAV_STATE_STANDBY
+        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, c.mode.custom_mode, status, 3)
+
+    def _sys_status(self) -> Any:
+        c = self.commander
+        bat = c.battery
+        present = SENSORS_BASE | SENSOR_PREARM | SENSOR_BATTERY
+        health = SENSORS_BASE | SENSOR_BATTERY
+        if not c.armed and bat.remaining >= float(self.params.get("BAT_CRIT_THR")) and not c.in_air:
+            health |= SENSOR_PREARM
+        if not c.geofence.empty or self.params.get("GF_MAX_HOR_DIST") > 0 or self.params.get("GF_MAX_VER_DIST") > 0:
+            present |= SENSOR_GEOFENCE
+            if not c.fence_status.breached:
+                health |= SENSOR_GEOFENCE
+        if c.armed:
+            health |= SENSOR_PREARM  # PX4 keeps the pre-arm bit once armed
+        return M.MAVLink_sys_status_message(
+            present, present, health, 100, int(bat.voltage_v * 1000), int(bat.current_a * 100), int(round(bat.remaining * 100)),
+            0, 0, 0, 0, 0, 0, 0, 0, 0,
+        )  # fmt: skip
+
+    def _battery_status(self) -> Any:
+        bat = self.commander.battery
+        cell_mv = int(bat.cell_voltage_v * 1000)
+        volts = [cell_mv] * min(bat.cells, 10) + [65535] * (10 - min(bat.cells, 10))
+        rem = bat.remaining
+        if rem < float(self.params.get("BAT_CRIT_THR")):
+            charge = M.MAV_BATTERY_CHARGE_STATE_CRITICAL
+        elif rem < float(self.params.get("BAT_LOW_THR")):
+            charge = M.MAV_BATTERY_CHARGE_STATE_LOW
+        else:
+            charge = M.MAV_BATTERY_CHARGE_STATE_OK
+        return M.MAVLink_battery_status_message(
+            0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 2500, volts, int(bat.current_a * 100),
+            int(bat.consumed_mah), -1, int(round(rem * 100)), 0, charge, [0, 0, 0, 0], 0, 0,
+        )  # fmt: skip
+
+    def _build(self, msgid: int, st: Any) -> Any | None:
+        """One telemetry message from the current state (None if this vehicle cannot produce it)."""
+        if msgid == MSG_LOCAL_POSITION_NED:
+            p, v = st.position_ned_m, st.velocity_ned_mps
+            return M.MAVLink_local_position_ned_message(self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
+        if msgid == MSG_ATTITUDE_QUATERNION:
+            q, w = st.attitude_q_wxyz, st.body_rates_radps
+            return M.MAVLink_attitude_quaternion_message(self._time_boot_ms(), q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0] * 4)
+        if msgid == MSG_ATTITUDE:
+            r, pch, y = quat_to_euler_zyx(st.attitude_q_wxyz)
+            w = st.body_rates_radps
+            return M.MAVLink_attitude_message(self._time_boot_ms(), r, pch, y, w[0], w[1], w[2])
+        if msgid == MSG_HEARTBEAT:
+            return self._heartbeat()
+        if msgid == MSG_SYS_STATUS:
+            return self._sys_status()
+        if msgid == MSG_EXTENDED_SYS_STATE:
+            return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, int(self.commander.landed_state))
+        if msgid == MSG_BATTERY_STATUS:
+            return self._battery_status()
+        if msgid == MSG_HOME_POSITION:
+            return self._home_position()
+        if msgid == MSG_GLOBAL_POSITION_INT:
+            p, v = st.position_ned_m, st.velocity_ned_mps
+            lat, lon, alt = ned_to_global(self.home, float(p[0]), float(p[1]), float(p[2]))
+            rel = float(self.commander.home_position_ned_m[2]) - float(p[2])
+            yaw = quat_to_euler_zyx(st.attitude_q_wxyz)[2]
+            hdg = int(round(math.degrees(yaw) % 360.0 * 100)) % 36000
+            return M.MAVLink_global_position_int_message(
+                self._time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), int(round(rel * 1000)),
+                _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), hdg,
+            )  # fmt: skip
+        if msgid == MSG_ODOMETRY:
+            p, v, q, w = st.position_ned_m, st.velocity_ned_mps, st.attitude_q_wxyz, st.body_rates_radps
+            # velocity in the body frame (PX4 sends child frame BODY_FRD; MAVSDK only maps 8/16/18, so 8 here)
+            qw, qx, qy, qz = (float(x) for x in q)
+            vb = _rotate_ned_to_body(qw, qx, qy, qz, float(v[0]), float(v[1]), float(v[2]))
+            nan21 = [float("nan")] * 21
+            return M.MAVLink_odometry_message(
+                self._time_usec(), 18, 8,  # MAV_FRAME_ESTIM_NED, MAV_FRAME_BODY_NED
+                p[0], p[1], p[2], [qw, qx, qy, qz],
+                vb[0], vb[1], vb[2], w[0], w[1], w[2], nan21, nan21, 0, M.MAV_ESTIMATOR_TYPE_NAIVE, 100,
+            )  # fmt: skip
+        if msgid == MSG_FENCE_STATUS:
+            fs = self.commander.fence_status
+            return M.MAVLink_fence_status_message(
+                1 if fs.breached else 0, fs.breach_count & 0xFFFF, int(fs.breach_type), int(fs.breach_time_s * 1000) & 0xFFFFFFFF, 0
+            )
+        return None
+
+    def _truth_datagram(self, st: Any) -> list[Any]:
+        """Exact state for the recorder: LOCAL_POSITION_NED + HIL_STATE_QUATERNION + ACTUATOR_OUTPUT_STATUS,
+        all stamped with the same sim time (see sitl_peg.orchestrator.truth for the field mapping)."""
+        p, v, q, w = st.position_ned_m, st.velocity_ned_mps, st.attitude_q_wxyz, st.body_rates_radps
+        lat, lon, alt = ned_to_global(self.home, float(p[0]), float(p[1]), float(p[2]))
+        a = self._accel_fn()
+        qw, qx, qy, qz = (float(x) for x in q)
+        f_body = _rotate_ned_to_body(qw, qx, qy, qz, float(a[0]), float(a[1]), float(a[2]) - GRAVITY_MPS2)
+        to_mg = 1000.0 / GRAVITY_MPS2
+        speed_cm = min(65535, int(math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2) * 100))
+        motors = [float(m) for m in self._motors_fn()]
+        usec = self._time_usec()
+        return [
+            M.MAVLink_local_position_ned_message(self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2]),
+            M.MAVLink_hil_state_quaternion_message(
+                usec, [qw, qx, qy, qz], w[0], w[1], w[2], int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), speed_cm, speed_cm,
+                _clamp_i16(f_body[0] * to_mg), _clamp_i16(f_body[1] * to_mg), _clamp_i16(f_body[2] * to_mg),
+            ),  # fmt: skip
+            M.MAVLink_actuator_output_status_message(usec, 4, motors + [0.0] * 28),
+        ]
+
+    # ----------------------------------------------------------------------------------- service
+    def service(self, t_s: float, wall_s: float) -> None:
+        """Once per physics step: status texts, due streams per link, the truth stream, fence retries."""
+        self._t_s, self._wall_s = t_s, wall_s
+        for severity, text in self.commander.drain_events():
+            self.statustext(int(severity), text)
+            log.info("status: %s", text)
+        st = None
+        for lk in self.links:
+            assert lk.streams is not None
+            due = lk.streams.due(t_s)
+            if not due:
+                continue
+            if st is None:
+                st = self._state_fn()
+            for mid in due:
+                msg = self._build(mid, st)
+                if msg is not None:
+                    self._queue(lk.endpoint, msg)
+        if self.truth is not None and t_s + 1e-9 >= self._next_truth_s:
+            self._next_truth_s = max(self._next_truth_s + 1.0 / TRUTH_RATE_HZ, t_s)
+            if st is None:
+                st = self._state_fn()
+            for m in self._truth_datagram(st):
+                self._queue(self.truth, m)
+        self.fence.poll(wall_s)
+        self._flush()
+
+
+def _rotate_ned_to_body(qw: float, qx: float, qy: float, qz: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """R(q)^T v for a unit quaternion (w, x, y, z) body->NED, in plain floats (cheap in the hot path)."""
+    r00 = 1 - 2 * (qy * qy + qz * qz)
+    r01 = 2 * (qx * qy - qw * qz)
+    r02 = 2 * (qx * qz + qw * qy)
+    r10 = 2 * (qx * qy + qw * qz)
+    r11 = 1 - 2 * (qx * qx + qz * qz)
+    r12 = 2 * (qy * qz - qw * qx)
+    r20 = 2 * (qx * qz - qw * qy)
+    r21 = 2 * (qy * qz + qw * qx)
+    r22 = 1 - 2 * (qx * qx + qy * qy)
+    return (r00 * x + r10 * y + r20 * z, r01 * x + r11 * y + r21 * z, r02 * x + r12 * y + r22 * z)
