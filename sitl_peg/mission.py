@@ -38,7 +38,6 @@ placed within ``max_attempts``.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import tomllib
@@ -462,6 +461,7 @@ def parse_mission(
         resample=it.string("resample", "per_set", choices=("per_set", "per_game")),
         max_attempts=it.integer("max_attempts", 10000, lo=1),
     )
+    it.done()
     if ic.margin_m >= half_min_side:
         raise it.fail("margin_m", f"{ic.margin_m} m leaves no room inside the volume (half its smallest side is {half_min_side} m)")
     inner_diag = float(np.linalg.norm(volume.size_m - 2.0 * ic.margin_m))
@@ -641,8 +641,21 @@ def sample_initial_positions(
 
 
 # ----- small TOML writer (tomllib only reads) ----------------------------------------------------------
+def _toml_str(text: str) -> str:
+    """A TOML basic string: backslash, quote and control characters escaped, everything else literal."""
+    out = []
+    for ch in text:
+        if ch in '"\\':
+            out.append("\\" + ch)
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04X}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
 def _toml_key(key: str) -> str:
-    return key if _KEY_RE.match(key) else json.dumps(key)
+    return key if _KEY_RE.match(key) else _toml_str(key)
 
 
 def _toml_value(value: Any) -> str:
@@ -656,7 +669,7 @@ def _toml_value(value: Any) -> str:
         text = repr(value)
         return text if any(c in text for c in ".eE") else text + ".0"
     if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)
+        return _toml_str(value)
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {type(value).__name__} {value!r} as TOML")
