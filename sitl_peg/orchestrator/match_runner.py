@@ -41,7 +41,7 @@ from sitl_peg.link.geo import GeoPoint
 from sitl_peg.mission import Mission, sample_initial_positions
 from sitl_peg.orchestrator.agent import SETPOINT_MODES, Agent, GuidanceWorker, SimClock
 from sitl_peg.orchestrator.fleet import Fleet, FleetError, VehicleLaunch, free_udp_ports
-from sitl_peg.orchestrator.mavsdk_vehicle import MavsdkVehicle, VehicleError
+from sitl_peg.orchestrator.mavsdk_vehicle import MavsdkVehicle, VehicleError, route_mavsdk_log
 from sitl_peg.orchestrator.scoreboard import Scoreboard
 from sitl_peg.orchestrator.truth import TruthReceiver, TruthSample
 
@@ -177,7 +177,17 @@ class MatchRunner:
 
     async def run(self) -> MatchResult:
         wall0 = time.monotonic()
+        self.clock.start_wall_s = wall0  # sim time 0 = start of the run, shared by every vehicle's speed factor
         self._start_workers()  # fork before MAVSDK creates threads
+        loop = asyncio.get_running_loop()
+
+        def mavsdk_log(level: str, text: str) -> None:  # MAVSDK thread -> loop
+            try:
+                loop.call_soon_threadsafe(self._event, text, level, "mavsdk")
+            except RuntimeError:
+                pass
+
+        route_mavsdk_log(mavsdk_log)
         try:
             self._open_log()
             self._main = asyncio.create_task(self._fly(), name="match")
@@ -203,6 +213,7 @@ class MatchRunner:
             await self._cleanup_shielded()
         finally:
             self._final_close()
+            route_mavsdk_log(None)
         return self._result(time.monotonic() - wall0)
 
     # ------------------------------------------------------------------ setup
@@ -558,7 +569,7 @@ class MatchRunner:
     def _end_match_score(self, reason: str) -> None:
         try:
             if not self.referee.score.is_over:
-                t = max(self.clock.now(), self.referee._last_t_s)
+                t = max(self.clock.now(), self.referee.last_t_s)
                 if self._in_game:
                     self._apply(self.referee.end_game(t, reason, None))
                 self._apply(self.referee.end_match(t, reason))
@@ -655,7 +666,7 @@ class MatchRunner:
             log_path=self.log_path,
             result_path=self.log_path.with_suffix(".result.json") if self.log_path else None,
             rrd_path=None,
-            sim_duration_s=self._t_end_s or self.clock.now(),
+            sim_duration_s=self.clock.now(),
             wall_duration_s=wall_s,
             vehicles=self._vehicle_stats(),
             faults=self.faults,

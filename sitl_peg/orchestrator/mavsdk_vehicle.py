@@ -390,3 +390,24 @@ class MavsdkVehicle:
                 pass
             self._mavsdk = None
         self.connected = False
+
+
+def route_mavsdk_log(handler: Callable[[str, str], None] | None) -> None:
+    """Send MAVSDK's own log lines (warnings and errors) to ``handler(level, text)`` instead of the console,
+    and drop its debug/info chatter; ``None`` restores MAVSDK's default console logging. The handler runs
+    on MAVSDK's thread."""
+    from mavsdk import logging as mavsdk_logging
+
+    if handler is None:
+        mavsdk_logging.log_unsubscribe()
+        return
+
+    def on_log(level: Any, message: str, _file: str | None, _line: int) -> bool:
+        if level >= mavsdk_logging.LogLevel.WARN:
+            try:
+                handler("warning" if level == mavsdk_logging.LogLevel.WARN else "error", f"MAVSDK: {message}")
+            except Exception:
+                pass
+        return True
+
+    mavsdk_logging.log_subscribe(on_log)
