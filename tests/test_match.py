@@ -266,3 +266,49 @@ def test_whole_in_process_match_score_consistent_with_distances(speed: float, ex
         assert abs(times[k] - ev.t_s) < 1e-6
         assert ev.side is (Role.PURSUER if dists[k] <= rules.capture_radius_m else Role.EVADER)
     assert scoreboard_from_events(rules, [e.to_dict() for e in ref.score.events]) == ref.score.snapshot()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps=st.lists(
+        st.tuples(
+            st.floats(0.001, 0.35),  # time to the next update
+            st.floats(-12.0, 12.0),  # evader x (the volume spans -10..10): excursions through the walls
+            st.floats(0.0, 3.0),  # pursuer distance north of the evader (capture radius 1 m)
+        ),
+        min_size=1,
+        max_size=120,
+    )
+)
+def test_random_walk_scoring_matches_sample_and_hold_and_excursions(steps: list[tuple[float, float, float]]) -> None:
+    rules = ScoringRules(time_point_period_s=0.1, time_points_per_game=10_000, breach_rule="ignore",
+                         breach_tolerance_m=0.05, breach_rearm_margin_m=0.3)
+    ref = Referee(rules, VOL, ROLES)
+    ref.start_game(0.0)
+    t = 0.0
+    calls: list[tuple[float, float]] = []  # (t, min distance)
+    expected_breaches = 0
+    out = False
+    for dt, ex, d in steps:
+        t += dt
+        e = np.array([ex, 0.0, -7.0])
+        p = e + np.array([d, 0.0, 0.0])
+        ref.update(t, {"pursuer": p, "evader": e})
+        calls.append((t, d))
+        # independent excursion bookkeeping for the evader (the pursuer is d m further north)
+        depth_e = max(0.0, -10.0 - ex, ex - 10.0)
+        if not out and depth_e > rules.breach_tolerance_m:
+            out, expected_breaches = True, expected_breaches + 1
+        elif out and -10.0 + 0.3 <= ex <= 10.0 - 0.3:
+            out = False
+    events = ref.score.events
+    tps = [ev for ev in events if ev.kind is ScoreEventKind.TIME_POINT]
+    assert len(tps) == math.floor(t / 0.1 + 1e-9)
+    call_t = np.array([c[0] for c in calls])
+    for ev in tps:
+        j = int(np.searchsorted(call_t, ev.t_s - 1e-9))  # the update that scored this tick
+        src = j if abs(call_t[j] - ev.t_s) <= 1e-9 or j == 0 else j - 1
+        assert ev.side is (Role.PURSUER if calls[src][1] <= 1.0 else Role.EVADER)
+    evader_breaches = [ev for ev in events if ev.kind is ScoreEventKind.BREACH and ev.vehicle == "evader"]
+    assert len(evader_breaches) == expected_breaches
+    assert scoreboard_from_events(rules, [ev.to_dict() for ev in events]) == ref.score.snapshot()
