@@ -14,7 +14,8 @@ Feed it ``update(t_s, positions)`` at any rate (sim time, non-decreasing). It:
   inside by ``breach_rearm_margin_m`` from every wall. Excursion state is reset at each game start, so a
   vehicle that starts a game outside is counted once in that game. Breaches are checked after the ticks of
   the same update, vehicles in the order of ``roles``;
-* ends the match at ``match_time_limit_s`` after the first game start (repositioning time included);
+* ends the match at ``match_time_limit_s`` after the first game start (repositioning time included); a game
+  still in progress then is abandoned (its time-points stay in the totals, no game-point is awarded);
 * after each game tells the caller to reposition (:class:`Reposition`: a new set -> new random starts, a new
   game in the same set -> the set's starts again) and pauses the game clock until :meth:`Referee.start_game`.
 """
@@ -110,6 +111,9 @@ class Referee:
         if not self.pursuers:
             raise ScoringError("roles: expected at least one pursuer, got none")
         self.evader: str = evaders[0]
+        names = list(self.roles)
+        self._evader_idx = names.index(self.evader)
+        self._pursuer_idx = np.array([names.index(n) for n in self.pursuers])
         self._lower = volume.lower
         self._upper = volume.upper
         self._phase = RefereePhase.AWAITING_START
@@ -173,10 +177,11 @@ class Referee:
     def update(self, t_s: float, positions_ned_m: Mapping[str, ArrayLike]) -> RefereeUpdate:
         """Observe every vehicle's NED position at sim time ``t_s``; score what is due."""
         t = self._check_t(t_s)
-        pos = self._check_positions(positions_ned_m)
-        e = pos[self.evader]
-        distances = {n: float(np.linalg.norm(pos[n] - e)) for n in self.pursuers}
-        d_min = min(distances.values())
+        pos = self._check_positions(positions_ned_m)  # (n, 3) in roles order
+        gap = pos[self._pursuer_idx] - pos[self._evader_idx]
+        dist_list = np.sqrt(np.einsum("ij,ij->i", gap, gap)).tolist()
+        distances = dict(zip(self.pursuers, dist_list))
+        d_min = min(dist_list)
         self._last_t_s = t
         if self._phase is RefereePhase.AWAITING_START and self._match_time_up(t):
             over = self.end_match(t, "match_time_limit")
@@ -206,9 +211,11 @@ class Referee:
             events += self.score.time_limit_reached(t0 + limit)
         self._last_min_distance_m = d_min
         breaches: list[BreachReport] = []
-        for name, role in self.roles.items():
-            p = pos[name]
-            depth = float(max(0.0, float(np.max(self._lower - p)), float(np.max(p - self._upper))))
+        depth_list = np.maximum(np.max(self._lower - pos, axis=1), np.max(pos - self._upper, axis=1)).tolist()
+        margin = rules.breach_rearm_margin_m
+        rearmed = np.all((pos >= self._lower + margin) & (pos <= self._upper - margin), axis=1).tolist()
+        for k, (name, role) in enumerate(self.roles.items()):
+            depth = max(0.0, depth_list[k])
             if not self._in_excursion[name]:
                 if depth > rules.breach_tolerance_m:
                     self._in_excursion[name] = True
@@ -218,7 +225,7 @@ class Referee:
                         action = self.score.breach_action(role)
                         events += self.score.apply_breach(t, name, role, depth)
                         breaches.append(BreachReport(t, name, role, depth, action))
-            elif self.volume.contains(p, margin_m=rules.breach_rearm_margin_m):
+            elif rearmed[k]:
                 self._in_excursion[name] = False
         game_time = t - t0
         update = self._finish_update(t, before, events, breaches, distances, d_min, game_time)
@@ -307,17 +314,23 @@ class Referee:
             raise ScoringError(f"t_s: {t} s is earlier than the previous call at {self._last_t_s} s")
         return t
 
-    def _check_positions(self, positions: Mapping[str, ArrayLike]) -> dict[str, FloatArray]:
-        missing = [n for n in self.roles if n not in positions]
-        if missing:
-            raise ScoringError(f"positions_ned_m: missing vehicle(s) {missing}")
-        extra = [n for n in positions if n not in self.roles]
-        if extra:
+    def _check_positions(self, positions: Mapping[str, ArrayLike]) -> FloatArray:
+        if len(positions) != len(self.roles) or any(n not in positions for n in self.roles):
+            missing = [n for n in self.roles if n not in positions]
+            if missing:
+                raise ScoringError(f"positions_ned_m: missing vehicle(s) {missing}")
+            extra = [n for n in positions if n not in self.roles]
             raise ScoringError(f"positions_ned_m: unknown vehicle(s) {extra}; known: {list(self.roles)}")
-        out: dict[str, FloatArray] = {}
-        for n in self.roles:
-            p = np.asarray(positions[n], dtype=float)
-            if p.shape != (3,) or not np.all(np.isfinite(p)):
-                raise ScoringError(f"positions_ned_m[{n!r}]: expected three finite NED metres, got {positions[n]!r}")
-            out[n] = p
-        return out
+        try:
+            pos = np.array([positions[n] for n in self.roles], dtype=float)
+        except (ValueError, TypeError):
+            pos = np.empty(0)
+        if pos.shape != (len(self.roles), 3) or not np.isfinite(pos).all():
+            for n in self.roles:  # name the culprit
+                try:
+                    p = np.asarray(positions[n], dtype=float)
+                except (ValueError, TypeError):
+                    p = np.empty(0)
+                if p.shape != (3,) or not np.all(np.isfinite(p)):
+                    raise ScoringError(f"positions_ned_m[{n!r}]: expected three finite NED metres, got {positions[n]!r}")
+        return pos
