@@ -313,6 +313,14 @@ class AutopilotLink:
 
     def _on_command(self, ep: MavlinkEndpoint, msg: Any, is_int: bool) -> None:
         self.commands_handled += 1
+        before = (self.commander.armed, self.commander.mode)
+        self._run_command(ep, msg, is_int)
+        if (self.commander.armed, self.commander.mode) != before:
+            # tell every link at once instead of at the next 1 Hz heartbeat (MAVSDK reads armed/mode from it)
+            for lk in self.links:
+                self._queue(lk.endpoint, self._heartbeat())
+
+    def _run_command(self, ep: MavlinkEndpoint, msg: Any, is_int: bool) -> None:
         cmd = int(msg.command)
         p = [msg.param1, msg.param2, msg.param3, msg.param4]
         if is_int:
