@@ -3,8 +3,8 @@
 They exist to put the MPC in context: same ``Guidance`` interface, same limits, no optimisation.
 Both compute a desired kinematic acceleration ``a`` (NED, m/s^2), turn it into specific thrust
 ``u = a - g e3`` and saturate ``u`` to the airframe's envelope ``u_min <= ||u|| <= u_max`` with tilt
-``||u_xy|| <= tan(theta_max) * (-u_z)`` (:func:`saturate_specific_thrust`, vertical thrust has priority
-like PX4's thrust limiter). A wall guard brakes, per axis, before the engagement volume's faces.
+``||u_xy|| <= tan(theta_max) * (-u_z)`` (:func:`sitl_peg.guidance.problem.saturate_thrust`, vertical thrust
+has priority like PX4's thrust limiter). A wall guard brakes, per axis, before the engagement volume's faces.
 
 Pure pursuit (velocity pursuit): the desired velocity points at the target at full speed,
 ``a = k_v (v_max r_hat - v)``. It chases the target's current position and so lags a crossing target.
@@ -25,16 +25,26 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import GuidanceDecision, PointMassState, Plan, Role, SolverStats
-from sitl_peg.guidance.problem import YAW_MODES, GuidanceConfigError, VehicleLimits, config_from_mapping
-from sitl_peg.rotations import GRAVITY_MPS2, attitude_from_thrust_direction
+from sitl_peg.guidance.levelk import constant_velocity_prediction
+from sitl_peg.guidance.problem import (
+    YAW_MODES,
+    GuidanceConfigError,
+    MpcConfig,
+    VehicleLimits,
+    hover_input,
+    make_discretisation,
+    saturate_thrust,
+)
+from sitl_peg.guidance.setpoint import braking_plan, choose_yaw_rad, make_decision
+from sitl_peg.rotations import GRAVITY_MPS2
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -42,32 +52,6 @@ if TYPE_CHECKING:  # pragma: no cover
 FloatArray = NDArray[np.float64]
 
 _G_E3 = np.array([0.0, 0.0, GRAVITY_MPS2])
-
-
-def saturate_specific_thrust(
-    u_desired_ned_mps2: FloatArray, u_min_mps2: float, u_max_mps2: float, max_tilt_rad: float
-) -> FloatArray:
-    """Project a desired specific thrust into the airframe envelope, vertical component first.
-
-    The envelope is the non-convex set ``u_min <= ||u|| <= u_max`` intersected with the tilt cone
-    ``||u_xy|| <= tan(theta_max) (-u_z)``. Like PX4's thrust limiter the upward component is kept (clipped to
-    (0, u_max]) and the horizontal component gets what the tilt and the maximum thrust leave; a result
-    shorter than ``u_min`` is stretched radially, which keeps the tilt (the cone is scale invariant).
-    """
-    u = np.asarray(u_desired_ned_mps2, dtype=float)
-    if u.shape != (3,) or not np.all(np.isfinite(u)):
-        raise ValueError(f"u_desired_ned_mps2 must be three finite numbers, got {u!r}")
-    up = min(max(-float(u[2]), 1e-6 * u_max_mps2), u_max_mps2)
-    h = u[:2].copy()
-    h_norm = float(math.hypot(h[0], h[1]))
-    h_cap = min(up * math.tan(max_tilt_rad), math.sqrt(max(u_max_mps2 * u_max_mps2 - up * up, 0.0)))
-    if h_norm > h_cap:
-        h *= h_cap / h_norm
-    out = np.array([h[0], h[1], -up])
-    n = float(np.linalg.norm(out))
-    if n < u_min_mps2:
-        out *= u_min_mps2 / n
-    return out
 
 
 def line_of_sight(
@@ -179,6 +163,20 @@ def clip_velocity(velocity_ned_mps: FloatArray, limits: VehicleLimits) -> FloatA
     return v
 
 
+
+
+def _number(name: str, value: Any, lo: float, strict: bool) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
+        raise GuidanceConfigError(f"{name}: must be a finite number, got {value!r}")
+    if value < lo or (strict and value <= lo):
+        raise GuidanceConfigError(f"{name}: must be {'>' if strict else '>='} {lo}, got {value!r}")
+
+
+def _integer(name: str, value: Any, lo: int, hi: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise GuidanceConfigError(f"{name}: must be an integer in [{lo}, {hi}], got {value!r}")
+
+
 @dataclass(frozen=True)
 class ReactiveConfig:
     """Tuning of the pure-pursuit and PN laws (mission-file keys).
@@ -198,26 +196,20 @@ class ReactiveConfig:
     horizon_steps: int = 10
     dt_s: float = 0.1
     yaw_mode: str = "velocity"
+    fixed_yaw_rad: float = 0.0
     thrust_margin: float = 0.85
 
     def __post_init__(self) -> None:
         for name in ("navigation_constant", "speed_gain_per_s", "wall_brake_accel_mps2", "wall_gain_per_s", "dt_s"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise GuidanceConfigError(f"{name}: must be a finite number > 0, got {v!r}")
+            _number(name, getattr(self, name), 0.0, strict=True)
         for name in ("closing_speed_floor_fraction", "wall_margin_m"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise GuidanceConfigError(f"{name}: must be a finite number >= 0, got {v!r}")
-        if not (isinstance(self.horizon_steps, int) and not isinstance(self.horizon_steps, bool)) or not (
-            1 <= self.horizon_steps <= 400
-        ):
-            raise GuidanceConfigError(f"horizon_steps: must be an integer in [1, 400], got {self.horizon_steps!r}")
+            _number(name, getattr(self, name), 0.0, strict=False)
+        _number("fixed_yaw_rad", self.fixed_yaw_rad, -1e9, strict=False)
+        _integer("horizon_steps", self.horizon_steps, 1, 400)
         if self.yaw_mode not in YAW_MODES:
             raise GuidanceConfigError(f"yaw_mode: must be one of {YAW_MODES}, got {self.yaw_mode!r}")
-        if isinstance(self.thrust_margin, bool) or not isinstance(self.thrust_margin, (int, float)) or not (
-            0.0 < self.thrust_margin <= 1.0
-        ):
+        _number("thrust_margin", self.thrust_margin, 0.0, strict=True)
+        if self.thrust_margin > 1.0:
             raise GuidanceConfigError(f"thrust_margin: must be in (0, 1], got {self.thrust_margin!r}")
 
 
@@ -227,23 +219,20 @@ def _finite_state(s: PointMassState) -> bool:
     return p.shape == (3,) and v.shape == (3,) and bool(np.all(np.isfinite(p)) and np.all(np.isfinite(v)))
 
 
-def _yaw_rad(mode: str, own: PointMassState, target: PointMassState | None, last_yaw_rad: float) -> float:
-    if mode == "opponent" and target is not None:
-        d = np.asarray(target.position_ned_m, float) - own.position_ned_m
-    elif mode == "velocity":
-        d = np.asarray(own.velocity_ned_mps, float)
-    else:
-        return last_yaw_rad
-    if math.hypot(d[0], d[1]) < 0.3:  # too slow / straight above: keep the heading instead of spinning
-        return last_yaw_rad
-    return math.atan2(d[1], d[0])
+def _nearest(own_position_ned_m: FloatArray, opponents: Sequence[PointMassState]) -> PointMassState | None:
+    best, best_d = None, math.inf
+    for o in opponents:
+        d = float(np.linalg.norm(np.asarray(o.position_ned_m, float) - own_position_ned_m))
+        if d < best_d:
+            best, best_d = o, d
+    return best
 
 
 class ReactivePursuit:
     """Pure pursuit (``law="pure_pursuit"``) or true PN (``law="proportional_navigation"``) as a ``Guidance``.
 
     A pursuer chases the nearest opponent. Bad observations (NaN/shape) never produce NaN: the decision is a
-    flagged ``"braking"`` fallback that holds altitude and bleeds the velocity off.
+    flagged ``"braking"`` fallback (C1's braking law: hover plus velocity damping).
     """
 
     LAWS = ("pure_pursuit", "proportional_navigation")
@@ -262,20 +251,23 @@ class ReactivePursuit:
         if role is not Role.PURSUER:
             raise GuidanceConfigError(f"role: {law} is a pursuit law; it cannot fly the {role.value} role")
         self.law, self.config, self.limits, self.volume, self.role, self.name = law, config, limits, volume, role, name
-        self._yaw_rad = 0.0
+        self._disc = make_discretisation("zoh", config.dt_s)
+        self._last_yaw_rad = 0.0
+        self._last_position = volume.centre_ned_m
 
-    def _desired_acceleration(self, own: PointMassState, target: PointMassState) -> FloatArray:
+    def desired_acceleration(self, own: PointMassState, target: PointMassState) -> FloatArray:
+        """The law's kinematic acceleration before the wall guard and the thrust envelope."""
         cfg, lim = self.config, self.limits
         v_max = lim.max_horizontal_speed_mps
+        v = np.asarray(own.velocity_ned_mps, float)
         if self.law == "pure_pursuit":
-            r_hat, rng, _, _ = line_of_sight(own.position_ned_m, own.velocity_ned_mps, target.position_ned_m, target.velocity_ned_mps)
+            r_hat, rng, _, _ = line_of_sight(own.position_ned_m, v, target.position_ned_m, target.velocity_ned_mps)
             v_des = clip_velocity(v_max * r_hat if rng > 1e-9 else np.asarray(target.velocity_ned_mps, float), lim)
-            return cfg.speed_gain_per_s * (v_des - own.velocity_ned_mps)
+            return cfg.speed_gain_per_s * (v_des - v)
         a = proportional_navigation_acceleration(
             own, target, cfg.navigation_constant, v_max, cfg.speed_gain_per_s, cfg.closing_speed_floor_fraction
         )
-        # the vertical speed limits are tighter than the horizontal one PN was given
-        v = np.asarray(own.velocity_ned_mps, float)
+        # the vertical speed limits are tighter than the horizontal one PN was given: bleed the excess
         return a - cfg.speed_gain_per_s * (v - clip_velocity(v, lim)) * np.array([0.0, 0.0, 1.0])
 
     def decide(
@@ -283,70 +275,245 @@ class ReactivePursuit:
         t_s: float,
         own: PointMassState,
         opponents: Sequence[PointMassState],
-        teammate_plans: Sequence[Plan],
+        teammate_plans: Sequence[Plan] = (),
     ) -> GuidanceDecision:
         start = time.perf_counter()
         cfg, lim = self.config, self.limits
+        t0 = float(t_s) if math.isfinite(float(t_s)) else 0.0
         valid = [o for o in opponents if _finite_state(o)]
-        fallback: str | None = None
-        if not _finite_state(own) or not math.isfinite(float(t_s)):
-            # nothing trustworthy to act on: hover thrust at level attitude
-            u = saturate_specific_thrust(-_G_E3, lim.u_min_mps2, lim.u_max_mps2, lim.max_tilt_rad)
-            own_s = PointMassState(np.zeros(3), np.zeros(3))
-            target = None
-            fallback = "braking"
-            t0 = float(t_s) if math.isfinite(float(t_s)) else 0.0
+        own_ok = _finite_state(own) and math.isfinite(float(t_s))
+        target = _nearest(np.asarray(own.position_ned_m, float), valid) if own_ok else None
+        if target is None:
+            pos = np.asarray(own.position_ned_m, float) if own_ok else self._last_position
+            vel = np.asarray(own.velocity_ned_mps, float) if own_ok else np.zeros(3)
+            plan = braking_plan(t0, pos, vel, lim, self.volume, self._disc, cfg.horizon_steps)
+            status, fallback = ("fallback:no_valid_opponent" if own_ok else "fallback:invalid_own_state"), "braking"
         else:
             own_s = PointMassState(np.asarray(own.position_ned_m, float), np.asarray(own.velocity_ned_mps, float))
-            t0 = float(t_s)
-            if valid:
-                d = [float(np.linalg.norm(np.asarray(o.position_ned_m, float) - own_s.position_ned_m)) for o in valid]
-                target = valid[int(np.argmin(d))]
-                a = self._desired_acceleration(own_s, target)
-            else:  # no usable opponent: stop
-                target = None
-                fallback = "braking"
-                a = -cfg.speed_gain_per_s * own_s.velocity_ned_mps
+            a = self.desired_acceleration(own_s, target)
             a = wall_guard_acceleration(
                 a, own_s.position_ned_m, own_s.velocity_ned_mps, self.volume,
                 cfg.wall_margin_m, cfg.wall_brake_accel_mps2, cfg.wall_gain_per_s,
             )
-            u = saturate_specific_thrust(a - _G_E3, lim.u_min_mps2, lim.u_max_mps2, lim.max_tilt_rad)
-        self._yaw_rad = _yaw_rad(cfg.yaw_mode, own_s, target, self._yaw_rad)
-        plan = constant_input_plan(t0, cfg.dt_s, cfg.horizon_steps, own_s, u)
+            u = saturate_thrust(a - _G_E3, lim)
+            plan = constant_input_plan(t0, cfg.dt_s, cfg.horizon_steps, own_s, u)
+            status, fallback = "solved", None
+            self._last_position = own_s.position_ned_m.copy()
+        yaw = choose_yaw_rad(
+            cfg.yaw_mode, plan.positions_ned_m[0], plan.velocities_ned_mps[1],
+            [o.position_ned_m for o in valid], self._last_yaw_rad, cfg.fixed_yaw_rad,
+        )
+        self._last_yaw_rad = yaw
         predicted = tuple(constant_velocity_plan(t0, cfg.dt_s, cfg.horizon_steps, o) for o in valid)
+        stats = SolverStats(status=status, iterations=0, solve_time_s=time.perf_counter() - start, fallback=fallback, solves=0)
+        return make_decision(plan, stats, lim, yaw, predicted)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Shared wrapper for the optimisation baselines (NMPC, QP MPC): same decision logic as the level-0 pursuer
+# of ``levelk_mpc`` (constant-velocity prediction of the nearest evader, clamped to the volume), so the only
+# difference a comparison sees is the optimisation problem and its solver.
+
+
+class BaselineSolution(Protocol):
+    """What a baseline planner returns (NmpcSolution, QpSolution)."""
+
+    status: str
+    ok: bool
+    states: FloatArray
+    inputs: FloatArray
+    iterations: int
+    solve_time_s: float
+
+
+class BaselinePlanner(Protocol):
+    def solve(self, x0: FloatArray, u_last: FloatArray, reference_ned_m: FloatArray) -> BaselineSolution: ...
+
+
+@dataclass(frozen=True)
+class BaselineOptions:
+    """Decision-level options of the MPC baselines (mission-file keys, next to MpcConfig's)."""
+
+    yaw_mode: str = "velocity"
+    fixed_yaw_rad: float = 0.0
+    thrust_margin: float = 0.85
+    braking_gain_per_s: float = 1.0
+    max_plausible_speed_mps: float = 60.0
+    max_plausible_breach_m: float = 100.0
+
+    def __post_init__(self) -> None:
+        if self.yaw_mode not in YAW_MODES:
+            raise GuidanceConfigError(f"yaw_mode: must be one of {YAW_MODES}, got {self.yaw_mode!r}")
+        _number("fixed_yaw_rad", self.fixed_yaw_rad, -1e9, strict=False)
+        _number("thrust_margin", self.thrust_margin, 0.0, strict=True)
+        if self.thrust_margin > 1.0:
+            raise GuidanceConfigError(f"thrust_margin: must be in (0, 1], got {self.thrust_margin!r}")
+        for name in ("braking_gain_per_s", "max_plausible_speed_mps", "max_plausible_breach_m"):
+            _number(name, getattr(self, name), 0.0, strict=True)
+
+
+class BaselineMpcGuidance:
+    """A pursuer ``Guidance`` around any baseline planner (``planner.solve(x0, u_last, reference)``).
+
+    Failure is never garbage: implausible inputs or an unusable solve give the previous plan shifted and
+    re-propagated from the measured state, else C1's braking plan, flagged in ``SolverStats.fallback``.
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        planner: BaselinePlanner,
+        mpc: MpcConfig,
+        options: BaselineOptions,
+        limits: VehicleLimits,
+        volume: EngagementVolume,
+        role: Role = Role.PURSUER,
+        name: str = "",
+    ) -> None:
+        if role is not Role.PURSUER:
+            raise GuidanceConfigError(f"role: {kind} tracks an opponent and flies only the pursuer role, not {role.value}")
+        self.kind, self.planner, self.mpc, self.options = kind, planner, mpc, options
+        self.limits, self.volume, self.role, self.name = limits, volume, role, name
+        self.disc = make_discretisation(mpc.discretisation, mpc.dt_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self._last_plan: Plan | None = None
+        self._last_inputs: FloatArray | None = None
+        self._last_u = hover_input()
+        self._last_yaw = 0.0
+        self._last_position = self.volume.centre_ned_m
+
+    def _plausible(self, s: PointMassState) -> bool:
+        return _finite_state(s) and float(np.linalg.norm(s.velocity_ned_mps)) <= self.options.max_plausible_speed_mps
+
+    def decide(
+        self,
+        t_s: float,
+        own: PointMassState,
+        opponents: Sequence[PointMassState],
+        teammate_plans: Sequence[Plan] = (),
+    ) -> GuidanceDecision:
+        start = time.perf_counter()
+        N, dt = self.mpc.horizon_steps, self.mpc.dt_s
+        if not math.isfinite(float(t_s)):
+            return self._fallback(self._last_plan.t0_s if self._last_plan else 0.0, own, "invalid_time", start, [])
+        if not self._plausible(own):
+            return self._fallback(t_s, own, "invalid_own_state", start, [])
+        if self.volume.breach_depth_m(own.position_ned_m) > self.options.max_plausible_breach_m:
+            return self._fallback(t_s, own, "far_outside_volume", start, [])
+        valid = [o for o in opponents if self._plausible(o)]
+        target = _nearest(np.asarray(own.position_ned_m, float), valid)
+        if target is None:
+            return self._fallback(t_s, own, "no_valid_opponent", start, [])
+        pred = constant_velocity_prediction(target, N, dt, self.volume)
+        x0 = np.concatenate([np.asarray(own.position_ned_m, float), np.asarray(own.velocity_ned_mps, float)])
+        sol = self.planner.solve(x0, self._last_u, pred[1:])
+        if not sol.ok:
+            return self._fallback(t_s, own, sol.status, start, valid)
+        U = np.array([saturate_thrust(u, self.limits) for u in sol.inputs])
+        X = self.disc.propagate(x0, U)
+        plan = Plan(float(t_s), dt, X[:, :3].copy(), X[:, 3:].copy(), U[:N].copy())
+        gap = float(getattr(sol, "relaxation_gap_mps2", 0.0))
         stats = SolverStats(
-            status="fallback" if fallback else "solved",
-            iterations=0,
-            solve_time_s=time.perf_counter() - start,
-            fallback=fallback,
-            solves=0,
+            status=sol.status, iterations=int(sol.iterations), solve_time_s=time.perf_counter() - start,
+            relaxation_gap_mps2=gap, solves=1,
         )
-        return GuidanceDecision(
-            acceleration_ned_mps2=u + _G_E3,
-            attitude_q_wxyz=attitude_from_thrust_direction(u, self._yaw_rad),
-            thrust_normalised=float(min(1.0, np.linalg.norm(u) / lim.u_max_vehicle_mps2)),
-            plan=plan,
-            stats=stats,
-            predicted_opponents=predicted,
+        predicted = Plan(float(t_s), dt, pred, np.tile(np.asarray(target.velocity_ned_mps, float), (N + 1, 1)),
+                         np.tile(hover_input(), (N, 1)))
+        decision = self._finish(plan, stats, [predicted], valid)
+        self._last_inputs = U
+        return decision
+
+    def _fallback(self, t_s: float, own: PointMassState, reason: str, start: float,
+                  opponents: Sequence[PointMassState]) -> GuidanceDecision:
+        N = self.mpc.horizon_steps
+        plan: Plan | None = None
+        kind = "braking"
+        own_ok = self._plausible(own)
+        if own_ok and self._last_plan is not None and self._last_inputs is not None:
+            shift = int(round((t_s - self._last_plan.t0_s) / self.mpc.dt_s))
+            if 0 <= shift < N:
+                U = self._last_inputs[shift:]
+                U = np.vstack([U, np.repeat(U[-1:], self._last_inputs.shape[0] - U.shape[0], axis=0)])
+                x0 = np.concatenate([own.position_ned_m, own.velocity_ned_mps])
+                X = self.disc.propagate(x0, U)
+                if np.all(np.isfinite(X)):
+                    plan = Plan(t_s, self.mpc.dt_s, X[:, :3].copy(), X[:, 3:].copy(), U[:N].copy())
+                    kind = "shifted_plan"
+                    self._last_inputs = U
+        if plan is None:
+            pos = np.asarray(own.position_ned_m, float) if own_ok else self._last_position
+            vel = np.asarray(own.velocity_ned_mps, float) if own_ok else np.zeros(3)
+            plan = braking_plan(t_s, pos, vel, self.limits, self.volume, self.disc, N, self.options.braking_gain_per_s)
+            self._last_inputs = None
+        stats = SolverStats(status=f"fallback:{reason}", solve_time_s=time.perf_counter() - start, fallback=kind, solves=0)
+        return self._finish(plan, stats, [], opponents, keep_plan=kind == "shifted_plan")
+
+    def _finish(self, plan: Plan, stats: SolverStats, predictions: Sequence[Plan],
+                opponents: Sequence[PointMassState], keep_plan: bool = True) -> GuidanceDecision:
+        yaw = choose_yaw_rad(
+            self.options.yaw_mode, plan.positions_ned_m[0], plan.velocities_ned_mps[1],
+            [o.position_ned_m for o in opponents], self._last_yaw, self.options.fixed_yaw_rad,
         )
+        decision = make_decision(plan, stats, self.limits, yaw, predictions)
+        self._last_yaw = yaw
+        self._last_u = decision.acceleration_ned_mps2 - _G_E3
+        self._last_position = plan.positions_ned_m[0].copy()
+        self._last_plan = plan if keep_plan else None
+        return decision
 
 
-def _split_params(params: Mapping[str, Any]) -> dict[str, Any]:
+# ---------------------------------------------------------------------------------------------------------
+# parameters and registration
+
+_LIMIT_KEYS = frozenset(f.name for f in fields(VehicleLimits))
+
+
+def limits_for(airframe: "Airframe | None", thrust_margin: float, overrides: Mapping[str, Any]) -> VehicleLimits:
+    """The airframe's limits (or the defaults without one) with mission-file overrides, validated."""
+    base = VehicleLimits.from_airframe(airframe, thrust_margin) if airframe is not None else VehicleLimits()
+    return replace(base, **dict(overrides)) if overrides else base
+
+
+def split_params(kind: str, params: Mapping[str, Any], groups: Sequence[type | frozenset[str]]) -> list[dict[str, Any]]:
+    """Split mission-file params into one dict per group (a dataclass's fields or a key set); an unknown
+    key raises :class:`GuidanceConfigError` naming it and the kind."""
     if not isinstance(params, Mapping):
         raise GuidanceConfigError(f"params: must be a mapping of parameter names to values, got {type(params).__name__}")
-    return dict(params)
+    keysets = [frozenset(f.name for f in fields(g)) if isinstance(g, type) else g for g in groups]
+    known = frozenset().union(*keysets)
+    unknown = sorted(set(params) - known)
+    if unknown:
+        raise GuidanceConfigError(f"{unknown[0]}: unknown {kind} parameter (known: {', '.join(sorted(known))})")
+    return [{k: v for k, v in params.items() if k in ks} for ks in keysets]
 
 
-def make_reactive(
-    law: str,
-    role: Role,
-    params: Mapping[str, Any],
-    airframe: "Airframe | None",
-    volume: EngagementVolume,
-    name: str = "",
-) -> ReactivePursuit:
-    """Factory for ``pure_pursuit`` / ``proportional_navigation`` from mission-file params."""
-    cfg = config_from_mapping(ReactiveConfig, _split_params(params))
-    limits = VehicleLimits.from_airframe(airframe, cfg.thrust_margin) if airframe is not None else VehicleLimits()
-    return ReactivePursuit(law, cfg, limits, volume, role=role, name=name)
+def _reactive_factory(law: str) -> Any:
+    def factory(
+        role: Role, params: Mapping[str, Any], airframe: "Airframe | None", volume: EngagementVolume, name: str = ""
+    ) -> ReactivePursuit:
+        own, overrides = split_params(law, params, [ReactiveConfig, _LIMIT_KEYS])
+        try:
+            cfg = ReactiveConfig(**own)
+            limits = limits_for(airframe, cfg.thrust_margin, overrides)
+        except TypeError as exc:
+            raise GuidanceConfigError(f"params: {exc}") from exc
+        return ReactivePursuit(law, cfg, limits, volume, role=role, name=name)
+
+    factory.__doc__ = f"``{law}``: keys of ReactiveConfig and (overrides of) VehicleLimits."
+    return factory
+
+
+make_pure_pursuit = _reactive_factory("pure_pursuit")
+make_proportional_navigation = _reactive_factory("proportional_navigation")
+
+
+def _register() -> None:
+    from sitl_peg.guidance import register_guidance
+
+    register_guidance("pure_pursuit", make_pure_pursuit)
+    register_guidance("proportional_navigation", make_proportional_navigation)
+
+
+_register()
