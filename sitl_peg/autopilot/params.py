@@ -74,16 +74,13 @@ class ParamSpec:
         if self.type is ParamType.INT32:
             if not float(value).is_integer():
                 raise ValueError(f"parameter {self.name} is INT32: value must be an integer, got {value}")
-            stored: ParamValue = int(value)
-        else:
-            stored = _f32(float(value))
-        if self.type is ParamType.FLOAT:
-            lo, hi = _f32(float(self.min)), _f32(float(self.max))
-        else:
             lo, hi = self.min, self.max
-        if not lo <= stored <= hi:
+        else:
+            lo, hi = _f32(float(self.min)), _f32(float(self.max))
+        if not lo <= value <= hi:
             unit = f" {self.unit}" if self.unit else ""
             raise ValueError(f"parameter {self.name}: value {value} outside [{self.min}, {self.max}]{unit}")
+        stored: ParamValue = int(value) if self.type is ParamType.INT32 else _f32(float(value))
         return stored
 
 
