@@ -147,6 +147,10 @@ class RunRecorder:
 
     Vectors are NED metres / m/s / rad/s; quaternions (w, x, y, z) body->NED; ``t_s`` is sim time in seconds.
     Every method raises :class:`RecorderError` (a ``ValueError``) naming the bad parameter.
+
+    ``live``: an optional :class:`~sitl_peg.replay.live.RerunLiveView` (or anything with the same methods) that
+    every recorded sample is forwarded to; if it fails, the failure is logged once and the live view dropped,
+    the recording goes on.
     """
 
     def __init__(
@@ -156,6 +160,7 @@ class RunRecorder:
         wall_epoch_ns: int | None = None,
         chunk_size_bytes: int = 256 * 1024,
         max_chunk_age_s: float = 1.0,
+        live: Any = None,
     ) -> None:
         if chunk_size_bytes < 1024:
             raise RecorderError(f"chunk_size_bytes must be >= 1024, got {chunk_size_bytes}")
@@ -181,6 +186,7 @@ class RunRecorder:
         self._last_t_s = 0.0
         self.closed = False
         self.message_count = 0
+        self._live = live
         _LIVE.add(self)
         # Static frames: world (Foxglove z-up) -> ned.
         self._write(
@@ -272,6 +278,16 @@ class RunRecorder:
                 self._chunk_opened_at = now
                 self._messages_since_chunk = 0
 
+    def _forward(self, method: str, *args: Any) -> None:
+        live = self._live
+        if live is None:
+            return
+        try:
+            getattr(live, method)(*args)
+        except Exception as e:  # a viewer problem must never stop the recording
+            self._live = None
+            self.event(self._last_t_s, f"live view stopped: {type(e).__name__}: {e}", "error", "recorder")
+
     # ------------------------------------------------------------------ run info
     def write_run_info(
         self,
@@ -335,6 +351,7 @@ class RunRecorder:
             metadata=[],
         )
         self._write("/game/arena", SceneUpdate(entities=[entity]), t_s)
+        self._forward("volume", t_s, volume)
 
     def vehicle_truth(
         self,
@@ -360,6 +377,7 @@ class RunRecorder:
         self._write("/tf", FrameTransforms(transforms=[tf]), t_s, ns)
         self._write(f"/{v}/pose", PoseInFrame(timestamp=stamp, frame_id=NED_FRAME, pose=_pose(p, q)), t_s, ns)
         self._write(f"/{v}/state", self._state(v, p, vel, q, w, "truth"), t_s, ns)
+        self._forward("vehicle_truth", t_s, v, p, vel, q, w)
 
     def vehicle_telemetry(
         self, t_s: float, vehicle: str, position_ned_m: Any, velocity_ned_mps: Any, attitude_q_wxyz: Any
@@ -374,6 +392,7 @@ class RunRecorder:
         self._write(f"/{v}/telemetry/pose", PoseInFrame(timestamp=stamp, frame_id=NED_FRAME, pose=_pose(p, q)), t_s, ns)
         nan3 = (math.nan, math.nan, math.nan)
         self._write(f"/{v}/telemetry/state", self._state(v, p, vel, q, nan3, "telemetry"), t_s, ns)
+        self._forward("vehicle_telemetry", t_s, v, p, vel, q)
 
     @staticmethod
     def _state(v: str, p: tuple, vel: tuple, q: tuple, w: tuple, source: str) -> Any:
@@ -494,6 +513,7 @@ class RunRecorder:
             ),
             t_s, ns,
         )
+        self._forward("guidance", t_s, v, decision)
         if fallback != self._last_fallback.get(v, ""):
             self._last_fallback[v] = fallback
             if fallback:
@@ -526,6 +546,7 @@ class RunRecorder:
             distances=dists, snapshot_json=snapshot_json, **fields,
         )
         self._write("/game/state", msg, t_s)
+        self._forward("game_state", t_s, snapshot, distances_m)
 
     def score_event(
         self, t_s: float, kind: Any, side: Any, detail: str, vehicle: str | None = None
@@ -546,6 +567,7 @@ class RunRecorder:
             S.ScoreEvent(kind=kind_s, side=side_s or "", detail=str(detail), t_s=float(t_s), vehicle=vehicle or ""),
             t_s,
         )
+        self._forward("score_event", t_s, kind_s, side_s, str(detail), vehicle)
         if kind_s != "time_point":
             who = f" ({side_s})" if side_s else ""
             self.event(t_s, f"score: {kind_s}{who} {detail}".rstrip(), "info", "referee")
@@ -563,6 +585,7 @@ class RunRecorder:
         except (TypeError, ValueError):
             raise RecorderError(f"depth_m must be a number, got {depth_m!r}") from None
         self._write("/game/breaches", S.Breach(vehicle=v, depth_m=depth, action=str(action)), t_s)
+        self._forward("breach", t_s, v, depth, str(action))
         self.event(t_s, f"{v}: volume breach {depth:.2f} m -> {action}", "warning", "referee")
 
     def event(self, t_s: float, text: str, level: str = "info", source: str = "orchestrator") -> None:
@@ -571,6 +594,7 @@ class RunRecorder:
         if lv is None:
             raise RecorderError(f"level must be one of {sorted(LOG_LEVELS)}, got {level!r}")
         self._write("/events", Log(timestamp=self._stamp(t_s), level=lv, message=str(text), name=str(source)), t_s)
+        self._forward("event", t_s, str(text), level, str(source))
 
     # ------------------------------------------------------------------ lifecycle
     def flush(self) -> None:
@@ -586,6 +610,7 @@ class RunRecorder:
         with self._lock:
             if self.closed:
                 return
+            self._forward("close", result)
             self.closed = True
             try:
                 if result is not None:
