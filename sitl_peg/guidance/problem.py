@@ -126,7 +126,7 @@ class MpcConfig:
     dt_s: float = 0.1
     q_weight: float = 1.0
     r_weight: float = 0.05
-    gamma_weight: float = 1e-3
+    gamma_weight: float = 1e-2
     discretisation: str = "zoh"
     volume_margin_m: float = 0.5
     volume_slack_weight: float = 2000.0
@@ -326,7 +326,7 @@ def saturate_thrust(u_ned_mps2: FloatArray, limits: VehicleLimits) -> FloatArray
     out = np.array([h[0], h[1], -up])
     n = float(np.linalg.norm(out))
     if n < limits.u_min_mps2:
-        out *= limits.u_min_mps2 / n
+        out *= limits.u_min_mps2 * (1.0 + 1e-12) / n
     return out
 
 
@@ -342,7 +342,8 @@ def tighten_thrust(inputs_ned_mps2: FloatArray, limits: VehicleLimits) -> tuple[
     short = norms < limits.u_min_mps2
     shortfall = float(np.max(limits.u_min_mps2 - norms[short])) if np.any(short) else 0.0
     if np.any(short):
-        scale = limits.u_min_mps2 / np.maximum(norms[short], 1e-9)
+        # a few ulps above u_min so that the stretched norm is >= u_min after rounding
+        scale = limits.u_min_mps2 * (1.0 + 1e-12) / np.maximum(norms[short], 1e-9)
         U[short] *= scale[:, None]
         # a numerically zero input has no direction: hover (inside the set) instead
         tiny = norms < 1e-9
