@@ -43,8 +43,7 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import MappingProxyType
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -109,12 +108,43 @@ class InitialConditions:
     max_attempts: int = 10000
 
 
+class FrozenParams(Mapping[str, Any]):
+    """A read-only, hashable, picklable mapping (missions travel to worker processes and Dask workers).
+    Nested tables are FrozenParams too and arrays are tuples."""
+
+    __slots__ = ("_data",)
+
+    def __init__(self, data: Mapping[str, Any] | None = None) -> None:
+        self._data: dict[str, Any] = {k: _freeze(v) for k, v in (data or {}).items()}
+
+    def __getitem__(self, key: str) -> Any:
+        return self._data[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._data)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def __hash__(self) -> int:
+        return hash(tuple(self._data.items()))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Mapping) and dict(self._data) == dict(other)
+
+    def __repr__(self) -> str:
+        return f"FrozenParams({self._data!r})"
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (FrozenParams, (self._data,))
+
+
 @dataclass(frozen=True)
 class GuidanceSpec:
     """Which guidance law flies the vehicle and its parameters, as written (the factory validates them)."""
 
     kind: str
-    params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    params: Mapping[str, Any] = field(default_factory=FrozenParams)
 
 
 @dataclass(frozen=True)
@@ -258,9 +288,11 @@ def _thaw(value: Any) -> Any:
 
 
 def _freeze(value: Any) -> Any:
+    if isinstance(value, FrozenParams):
+        return value
     if isinstance(value, Mapping):
-        return MappingProxyType({k: _freeze(v) for k, v in value.items()})
-    if isinstance(value, list):
+        return FrozenParams(value)
+    if isinstance(value, (list, tuple)):
         return tuple(_freeze(v) for v in value)
     return value
 

@@ -312,3 +312,16 @@ def test_random_walk_scoring_matches_sample_and_hold_and_excursions(steps: list[
     evader_breaches = [ev for ev in events if ev.kind is ScoreEventKind.BREACH and ev.vehicle == "evader"]
     assert len(evader_breaches) == expected_breaches
     assert scoreboard_from_events(rules, [ev.to_dict() for ev in events]) == ref.score.snapshot()
+
+
+def test_referee_pickles_mid_game_and_continues_identically() -> None:
+    import pickle
+
+    ref = Referee(ScoringRules(time_point_period_s=0.1, time_points_per_game=30), VOL, ROLES)
+    ref.start_game(0.0)
+    ref.update(0.55, at(0.5))
+    twin = pickle.loads(pickle.dumps(ref))
+    for r in (ref, twin):
+        r.update(1.0, at(3.0))
+        r.update(4.0, at(0.2))
+    assert twin.snapshot() == ref.snapshot() and twin.score.events == ref.score.events

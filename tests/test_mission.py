@@ -380,3 +380,14 @@ toml_tables = st.recursive(
 @given(doc=toml_tables)
 def test_toml_writer_round_trips(doc: dict[str, Any]) -> None:
     assert tomllib.loads(dumps_toml(doc)) == doc
+
+
+def test_missions_pickle_and_hash_for_worker_processes() -> None:
+    import pickle
+
+    for m in MISSIONS.values():
+        back = pickle.loads(pickle.dumps(m))
+        assert back == m and hash(back) == hash(m)
+        assert back.vehicles[0].guidance.params == m.vehicles[0].guidance.params
+        with pytest.raises(TypeError):
+            back.vehicles[0].guidance.params["level_k"] = 3  # type: ignore[index]
