@@ -210,3 +210,88 @@ class MavsdkClient:
 
 def distance(a: Sequence[float], b: Sequence[float]) -> float:
     return math.sqrt(sum((x - y) ** 2 for x, y in zip(a, b)))
+
+
+# ---------------------------------------------------------------------------------- pymavlink client
+class MavlinkClient:
+    """A bare pymavlink peer on the vehicle's API port (what MAVSDK would be), for protocol-level tests."""
+
+    def __init__(self, handle: VehicleHandle, system_id: int = 245, component_id: int = 190) -> None:
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        self.m = mavlink2
+        self.handle = handle
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", handle.api_port))
+        self.vehicle_addr = ("127.0.0.1", handle.api_local_port)
+        self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.rx = mavlink2.MAVLink(None)
+        self.rx.robust_parsing = True
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, msg: Any) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.vehicle_addr)
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def send_raw(self, data: bytes) -> None:
+        self.sock.sendto(data, self.vehicle_addr)
+
+    def recv(self, timeout_s: float) -> list[Any]:
+        """Messages received within ``timeout_s`` (wall)."""
+        out: list[Any] = []
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return out
+            r, _, _ = select.select([self.sock], [], [], left)
+            if not r:
+                return out
+            data, _ = self.sock.recvfrom(65535)
+            out.extend(m for m in (self.rx.parse_buffer(data) or []) if m.get_type() != "BAD_DATA")
+
+    def wait_for(self, kind: str, timeout_s: float, predicate: Any = None) -> Any:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for msg in self.recv(min(0.1, max(0.0, deadline - time.monotonic()))):
+                if msg.get_type() == kind and (predicate is None or predicate(msg)):
+                    return msg
+        raise TimeoutError(f"no {kind} within {timeout_s} s")
+
+    def command(self, command: int, *params: float, target_system: int | None = None, timeout_s: float = 5.0) -> Any:
+        """COMMAND_LONG to the vehicle; returns its COMMAND_ACK."""
+        p = list(params) + [0.0] * (7 - len(params))
+        ts = self.handle.system_id if target_system is None else target_system
+        self.send(self.m.MAVLink_command_long_message(ts, 1, command, 0, *p))
+        return self.wait_for("COMMAND_ACK", timeout_s, lambda a: a.command == command)
+
+
+class TruthListener:
+    """Binds a vehicle's truth port; ``collect`` returns (wall receive time, sim time, HIL_STATE_QUATERNION)."""
+
+    def __init__(self, port: int) -> None:
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        self.rx = mavlink2.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def collect(self, duration_s: float) -> list[tuple[float, float, Any]]:
+        out: list[tuple[float, float, Any]] = []
+        deadline = time.monotonic() + duration_s
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([self.sock], [], [], 0.05)
+            if not r:
+                continue
+            data, _ = self.sock.recvfrom(65535)
+            now = time.monotonic()
+            for m in self.rx.parse_buffer(data) or []:
+                if m.get_type() == "HIL_STATE_QUATERNION":
+                    out.append((now, m.time_usec * 1e-6, m))
+        return out

@@ -225,6 +225,17 @@ class AutopilotLink:
         """Receive everything pending on ``ep`` and act on it; returns the number of valid messages."""
         self._t_s, self._wall_s = t_s, wall_s
         msgs = ep.receive()
+        self._handle_messages(ep, msgs)
+        return len(msgs)
+
+    def handle_datagram(self, ep: MavlinkEndpoint, data: bytes, t_s: float, wall_s: float) -> int:
+        """Act on one datagram as if it had arrived on ``ep`` (the in-process entry used by fuzzing)."""
+        self._t_s, self._wall_s = t_s, wall_s
+        msgs = ep.parse_datagram(data)
+        self._handle_messages(ep, msgs)
+        return len(msgs)
+
+    def _handle_messages(self, ep: MavlinkEndpoint, msgs: list[Any]) -> None:
         for msg in msgs:
             try:
                 self._dispatch(ep, msg)
@@ -232,7 +243,6 @@ class AutopilotLink:
                 self.counters.invalid_value += 1
                 self._rate_log.warn("handler", f"{ep.name} link: error handling {msg.get_type()}: {exc!r}")
         self._flush()
-        return len(msgs)
 
     def _dispatch(self, ep: MavlinkEndpoint, msg: Any) -> None:
         kind = msg.get_type()
