@@ -146,6 +146,10 @@ class GuidanceSpec:
     kind: str
     params: Mapping[str, Any] = field(default_factory=FrozenParams)
 
+    def params_dict(self) -> dict[str, Any]:
+        """The parameters as plain (mutable) dicts and lists, as the TOML file had them: pass this to the factory."""
+        return _thaw(self.params)
+
 
 @dataclass(frozen=True)
 class VehicleSpec:
@@ -606,7 +610,7 @@ def _check_guidance(mission: Mission) -> None:
         return  # guidance factory not available in this build: the orchestrator will build and report
     for i, v in enumerate(mission.vehicles):
         try:
-            build_guidance(v.guidance.kind, v.role, _thaw(v.guidance.params), v.airframe, mission.volume, name=v.name)
+            build_guidance(v.guidance.kind, v.role, v.guidance.params_dict(), v.airframe, mission.volume, name=v.name)
         except (ValueError, TypeError, KeyError) as exc:
             msg = str(exc)
             head = msg.split(":", 1)[0].strip()

@@ -391,3 +391,14 @@ def test_missions_pickle_and_hash_for_worker_processes() -> None:
         assert back.vehicles[0].guidance.params == m.vehicles[0].guidance.params
         with pytest.raises(TypeError):
             back.vehicles[0].guidance.params["level_k"] = 3  # type: ignore[index]
+
+
+def test_nested_guidance_params_are_frozen_and_thaw_back_to_toml_shapes() -> None:
+    d = base_dict()
+    d["vehicles"][0]["guidance"]["waypoints_ned_m"] = [[0.0, 1.0, -5.0], [2.0, 3.0, -6.0]]
+    d["vehicles"][0]["guidance"]["gains"] = {"kp": 1.5, "kd": [0.1, 0.2]}
+    spec = parse(d).vehicles[0].guidance
+    assert spec.params["waypoints_ned_m"] == ((0.0, 1.0, -5.0), (2.0, 3.0, -6.0))
+    plain = spec.params_dict()
+    assert plain["waypoints_ned_m"] == d["vehicles"][0]["guidance"]["waypoints_ned_m"]
+    assert plain["gains"] == {"kp": 1.5, "kd": [0.1, 0.2]} and isinstance(plain["gains"]["kd"], list)
