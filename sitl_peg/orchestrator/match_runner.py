@@ -35,7 +35,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from sitl_peg import __version__
-from sitl_peg.game.match import Referee, RefereeUpdate, Reposition
+from sitl_peg.game.match import Referee, RefereePhase, RefereeUpdate, Reposition
 from sitl_peg.guidance.base import Guidance, GuidanceDecision, Plan, PointMassState, Role
 from sitl_peg.link.geo import GeoPoint
 from sitl_peg.mission import Mission, sample_initial_positions
@@ -570,7 +570,7 @@ class MatchRunner:
         try:
             if not self.referee.score.is_over:
                 t = max(self.clock.now(), self.referee.last_t_s)
-                if self._in_game:
+                if self.referee.phase is RefereePhase.PLAYING:
                     self._apply(self.referee.end_game(t, reason, None))
                 self._apply(self.referee.end_match(t, reason))
         except Exception as exc:

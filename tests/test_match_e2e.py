@@ -1,0 +1,253 @@
+"""End to end: real vehicle processes (``sitl-peg vehicle``) on free ports, real MAVSDK 4 clients, the real
+guidance in worker processes, the real referee and recorder. Each test flies a short match at a speed
+factor > 1 and checks what a user would see: the score, the log, the processes."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from sitl_peg.mission import MISSIONS_DIR, load_mission
+from sitl_peg.orchestrator import run_match
+from sitl_peg.orchestrator.fleet import Fleet, VehicleLaunch
+from sitl_peg.recorder.reader import FlightLog, scan
+from sitl_peg.recorder.summary import reconstruct_scoreboard
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parent.parent
+QUICK = MISSIONS_DIR / "quick_one_vs_one.toml"
+K = 4.0  # speed factor for these tests
+
+
+def _longer_game(path: Path = QUICK, **extra):
+    values = {
+        "scoring.time_points_per_game": 100,
+        "limits.game_time_limit_s": 30.0,
+        "limits.match_time_limit_s": 120.0,
+        **extra,
+    }
+    return load_mission(path).with_overrides(values=values)
+
+
+def _events(log: FlightLog) -> list[tuple[float, str]]:
+    return [(t, m.message) for t, m in log.messages("/events")]
+
+
+def _children() -> set[int]:
+    return {p.pid for p in psutil.Process().children(recursive=True)}
+
+
+def _assert_closed_log(path: Path) -> FlightLog:
+    s = scan(path)
+    assert s.intact, f"log not closed properly: footer={s.footer} data_end={s.data_end} bad={s.chunks_bad}"
+    return FlightLog(path)
+
+
+def _interp(track: list[tuple[float, np.ndarray]], times: np.ndarray) -> np.ndarray:
+    t = np.array([x[0] for x in track])
+    p = np.array([x[1] for x in track])
+    return np.stack([np.interp(times, t, p[:, i]) for i in range(3)], axis=1)
+
+
+def _truth(log: FlightLog, vehicle: str) -> list[tuple[float, np.ndarray]]:
+    return [(t, np.array([m.north_m, m.east_m, m.down_m])) for t, m in log.messages(f"/{vehicle}/state")]
+
+
+def test_quick_one_vs_one_flies_through_mavsdk_and_its_score_matches_the_logged_distances(tmp_path):
+    before = _children()
+    result = run_match(QUICK, speed_factor=K, log_dir=tmp_path, quiet=True)
+    assert not result.aborted, result.end_reason
+    assert result.winner in ("pursuer", "evader")
+    assert result.scoreboard["is_over"] and result.scoreboard["winner"] == result.winner
+    # the result JSON next to the log says the same
+    data = json.loads(result.result_path.read_text())
+    assert data["winner"] == result.winner and data["scoreboard"]["sets"] == result.scoreboard["sets"]
+    log = _assert_closed_log(result.log_path)
+    # the logged score events fold back into the printed scoreboard
+    rebuilt = reconstruct_scoreboard(log)
+    for key in ("sets", "games", "winner", "games_played", "time_points_total", "is_over"):
+        assert rebuilt[key] == result.scoreboard[key], key
+    # every time-point went to the side the logged distance says (sample-and-hold at the tick)
+    mission = load_mission(QUICK)
+    radius = mission.scoring.capture_radius_m
+    states = [(t, m.min_distance_m) for t, m in log.messages("/game/state")]
+    assert states, "no game state logged"
+    points = [m for _, m in log.messages("/game/score_events") if m.kind == "time_point"]
+    assert len(points) >= mission.scoring.time_points_per_game
+    state_t = np.array([s[0] for s in states])
+    for ev in points:
+        i = int(np.searchsorted(state_t, ev.t_s + 1e-6, side="right")) - 1
+        d = states[max(i, 0)][1]
+        logged = float(re.search(r"distance ([0-9.]+) m", ev.detail).group(1))
+        assert logged == pytest.approx(d, abs=2e-3)
+        assert ev.side == ("pursuer" if d <= radius else "evader")
+    # the distance the referee used (MAVSDK telemetry) agrees with the simulator truth
+    tp, te = _truth(log, "pursuer"), _truth(log, "evader")
+    truth_d = np.linalg.norm(_interp(tp, state_t) - _interp(te, state_t), axis=1)
+    assert np.max(np.abs(truth_d - np.array([s[1] for s in states]))) < 1.0
+    # everything landed and every process is gone
+    texts = [x for _, x in _events(log)]
+    assert any("pursuer: landed and disarmed" in x for x in texts)
+    assert any("evader: landed and disarmed" in x for x in texts)
+    assert _children() <= before
+
+
+def test_two_pursuers_keep_their_separation_above_the_keep_out(tmp_path):
+    mission = load_mission(MISSIONS_DIR / "two_vs_one.toml").with_overrides(
+        values={
+            "scoring.time_point_period_s": 0.2,
+            "scoring.time_points_per_game": 40,
+            "scoring.sets_per_match": 1,
+            "scoring.sets_to_win_match": 1,
+            "scoring.set_win_games": 1,
+            "scoring.set_win_lead": 1,
+            "limits.game_time_limit_s": 12.0,
+            "limits.match_time_limit_s": 90.0,
+        }
+    )
+    keepout = float(mission.vehicle("pursuer_1").guidance.params["keepout_separation_m"])
+    result = run_match(mission, speed_factor=3.0, log_dir=tmp_path, quiet=True)
+    assert not result.aborted, result.end_reason
+    log = _assert_closed_log(result.log_path)
+    states = log.messages("/game/state")
+    t = np.linspace(states[0][0], states[-1][0], 400)  # the game window
+    sep = np.linalg.norm(_interp(_truth(log, "pursuer_1"), t) - _interp(_truth(log, "pursuer_2"), t), axis=1)
+    assert sep.min() >= keepout - 0.25, f"pursuers came {sep.min():.2f} m close (keep-out {keepout} m)"
+    assert result.vehicles["pursuer_1"]["decisions"] > 10 and result.vehicles["pursuer_2"]["decisions"] > 10
+
+
+def _scripted_evader_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("scripted_evader_e2e", REPO / "missions" / "scripted_evader.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_an_evader_leaving_the_volume_loses_the_game_per_the_breach_rule(tmp_path):
+    mission = _longer_game()
+    assert mission.scoring.breach_rule.value == "game_point_to_opponent"
+    evader = _scripted_evader_module().FigureEightEvader(amplitude_m=12.0, period_s=10.0)
+    result = run_match(mission, guidance_overrides={"evader": evader}, speed_factor=K, log_dir=tmp_path, quiet=True)
+    assert not result.aborted, result.end_reason
+    log = _assert_closed_log(result.log_path)
+    events = [m for _, m in log.messages("/game/score_events")]
+    breach = next(e for e in events if e.kind == "breach")
+    assert breach.vehicle == "evader" and breach.side == "evader"
+    after = events[events.index(breach) + 1]
+    assert after.kind == "game_point" and after.side == "pursuer" and "breach by evader" in after.detail
+    assert result.winner == "pursuer"
+    # the simulator truth confirms the evader really was outside the volume (beyond the tolerance) then
+    tol = mission.scoring.breach_tolerance_m
+    te = _truth(log, "evader")
+    near = [p for t, p in te if abs(t - breach.t_s) < 0.3]
+    assert max(mission.volume.breach_depth_m(p) for p in near) > tol * 0.5
+    breaches = log.messages("/game/breaches")
+    assert len(breaches) == 1
+
+
+def test_killing_a_vehicle_mid_match_ends_the_game_with_a_reason_and_exits_cleanly(tmp_path):
+    mission = _longer_game(**{"breach.rule": "ignore"})  # only the fault may end this game
+    killed: dict[str, float] = {}
+
+    def kill_evader(runner, t_s: float) -> None:
+        start = runner.referee.game_start_s
+        if start is not None and t_s - start > 1.0 and not killed:
+            killed["t"] = t_s
+            runner.fleet.kill("evader")
+
+    before = _children()
+    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, fault_hook=kill_evader)
+    assert killed
+    assert result.aborted
+    assert result.faults and result.faults[0]["kind"] == "vehicle_lost" and result.faults[0]["vehicle"] == "evader"
+    log = _assert_closed_log(result.log_path)
+    voids = [m for _, m in log.messages("/game/score_events") if m.kind == "game_void"]
+    assert voids and "vehicle lost: evader" in voids[0].detail
+    texts = [x for _, x in _events(log)]
+    assert any("pursuer: landed and disarmed" in x for x in texts)
+    assert result.scoreboard["games_voided"] == 1 and result.scoreboard["is_over"]
+    assert _children() <= before
+
+
+def test_connect_flies_against_vehicles_started_outside_the_orchestrator(tmp_path):
+    mission = load_mission(QUICK)
+    launches = [
+        VehicleLaunch(v.name, v.airframe_path, i, mission.home.lat_deg, mission.home.lon_deg, mission.home.alt_m_amsl,
+                      K, start_ned_m=(3.0 * i, -2.0, 0.0), truth_port=None)
+        for i, v in enumerate(mission.vehicles)
+    ]  # fmt: skip
+    with Fleet(output_dir=tmp_path / "vehicles") as fleet:
+        fleet.start(launches)
+        urls = [fleet.processes[v.name].launch.mavsdk_url for v in mission.vehicles]
+        result = run_match(mission, connect=urls, speed_factor=K, log_dir=tmp_path, quiet=True)
+        assert fleet.dead() == []  # the orchestrator does not own external autopilots
+    assert not result.aborted, result.end_reason
+    log = _assert_closed_log(result.log_path)
+    topics = log.topics()
+    assert "/pursuer/telemetry/pose" in topics and "/evader/telemetry/pose" in topics
+    assert "/pursuer/pose" not in topics  # no truth stream from external autopilots
+    assert result.scoreboard["is_over"]
+
+
+def test_the_python_mission_script_runs(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "missions" / "scripted_evader.py"), "--log-dir", str(tmp_path), "--quiet",
+         "--speed-factor", str(K)],
+        capture_output=True, text=True, timeout=150,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "winner:" in proc.stdout
+    logs = list(tmp_path.glob("*.mcap"))
+    assert len(logs) == 1
+    _assert_closed_log(logs[0])
+
+
+def test_sigint_lands_everything_and_leaves_a_closed_log(tmp_path):
+    mission_file = tmp_path / "long.toml"
+    mission_file.write_text(_longer_game(**{"breach.rule": "ignore"}).to_toml())
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sitl_peg.cli", "run", str(mission_file), "--speed-factor", "3",
+         "--log-dir", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    lines: list[str] = []
+    pids: list[int] = []
+    deadline = time.monotonic() + 120
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        lines.append(line)
+        if "started vehicle processes" in line:
+            pids = [int(x) for x in re.findall(r"pid (\d+)", line)]
+        if "game 1: play" in line:
+            break
+        assert time.monotonic() < deadline, "".join(lines)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=120)
+    lines.append(out)
+    text = "".join(lines)
+    assert proc.returncode == 130, text[-3000:]
+    assert len(pids) == 2
+    for pid in pids:
+        assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    logs = list(tmp_path.glob("*.mcap"))
+    assert len(logs) == 1
+    log = _assert_closed_log(logs[0])
+    texts = [x for _, x in _events(log)]
+    assert any("pursuer: landed and disarmed" in x for x in texts), texts[-10:]
+    assert any("evader: landed and disarmed" in x for x in texts), texts[-10:]
+    result = json.loads(logs[0].with_suffix(".result.json").read_text())
+    assert result["end_reason"].startswith("interrupted") and result["aborted"]
+    assert log.result is not None
