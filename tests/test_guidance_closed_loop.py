@@ -1,0 +1,161 @@
+"""Closed-loop games on the point-mass model (seeded, deterministic: generous time budgets so a loaded CI
+machine never cuts a solve short): capture, escape, level-k, keep-out."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+import pytest
+
+from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance import GuidanceDecision, Plan, PointMassState, Role, build_guidance
+from sitl_peg.guidance.problem import GRAVITY_NED_MPS2, VehicleLimits, saturate_thrust
+
+VOL = EngagementVolume((-25.0, -25.0, -15.0), (25.0, 25.0, -2.0))
+DT_S = 0.1
+CAPTURE_M = 1.0  # thesis 4.1: D < 1 m
+
+
+class _PurePursuit:
+    """Tiny local pure (velocity) pursuit: full speed along the line of sight, thrust saturated to the set."""
+
+    role = Role.PURSUER
+
+    def __init__(self, limits: VehicleLimits, gain_per_s: float = 2.0) -> None:
+        self.limits, self.gain = limits, gain_per_s
+
+    def step(self, t: float, own: PointMassState, opps: list[PointMassState], mates: list[Plan]) -> tuple[np.ndarray, Plan | None]:
+        los = opps[0].position_ned_m - own.position_ned_m
+        v_des = self.limits.max_horizontal_speed_mps * los / max(float(np.linalg.norm(los)), 1e-6)
+        u = saturate_thrust(self.gain * (v_des - own.velocity_ned_mps) - GRAVITY_NED_MPS2, self.limits)
+        return u + GRAVITY_NED_MPS2, None
+
+
+class _Mpc:
+    def __init__(self, role: Role, params: dict[str, Any]) -> None:
+        self.guidance = build_guidance("levelk_mpc", role, {"time_budget_s": 2.0, **params}, None, VOL)
+        self.role = role
+        self.decisions: list[GuidanceDecision] = []
+
+    def step(self, t: float, own: PointMassState, opps: list[PointMassState], mates: list[Plan]) -> tuple[np.ndarray, Plan]:
+        d = self.guidance.decide(t, own, opps, mates)
+        self.decisions.append(d)
+        return d.acceleration_ned_mps2, d.plan
+
+
+class _ConstantVelocity:
+    role = Role.EVADER
+
+    def step(self, t: float, own: PointMassState, opps: list[PointMassState], mates: list[Plan]) -> tuple[np.ndarray, None]:
+        return np.zeros(3), None
+
+
+def _play(agents: list[Any], init: list[tuple[Any, Any]], duration_s: float) -> dict[str, np.ndarray]:
+    """Exact double-integrator steps with each agent's acceleration held over the control period.
+
+    Pursuers see the evader and the teammates' plans broadcast in the previous period; the evader sees all
+    pursuers. Stops at capture. Returns the evader distance and pursuer separation histories."""
+    P = [np.array(p, float) for p, _ in init]
+    V = [np.array(v, float) for _, v in init]
+    plans: list[Plan | None] = [None] * len(agents)
+    ev = next(i for i, a in enumerate(agents) if a.role is Role.EVADER)
+    pur = [i for i, a in enumerate(agents) if a.role is Role.PURSUER]
+    dist, sep = [], []
+    t = 0.0
+    for _ in range(int(round(duration_s / DT_S))):
+        states = [PointMassState(P[i].copy(), V[i].copy()) for i in range(len(agents))]
+        accs = []
+        broadcast = list(plans)
+        for i, a in enumerate(agents):
+            if i == ev:
+                acc, plan = a.step(t, states[i], [states[j] for j in pur], [])
+            else:
+                mates = [broadcast[j] for j in pur if j != i and broadcast[j] is not None]
+                acc, plan = a.step(t, states[i], [states[ev]], mates)
+            assert np.all(np.isfinite(acc))
+            accs.append(acc)
+            plans[i] = plan
+        for i in range(len(agents)):
+            P[i], V[i] = P[i] + V[i] * DT_S + 0.5 * accs[i] * DT_S**2, V[i] + accs[i] * DT_S
+        t += DT_S
+        dist.append(min(float(np.linalg.norm(P[j] - P[ev])) for j in pur))
+        if len(pur) > 1:
+            sep.append(min(float(np.linalg.norm(P[a] - P[b])) for a in pur for b in pur if a < b))
+        if dist[-1] < CAPTURE_M:
+            break
+    return {"distance_m": np.array(dist), "separation_m": np.array(sep), "time_s": np.array(t)}
+
+
+def _random_positions(rng: np.random.Generator, n: int, margin_m: float = 3.0) -> list[np.ndarray]:
+    return [rng.uniform(VOL.lower + margin_m, VOL.upper - margin_m) for _ in range(n)]
+
+
+@pytest.mark.parametrize("level_k", [0, 1])
+def test_pursuer_captures_a_constant_velocity_target(level_k: int) -> None:
+    pursuer = _Mpc(Role.PURSUER, {"level_k": level_k, "max_horizontal_speed_mps": 8.0})
+    out = _play([pursuer, _ConstantVelocity()], [([-10, -10, -8], [0, 0, 0]), ([10, 5, -6], [-1.0, 1.5, 0.0])], 15.0)
+    assert out["distance_m"][-1] < CAPTURE_M, f"no capture in 15 s, closest {out['distance_m'].min():.2f} m"
+    assert float(out["time_s"]) < 8.0
+    assert all(d.stats.fallback is None for d in pursuer.decisions)
+
+
+def test_evader_escapes_pure_pursuit_of_equal_speed() -> None:
+    rng = np.random.default_rng(11)
+    limits = VehicleLimits(max_horizontal_speed_mps=6.0)
+    for _ in range(2):
+        p0, e0 = _random_positions(rng, 2)
+        evader = _Mpc(Role.EVADER, {"level_k": 0, "max_horizontal_speed_mps": 6.0})
+        out = _play([_PurePursuit(limits), evader], [(p0, np.zeros(3)), (e0, np.zeros(3))], 20.0)
+        assert len(out["distance_m"]) == 200 and out["distance_m"].min() > CAPTURE_M
+        positions = np.array([d.plan.positions_ned_m[0] for d in evader.decisions])
+        assert max(VOL.breach_depth_m(p) for p in positions) < 0.05  # stays in the hall while escaping
+
+
+def test_level1_pursuer_beats_level0_against_a_maneuvering_evader() -> None:
+    """Against an evader that re-plans to maximise its distance (the opponent the level-1 pursuer models),
+    predicting its best response keeps the pursuer closer than assuming constant velocity."""
+    rng = np.random.default_rng(4)
+    mean_distance: dict[int, list[float]] = {0: [], 1: []}
+    for _ in range(6):
+        p0, e0 = _random_positions(rng, 2)
+        for level in (0, 1):
+            pursuer = _Mpc(Role.PURSUER, {"level_k": level, "max_horizontal_speed_mps": 8.0})
+            evader = _Mpc(Role.EVADER, {"level_k": 0, "max_horizontal_speed_mps": 6.0})
+            out = _play([pursuer, evader], [(p0, np.zeros(3)), (e0, np.zeros(3))], 10.0)
+            d = out["distance_m"]
+            # a capture ends the episode: count the remaining time at distance 0
+            mean_distance[level].append(float(d.sum() / 100.0))
+            assert all(x.stats.level_k == level for x in pursuer.decisions if x.stats.fallback is None)
+    k0, k1 = np.array(mean_distance[0]), np.array(mean_distance[1])
+    assert k1.mean() < k0.mean()
+    assert int(np.sum(k1 < k0)) >= 4, f"level-1 better in only {int(np.sum(k1 < k0))} of 6: {k0} vs {k1}"
+
+
+@pytest.mark.parametrize("seed", [21, 22])
+def test_three_pursuers_keep_their_separation(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    separation = 2.0
+    centre = rng.uniform(VOL.lower + 6, VOL.upper - 6)
+    starts = [centre + np.array([2.5 * i, 0.0, 0.0]) for i in range(3)]
+    evader0 = _random_positions(rng, 1)[0]
+    pursuers = [_Mpc(Role.PURSUER, {"level_k": 0, "keepout_separation_m": separation}) for _ in range(3)]
+    evader = _Mpc(Role.EVADER, {"level_k": 0, "max_horizontal_speed_mps": 5.0})
+    out = _play(pursuers + [evader], [(s, np.zeros(3)) for s in starts] + [(evader0, np.zeros(3))], 10.0)
+    # teammates act on each other's previous-period plans, hence a small tolerance
+    assert out["separation_m"].min() > separation - 0.15, out["separation_m"].min()
+    assert sum(d.stats.keepout_iterations for p in pursuers for d in p.decisions) > 0  # the constraint was active
+    assert out["distance_m"].min() < np.linalg.norm(starts[0] - evader0)  # and they still close in
+
+
+def test_keepout_off_lets_pursuers_bunch_up() -> None:
+    """Control for the test above: the same game without keep-out brings pursuers closer than the separation,
+    so the separation kept there is the keep-out's doing."""
+    rng = np.random.default_rng(21)
+    centre = rng.uniform(VOL.lower + 6, VOL.upper - 6)
+    starts = [centre + np.array([2.5 * i, 0.0, 0.0]) for i in range(3)]
+    evader0 = _random_positions(rng, 1)[0]
+    pursuers = [_Mpc(Role.PURSUER, {"level_k": 0, "keepout_separation_m": 0.0}) for _ in range(3)]
+    evader = _Mpc(Role.EVADER, {"level_k": 0, "max_horizontal_speed_mps": 5.0})
+    out = _play(pursuers + [evader], [(s, np.zeros(3)) for s in starts] + [(evader0, np.zeros(3))], 10.0)
+    assert out["separation_m"].min() < 2.0 - 0.15
