@@ -41,14 +41,16 @@ class SyntheticResult:
     duration_s: float
     vehicle_steps: int  # setpoint ticks x vehicles
     write_time_s: float  # wall time spent inside RunRecorder calls
+    write_cpu_s: float  # CPU time of this thread inside RunRecorder calls (insensitive to other processes)
     snapshot: dict[str, Any]  # the scoreboard the "run" would print
     score_events: int
 
 
 def _timed(acc: list[float], fn: Callable[..., None], *args: Any, **kw: Any) -> None:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     fn(*args, **kw)
     acc[0] += time.perf_counter() - t0
+    acc[1] += time.thread_time() - c0
 
 
 def run_synthetic_match(
@@ -76,7 +78,7 @@ def run_synthetic_match(
     a_max = {n: (8.0 if roles[n] is Role.PURSUER else 5.0) for n in names}
     v_max = {n: (7.0 if roles[n] is Role.PURSUER else 5.0) for n in names}
     rec = recorder or RunRecorder(path)
-    acc = [0.0]
+    acc = [0.0, 0.0]
     score = MatchScore(rules)
 
     def starts() -> dict[str, np.ndarray]:
@@ -191,6 +193,6 @@ def run_synthetic_match(
     if close:
         _timed(acc, rec.close, {"scoreboard": snap, "reason": "synthetic run finished"})
     return SyntheticResult(
-        path=Path(path), duration_s=n_steps * dt, vehicle_steps=(n_steps + 1) * len(names), write_time_s=acc[0],
+        path=Path(path), duration_s=n_steps * dt, vehicle_steps=(n_steps + 1) * len(names), write_time_s=acc[0], write_cpu_s=acc[1],
         snapshot=snap, score_events=len(score.events),
     )
