@@ -84,6 +84,10 @@ class MavlinkEndpoint:
         self._rate_log = rate_log or RateLimitedLog(log)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
+        try:  # room for bursts (a parameter list request, a fence upload, a junk flood) between polls
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        except OSError:
+            pass
         try:
             self.sock.bind((bind_host, local_port))
         except OSError as exc:
