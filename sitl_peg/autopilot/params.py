@@ -107,16 +107,16 @@ DEFAULT_PARAMS: tuple[ParamSpec, ...] = (
     _F("MPC_XY_VEL_MAX", 12.0, 0.0, 20.0, "m/s", "Maximum horizontal velocity (seeded from the airframe)"),
     _F("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "m/s", "Maximum climb rate (seeded from the airframe)"),
     _F("MPC_Z_VEL_MAX_DN", 1.5, 0.5, 4.0, "m/s", "Maximum descent rate (seeded from the airframe)"),
-    _F("MPC_XY_CRUISE", 5.0, 3.0, 20.0, "m/s", "Horizontal cruise speed of the automatic modes"),
     _F("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "deg", "Maximum tilt angle in air (seeded from the airframe)"),
-    _F("MPC_ACC_HOR", 3.0, 2.0, 15.0, "m/s^2", "Horizontal acceleration of the automatic modes' trajectories"),
+    _F("MPC_ACC_HOR", 3.0, 2.0, 15.0, "m/s^2",
+       "Horizontal acceleration of the automatic modes' trajectory generator (as in PX4, offboard setpoints "
+       "are not limited by it; seeded from the airframe)"),
     _F("MPC_THR_HOVER", 0.5, 0.1, 0.8, "norm", "Hover thrust (seeded from the airframe's true hover thrust)"),
     _F("MPC_THR_MIN", 0.12, 0.05, 1.0, "norm", "Minimum collective thrust in position/velocity control"),
     _F("MPC_THR_MAX", 1.0, 0.0, 1.0, "norm", "Maximum collective thrust in position/velocity control"),
     _F("MPC_THR_XY_MARG", 0.3, 0.0, 0.5, "norm", "Horizontal thrust margin kept when vertical thrust saturates"),
     _F("MPC_TKO_SPEED", 1.5, 1.0, 5.0, "m/s", "Takeoff climb rate"),
     _F("MPC_LAND_SPEED", 0.7, 0.6, 4.0, "m/s", "Landing descent rate"),
-    _F("MPC_YAWRAUTO_MAX", 45.0, 0.0, 360.0, "deg/s", "Maximum yaw rate in automatic modes"),
     # -- multicopter attitude and rate control (mc_att_control, mc_rate_control) --------------
     _F("MC_ROLL_P", 6.5, 0.0, 12.0, "1/s", "Roll attitude error to rate gain"),
     _F("MC_PITCH_P", 6.5, 0.0, 12.0, "1/s", "Pitch attitude error to rate gain"),
@@ -147,11 +147,8 @@ DEFAULT_PARAMS: tuple[ParamSpec, ...] = (
     _F("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s", "Auto-disarm this long after arming without takeoff (-1 off)"),
     _F("COM_DL_LOSS_T", 10.0, 5.0, 300.0, "s", "GCS datalink loss timeout"),
     _I("NAV_DLL_ACT", 0, 0, 6, "Datalink loss action: 0 off, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Lockdown"),
-    _F("COM_FAIL_ACT_T", 5.0, 0.0, 25.0, "s", "Hold delay before a Return/Land failsafe action"),
     _F("MIS_TAKEOFF_ALT", 2.5, 0.0, 1000.0, "m", "Takeoff altitude above home"),
     _F("RTL_RETURN_ALT", 60.0, 0.0, 1000.0, "m", "Return-to-launch altitude above home"),
-    _F("RTL_DESCEND_ALT", 30.0, 2.0, 500.0, "m", "Return-to-launch loiter altitude before landing"),
-    _F("NAV_ACC_RAD", 10.0, 0.05, 200.0, "m", "Acceptance radius of mission/return waypoints"),
     # -- geofence ------------------------------------------------------------------------------
     _I("GF_ACTION", 1, 0, 5,
        "Geofence breach action: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land "
@@ -160,15 +157,10 @@ DEFAULT_PARAMS: tuple[ParamSpec, ...] = (
     _F("GF_MAX_VER_DIST", 0.0, 0.0, 10000.0, "m", "Maximum height above home (0 off)"),
     # -- system and battery ----------------------------------------------------------------------
     _I("MAV_SYS_ID", 1, 1, 250, "MAVLink system id (instance i uses i+1)"),
-    _I("MAV_COMP_ID", 1, 1, 250, "MAVLink component id of the autopilot"),
-    _I("MAV_TYPE", 2, 0, 22, "MAV_TYPE of this vehicle (2 quadrotor)"),
     _I("BAT_N_CELLS", 4, 1, 14, "Number of battery cells in series (seeded from the airframe)"),
     _F("BAT_CAPACITY", 5000.0, -1.0, 100000.0, "mAh", "Battery capacity (seeded from the airframe; PX4 -1 unknown)"),
-    _F("BAT_V_CHARGED", 4.2, 3.0, 5.0, "V", "Full cell voltage"),
-    _F("BAT_V_EMPTY", 3.5, 2.5, 4.0, "V", "Empty cell voltage"),
     _F("BAT_LOW_THR", 0.15, 0.12, 0.5, "norm", "Low battery warning threshold (remaining fraction)"),
     _F("BAT_CRIT_THR", 0.07, 0.05, 0.5, "norm", "Critical battery threshold (remaining fraction)"),
-    _F("BAT_EMERGEN_THR", 0.05, 0.03, 0.5, "norm", "Emergency battery threshold (remaining fraction)"),
     _F("SIM_SPEED_FACTOR", 1.0, 0.01, 100.0, "",
        "Simulated time per wall-clock second (PX4 takes this from the PX4_SIM_SPEED_FACTOR environment)"),
 )
@@ -203,8 +195,6 @@ class ParamTable:
             "MPC_THR_MIN": airframe.min_specific_thrust_mps2 / airframe.max_specific_thrust_mps2,
             "BAT_N_CELLS": airframe.battery_cells,
             "BAT_CAPACITY": airframe.battery_capacity_mah,
-            "BAT_V_CHARGED": airframe.battery_cell_full_v,
-            "BAT_V_EMPTY": airframe.battery_cell_empty_v,
         }
         for name, value in seeds.items():
             if name not in table._specs:
