@@ -43,7 +43,8 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any
+from collections.abc import Iterator, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,8 +60,8 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 VEHICLE_MODELS_DIR = REPO_ROOT / "vehicle_models"
 MISSIONS_DIR = REPO_ROOT / "missions"
 
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # used in file names and log topics
-_KEY_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")  # used in file names and log topics
+_KEY_RE = re.compile(r"[A-Za-z0-9_-]+")
 _REQUIRED = object()
 
 
@@ -205,10 +206,21 @@ class Mission:
         rules = self.scoring
         d: dict[str, Any] = {
             "mission": {"name": self.name, "description": self.description, "seed": self.seed},
-            "home": {"lat_deg": self.home.lat_deg, "lon_deg": self.home.lon_deg, "alt_m_amsl": self.home.alt_m_amsl},
-            "volume": {"min_ned_m": list(map(float, self.volume.min_ned_m)), "max_ned_m": list(map(float, self.volume.max_ned_m))},
+            "home": {
+                "lat_deg": self.home.lat_deg,
+                "lon_deg": self.home.lon_deg,
+                "alt_m_amsl": self.home.alt_m_amsl,
+            },
+            "volume": {
+                "min_ned_m": [float(x) for x in self.volume.min_ned_m],
+                "max_ned_m": [float(x) for x in self.volume.max_ned_m],
+            },
             "scoring": {k: getattr(rules, k) for k in _SCORING_KEYS},
-            "rates": {"control_hz": self.rates.control_hz, "setpoint_hz": self.rates.setpoint_hz, "telemetry_hz": self.rates.telemetry_hz},
+            "rates": {
+                "control_hz": self.rates.control_hz,
+                "setpoint_hz": self.rates.setpoint_hz,
+                "telemetry_hz": self.rates.telemetry_hz,
+            },
             "limits": {
                 k: v
                 for k, v in (
@@ -410,7 +422,7 @@ def parse_mission(
 
     m = top.table("mission")
     name = m.string("name")
-    if not _NAME_RE.match(name):
+    if not _NAME_RE.fullmatch(name):
         raise m.fail("name", f"must be letters, digits, '_', '-' or '.' (it names log files), got {name!r}")
     description = m.string("description", "")
     seed = m.integer("seed", lo=0)
@@ -427,7 +439,7 @@ def parse_mission(
     vt = top.table("volume")
     lo_ned, hi_ned = vt.vec3("min_ned_m"), vt.vec3("max_ned_m")
     vt.done()
-    for axis, (a, b) in enumerate(zip(lo_ned, hi_ned)):
+    for axis, (a, b) in enumerate(zip(lo_ned, hi_ned, strict=True)):
         if b <= a:
             raise vt.fail("max_ned_m", f"axis {'NED'[axis]}: max {b} must exceed min {a}")
     if hi_ned[2] > 0.0:
@@ -499,14 +511,20 @@ def parse_mission(
     )
     it.done()
     if ic.margin_m >= half_min_side:
-        raise it.fail("margin_m", f"{ic.margin_m} m leaves no room inside the volume (half its smallest side is {half_min_side} m)")
+        raise it.fail(
+            "margin_m", f"{ic.margin_m} m leaves no room inside the volume (half its smallest side is {half_min_side} m)"
+        )
     inner_diag = float(np.linalg.norm(volume.size_m - 2.0 * ic.margin_m))
     if ic.min_pursuer_evader_distance_m > inner_diag:
-        raise it.fail("min_pursuer_evader_distance_m",
-                      f"{ic.min_pursuer_evader_distance_m} m exceeds the longest distance inside the start box ({inner_diag:.2f} m)")
+        raise it.fail(
+            "min_pursuer_evader_distance_m",
+            f"{ic.min_pursuer_evader_distance_m} m exceeds the longest distance inside the start box ({inner_diag:.2f} m)",
+        )
     if ic.min_separation_m > inner_diag:
-        raise it.fail("min_separation_m",
-                      f"{ic.min_separation_m} m exceeds the longest distance inside the start box ({inner_diag:.2f} m)")
+        raise it.fail(
+            "min_separation_m",
+            f"{ic.min_separation_m} m exceeds the longest distance inside the start box ({inner_diag:.2f} m)",
+        )
 
     raw_vehicles = top.raw("vehicles")
     if not isinstance(raw_vehicles, list) or not raw_vehicles:
@@ -540,7 +558,7 @@ def parse_mission(
 def _parse_vehicle(raw: Any, i: int, source: str, base: Path) -> VehicleSpec:
     t = _Table(raw, f"vehicles[{i}]", source)
     name = t.string("name")
-    if not _NAME_RE.match(name):
+    if not _NAME_RE.fullmatch(name):
         raise t.fail("name", f"must be letters, digits, '_', '-' or '.' (it names log topics), got {name!r}")
     role = Role(t.string("role", choices=tuple(r.value for r in Role)))
     airframe_file = t.string("airframe")
@@ -691,7 +709,7 @@ def _toml_str(text: str) -> str:
 
 
 def _toml_key(key: str) -> str:
-    return key if _KEY_RE.match(key) else _toml_str(key)
+    return key if _KEY_RE.fullmatch(key) else _toml_str(key)
 
 
 def _toml_value(value: Any) -> str:
@@ -736,7 +754,7 @@ def dumps_toml(data: Mapping[str, Any]) -> str:
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
-_PATH_PART = re.compile(r"^([A-Za-z0-9_-]+)(?:\[(\d+)\])?$")
+_PATH_PART = re.compile(r"([A-Za-z0-9_-]+)(?:\[(\d+)\])?")
 
 
 def _set_path(d: dict[str, Any], path: str, value: Any, source: str) -> None:
@@ -744,7 +762,7 @@ def _set_path(d: dict[str, Any], path: str, value: Any, source: str) -> None:
     parts = path.split(".")
     node: Any = d
     for depth, part in enumerate(parts):
-        m = _PATH_PART.match(part)
+        m = _PATH_PART.fullmatch(part)
         if not m:
             raise MissionError(source, path, f"override path part {part!r} is not 'key' or 'key[index]'")
         key, index = m.group(1), m.group(2)

@@ -28,7 +28,9 @@ from sitl_peg.mission import (
 
 SHIPPED = ["one_vs_one", "two_vs_one", "three_vs_one", "quick_one_vs_one"]
 ONE = MISSIONS_DIR / "one_vs_one.toml"
-MISSIONS = {n: load_mission(MISSIONS_DIR / f"{n}.toml", check_guidance=False) for n in ("one_vs_one", "two_vs_one", "three_vs_one")}
+MISSIONS = {
+    n: load_mission(MISSIONS_DIR / f"{n}.toml", check_guidance=False) for n in ("one_vs_one", "two_vs_one", "three_vs_one")
+}
 
 
 def base_dict() -> dict[str, Any]:
@@ -127,6 +129,7 @@ def test_defaults_fill_optional_tables() -> None:
         ("limits.game_time_limit_s", 0.01, "limits.game_time_limit_s", "time-point period"),
         ("home.lat_deg", 91.0, "home.lat_deg", "<= 90"),
         ("mission.name", "bad name/x", "mission.name", "letters"),
+        ("mission.name", "trailing_newline\n", "mission.name", "letters"),
         ("mission.seed", -1, "mission.seed", ">= 0"),
         ("initial_conditions.margin_m", 5.0, "initial_conditions.margin_m", "no room"),
         ("initial_conditions.min_pursuer_evader_distance_m", 40.0, "initial_conditions.min_pursuer_evader_distance_m", "longest"),
@@ -175,7 +178,8 @@ def test_airframe_files_missing_or_broken(tmp_path: Path) -> None:
     d["vehicles"][0]["airframe"] = "no_such_frame.toml"
     expect_field(d, "vehicles[0].airframe", "not found")
     broken = tmp_path / "broken.toml"
-    broken.write_text((MISSIONS_DIR.parent / "vehicle_models" / "x500.toml").read_text().replace("mass_kg = 2.0", "mass_kg = -2.0"))
+    x500 = (MISSIONS_DIR.parent / "vehicle_models" / "x500.toml").read_text()
+    broken.write_text(x500.replace("mass_kg = 2.0", "mass_kg = -2.0"))
     d = base_dict()
     d["vehicles"][0]["airframe"] = str(broken)
     err = expect_field(d, "vehicles[0].airframe")
@@ -211,7 +215,7 @@ def _leaf_paths(d: dict[str, Any]) -> list[tuple[Any, ...]]:
     out: list[tuple[Any, ...]] = []
     for table, content in d.items():
         if table == "vehicles":
-            for i, v in enumerate(content):
+            for i in range(len(content)):
                 out += [("vehicles", i, k) for k in ("name", "role", "airframe")]
                 out.append(("vehicles", i, "guidance", "kind"))
         else:
@@ -293,7 +297,11 @@ def test_mutated_missions_are_rejected_naming_the_field(data: st.DataObject) -> 
 
 # ----- start positions -------------------------------------------------------------------------------
 @settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 2**31), set_index=st.integers(0, 20), name=st.sampled_from(["two_vs_one", "three_vs_one", "one_vs_one"]))
+@given(
+    seed=st.integers(0, 2**31),
+    set_index=st.integers(0, 20),
+    name=st.sampled_from(["two_vs_one", "three_vs_one", "one_vs_one"]),
+)
 def test_sampling_respects_margin_and_separations_and_is_deterministic(seed: int, set_index: int, name: str) -> None:
     m = MISSIONS[name]
     ic = m.initial_conditions
@@ -330,7 +338,9 @@ def test_per_set_and_per_game_resampling() -> None:
 
 def test_sampling_gives_up_with_a_clear_error_after_max_attempts() -> None:
     m = MISSIONS["one_vs_one"]
-    tight = m.with_overrides(values={"initial_conditions.min_pursuer_evader_distance_m": 21.0, "initial_conditions.max_attempts": 100_000})
+    tight = m.with_overrides(
+        values={"initial_conditions.min_pursuer_evader_distance_m": 21.0, "initial_conditions.max_attempts": 100_000}
+    )
     # the mission loads (placeable at its seed); with 1 attempt most seeds fail, clearly
     one_try = tight.initial_conditions.__class__(**{**tight.initial_conditions.__dict__, "max_attempts": 1})
     fragile = Mission(**{**tight.__dict__, "initial_conditions": one_try})
@@ -349,7 +359,8 @@ def test_with_overrides_revalidates_and_changes_seed() -> None:
     m = MISSIONS["one_vs_one"]
     s = m.with_overrides(seed=99, values={"scoring.time_points_per_game": 10})
     assert s.seed == 99 and s.scoring.time_points_per_game == 10 and m.seed == 2022
-    assert any(not np.array_equal(a, b) for a, b in zip(sample_initial_positions(m, 0).values(), sample_initial_positions(s, 0).values()))
+    before, after = sample_initial_positions(m, 0), sample_initial_positions(s, 0)
+    assert any(not np.array_equal(before[k], after[k]) for k in before)
     assert isinstance(s.scoring, ScoringRules)
     with pytest.raises(MissionError) as info:
         m.with_overrides(values={"scoring.capture_radius_m": -1.0})

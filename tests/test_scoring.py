@@ -256,7 +256,9 @@ def test_snapshot_is_json_ready_and_events_round_trip() -> None:
 def test_fold_rejects_impossible_streams() -> None:
     r = small_rules()
     with pytest.raises(ScoringError, match="after the match"):
-        scoreboard_from_events(r, [{"t_s": 0, "kind": "match", "side": "pursuer"}, {"t_s": 1, "kind": "time_point", "side": "evader"}])
+        scoreboard_from_events(
+            r, [{"t_s": 0, "kind": "match", "side": "pursuer"}, {"t_s": 1, "kind": "time_point", "side": "evader"}]
+        )
     with pytest.raises(ScoringError, match="kind"):
         scoreboard_from_events(r, [{"t_s": 0, "kind": "goal", "side": "pursuer"}])
     with pytest.raises(ScoringError, match="without a side"):
@@ -339,10 +341,10 @@ def test_invariants_over_random_sequences(rules: ScoringRules, ops: list[tuple[s
     assert sum(snap["sets"].values()) == len(snap["set_history"]) == count[ScoreEventKind.SET]
     # every finished set is consistent with the rules: decided on its last game, not before
     for s in snap["set_history"]:
-        w, l = (s["pursuer"], s["evader"]) if s["winner"] == "pursuer" else (s["evader"], s["pursuer"])
-        assert w > l
-        assert w - l >= rules.set_win_lead or w >= rules.set_win_games
-        assert abs((w - 1) - l) < rules.set_win_lead and w - 1 < rules.set_win_games and l < rules.set_win_games
+        won, lost = (s["pursuer"], s["evader"]) if s["winner"] == "pursuer" else (s["evader"], s["pursuer"])
+        assert won > lost
+        assert won - lost >= rules.set_win_lead or won >= rules.set_win_games
+        assert abs((won - 1) - lost) < rules.set_win_lead and won - 1 < rules.set_win_games and lost < rules.set_win_games
     # match end: "stop" ends exactly when a side reaches sets_to_win_match, "play_out" after all sets
     reached = [side for side, k in snap["sets"].items() if k >= rules.sets_to_win_match]
     if rules.after_match_decided.value == "stop":

@@ -25,7 +25,8 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -180,7 +181,7 @@ class Referee:
         pos = self._check_positions(positions_ned_m)  # (n, 3) in roles order
         gap = pos[self._pursuer_idx] - pos[self._evader_idx]
         dist_list = np.sqrt(np.einsum("ij,ij->i", gap, gap)).tolist()
-        distances = dict(zip(self.pursuers, dist_list))
+        distances = dict(zip(self.pursuers, dist_list, strict=True))
         d_min = min(dist_list)
         self._last_t_s = t
         if self._phase is RefereePhase.AWAITING_START and self._match_time_up(t):
