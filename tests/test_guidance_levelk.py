@@ -1,0 +1,242 @@
+"""The levelk_mpc law through its public API: factory and parameters, output mapping, fallbacks on garbage
+input, and property tests over random states."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from sitl_peg.airframe import load_airframe
+from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance import (
+    GUIDANCE_KINDS,
+    GuidanceConfigError,
+    GuidanceDecision,
+    LevelKGuidance,
+    PointMassState,
+    Role,
+    build_guidance,
+    register_guidance,
+)
+from sitl_peg.guidance.problem import GRAVITY_NED_MPS2, check_plan, make_discretisation
+from sitl_peg.rotations import quat_to_euler_zyx, quat_to_rotation_matrix
+
+VOL = EngagementVolume((-25.0, -25.0, -15.0), (25.0, 25.0, -2.0))
+MODELS = Path(__file__).resolve().parents[1] / "vehicle_models"
+
+
+def _pursuer(**params: object) -> LevelKGuidance:
+    g = build_guidance("levelk_mpc", Role.PURSUER, {"time_budget_s": 2.0, **params}, None, VOL, "p1")
+    assert isinstance(g, LevelKGuidance)
+    return g
+
+
+def _evader(**params: object) -> LevelKGuidance:
+    g = build_guidance("levelk_mpc", Role.EVADER, {"time_budget_s": 2.0, **params}, None, VOL, "e")
+    assert isinstance(g, LevelKGuidance)
+    return g
+
+
+def _state(p: object, v: object = (0.0, 0.0, 0.0)) -> PointMassState:
+    return PointMassState(np.array(p, dtype=float), np.array(v, dtype=float))
+
+
+def _assert_sane(d: GuidanceDecision, g: LevelKGuidance) -> None:
+    """What the autopilot may rely on for every decision, solved or fallback."""
+    lim = g.limits
+    assert np.all(np.isfinite(d.acceleration_ned_mps2)) and np.all(np.isfinite(d.attitude_q_wxyz))
+    u = d.acceleration_ned_mps2 - GRAVITY_NED_MPS2
+    n = float(np.linalg.norm(u))
+    assert lim.u_min_mps2 - 1e-9 <= n <= lim.u_max_mps2 + 1e-9
+    assert math.acos(min(1.0, -u[2] / n)) <= lim.max_tilt_rad + 1e-6
+    assert 0.0 <= d.thrust_normalised <= 1.0
+    assert d.thrust_normalised == pytest.approx(n / lim.u_max_vehicle_mps2)
+    for arr in (d.plan.positions_ned_m, d.plan.velocities_ned_mps, d.plan.specific_thrust_ned_mps2):
+        assert np.all(np.isfinite(arr))
+    assert d.plan.horizon_steps == g.mpc.horizon_steps
+
+
+# ---------------------------------------------------------------------------- factory and parameters
+
+
+def test_factory_registers_levelk_and_takes_airframe_limits() -> None:
+    assert "levelk_mpc" in GUIDANCE_KINDS
+    af = load_airframe(MODELS / "x500.toml")
+    g = build_guidance("levelk_mpc", Role.PURSUER, {"thrust_margin": 0.8}, af, VOL)
+    assert isinstance(g, LevelKGuidance)
+    assert g.limits.u_max_mps2 == pytest.approx(0.8 * af.max_specific_thrust_mps2)
+    assert g.limits.u_min_mps2 == pytest.approx(af.min_specific_thrust_mps2)
+    assert g.limits.max_tilt_rad == pytest.approx(af.max_tilt_rad)
+    d = g.decide(0.0, _state([0, 0, -8]), [_state([5, 0, -8])], [])
+    assert d.thrust_normalised <= 0.8 + 1e-9  # headroom kept for the attitude loop
+
+
+@pytest.mark.parametrize(
+    "params, name",
+    [
+        ({"horizon_stepz": 10}, "horizon_stepz"),
+        ({"level_k": -1}, "level_k"),
+        ({"level_k": 1.5}, "level_k"),
+        ({"dt_s": 0.0}, "dt_s"),
+        ({"yaw_mode": "north"}, "yaw_mode"),
+        ({"discretisation": "rk4"}, "discretisation"),
+        ({"keepout_separation_m": float("nan")}, "keepout_separation_m"),
+        ({"u_max_mps2": 5.0}, "u_max_mps2"),
+        ({"r_weight": "big"}, "r_weight"),
+    ],
+)
+def test_bad_parameters_are_named(params: dict, name: str) -> None:
+    with pytest.raises(GuidanceConfigError, match=name):
+        build_guidance("levelk_mpc", Role.PURSUER, params, None, VOL)
+
+
+def test_unknown_kind_is_named_and_registry_accepts_new_kinds() -> None:
+    with pytest.raises(GuidanceConfigError, match="no_such_law"):
+        build_guidance("no_such_law", Role.PURSUER, {}, None, VOL)
+
+    def factory(role, params, airframe, volume, name):  # type: ignore[no-untyped-def]
+        return LevelKGuidance(role, _pursuer().mpc, _pursuer().game, _pursuer().limits, volume, name=name)
+
+    register_guidance("test_only_kind", factory)
+    assert "test_only_kind" in GUIDANCE_KINDS
+    assert build_guidance("test_only_kind", Role.EVADER, {}, None, VOL, "x").role is Role.EVADER
+    with pytest.raises(ValueError, match="already registered"):
+        register_guidance("test_only_kind", lambda *a: None)  # type: ignore[arg-type,return-value]
+
+
+# ---------------------------------------------------------------------------- output mapping
+
+
+@pytest.mark.parametrize("yaw_mode", ["velocity", "opponent", "fixed"])
+def test_decision_maps_thrust_to_attitude_and_acceleration(yaw_mode: str) -> None:
+    g = _pursuer(yaw_mode=yaw_mode, fixed_yaw_rad=0.7)
+    d = g.decide(0.0, _state([0, 0, -8], [0, 3, 0]), [_state([-10, 10, -8])], [])
+    _assert_sane(d, g)
+    u0 = d.plan.specific_thrust_ned_mps2[0]
+    np.testing.assert_allclose(d.acceleration_ned_mps2, u0 + GRAVITY_NED_MPS2, atol=1e-6)
+    body_up_ned = quat_to_rotation_matrix(d.attitude_q_wxyz) @ np.array([0.0, 0.0, -1.0])
+    np.testing.assert_allclose(body_up_ned, u0 / np.linalg.norm(u0), atol=1e-6)
+    yaw = quat_to_euler_zyx(d.attitude_q_wxyz)[2]
+    expected = {
+        "fixed": 0.7,
+        "opponent": math.atan2(10.0, -10.0),
+        "velocity": math.atan2(d.plan.velocities_ned_mps[1, 1], d.plan.velocities_ned_mps[1, 0]),
+    }[yaw_mode]
+    assert math.remainder(yaw - expected, 2 * math.pi) == pytest.approx(0.0, abs=0.05)
+
+
+def test_plan_is_consistent_with_the_model_and_starts_at_the_measured_state() -> None:
+    for scheme in ("zoh", "foh", "trapezoidal"):
+        g = _pursuer(discretisation=scheme)
+        own = _state([3, -4, -9], [1, 2, 0.5])
+        d = g.decide(1.0, own, [_state([10, 0, -5], [0, -1, 0])], [])
+        assert d.stats.status == "solved" and d.plan.t0_s == 1.0
+        np.testing.assert_allclose(d.plan.positions_ned_m[0], own.position_ned_m)
+        np.testing.assert_allclose(d.plan.velocities_ned_mps[0], own.velocity_ned_mps)
+        if scheme == "zoh":  # the plan holds N inputs: for two-node schemes the last node is not in the Plan
+            rep = check_plan(d.plan.positions_ned_m, d.plan.velocities_ned_mps, d.plan.specific_thrust_ned_mps2,
+                             g.limits, VOL, make_discretisation(scheme, g.mpc.dt_s))
+            assert rep.dynamics_residual < 1e-9
+
+
+def test_predicted_opponents_are_reported() -> None:
+    p = _pursuer(level_k=1)
+    d = p.decide(0.0, _state([0, 0, -8]), [_state([8, 2, -8], [1, 0, 0])], [])
+    assert len(d.predicted_opponents) == 1 and d.stats.level_k == 1 and d.stats.solves >= 3
+    np.testing.assert_allclose(d.predicted_opponents[0].positions_ned_m[0], [8, 2, -8])
+    e = _evader(level_k=1)
+    d = e.decide(0.0, _state([8, 2, -8]), [_state([0, 0, -8]), _state([-5, 5, -8])], [])
+    assert len(d.predicted_opponents) == 2 and d.stats.level_k == 1
+
+
+def test_commanded_thrust_respects_u_min_when_the_relaxation_is_not_tight() -> None:
+    """The relaxation is not tight when the best tracking input is shorter than u_min (stopping a climb right
+    at a hovering target): the gap is reported, and the command still has ||u|| >= u_min."""
+    g = _pursuer()
+    gaps = []
+    for i in range(8):
+        d = g.decide(0.1 * i, _state([0, 0, -14], [0, 0, -2.0]), [_state([0, 0, -14])], [])
+        _assert_sane(d, g)
+        gaps.append(d.stats.relaxation_gap_mps2)
+        assert np.all(np.linalg.norm(d.plan.specific_thrust_ned_mps2, axis=1) >= g.limits.u_min_mps2 - 1e-9)
+    assert max(gaps) > 1e-3
+
+
+# ---------------------------------------------------------------------------- failure handling
+
+
+@pytest.mark.parametrize(
+    "own, reason",
+    [
+        (_state([np.nan, 0, -8]), "invalid_own_state"),
+        (_state([0, 0, -8], [np.inf, 0, 0]), "invalid_own_state"),
+        (_state([0, 0, -8], [300.0, 0, 0]), "implausible_speed"),
+        (_state([5000.0, 0, -8]), "far_outside_volume"),
+    ],
+)
+def test_garbage_own_state_gives_a_flagged_braking_fallback(own: PointMassState, reason: str) -> None:
+    g = _pursuer()
+    d = g.decide(0.0, own, [_state([5, 0, -8])], [])
+    assert d.stats.status == f"fallback:{reason}" and d.stats.fallback == "braking"
+    _assert_sane(d, g)
+
+
+def test_failed_solve_after_a_good_one_shifts_the_previous_plan() -> None:
+    g = _pursuer()
+    good = g.decide(0.0, _state([0, 0, -8]), [_state([6, 0, -8])], [])
+    assert good.stats.fallback is None
+    bad = g.decide(0.1, _state([0.1, 0, -8]), [_state([np.nan, 0, -8])], [])
+    assert bad.stats.fallback == "shifted_plan" and bad.stats.status.startswith("fallback")
+    np.testing.assert_allclose(bad.plan.specific_thrust_ned_mps2[:-1], good.plan.specific_thrust_ned_mps2[1:], atol=1e-9)
+    np.testing.assert_allclose(bad.plan.positions_ned_m[0], [0.1, 0, -8])
+    _assert_sane(bad, g)
+
+
+def test_exhausted_time_budget_falls_back() -> None:
+    g = _pursuer(horizon_steps=80, time_budget_s=1e-5)
+    d = g.decide(0.0, _state([0, 0, -8]), [_state([6, 0, -8])], [])
+    assert d.stats.fallback == "braking" and d.stats.status.startswith("fallback")
+    _assert_sane(d, g)
+
+
+def test_moderately_outside_is_solved_with_soft_bounds_and_heads_back() -> None:
+    g = _evader()
+    d = g.decide(0.0, _state([28.0, 0, -8], [2, 0, 0]), [_state([20, 0, -8])], [])
+    assert d.stats.fallback is None and d.stats.status == "solved"
+    assert d.plan.positions_ned_m[-1, 0] < 28.0
+    _assert_sane(d, g)
+
+
+# ---------------------------------------------------------------------------- properties
+
+coords = st.tuples(st.floats(-40, 40), st.floats(-40, 40), st.floats(-25, 5))
+vels = st.tuples(st.floats(-15, 15), st.floats(-15, 15), st.floats(-6, 6))
+_PURSUER = _pursuer(level_k=1, keepout_separation_m=2.0)
+_EVADER = _evader(level_k=1)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(own_p=coords, own_v=vels, opp_p=coords, opp_v=vels, mate=coords, t=st.floats(0, 100))
+def test_property_pursuer_decisions_are_always_sane(own_p, own_v, opp_p, opp_v, mate, t) -> None:  # type: ignore[no-untyped-def]
+    mate_plan = _PURSUER.decide(t, _state(mate), [_state(opp_p, opp_v)], []).plan
+    d = _PURSUER.decide(t, _state(own_p, own_v), [_state(opp_p, opp_v)], [mate_plan])
+    _assert_sane(d, _PURSUER)
+    if d.stats.fallback is None:
+        assert d.stats.status in ("solved", "solved_inaccurate")
+        inside = VOL.contains(np.array(own_p), margin_m=3.0) and np.linalg.norm(own_v[:2]) < 4 and abs(own_v[2]) < 1.0
+        if inside:  # a vehicle that can stop in time keeps its whole plan in the hall
+            assert max(VOL.breach_depth_m(p) for p in d.plan.positions_ned_m) < 1e-3
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(own_p=coords, own_v=vels, opps=st.lists(st.tuples(coords, vels), min_size=1, max_size=3))
+def test_property_evader_decisions_are_always_sane(own_p, own_v, opps) -> None:  # type: ignore[no-untyped-def]
+    d = _EVADER.decide(0.0, _state(own_p, own_v), [_state(p, v) for p, v in opps], [])
+    _assert_sane(d, _EVADER)
+    if d.stats.fallback is None:
+        assert len(d.predicted_opponents) == len(opps)
