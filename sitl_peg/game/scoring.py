@@ -458,7 +458,14 @@ class MatchScore:
         return self._commit(out)
 
     def snapshot(self) -> dict[str, Any]:
-        """JSON-ready scoreboard (the same layout :func:`scoreboard_from_events` rebuilds)."""
+        """JSON-ready scoreboard (the same layout :func:`scoreboard_from_events` rebuilds).
+
+        Keys: ``set``/``game`` (1-based numbers in progress; once over, the last set and the games of the
+        unfinished set), ``points`` (time-points this game), ``games`` (game-points this set), ``sets``,
+        ``set_history`` (finished sets' game scores and winner), ``games_played``, ``games_voided``,
+        ``time_points_total``, ``breaches`` (per side), ``decided``, ``is_over``, ``winner``, ``end_reason``,
+        ``time_points_per_game``; per-side values are ``{"pursuer": n, "evader": n}``.
+        """
         return _snapshot(
             self.rules,
             points=self._points,
