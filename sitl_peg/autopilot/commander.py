@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -302,6 +303,8 @@ class Commander:
         self.home_yaw_rad = 0.0
         self._offboard = _OffboardInput()
         self._events: list[_Event] = []
+        self.history: deque[tuple[float, Severity, str]] = deque(maxlen=256)  # (t_s, severity, text), for diagnostics
+        self._now_s = 0.0
         self._in_air = False
         self._landed_since_s: float | None = None  # time the current landing was detected
         self._armed_at_s = 0.0
@@ -344,6 +347,7 @@ class Commander:
 
     def _emit(self, severity: Severity, text: str) -> None:
         self._events.append(_Event(severity, text))
+        self.history.append((self._now_s, severity, text))
         if len(self._events) > 64:  # nobody drains: keep the newest
             del self._events[0]
 
@@ -495,10 +499,12 @@ class Commander:
         """Apply a PX4 failsafe action code of COM_OBL_RC_ACT's enumeration."""
         names = {0: "Hold", 1: "Hold", 2: "Hold", 3: "Return", 4: "Land", 5: "Hold", 6: "Terminate", 7: "Disarm"}
         self._emit(Severity.CRITICAL, f"Failsafe: {why}, activating {names.get(action, 'Hold')}")
-        if action == 6:
-            self.terminate(t_s, why)
-        elif action == 7:
-            self.disarm(t_s, force=True, reason=f"failsafe: {why}")
+        if action in (6, 7):
+            if action == 6:
+                self.terminate(t_s, why)
+            else:
+                self.disarm(t_s, force=True, reason=f"failsafe: {why}")
+            self._enter(FlightMode.HOLD)  # leave OFFBOARD: re-arming must not resume a dead stream
         elif action == 3 and self._in_air:
             self._enter(FlightMode.RETURN_TO_LAUNCH)
         elif action == 4:
@@ -518,6 +524,7 @@ class Commander:
         dt_s: float,
     ) -> Setpoint | None:
         """Advance the state machine one step; the setpoint to track, or None for motors off."""
+        self._now_s = t_s
         self.last_position_ned_m = position_ned_m
         self.last_velocity_ned_mps = velocity_ned_mps
         self.last_yaw_rad = quat_to_euler_zyx(attitude_q_wxyz)[2]
