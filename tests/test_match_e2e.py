@@ -251,3 +251,26 @@ def test_sigint_lands_everything_and_leaves_a_closed_log(tmp_path):
     result = json.loads(logs[0].with_suffix(".result.json").read_text())
     assert result["end_reason"].startswith("interrupted") and result["aborted"]
     assert log.result is not None
+
+
+def test_a_stalled_event_loop_holds_the_vehicles_voids_the_game_and_the_match_recovers(tmp_path):
+    mission = load_mission(QUICK).with_overrides(values={"breach.rule": "ignore"})
+    stalled: dict[str, float] = {}
+
+    def stall_once(runner, t_s: float) -> None:
+        start = runner.referee.game_start_s
+        if start is not None and t_s - start > 0.4 and not stalled:
+            stalled["t"] = t_s
+            time.sleep(1.5)  # blocks the event loop: MAVSDK keeps re-sending the last setpoint meanwhile
+
+    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, fault_hook=stall_once)
+    assert stalled
+    assert not result.aborted, result.end_reason
+    assert result.faults and result.faults[0]["kind"] == "offboard_lost"
+    assert result.scoreboard["games_voided"] == 1 and result.scoreboard["is_over"]
+    log = _assert_closed_log(result.log_path)
+    texts = [x for _, x in _events(log)]
+    assert any("event loop stalled" in x for x in texts)
+    assert any("OFFBOARD recovered" in x for x in texts)
+    voids = [m for _, m in log.messages("/game/score_events") if m.kind == "game_void"]
+    assert "offboard lost" in voids[0].detail

@@ -21,6 +21,7 @@ import asyncio
 import math
 import multiprocessing
 import os
+import threading
 import time
 from collections import deque
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
@@ -90,6 +91,57 @@ class Ticker:
         self.periods_wall_s.clear()
         self._last = None
         self.missed = 0
+
+
+class LoopWatchdog:
+    """A thread that notices when the event loop stops running (a blocking call, a hang) and calls
+    ``on_stall(age_wall_s)`` once per stall. Needed because MAVSDK re-sends the last setpoint by itself, so
+    a frozen orchestrator is never seen as offboard loss by the vehicle (notes §5, §8.1); the runner's
+    ``on_stall`` puts every vehicle into HOLD from this thread."""
+
+    def __init__(self, on_stall: Callable[[float], None], stall_wall_s: float, beat_wall_s: float = 0.05) -> None:
+        if not (stall_wall_s > beat_wall_s > 0):
+            raise ValueError(f"need stall_wall_s > beat_wall_s > 0, got {stall_wall_s}, {beat_wall_s}")
+        self.on_stall = on_stall
+        self.stall_wall_s = stall_wall_s
+        self.beat_wall_s = beat_wall_s
+        self.stalls = 0
+        self._beat = time.monotonic()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._task: asyncio.Task[None] | None = None
+
+    async def _heartbeat(self) -> None:
+        while True:
+            self._beat = time.monotonic()
+            await asyncio.sleep(self.beat_wall_s)
+
+    def _watch(self) -> None:
+        fired = False
+        while not self._stop.wait(self.beat_wall_s):
+            age = time.monotonic() - self._beat
+            if age > self.stall_wall_s and not fired:
+                fired = True
+                self.stalls += 1
+                try:
+                    self.on_stall(age)
+                except Exception:
+                    pass
+            elif age <= self.stall_wall_s:
+                fired = False
+
+    def start(self) -> None:
+        self._beat = time.monotonic()
+        self._task = asyncio.create_task(self._heartbeat(), name="watchdog-heartbeat")
+        self._thread = threading.Thread(target=self._watch, name="loop-watchdog", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._task is not None:
+            self._task.cancel()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
 
 
 # --------------------------------------------------------------------------- worker side

@@ -39,7 +39,7 @@ from sitl_peg.game.match import Referee, RefereePhase, RefereeUpdate, Reposition
 from sitl_peg.guidance.base import Guidance, GuidanceDecision, Plan, PointMassState, Role
 from sitl_peg.link.geo import GeoPoint
 from sitl_peg.mission import Mission, sample_initial_positions
-from sitl_peg.orchestrator.agent import SETPOINT_MODES, Agent, GuidanceWorker, SimClock
+from sitl_peg.orchestrator.agent import SETPOINT_MODES, Agent, GuidanceWorker, LoopWatchdog, SimClock
 from sitl_peg.orchestrator.fleet import Fleet, FleetError, VehicleLaunch, free_udp_ports
 from sitl_peg.orchestrator.mavsdk_vehicle import MavsdkVehicle, VehicleError, route_mavsdk_log
 from sitl_peg.orchestrator.scoreboard import Scoreboard
@@ -67,6 +67,7 @@ class RunOptions:
     reposition_timeout_s: float | None = None  # sim seconds per reposition; None = the mission's limit
     telemetry_timeout_s: float = 1.5  # sim seconds without position telemetry = vehicle lost
     max_offboard_recoveries: int = 2
+    loop_stall_timeout_s: float | None = None  # wall; None = max(0.5, 1 sim-second / speed factor)
     connect_timeout_s: float = 30.0  # wall
     health_timeout_s: float = 60.0  # wall
     land_timeout_s: float = 60.0  # wall, for the final landing
@@ -161,8 +162,8 @@ class MatchRunner:
         self._offboard_recoveries = 0
         self._last_distances: dict[str, float] = {}
         self._in_game = False
-        self._t_end_s = 0.0
         self._cleanup_task: asyncio.Task[None] | None = None
+        self._watchdog: LoopWatchdog | None = None
 
     # ------------------------------------------------------------------ public
     def request_stop(self, reason: str = "interrupted") -> None:
@@ -235,7 +236,16 @@ class MatchRunner:
             path = log_dir / f"{stamp}_{self.mission.name}_{k}.mcap"
             k += 1
         self.log_path = path
-        self.recorder = RunRecorder(path)
+        if self.options.view:
+            try:
+                from sitl_peg.replay.live import RerunLiveView
+
+                pursuers = [v.name for v in self.mission.vehicles if v.role is Role.PURSUER]
+                self.live_view = RerunLiveView([v.name for v in self.mission.vehicles], pursuers, sink="spawn")
+            except Exception as exc:
+                self.scoreboard.message(f"--view unavailable: {type(exc).__name__}: {exc}", "warning")
+        # the recorder forwards every recorded sample to the live view (one place decides what is shown)
+        self.recorder = RunRecorder(path, live=self.live_view)
         versions = {"sitl-peg": __version__, "python": sys.version.split()[0]}
         for mod in ("mavsdk", "pymavlink", "numpy", "clarabel"):
             try:
@@ -253,13 +263,6 @@ class MatchRunner:
             scoring_rules=self.mission.scoring,
         )
         self.recorder.volume(0.0, self.mission.volume)
-        if self.options.view:
-            try:
-                from sitl_peg.replay.live import RerunLiveView
-
-                self.live_view = RerunLiveView(self.mission.name)
-            except Exception as exc:
-                self._event(f"--view unavailable: {type(exc).__name__}: {exc}", "warning")
 
     def _starts(self, set_index: int, game_index: int) -> dict[str, np.ndarray]:
         return sample_initial_positions(self.mission, set_index, game_index)
@@ -325,7 +328,20 @@ class MatchRunner:
             agent.start()
         await self._all("offboard start", lambda v: v.start_offboard(v.position_ned_m, 0.0))
         self._event("all vehicles in OFFBOARD")
+        stall = self.options.loop_stall_timeout_s or max(0.5, 1.0 / self.options.speed_factor)
+        self._watchdog = LoopWatchdog(lambda age: self._on_loop_stall(age, loop), stall)
+        self._watchdog.start()
         _ = loop
+
+    def _on_loop_stall(self, age_wall_s: float, loop: asyncio.AbstractEventLoop) -> None:
+        """Watchdog thread: the loop has not run for ``age_wall_s``; HOLD every vehicle now, log it later."""
+        for v in list(self.vehicles.values()):
+            v.hold_blocking()
+        text = f"event loop stalled for {age_wall_s:.2f} s wall: every vehicle commanded to HOLD"
+        try:
+            loop.call_soon_threadsafe(self._event, text, "error", "watchdog")
+        except RuntimeError:
+            pass
 
     async def _connect_one(self, v: MavsdkVehicle) -> None:
         task = asyncio.create_task(v.connect(timeout_s=self.options.connect_timeout_s))
@@ -410,11 +426,6 @@ class MatchRunner:
     def _on_decision(self, name: str, t_s: float, decision: GuidanceDecision, solve_s: float) -> None:
         if self.recorder is not None and not self.recorder.closed:
             self.recorder.guidance(t_s, name, decision)
-        if self.live_view is not None:
-            try:
-                self.live_view.guidance(t_s, name, decision)
-            except Exception:
-                pass
 
     def _on_setpoint(self, name: str, t_s: float, kind: str, info: dict[str, Any]) -> None:
         rec = self.recorder
@@ -423,12 +434,7 @@ class MatchRunner:
         rec.setpoint(t_s, name, kind, **info)
         v = self.vehicles[name]
         if np.all(np.isfinite(v.position_ned_m)):
-            rec.vehicle_telemetry(t_s, name, v.position_ned_m, v.velocity_ned_mps, v._q)
-            if self.live_view is not None:
-                try:
-                    self.live_view.vehicle(t_s, name, v.position_ned_m, v._q)
-                except Exception:
-                    pass
+            rec.vehicle_telemetry(t_s, name, v.position_ned_m, v.velocity_ned_mps, v.attitude_q_wxyz)
 
     def _on_agent_error(self, name: str, t_s: float, exc: BaseException) -> None:
         self._event(f"{name}: {type(exc).__name__}: {exc}", "error", source=name)
@@ -475,7 +481,6 @@ class MatchRunner:
                 break
         snap = self.referee.score.snapshot()
         self.end_reason = str(snap.get("end_reason") or "match over")
-        self._t_end_s = self.clock.now()
 
     def _apply(self, up: RefereeUpdate) -> None:
         rec = self.recorder
@@ -559,12 +564,16 @@ class MatchRunner:
         if self._offboard_recoveries >= self.options.max_offboard_recoveries:
             raise _Abort(f"{reason}; no offboard recoveries left")
         self._offboard_recoveries += 1
-        v = self.vehicles[name]
+        await asyncio.sleep(self._wall(0.2))  # let a mode change still in flight (e.g. the watchdog's HOLD) land
+        lost = [v for v in self.vehicles.values() if v.flight_mode != "OFFBOARD"]
         try:
-            await v.start_offboard(v.position_ned_m, self.agents[name].yaw_rad)
+            await asyncio.gather(*(v.start_offboard(v.position_ned_m, self.agents[v.name].yaw_rad) for v in lost))
         except VehicleError as exc:
             raise _Abort(f"{reason}; recovery failed: {exc}") from None
-        self._event(f"{name}: OFFBOARD recovered ({self._offboard_recoveries}/{self.options.max_offboard_recoveries})")
+        self._event(
+            f"{', '.join(v.name for v in lost)}: OFFBOARD recovered "
+            f"({self._offboard_recoveries}/{self.options.max_offboard_recoveries})"
+        )
 
     def _end_match_score(self, reason: str) -> None:
         try:
@@ -575,7 +584,6 @@ class MatchRunner:
                 self._apply(self.referee.end_match(t, reason))
         except Exception as exc:
             self.scoreboard.message(f"could not close the score: {exc}", "error")
-        self._t_end_s = self.clock.now()
 
     # ------------------------------------------------------------------ teardown
     async def _cleanup_shielded(self) -> None:
@@ -586,6 +594,8 @@ class MatchRunner:
             self._event("second stop request: landing skipped", "warning")
 
     async def _cleanup(self) -> None:
+        if self._watchdog is not None:  # a stall while landing must not turn LAND into HOLD
+            self._watchdog.stop()
         for a in self.agents.values():
             a.hold(a.vehicle.position_ned_m)
         live = [
@@ -611,6 +621,8 @@ class MatchRunner:
                 await a.stop()
 
     def _final_close(self) -> None:
+        if self._watchdog is not None:
+            self._watchdog.stop()
         for a in self.agents.values():
             for t in a._tasks:
                 t.cancel()
@@ -624,11 +636,6 @@ class MatchRunner:
         for w in self.workers.values():
             w.close()
         self._executor.shutdown(wait=False, cancel_futures=True)
-        if self.live_view is not None:
-            try:
-                self.live_view.close()
-            except Exception:
-                pass
 
     def _vehicle_stats(self) -> dict[str, dict[str, Any]]:
         out: dict[str, dict[str, Any]] = {}
@@ -686,12 +693,11 @@ class MatchRunner:
 
     def _save_rrd(self, mcap: Path) -> Path | None:
         try:
-            from sitl_peg.replay.convert import convert_mcap_to_rrd
+            from sitl_peg.replay.convert import convert_log
 
-            out = mcap.with_suffix(".rrd")
-            convert_mcap_to_rrd(mcap, out)
-            self.scoreboard.message(f"Rerun recording: {out}  (open it with: rerun {out})")
-            return out
+            stats = convert_log(mcap, mcap.with_suffix(".rrd"))
+            self.scoreboard.message(f"Rerun recording: {stats.rrd_path}  (open it with: rerun {stats.rrd_path})")
+            return Path(stats.rrd_path)
         except Exception as exc:
             self.scoreboard.message(f"--save-rrd failed: {type(exc).__name__}: {exc}", "error")
             return None

@@ -220,6 +220,10 @@ class MavsdkVehicle:
     def velocity_ned_mps(self) -> FloatArray:
         return self._vel
 
+    @property
+    def attitude_q_wxyz(self) -> FloatArray:
+        return self._q
+
     def telemetry_age_wall_s(self) -> float:
         return time.monotonic() - self._pos_wall_s
 
@@ -321,6 +325,15 @@ class MavsdkVehicle:
     async def hold(self) -> None:
         assert self._action is not None
         await self._run("hold", self._action.hold, CommandPolicy(attempts=2, timeout_s=5.0))
+
+    def hold_blocking(self) -> None:
+        """Switch to HOLD from any thread (the loop watchdog's emergency path); errors are swallowed."""
+        action = self._action
+        if action is not None:
+            try:
+                action.hold()
+            except Exception:
+                pass
 
     async def land(self, timeout_s: float = 60.0, wait: bool = True) -> None:
         """Land and (if ``wait``) wait until the vehicle reports on ground and disarmed (PX4 auto-disarm)."""
