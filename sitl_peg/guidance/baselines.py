@@ -121,7 +121,8 @@ def wall_guard_acceleration(
     gain_per_s: float,
 ) -> FloatArray:
     """Per axis, cap the velocity towards each face at what a ``brake_accel`` stop allows in the distance
-    left (``sqrt(2 a d)``), by overriding that axis's acceleration; inside the margin the cap is zero."""
+    left (``sqrt(2 a d)``) by capping that axis's acceleration; inside the margin the cap is zero and the
+    guard pushes back in. ``brake_accel`` must be within what the envelope can deliver on every axis."""
     a = np.array(acceleration_ned_mps2, dtype=float)
     p = np.asarray(position_ned_m, float)
     v = np.asarray(velocity_ned_mps, float)
@@ -129,8 +130,10 @@ def wall_guard_acceleration(
     d_lo = np.maximum(p - (volume.lower + margin_m), 0.0)
     v_hi = np.sqrt(2.0 * brake_accel_mps2 * d_hi)
     v_lo = -np.sqrt(2.0 * brake_accel_mps2 * d_lo)
-    a = np.minimum(a, gain_per_s * (v_hi - v))
-    a = np.maximum(a, gain_per_s * (v_lo - v))
+    # riding the stopping curve v = sqrt(2 a d) itself needs -brake_accel: that feed-forward removes the
+    # lag a pure velocity loop would have (it overshot the margin by ~brake_accel / gain^2 metres)
+    a = np.minimum(a, gain_per_s * (v_hi - v) - brake_accel_mps2)
+    a = np.maximum(a, gain_per_s * (v_lo - v) + brake_accel_mps2)
     return a
 
 
