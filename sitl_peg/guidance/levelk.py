@@ -53,7 +53,7 @@ class LevelKConfig:
     level_k: int = 1
     keepout_separation_m: float = 2.0
     keepout_max_iterations: int = 4
-    keepout_tolerance_m: float = 0.05
+    keepout_tolerance_m: float = 0.1
     trust_region_m: float = 3.0
     evader_iterations: int = 3
     prediction_iterations: int = 1
@@ -257,7 +257,9 @@ class LevelKGuidance:
             return self._fallback(t_s, own, "no_valid_opponent", t_start, ())
         x0 = np.concatenate([np.asarray(own.position_ned_m, float), np.asarray(own.velocity_ned_mps, float)])
         if self.role is Role.PURSUER:
-            result = self._decide_pursuer(t_s, x0, valid_opps[0], teammate_plans, deadline)
+            # one evader in the game; if several are reported, chase the nearest
+            target = min(valid_opps, key=lambda o: float(np.linalg.norm(o.position_ned_m - x0[:3])))
+            result = self._decide_pursuer(t_s, x0, target, teammate_plans, deadline)
         else:
             result = self._decide_evader(t_s, x0, valid_opps, deadline)
         final, predictions, level, totals = result

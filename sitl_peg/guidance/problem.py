@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -189,21 +190,30 @@ class Discretisation:
     G_next: FloatArray = field(repr=False)
     c: FloatArray = field(repr=False)
 
-    @property
+    @cached_property
     def uses_next_input(self) -> bool:
         return bool(np.any(self.G_next != 0.0))
+
+    @cached_property
+    def _explicit(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``x_{k+1} = M x_k + B0 u_k + B1 u_{k+1} + d`` (E_next is invertible for every scheme)."""
+        inv = np.linalg.inv(self.E_next)
+        return -inv @ self.E_now, -inv @ self.G_now, -inv @ self.G_next, inv @ self.c
 
     def propagate(self, x0: FloatArray, inputs: FloatArray) -> FloatArray:
         """States (N+1, 6) from x0 and the input nodes ((N, 3) for ZOH, (N+1, 3) otherwise)."""
         u = np.asarray(inputs, dtype=float)
-        n = u.shape[0] - (1 if self.uses_next_input else 0)
-        solve = np.linalg.inv(self.E_next)
+        M, B0, B1, d = self._explicit
+        if self.uses_next_input:
+            n = u.shape[0] - 1
+            W = u[:n] @ B0.T + u[1 : n + 1] @ B1.T + d
+        else:
+            n = u.shape[0]
+            W = u @ B0.T + d
         X = np.empty((n + 1, 6))
         X[0] = np.asarray(x0, dtype=float)
         for k in range(n):
-            u_next = u[k + 1] if self.uses_next_input else np.zeros(3)
-            rhs = self.c - self.E_now @ X[k] - self.G_now @ u[k] - self.G_next @ u_next
-            X[k + 1] = solve @ rhs
+            X[k + 1] = M @ X[k] + W[k]
         return X
 
 
