@@ -324,3 +324,46 @@ def test_sigkill_loses_at_most_about_a_second(tmp_path: Path) -> None:
     _, last_logged = report.time_span_s
     # chunks close after 1 s of wall time; allow one tick and scheduling slack on a loaded machine
     assert last - last_logged <= 1.3, (last, last_logged)
+
+
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("small") / "small.mcap"
+    with RunRecorder(path, chunk_size_bytes=4096) as rec:  # many small chunks
+        for k in range(300):
+            rec.vehicle_truth(k * 0.02, "uav0", [k * 0.1, 0.0, -5.0], [5.0, 0.0, 0.0], [1, 0, 0, 0], [0, 0, 0])
+        rec.close({"ok": True})
+    return path
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(frac=st.floats(0.0, 1.0))
+def test_salvage_of_any_truncation_is_a_time_prefix(small_log: Path, tmp_path: Path, frac: float) -> None:
+    """Cut anywhere: the reader never crashes, and what it returns is exactly the first messages of the run."""
+    data = small_log.read_bytes()
+    cut = tmp_path / "t.mcap"
+    cut.write_bytes(data[: max(8, int(len(data) * frac))])
+    s = scan(cut)
+    times = [m.log_time_ns for m in s.messages]
+    assert times == sorted(times)
+    n_state = sum(1 for m in s.messages if s.topic(m.channel_id) == "/uav0/state")
+    assert n_state <= 300
+    if n_state:
+        xs = [m.north_m for _, m in FlightLog(cut).messages("/uav0/state")]
+        assert xs == pytest.approx([k * 0.1 for k in range(n_state)])
+    if frac < 0.999:
+        assert not s.intact
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(pos=st.integers(8, 10**9), junk=st.binary(min_size=1, max_size=64))
+def test_corruption_anywhere_never_crashes_the_reader(small_log: Path, tmp_path: Path, pos: int, junk: bytes) -> None:
+    data = bytearray(small_log.read_bytes())
+    i = pos % (len(data) - 8) + 8
+    data[i : i + len(junk)] = junk
+    bad = tmp_path / "c.mcap"
+    bad.write_bytes(bytes(data))
+    report = check_log(bad)  # must not raise
+    assert report.messages <= 3 * 300 + 1  # /tf, pose, state per sample + the static world->ned transform
+    for t in report.topics:
+        assert t.messages >= 1

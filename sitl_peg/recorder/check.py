@@ -136,7 +136,7 @@ def recover_log(path: str | Path, out: str | Path) -> int:
         for name, data in s.metadata.items():
             w.add_metadata(name, data)
         for name, blob in s.attachments.items():
-            w.add_attachment(0, 0, name, "application/octet-stream", blob)
+            w.add_attachment(0, 0, name, s.attachment_media_types.get(name, "application/octet-stream"), blob)
         w.finish()
     return n
 

@@ -45,6 +45,7 @@ class LogScan:
     messages: list[RawMessage] = field(default_factory=list)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
+    attachment_media_types: dict[str, str] = field(default_factory=dict)
     chunks_ok: int = 0
     chunks_bad: list[str] = field(default_factory=list)  # one reason per chunk that failed CRC/decompression
     compression: set[str] = field(default_factory=set)
@@ -115,6 +116,7 @@ def _take(result: LogScan, record: Any) -> None:
         result.metadata[record.name] = dict(record.metadata)
     elif isinstance(record, Attachment):
         result.attachments[record.name] = bytes(record.data)
+        result.attachment_media_types[record.name] = record.media_type
     elif isinstance(record, Header):
         result.profile, result.library = record.profile, record.library
     elif isinstance(record, DataEnd):
@@ -182,11 +184,10 @@ class FlightLog:
         return {t: len(v) for t, v in sorted(self._by_topic.items())}
 
     def schema_name(self, topic: str) -> str:
-        msgs = self._by_topic.get(topic)
         for ch in self.scan.channels.values():
             if ch.topic == topic:
                 return self.scan.schemas[ch.schema_id].name
-        raise KeyError(f"{topic} not in log" if not msgs else topic)
+        raise KeyError(f"{topic} is not a topic of {self.path}")
 
     def vehicles(self) -> list[str]:
         """Vehicle names, from topics ``/<vehicle>/...`` (excluding ``/game`` and ``/events``)."""

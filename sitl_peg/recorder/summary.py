@@ -77,6 +77,7 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
                 min_dist[d.pursuer] = (d.distance_m, t)
     breaches = Counter(m.vehicle for _, m in log.messages("/game/breaches"))
     vehicles: dict[str, Any] = {}
+    counts = log.topics()
     for v in log.vehicles():
         solver = [m for _, m in log.messages(f"/{v}/solver")]
         times = [m.solve_time_ms for m in solver]
@@ -88,7 +89,7 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
             "solve_ms_max": max(times) if times else math.nan,
             "fallbacks": sum(1 for m in solver if m.fallback_used),
             "statuses": dict(Counter(m.status for m in solver)),
-            "setpoints": len(log.messages(f"/{v}/setpoint")),
+            "setpoints": counts.get(f"/{v}/setpoint", 0),
             "truth_samples": len(truth),
             "max_speed_mps": max((m.speed_mps for _, m in truth), default=math.nan),
             "breaches": breaches.get(v, 0),
