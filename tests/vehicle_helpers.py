@@ -243,9 +243,7 @@ class MavlinkClient:
         out: list[Any] = []
         deadline = time.monotonic() + timeout_s
         while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return out
+            left = max(0.0, deadline - time.monotonic())
             r, _, _ = select.select([self.sock], [], [], left)
             if not r:
                 return out
