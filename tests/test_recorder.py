@@ -153,6 +153,10 @@ def test_bad_input_is_rejected_naming_the_parameter(tmp_path: Path) -> None:
     rec = RunRecorder(tmp_path / "bad.mcap")
     with pytest.raises(RecorderError, match="vehicle"):
         rec.vehicle_truth(0.0, "uav/0", [0, 0, 0], [0, 0, 0], [1, 0, 0, 0], [0, 0, 0])
+    with pytest.raises(RecorderError, match="reserved"):
+        rec.vehicle_status(0.0, "game", "HOLD", False, False, True)
+    with pytest.raises(RecorderError, match="vehicle"):
+        rec.event(0.0, "x") or rec.breach(0.0, ["not", "a", "name"], 1.0, "x")  # type: ignore[arg-type]
     with pytest.raises(RecorderError, match="position_ned_m"):
         rec.vehicle_truth(0.0, "uav0", [0, 0], [0, 0, 0], [1, 0, 0, 0], [0, 0, 0])
     with pytest.raises(RecorderError, match="attitude_q_wxyz"):

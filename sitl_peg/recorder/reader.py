@@ -57,7 +57,9 @@ class LogScan:
 
     @property
     def intact(self) -> bool:
-        return self.footer and self.data_end and not self.chunks_bad and self.truncated_at is None
+        """Read to the footer, every chunk's CRC good, and as many messages as the writer's statistics claim."""
+        counted_ok = self.statistics is None or self.statistics.message_count == len(self.messages)
+        return self.footer and self.data_end and not self.chunks_bad and self.truncated_at is None and counted_ok
 
     def topic(self, channel_id: int) -> str:
         return self.channels[channel_id].topic

@@ -64,6 +64,7 @@ NED_TO_WORLD_Q_WXYZ = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
 
 LOG_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR, "fatal": Log.FATAL}
 _NAME_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+_RESERVED_NAMES = frozenset({"game", "events", "tf"})
 
 # Colours (r, g, b, a) used by the raw file's SceneUpdates; the Rerun layout has its own palette.
 _PREDICTION_RGBA = (0.1, 0.6, 1.0, 1.0)
@@ -182,7 +183,6 @@ class RunRecorder:
         self._last_status: dict[str, tuple[str, bool, bool, bool]] = {}
         self._last_fallback: dict[str, str] = {}
         self._chunk_opened_at = time.monotonic()
-        self._messages_since_chunk = 0
         self._last_t_s = 0.0
         self.closed = False
         self.message_count = 0
@@ -238,10 +238,12 @@ class RunRecorder:
         return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
 
     def _vehicle(self, vehicle: str) -> str:
-        if vehicle in self._names:
+        if isinstance(vehicle, str) and vehicle in self._names:
             return vehicle
         if not isinstance(vehicle, str) or not _NAME_RE.match(vehicle):
             raise RecorderError(f"vehicle must be a name of 1-64 letters, digits, '_' or '-', got {vehicle!r}")
+        if vehicle in _RESERVED_NAMES:
+            raise RecorderError(f"vehicle name {vehicle!r} is reserved for the log's own topics {sorted(_RESERVED_NAMES)}")
         self._names.add(vehicle)
         return vehicle
 
@@ -270,13 +272,11 @@ class RunRecorder:
             cid = self._channel(topic, message)
             self._mcap.add_message(channel_id=cid, log_time=ns, data=data, publish_time=ns)
             self.message_count += 1
-            self._messages_since_chunk += 1
             self._last_t_s = float(t_s)
             now = time.monotonic()
             if now - self._chunk_opened_at > self._max_chunk_age_s:
                 self._mcap.flush()  # closes the open chunk: bounds what a SIGKILL can lose
                 self._chunk_opened_at = now
-                self._messages_since_chunk = 0
 
     def _forward(self, method: str, *args: Any) -> None:
         live = self._live
