@@ -135,3 +135,35 @@ def test_headless_screenshot_shows_the_scene(rrd_1v1: Path, tmp_path: Path) -> N
     evader = np.all(np.abs(left - np.array([255, 80, 40])) < 40, axis=1).sum()
     pursuer = np.all(np.abs(left - np.array([30, 144, 255])) < 40, axis=1).sum()
     assert evader > 50 and pursuer > 50, (evader, pursuer)  # both vehicles' bodies/trails drawn
+
+
+@pytest.mark.slow
+def test_a_real_run_log_checks_summarises_and_converts(tmp_path: Path) -> None:
+    """End to end on a log written by `sitl-peg run` (vehicle processes, MAVSDK, guidance workers)."""
+    import json
+    import sys
+
+    from sitl_peg.recorder.check import check_log
+    from sitl_peg.recorder.summary import reconstruct_scoreboard, summarize_log
+
+    mission = Path(__file__).resolve().parents[1] / "missions" / "quick_one_vs_one.toml"
+    run = subprocess.run(
+        [sys.executable, "-m", "sitl_peg.cli", "run", str(mission), "--speed-factor", "4", "--log-dir", str(tmp_path),
+         "--quiet"], capture_output=True, text=True, timeout=300,
+    )
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    (mcap,) = tmp_path.glob("*.mcap")
+    report = check_log(mcap)
+    assert report.intact
+    counts = {t.topic: t for t in report.topics}
+    for v in ("pursuer", "evader"):
+        assert counts[f"/{v}/pose"].rate_hz == pytest.approx(50, rel=0.1)  # truth stream
+        assert counts[f"/{v}/solver"].messages > 0 and counts[f"/{v}/setpoint"].messages > 0
+    printed = json.loads(next(tmp_path.glob("*.result.json")).read_text())
+    board = reconstruct_scoreboard(mcap)
+    assert board == printed["scoreboard"]  # the scoreboard the run printed, rebuilt from the log alone
+    assert summarize_log(mcap)["scoreboard"] == board
+    stats = convert_log(mcap, tmp_path / "run.rrd")
+    _verify(stats.rrd_path)
+    arche, _, _ = _entities(stats.rrd_path)
+    assert "Transform3D" in arche["/world/vehicles/evader"] and "LineStrips3D" in arche["/world/predictions/pursuer"]
