@@ -335,11 +335,17 @@ def test_bench_guidance_quick_produces_a_complete_table() -> None:
     from sitl_peg.bench.guidance import run
 
     res = run(quick=True)
-    assert res.area == "guidance" and res.rows
-    socp_rows = [r for r in res.rows if r.get("section") == "socp"]
-    assert {r["N"] for r in socp_rows} == {10, 20, 40, 80}
-    for r in socp_rows:
-        assert r["ours_median_ms"] > 0 and math.isfinite(r["ours_median_ms"])
-    levelk = [r for r in res.rows if r.get("section") == "levelk"]
-    assert {(r["level_k"], r["keepout"]) for r in levelk} == {(k, ko) for k in (0, 1, 2) for ko in (False, True)}
-    assert "socp_n20_median_ms" in res.summary
+    assert res.area == "guidance"
+    assert [r["N"] for r in res.rows] == [10, 20, 40, 80]
+    for r in res.rows:
+        for key in ("ours_ms", "ours_p99_ms", "ours_cpu_ms", "cvxpy_ms", "qp_clarabel_ms"):
+            assert math.isfinite(r[key]) and r[key] > 0, key
+        assert r["ours_it"] >= 1 and r["reps"] >= 10
+    assert math.isfinite(res.rows[0]["nmpc_ms"])
+    for k in (0, 1, 2):
+        for mode in ("free", "keepout"):
+            assert math.isfinite(res.summary[f"levelk_k{k}_{mode}_median_ms"])
+            assert res.summary[f"levelk_k{k}_{mode}_solves"] >= 1
+    assert res.summary["levelk_k2_free_min_level_reached"] >= 0
+    json_ok = res.to_json()
+    assert json_ok["summary"]["qp_backends_available"]

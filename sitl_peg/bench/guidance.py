@@ -1,0 +1,260 @@
+"""``sitl-peg bench guidance``: per-solve cost of the pursuer MPC and of its baselines, and of whole level-k
+decisions, measured in one run so the ratio columns compare like with like.
+
+Table (one row per horizon N in {10, 20, 40, 80}), all on the *same* seeded random problem data
+(pursuer and evader inside a 60 x 60 x 18 m hall at up to ~0.6 x their speed limits):
+
+- ``ours``: C1's :class:`~sitl_peg.guidance.socp.SocpTemplate` on Clarabel's native API, the update path
+  (the template is built and solved once before timing; every timed call writes q and b and re-solves);
+- ``cvxpy``: the same SOCP in CVXPY with Clarabel (:mod:`sitl_peg.guidance.cvxpy_reference`), parametrised
+  (DPP) so canonicalisation is cached; wall time of ``Problem.solve``;
+- ``qp_<backend>``: the QP variant (:mod:`sitl_peg.guidance.qp_mpc`) through qpsolvers, per backend;
+- ``nmpc``: the SLSQP nonlinear MPC (:mod:`sitl_peg.guidance.nmpc`) from a hover start (no warm start, as
+  every problem is a fresh random state), its repetitions capped by a time budget per N.
+
+``*_ms`` are medians of wall time, ``*_p99_ms`` 99th percentiles (with few repetitions that is the
+maximum), ``*_cpu_ms`` medians of this process's CPU time (less disturbed by other load on a shared
+machine), ``*_it`` median iterations (-1 where a backend does not report them), ``a/ours`` the ratio of
+medians.
+
+Summary: the same numbers for N = 20 against the aims (SOCP <= 2 ms median and >= 3x faster than CVXPY)
+and the time of one pursuer's full ``levelk_mpc`` decision (k = 0, 1, 2, with and without keep-out from
+two teammates) measured inside seeded 3-vs-1 point-mass games (so the law's memory is warm as in flight).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import sys
+import time
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from sitl_peg.bench import BenchResult
+from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance import PointMassState, Role, build_guidance
+from sitl_peg.guidance.nmpc import NmpcSlsqpPlanner
+from sitl_peg.guidance.problem import GRAVITY_NED_MPS2, MpcConfig, VehicleLimits
+from sitl_peg.guidance.qp_mpc import QpMpcPlanner, available_qp_solvers
+from sitl_peg.guidance.socp import SocpTemplate
+
+VOLUME = EngagementVolume((-30.0, -30.0, -20.0), (30.0, 30.0, -2.0))
+HORIZONS = (10, 20, 40, 80)
+SEED = 2026
+
+
+def _problem(rng: np.random.Generator, N: int, dt: float, lim: VehicleLimits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A realistic tracking instance: both vehicles inside the hall (1 m from the walls), velocities up to
+    ~0.6 of the limits, evader moving at constant velocity, last input near hover."""
+    lo, hi = VOLUME.lower + 1.0, VOLUME.upper - 1.0
+    vh, vz = 0.6 * lim.max_horizontal_speed_mps, 0.6 * min(lim.max_climb_speed_mps, lim.max_descent_speed_mps)
+    x0 = np.concatenate([rng.uniform(lo, hi), rng.uniform([-vh, -vh, -vz], [vh, vh, vz])])
+    pe = rng.uniform(lo, hi)
+    ve = rng.uniform([-vh, -vh, -vz], [vh, vh, vz])
+    ref = np.clip(pe + np.arange(1, N + 1)[:, None] * dt * ve, VOLUME.lower, VOLUME.upper)
+    u_last = -GRAVITY_NED_MPS2 + rng.normal(0.0, 1.0, 3)
+    return x0, u_last, ref
+
+
+def _stats_ms(times_s: list[float]) -> tuple[float, float]:
+    if not times_s:
+        return math.nan, math.nan
+    a = np.asarray(times_s) * 1e3
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def _median_int(values: list[int]) -> float:
+    vals = [v for v in values if v >= 0]
+    return float(np.median(vals)) if vals else -1.0
+
+
+def _time_solver(
+    solve: Callable[[np.ndarray, np.ndarray, np.ndarray], Any],
+    problems: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    budget_s: float = math.inf,
+) -> tuple[list[float], list[int], int, list[float]]:
+    """Wall time of each successful solve, its iterations, the number of failures, and the process CPU
+    time of each successful solve (robust to other processes on a shared machine); stops early once
+    ``budget_s`` is spent (after at least one solve)."""
+    times, iters, failed, cpu = [], [], 0, []
+    start = time.perf_counter()
+    for x0, u_last, ref in problems:
+        c0, t0 = time.process_time(), time.perf_counter()
+        sol = solve(x0, u_last, ref)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        if getattr(sol, "ok", False):
+            times.append(dt)
+            cpu.append(dc)
+            iters.append(int(getattr(sol, "iterations", -1)))
+        else:
+            failed += 1
+        if time.perf_counter() - start > budget_s:
+            break
+    return times, iters, failed, cpu
+
+
+@contextlib.contextmanager
+def _quiet_native_stdout() -> Iterator[None]:
+    """Silence C-level stdout (HiGHS prints a licence banner on first use) so ``--json`` stays parseable."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no real fd 1 (e.g. captured by a test runner): nothing to protect
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    try:
+        from sitl_peg.guidance.cvxpy_reference import CvxpyPursuerSocp
+    except ImportError:  # cvxpy is a test extra
+        CvxpyPursuerSocp = None  # type: ignore[assignment,misc]  # noqa: N806
+        notes.append("cvxpy not installed: reference columns empty")
+    backends = [b for b in (("clarabel",) if quick else ("clarabel", "osqp", "highs", "scs")) if b in available_qp_solvers()]
+    rng = np.random.default_rng(SEED)
+    for N in HORIZONS:
+        cfg = MpcConfig(horizon_steps=N)
+        n_ours = 15 if quick else (300 if N <= 40 else 120)
+        n_cvx = 3 if quick else (40 if N <= 40 else 15)
+        n_qp = 2 if quick else (15 if N <= 40 else 6)
+        problems = [_problem(rng, N, cfg.dt_s, lim) for _ in range(n_ours)]
+        tpl = SocpTemplate(cfg, lim, VOLUME)
+        tpl.solve(*problems[0][:2], reference_ned_m=problems[0][2])  # build + first solve, not timed
+        t_ours, it_ours, f_ours, c_ours = _time_solver(
+            lambda x, u, r: tpl.solve(x, u, reference_ned_m=r, time_limit_s=1.0), problems
+        )
+        row: dict[str, Any] = {"N": N}
+        row["ours_ms"], row["ours_p99_ms"] = _stats_ms(t_ours)
+        row["ours_cpu_ms"] = _stats_ms(c_ours)[0]
+        row["ours_it"] = _median_int(it_ours)
+        if CvxpyPursuerSocp is not None:
+            cvx = CvxpyPursuerSocp(cfg, lim, VOLUME)
+            cvx.solve(*problems[0])  # first solve compiles the parametrised problem, not timed
+            t_cvx, it_cvx, _, c_cvx = _time_solver(cvx.solve, problems[:n_cvx])
+            row["cvxpy_ms"], row["cvxpy_p99_ms"] = _stats_ms(t_cvx)
+            row["cvxpy_cpu_ms"] = _stats_ms(c_cvx)[0]
+            row["cvxpy_it"] = _median_int(it_cvx)
+            row["cvxpy/ours"] = row["cvxpy_ms"] / row["ours_ms"]
+            row["cvxpy/ours_cpu"] = row["cvxpy_cpu_ms"] / row["ours_cpu_ms"]
+        qp = QpMpcPlanner(cfg, lim, VOLUME)
+        qp_medians = []
+        with _quiet_native_stdout():
+            for b in backends:
+                t_qp, it_qp, _, _ = _time_solver(lambda x, u, r, b=b: qp.solve(x, u, r, solver=b), problems[:n_qp])
+                med, p99 = _stats_ms(t_qp)
+                row[f"qp_{b}_ms"] = med
+                if b == "osqp":
+                    row["qp_osqp_it"] = _median_int(it_qp)
+                qp_medians.append(med)
+        if qp_medians:
+            row["qp_best/ours"] = float(np.nanmin(qp_medians)) / row["ours_ms"]
+        if quick and N > 10:
+            row["nmpc_ms"] = math.nan
+        else:
+            nm = NmpcSlsqpPlanner(cfg, lim, VOLUME)
+            hover = np.tile(-GRAVITY_NED_MPS2, (cfg.n_input_nodes, 1))
+            budget = 2.0 if quick else (20.0 if N <= 40 else 40.0)
+            n_nm = 1 if quick else 10
+            t_nm, it_nm, f_nm, _ = _time_solver(
+                lambda x, u, r: nm.solve(x, u, r, initial_inputs=hover), problems[:n_nm], budget_s=budget
+            )
+            row["nmpc_ms"], row["nmpc_p99_ms"] = _stats_ms(t_nm)
+            row["nmpc_it"] = _median_int(it_nm)
+            row["nmpc/ours"] = row["nmpc_ms"] / row["ours_ms"]
+            row["nmpc_reps"] = len(t_nm)
+            if f_nm:
+                notes.append(f"N={N}: SLSQP failed on {f_nm} of {f_nm + len(t_nm)} instances (excluded from its times)")
+        row["reps"] = len(t_ours)
+        if f_ours:
+            notes.append(f"N={N}: Clarabel SOCP failed on {f_ours} instances (excluded)")
+        rows.append(row)
+    if quick:
+        notes.append("--quick: NMPC only for N = 10, QP through clarabel only, few repetitions")
+    return rows
+
+
+def _levelk_timings(quick: bool, summary: dict[str, Any]) -> None:
+    """One pursuer's full decision in 3-vs-1 point-mass games; keys ``levelk_k{K}_{free|keepout}_*``."""
+    dt = 0.1
+    steps = 4 if quick else 40
+    seeds = (1,) if quick else (1, 2, 3)
+    for k in (0, 1, 2):
+        for keepout in (False, True):
+            times, solves, ko_iters, levels = [], [], [], []
+            params = {"level_k": k, "time_budget_s": 1.0, "keepout_separation_m": 3.0 if keepout else 0.0}
+            for seed in seeds:
+                rng = np.random.default_rng(1000 + seed)
+                pursuers = [build_guidance("levelk_mpc", Role.PURSUER, params, None, VOLUME, name=f"p{i}") for i in range(3)]
+                evader = build_guidance("levelk_mpc", Role.EVADER, {"level_k": 1, "time_budget_s": 1.0}, None, VOLUME)
+                lo, hi = VOLUME.lower + 3.0, VOLUME.upper - 3.0
+                P = [rng.uniform(lo, hi) for _ in range(4)]
+                V = [rng.uniform(-2.0, 2.0, 3) for _ in range(4)]
+                plans: list[Any] = [None, None, None]
+                for step in range(steps):
+                    t = step * dt
+                    states = [PointMassState(P[i].copy(), V[i].copy()) for i in range(4)]
+                    accs = []
+                    new_plans = []
+                    for i, g in enumerate(pursuers):
+                        mates = [plans[j] for j in range(3) if j != i and plans[j] is not None] if keepout else []
+                        t0 = time.perf_counter()
+                        d = g.decide(t, states[i], [states[3]], mates)
+                        elapsed = time.perf_counter() - t0
+                        if i == 0 and step > 0:  # pursuer 0, after its first (cold) decision
+                            times.append(elapsed)
+                            solves.append(d.stats.solves)
+                            ko_iters.append(d.stats.keepout_iterations)
+                            levels.append(d.stats.level_k)
+                        accs.append(d.acceleration_ned_mps2)
+                        new_plans.append(d.plan)
+                    de = evader.decide(t, states[3], states[:3], [])
+                    accs.append(de.acceleration_ned_mps2)
+                    plans = new_plans
+                    for i in range(4):
+                        P[i], V[i] = P[i] + V[i] * dt + 0.5 * accs[i] * dt * dt, V[i] + accs[i] * dt
+            key = f"levelk_k{k}_{'keepout' if keepout else 'free'}"
+            med, p99 = _stats_ms(times)
+            summary[f"{key}_median_ms"] = med
+            summary[f"{key}_p99_ms"] = p99
+            summary[f"{key}_solves"] = float(np.median(solves)) if solves else math.nan
+            summary[f"{key}_min_level_reached"] = int(min(levels)) if levels else -1
+            if keepout:
+                summary[f"{key}_keepout_iterations"] = float(np.median(ko_iters)) if ko_iters else math.nan
+
+
+def run(quick: bool) -> BenchResult:
+    lim = VehicleLimits()
+    notes: list[str] = []
+    rows = _solve_table(quick, lim, notes)
+    summary: dict[str, Any] = {"qp_backends_available": ",".join(available_qp_solvers())}
+    r20 = next(r for r in rows if r["N"] == 20)
+    summary["socp_n20_median_ms"] = r20["ours_ms"]
+    summary["socp_n20_cpu_median_ms"] = r20["ours_cpu_ms"]
+    summary["aim_socp_n20_le_2ms"] = bool(r20["ours_ms"] <= 2.0)
+    if "cvxpy/ours" in r20:
+        summary["cvxpy_over_ours_n20"] = r20["cvxpy/ours"]
+        summary["cvxpy_over_ours_cpu_n20"] = r20["cvxpy/ours_cpu"]
+        summary["aim_3x_faster_than_cvxpy"] = bool(r20["cvxpy/ours"] >= 3.0)
+    _levelk_timings(quick, summary)
+    summary["aim_level2_decision_le_10ms"] = bool(summary["levelk_k2_free_median_ms"] <= 10.0)
+    notes.append("times are wall clock on a shared machine: compare within this table, not across runs")
+    return BenchResult(
+        area="guidance",
+        title="guidance: per-solve time (ms) of the pursuer MPC, N = horizon steps (dt 0.1 s)",
+        rows=rows,
+        summary=summary,
+        notes=notes,
+    )
