@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import math
-import shutil
+import struct
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -21,7 +21,7 @@ from sitl_peg.game.scoring import ScoringRules
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.recorder import RecorderError, RunRecorder
 from sitl_peg.recorder import schemas as S
-from sitl_peg.recorder.check import check_log, recover_log
+from sitl_peg.recorder.check import check_log
 from sitl_peg.recorder.cli import main as log_main
 from sitl_peg.recorder.reader import FlightLog, LogReadError, scan
 from sitl_peg.recorder.summary import reconstruct_scoreboard, summarize_log
@@ -34,7 +34,10 @@ def _decoded(path: Path) -> list[tuple[str, str, int, object]]:
     """(topic, schema, log_time, message) with the mcap library's own seeking reader and protobuf decoder."""
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        return [(c.topic, s.name, m.log_time, d) for s, c, m, d in reader.iter_decoded_messages()]
+        return [
+            (c.topic, s.name, m.log_time, d)
+            for s, c, m, d in reader.iter_decoded_messages()
+        ]
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +54,14 @@ def test_every_topic_present_at_expected_rate(match_2v1) -> None:
         by_topic.setdefault(topic, []).append(t)
         schema_of[topic] = schema
     expected_rates = {  # Hz: setpoint-rate streams 50, replanning streams 10
-        "pose": 50, "state": 50, "telemetry/pose": 50, "telemetry/state": 50, "setpoint": 50,
-        "mpc/prediction": 10, "mpc/opponent_prediction": 10, "solver": 10,
+        "pose": 50,
+        "state": 50,
+        "telemetry/pose": 50,
+        "telemetry/state": 50,
+        "setpoint": 50,
+        "mpc/prediction": 10,
+        "mpc/opponent_prediction": 10,
+        "solver": 10,
     }
     for v in ("pursuer_0", "pursuer_1", "evader"):
         for suffix, hz in expected_rates.items():
@@ -82,7 +91,9 @@ def test_timestamps_are_sim_time_on_a_wall_epoch(match_2v1) -> None:
     assert poses[-1][0] == pytest.approx(12.0, abs=1e-6)
     # the Foxglove header stamp equals the log time
     t, m = poses[-1]
-    assert m.timestamp.seconds + m.timestamp.nanos * 1e-9 == pytest.approx(epoch_s + t, abs=1e-6)
+    assert m.timestamp.seconds + m.timestamp.nanos * 1e-9 == pytest.approx(
+        epoch_s + t, abs=1e-6
+    )
 
 
 def test_reconstructed_scoreboard_matches_the_run(match_2v1) -> None:
@@ -91,17 +102,29 @@ def test_reconstructed_scoreboard_matches_the_run(match_2v1) -> None:
     assert board == match_2v1.snapshot
     # the last logged game state agrees with the fold on the flat, plottable fields
     last = FlightLog(match_2v1.path).messages("/game/state")[-1][1]
-    assert (last.pursuer_sets, last.evader_sets) == (board["sets"]["pursuer"], board["sets"]["evader"])
+    assert (last.pursuer_sets, last.evader_sets) == (
+        board["sets"]["pursuer"],
+        board["sets"]["evader"],
+    )
 
 
 def test_breach_is_recorded_and_scored(tmp_path: Path) -> None:
-    res = run_synthetic_match(tmp_path / "b.mcap", pursuers=1, duration_s=3.0, breach_at_s=1.0)
+    res = run_synthetic_match(
+        tmp_path / "b.mcap", pursuers=1, duration_s=3.0, breach_at_s=1.0
+    )
     log = FlightLog(res.path)
     breaches = log.messages("/game/breaches")
-    assert len(breaches) == 1 and breaches[0][1].vehicle == "evader" and breaches[0][1].depth_m == pytest.approx(0.8)
+    assert (
+        len(breaches) == 1
+        and breaches[0][1].vehicle == "evader"
+        and breaches[0][1].depth_m == pytest.approx(0.8)
+    )
     kinds = [m.kind for _, m in log.messages("/game/score_events")]
     assert "breach" in kinds
-    assert any("volume breach" in m.message and m.level == 3 for _, m in log.messages("/events"))  # WARNING
+    assert any(
+        "volume breach" in m.message and m.level == 3
+        for _, m in log.messages("/events")
+    )  # WARNING
     assert reconstruct_scoreboard(res.path)["breaches"]["evader"] == 1
 
 
@@ -109,13 +132,21 @@ def test_known_values_round_trip_exactly(tmp_path: Path) -> None:
     path = tmp_path / "k.mcap"
     q = np.array([0.9238795325, 0.0, 0.0, 0.3826834324])  # 45 deg yaw
     with RunRecorder(path, wall_epoch_ns=EPOCH_NS) as rec:
-        rec.vehicle_truth(1.25, "uav0", [1.0, -2.0, -3.5], [0.5, 0.0, -1.0], q, [0.1, 0.2, 0.3])
-        rec.setpoint(1.25, "uav0", "velocity", velocity_ned_mps=(1.0, 2.0, 3.0), yaw_rad=0.5)
+        rec.vehicle_truth(
+            1.25, "uav0", [1.0, -2.0, -3.5], [0.5, 0.0, -1.0], q, [0.1, 0.2, 0.3]
+        )
+        rec.setpoint(
+            1.25, "uav0", "velocity", velocity_ned_mps=(1.0, 2.0, 3.0), yaw_rad=0.5
+        )
         rec.volume(0.0, EngagementVolume((-10.0, -10.0, -12.0), (10.0, 10.0, -2.0)))
     msgs = {(topic, t): m for topic, _, t, m in _decoded(path)}
     t_ns = EPOCH_NS + 1_250_000_000
     pose = msgs[("/uav0/pose", t_ns)]
-    assert (pose.pose.position.x, pose.pose.position.y, pose.pose.position.z) == (1.0, -2.0, -3.5)
+    assert (pose.pose.position.x, pose.pose.position.y, pose.pose.position.z) == (
+        1.0,
+        -2.0,
+        -3.5,
+    )
     o = pose.pose.orientation
     assert (o.w, o.x, o.y, o.z) == tuple(q)
     state = msgs[("/uav0/state", t_ns)]
@@ -123,8 +154,14 @@ def test_known_values_round_trip_exactly(tmp_path: Path) -> None:
     assert state.yaw_rad == pytest.approx(math.pi / 4)
     assert state.yaw_rate_radps == 0.3 and state.source == "truth"
     sp = msgs[("/uav0/setpoint", t_ns)]
-    assert (sp.velocity_north_mps, sp.velocity_east_mps, sp.velocity_down_mps) == (1.0, 2.0, 3.0)
-    assert math.isnan(sp.position_north_m) and math.isnan(sp.thrust_normalised)  # not commanded -> NaN
+    assert (sp.velocity_north_mps, sp.velocity_east_mps, sp.velocity_down_mps) == (
+        1.0,
+        2.0,
+        3.0,
+    )
+    assert math.isnan(sp.position_north_m) and math.isnan(
+        sp.thrust_normalised
+    )  # not commanded -> NaN
     cube = msgs[("/game/arena", EPOCH_NS)].entities[0].cubes[0]
     assert (cube.size.x, cube.size.y, cube.size.z) == (20.0, 20.0, 10.0)
     assert cube.pose.position.z == -7.0
@@ -132,18 +169,24 @@ def test_known_values_round_trip_exactly(tmp_path: Path) -> None:
     assert (tf.parent_frame_id, tf.child_frame_id) == ("ned", "uav0")
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=40,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(
     t_s=st.floats(0.0, 1e5, allow_nan=False),
     p=st.lists(st.floats(-1e4, 1e4, allow_nan=False), min_size=3, max_size=3),
     v=st.lists(st.floats(-100, 100, allow_nan=False), min_size=3, max_size=3),
 )
-def test_truth_round_trips_through_the_salvage_reader(tmp_path: Path, t_s: float, p: list, v: list) -> None:
+def test_truth_round_trips_through_the_salvage_reader(
+    tmp_path: Path, t_s: float, p: list, v: list
+) -> None:
     path = tmp_path / "h.mcap"
     with RunRecorder(path, wall_epoch_ns=EPOCH_NS) as rec:
         rec.vehicle_truth(t_s, "uav0", p, v, [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
     log = FlightLog(path)
-    (t, state), = log.messages("/uav0/state")
+    ((t, state),) = log.messages("/uav0/state")
     assert t == pytest.approx(t_s, abs=1e-9 + 1e-12 * t_s)
     assert [state.north_m, state.east_m, state.down_m] == p
     assert [state.vn_mps, state.ve_mps, state.vd_mps] == v
@@ -176,10 +219,9 @@ def test_bad_input_is_rejected_naming_the_parameter(tmp_path: Path) -> None:
 
 def test_keyboard_interrupt_leaves_a_closed_log(tmp_path: Path) -> None:
     path = tmp_path / "ki.mcap"
-    with pytest.raises(KeyboardInterrupt):
-        with RunRecorder(path) as rec:
-            rec.vehicle_status(2.0, "uav0", "OFFBOARD", True, True, True)
-            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt), RunRecorder(path) as rec:
+        rec.vehicle_status(2.0, "uav0", "OFFBOARD", True, True, True)
+        raise KeyboardInterrupt
     report = check_log(path)
     assert report.intact
     texts = [m.message for _, m in FlightLog(path).messages("/events")]
@@ -191,7 +233,9 @@ def test_status_changes_become_events(tmp_path: Path) -> None:
     path = tmp_path / "st.mcap"
     with RunRecorder(path) as rec:
         for t in (0.0, 0.1, 0.2):
-            rec.vehicle_status(t, "uav0", "HOLD", True, True, True)  # repeated: recorded once
+            rec.vehicle_status(
+                t, "uav0", "HOLD", True, True, True
+            )  # repeated: recorded once
         rec.vehicle_status(1.0, "uav0", "OFFBOARD", True, True, True)
         rec.vehicle_status(5.0, "uav0", "OFFBOARD", True, True, False)
     log = FlightLog(path)
@@ -205,13 +249,24 @@ def test_run_info_reproduces_the_run(tmp_path: Path) -> None:
     path = tmp_path / "ri.mcap"
     rules = ScoringRules(time_points_per_game=7)
     with RunRecorder(path, wall_epoch_ns=EPOCH_NS) as rec:
-        rec.write_run_info(mission_name="m", mission_toml="[mission]\nname='m'\n", airframes={"p": "mass_kg = 2.0\n"},
-                           seed=42, speed_factor=3.0, software_versions={"mavsdk": "4.1.0"},
-                           command_line=["sitl-peg", "run", "m.toml"], scoring_rules=rules)
+        rec.write_run_info(
+            mission_name="m",
+            mission_toml="[mission]\nname='m'\n",
+            airframes={"p": "mass_kg = 2.0\n"},
+            seed=42,
+            speed_factor=3.0,
+            software_versions={"mavsdk": "4.1.0"},
+            command_line=["sitl-peg", "run", "m.toml"],
+            scoring_rules=rules,
+        )
         rec.close({"winner": "evader"})
     log = FlightLog(path)
     info = log.run_info
-    assert info["seed"] == "42" and float(info["speed_factor"]) == 3.0 and int(info["wall_epoch_ns"]) == EPOCH_NS
+    assert (
+        info["seed"] == "42"
+        and float(info["speed_factor"]) == 3.0
+        and int(info["wall_epoch_ns"]) == EPOCH_NS
+    )
     assert ScoringRules(**__import__("json").loads(info["scoring_rules"])) == rules
     assert log.scan.attachments["mission.toml"] == b"[mission]\nname='m'\n"
     assert log.scan.attachments["airframes/p.toml"] == b"mass_kg = 2.0\n"
@@ -230,7 +285,7 @@ def test_truncated_log_is_reported_and_recovered(match_2v1, tmp_path: Path) -> N
     start, length = chunks[len(chunks) // 2]
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(match_2v1.path.read_bytes()[: start + length // 2])  # mid-chunk
-    with open(cut, "rb") as f, pytest.raises(Exception):
+    with open(cut, "rb") as f, pytest.raises((McapError, struct.error, ValueError)):
         list(make_reader(f).iter_messages())  # the standard seeking reader gives up
     report = check_log(cut)
     assert not report.intact and not report.footer and report.truncated_at == start
@@ -252,12 +307,17 @@ def test_corrupt_chunk_is_skipped_not_fatal(match_2v1, tmp_path: Path) -> None:
     bad = tmp_path / "crc.mcap"
     bad.write_bytes(bytes(data))
     report = check_log(bad)
-    assert len(report.chunks_bad) == 1 and report.chunks_ok == len(_chunk_offsets(match_2v1.path)) - 1
+    assert (
+        len(report.chunks_bad) == 1
+        and report.chunks_ok == len(_chunk_offsets(match_2v1.path)) - 1
+    )
     assert not report.intact and report.footer
     assert log_main(["check", str(bad)]) == 1
 
 
-def test_not_an_mcap_file_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_not_an_mcap_file_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     p = tmp_path / "x.mcap"
     p.write_text("hello")
     with pytest.raises(LogReadError, match="not an MCAP file"):
@@ -278,7 +338,9 @@ def test_log_cli_check_and_summary(match_2v1, capsys: pytest.CaptureFixture) -> 
     for v in ("pursuer_0", "pursuer_1", "evader"):
         assert v in out
     s = summarize_log(match_2v1.path)
-    assert 2.0 < s["vehicles"]["pursuer_0"]["solve_ms_p50"] < 20.0  # the synthetic solver's log-normal (6 ms)
+    assert (
+        2.0 < s["vehicles"]["pursuer_0"]["solve_ms_p50"] < 20.0
+    )  # the synthetic solver's log-normal (6 ms)
     assert s["vehicles"]["pursuer_0"]["min_distance_m"] >= 0.0
 
 
@@ -310,7 +372,11 @@ _KILL_CHILD = textwrap.dedent(
 @pytest.mark.slow
 def test_sigkill_loses_at_most_about_a_second(tmp_path: Path) -> None:
     path = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-c", _KILL_CHILD, str(path)], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _KILL_CHILD, str(path)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     last = 0.0
     try:
         assert proc.stdout is not None
@@ -335,14 +401,27 @@ def small_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("small") / "small.mcap"
     with RunRecorder(path, chunk_size_bytes=4096) as rec:  # many small chunks
         for k in range(300):
-            rec.vehicle_truth(k * 0.02, "uav0", [k * 0.1, 0.0, -5.0], [5.0, 0.0, 0.0], [1, 0, 0, 0], [0, 0, 0])
+            rec.vehicle_truth(
+                k * 0.02,
+                "uav0",
+                [k * 0.1, 0.0, -5.0],
+                [5.0, 0.0, 0.0],
+                [1, 0, 0, 0],
+                [0, 0, 0],
+            )
         rec.close({"ok": True})
     return path
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(frac=st.floats(0.0, 1.0))
-def test_salvage_of_any_truncation_is_a_time_prefix(small_log: Path, tmp_path: Path, frac: float) -> None:
+def test_salvage_of_any_truncation_is_a_time_prefix(
+    small_log: Path, tmp_path: Path, frac: float
+) -> None:
     """Cut anywhere: the reader never crashes, and what it returns is exactly the first messages of the run."""
     data = small_log.read_bytes()
     cut = tmp_path / "t.mcap"
@@ -359,15 +438,23 @@ def test_salvage_of_any_truncation_is_a_time_prefix(small_log: Path, tmp_path: P
         assert not s.intact
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(pos=st.integers(8, 10**9), junk=st.binary(min_size=1, max_size=64))
-def test_corruption_anywhere_never_crashes_the_reader(small_log: Path, tmp_path: Path, pos: int, junk: bytes) -> None:
+def test_corruption_anywhere_never_crashes_the_reader(
+    small_log: Path, tmp_path: Path, pos: int, junk: bytes
+) -> None:
     data = bytearray(small_log.read_bytes())
     i = pos % (len(data) - 8) + 8
     data[i : i + len(junk)] = junk
     bad = tmp_path / "c.mcap"
     bad.write_bytes(bytes(data))
     report = check_log(bad)  # must not raise
-    assert report.messages <= 3 * 300 + 1  # /tf, pose, state per sample + the static world->ned transform
+    assert (
+        report.messages <= 3 * 300 + 1
+    )  # /tf, pose, state per sample + the static world->ned transform
     for t in report.topics:
         assert t.messages >= 1

@@ -20,7 +20,13 @@ RERUN = rerun_executable()
 
 
 def _verify(rrd: Path) -> None:
-    out = subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [RERUN, "rrd", "verify", str(rrd)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert out.returncode == 0, out.stdout + out.stderr
 
 
@@ -58,17 +64,27 @@ def test_conversion_verifies_and_holds_the_layout(rrd_1v1: Path) -> None:
     _verify(rrd_1v1)
     arche, rows, _ = _entities(rrd_1v1)
     expected = {
-        "/world": "ViewCoordinates", "/world/arena": "Boxes3D",
-        "/world/vehicles/evader": "Transform3D", "/world/vehicles/pursuer_0/body": "Boxes3D",
-        "/world/trails/evader": "LineStrips3D", "/world/predictions/pursuer_0": "LineStrips3D",
-        "/world/predictions/pursuer_0/opponents": "LineStrips3D", "/world/captures": "Points3D",
-        "/world/breaches": "Points3D", "/plots/distance/pursuer_0": "Scalars", "/plots/points/evader": "Scalars",
-        "/plots/score/pursuer_sets": "Scalars", "/plots/solver/evader": "Scalars", "/events": "TextLog",
+        "/world": "ViewCoordinates",
+        "/world/arena": "Boxes3D",
+        "/world/vehicles/evader": "Transform3D",
+        "/world/vehicles/pursuer_0/body": "Boxes3D",
+        "/world/trails/evader": "LineStrips3D",
+        "/world/predictions/pursuer_0": "LineStrips3D",
+        "/world/predictions/pursuer_0/opponents": "LineStrips3D",
+        "/world/captures": "Points3D",
+        "/world/breaches": "Points3D",
+        "/plots/distance/pursuer_0": "Scalars",
+        "/plots/points/evader": "Scalars",
+        "/plots/score/pursuer_sets": "Scalars",
+        "/plots/solver/evader": "Scalars",
+        "/events": "TextLog",
     }
     for entity, archetype in expected.items():
         assert archetype in arche[entity], (entity, arche.get(entity))
     assert rows["/world/vehicles/evader"] == 15 * 50 + 1  # every truth sample
-    assert rows["/world/predictions/pursuer_0"] == 15 * 10 + 1 + 1  # every replanning step + static style row
+    assert (
+        rows["/world/predictions/pursuer_0"] == 15 * 10 + 1 + 1
+    )  # every replanning step + static style row
     assert rows["/world/breaches"] == 1 + 1  # the one breach (+ style row)
 
 
@@ -84,7 +100,9 @@ def test_recording_holds_the_logged_values(log_1v1: Path, rrd_1v1: Path) -> None
     order = np.argsort(t_rrd)
     xyz = np.array([x[0] for x in np.array(xyz_rrd, dtype=object)[order]], dtype=float)
     poses = FlightLog(log_1v1).messages("/evader/pose")
-    truth = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for _, m in poses])
+    truth = np.array(
+        [[m.pose.position.x, m.pose.position.y, m.pose.position.z] for _, m in poses]
+    )
     assert np.allclose(np.array(t_rrd)[order], [t for t, _ in poses], atol=1e-9)
     assert np.allclose(xyz, truth, atol=1e-5)  # Rerun stores f32
 
@@ -100,7 +118,9 @@ def test_truncated_log_still_converts(log_1v1: Path, tmp_path: Path) -> None:
     assert 0 < rows["/world/vehicles/evader"] < 15 * 50
 
 
-def test_replay_cli_save(log_1v1: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_replay_cli_save(
+    log_1v1: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     out = tmp_path / "saved.rrd"
     assert replay_main([str(log_1v1), "--save", str(out)]) == 0
     assert out.is_file() and "wrote" in capsys.readouterr().out
@@ -112,8 +132,13 @@ def test_replay_cli_save(log_1v1: Path, tmp_path: Path, capsys: pytest.CaptureFi
 def test_raw_mcap_opens_in_rerun_natively(log_1v1: Path, tmp_path: Path) -> None:
     """Rerun's own MCAP importer decodes the Foxglove schemas: transforms, poses and the event log."""
     raw = tmp_path / "raw.rrd"
-    res = subprocess.run([RERUN, "mcap", "convert", str(log_1v1), "-o", str(raw)], capture_output=True, text=True,
-                         timeout=120)
+    res = subprocess.run(
+        [RERUN, "mcap", "convert", str(log_1v1), "-o", str(raw)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert res.returncode == 0, res.stderr
     arche, _, _ = _entities(raw)
     assert "Transform3D" in arche["/tf"]
@@ -122,7 +147,10 @@ def test_raw_mcap_opens_in_rerun_natively(log_1v1: Path, tmp_path: Path) -> None
 
 
 @pytest.mark.vulkan
-@pytest.mark.skipif(not vulkan_available(), reason="no Vulkan driver: apt-get install mesa-vulkan-drivers libvulkan1")
+@pytest.mark.skipif(
+    not vulkan_available(),
+    reason="no Vulkan driver: apt-get install mesa-vulkan-drivers libvulkan1",
+)
 def test_headless_screenshot_shows_the_scene(rrd_1v1: Path, tmp_path: Path) -> None:
     png = tmp_path / "shot.png"
     reports = screenshot(rrd_1v1, png, at_s=6.0)
@@ -131,10 +159,15 @@ def test_headless_screenshot_shows_the_scene(rrd_1v1: Path, tmp_path: Path) -> N
 
     img = np.asarray(Image.open(png).convert("RGB"))
     h, w, _ = img.shape
-    left = img[int(h * 0.06) : int(h * 0.9), : int(w * 0.55), :].reshape(-1, 3).astype(int)  # the 3-D view only
+    left = (
+        img[int(h * 0.06) : int(h * 0.9), : int(w * 0.55), :].reshape(-1, 3).astype(int)
+    )  # the 3-D view only
     evader = np.all(np.abs(left - np.array([255, 80, 40])) < 40, axis=1).sum()
     pursuer = np.all(np.abs(left - np.array([30, 144, 255])) < 40, axis=1).sum()
-    assert evader > 50 and pursuer > 50, (evader, pursuer)  # both vehicles' bodies/trails drawn
+    assert evader > 50 and pursuer > 50, (
+        evader,
+        pursuer,
+    )  # both vehicles' bodies/trails drawn
 
 
 @pytest.mark.slow
@@ -148,8 +181,22 @@ def test_a_real_run_log_checks_summarises_and_converts(tmp_path: Path) -> None:
 
     mission = Path(__file__).resolve().parents[1] / "missions" / "quick_one_vs_one.toml"
     run = subprocess.run(
-        [sys.executable, "-m", "sitl_peg.cli", "run", str(mission), "--speed-factor", "4", "--log-dir", str(tmp_path),
-         "--quiet"], capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "sitl_peg.cli",
+            "run",
+            str(mission),
+            "--speed-factor",
+            "4",
+            "--log-dir",
+            str(tmp_path),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
     )
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     (mcap,) = tmp_path.glob("*.mcap")
@@ -157,13 +204,23 @@ def test_a_real_run_log_checks_summarises_and_converts(tmp_path: Path) -> None:
     assert report.intact
     counts = {t.topic: t for t in report.topics}
     for v in ("pursuer", "evader"):
-        assert counts[f"/{v}/pose"].rate_hz == pytest.approx(50, rel=0.1)  # truth stream
-        assert counts[f"/{v}/solver"].messages > 0 and counts[f"/{v}/setpoint"].messages > 0
+        assert counts[f"/{v}/pose"].rate_hz == pytest.approx(
+            50, rel=0.1
+        )  # truth stream
+        assert (
+            counts[f"/{v}/solver"].messages > 0
+            and counts[f"/{v}/setpoint"].messages > 0
+        )
     printed = json.loads(next(tmp_path.glob("*.result.json")).read_text())
     board = reconstruct_scoreboard(mcap)
-    assert board == printed["scoreboard"]  # the scoreboard the run printed, rebuilt from the log alone
+    assert (
+        board == printed["scoreboard"]
+    )  # the scoreboard the run printed, rebuilt from the log alone
     assert summarize_log(mcap)["scoreboard"] == board
     stats = convert_log(mcap, tmp_path / "run.rrd")
     _verify(stats.rrd_path)
     arche, _, _ = _entities(stats.rrd_path)
-    assert "Transform3D" in arche["/world/vehicles/evader"] and "LineStrips3D" in arche["/world/predictions/pursuer"]
+    assert (
+        "Transform3D" in arche["/world/vehicles/evader"]
+        and "LineStrips3D" in arche["/world/predictions/pursuer"]
+    )

@@ -6,23 +6,32 @@ from pathlib import Path
 
 import pytest
 import rerun as rr
+from test_replay import (  # tests/ is on sys.path (rootdir-less prepend import)
+    _entities,
+    _verify,
+)
 
 from sitl_peg.recorder import RunRecorder
 from sitl_peg.recorder.synthetic import run_synthetic_match
 from sitl_peg.replay.convert import convert_log
 from sitl_peg.replay.live import RerunLiveView
-from test_replay import _entities, _verify  # tests/ is on sys.path (rootdir-less prepend import)
 
 
 def test_live_stream_matches_the_replay_layout(tmp_path: Path) -> None:
     live_rrd = tmp_path / "live.rrd"
     stream = rr.RecordingStream("sitl_peg_test_live")
     stream.save(live_rrd)
-    view = RerunLiveView(["pursuer_0", "pursuer_1", "evader"], ["pursuer_0", "pursuer_1"], sink=stream,
-                         batch_period_s=0.05)
+    view = RerunLiveView(
+        ["pursuer_0", "pursuer_1", "evader"],
+        ["pursuer_0", "pursuer_1"],
+        sink=stream,
+        batch_period_s=0.05,
+    )
     mcap = tmp_path / "run.mcap"
     rec = RunRecorder(mcap, live=view)
-    run_synthetic_match(mcap, pursuers=2, duration_s=8.0, seed=11, breach_at_s=3.0, recorder=rec)
+    run_synthetic_match(
+        mcap, pursuers=2, duration_s=8.0, seed=11, breach_at_s=3.0, recorder=rec
+    )
     assert view.closed  # the recorder's close() closed the live view too
     _verify(live_rrd)
     replay = convert_log(mcap, tmp_path / "replay.rrd").rrd_path
@@ -32,8 +41,13 @@ def test_live_stream_matches_the_replay_layout(tmp_path: Path) -> None:
     assert drawn and drawn <= set(live_arche)
     for e in drawn:
         assert replay_arche[e] <= live_arche[e], e
-    for e in ("/world/vehicles/evader", "/world/predictions/pursuer_1", "/plots/solver/pursuer_0",
-              "/plots/distance/pursuer_1", "/world/breaches"):
+    for e in (
+        "/world/vehicles/evader",
+        "/world/predictions/pursuer_1",
+        "/plots/solver/pursuer_0",
+        "/plots/distance/pursuer_1",
+        "/world/breaches",
+    ):
         assert live_rows[e] == replay_rows[e], (e, live_rows[e], replay_rows[e])
     # same text events (derived by the recorder, forwarded live)
     assert live_rows["/events"] == replay_rows["/events"]
@@ -54,9 +68,13 @@ def test_failing_live_view_does_not_stop_the_recording(tmp_path: Path) -> None:
     path = tmp_path / "r.mcap"
     with RunRecorder(path, live=Broken()) as rec:
         for k in range(3):
-            rec.vehicle_truth(k * 0.02, "uav0", [0, 0, -5], [0, 0, 0], [1, 0, 0, 0], [0, 0, 0])
+            rec.vehicle_truth(
+                k * 0.02, "uav0", [0, 0, -5], [0, 0, 0], [1, 0, 0, 0], [0, 0, 0]
+            )
     from sitl_peg.recorder.reader import FlightLog
 
     log = FlightLog(path)
     assert len(log.messages("/uav0/pose")) == 3
-    assert [m.message for _, m in log.messages("/events")] == ["live view stopped: ConnectionError: viewer went away"]
+    assert [m.message for _, m in log.messages("/events")] == [
+        "live view stopped: ConnectionError: viewer went away"
+    ]

@@ -22,11 +22,18 @@ from sitl_peg.replay.live import RerunLiveView
 CONTROL_PERIOD_S = 0.02
 
 
-def _one(tmp: Path, pursuers: int, duration_s: float, repeats: int) -> dict[str, object]:
+def _one(
+    tmp: Path, pursuers: int, duration_s: float, repeats: int
+) -> dict[str, object]:
     name = f"{pursuers}v1"
     mcap = tmp / f"{name}.mcap"
-    runs = [run_synthetic_match(mcap, pursuers=pursuers, duration_s=duration_s, seed=7) for _ in range(repeats)]
-    res = min(runs, key=lambda r: r.write_cpu_s)  # least disturbed by the other jobs on the machine
+    runs = [
+        run_synthetic_match(mcap, pursuers=pursuers, duration_s=duration_s, seed=7)
+        for _ in range(repeats)
+    ]
+    res = min(
+        runs, key=lambda r: r.write_cpu_s
+    )  # least disturbed by the other jobs on the machine
     vehicles = pursuers + 1
     us = res.write_cpu_s / res.vehicle_steps * 1e6
     wall_us = res.write_time_s / res.vehicle_steps * 1e6
@@ -38,8 +45,13 @@ def _one(tmp: Path, pursuers: int, duration_s: float, repeats: int) -> dict[str,
     names = [f"pursuer_{i}" for i in range(pursuers)] + ["evader"]
     view = RerunLiveView(names, names[:-1], sink=stream, batch_period_s=1.0)
     live_mcap = tmp / f"{name}_live.mcap"
-    live = run_synthetic_match(live_mcap, pursuers=pursuers, duration_s=duration_s, seed=7,
-                               recorder=RunRecorder(live_mcap, live=view))
+    live = run_synthetic_match(
+        live_mcap,
+        pursuers=pursuers,
+        duration_s=duration_s,
+        seed=7,
+        recorder=RunRecorder(live_mcap, live=view),
+    )
     live_us = live.write_cpu_s / live.vehicle_steps * 1e6
     return {
         "scenario": name,
@@ -72,12 +84,16 @@ def run(quick: bool) -> BenchResult:
             "aim_convert_below_2s_per_min": worst_conv < 2.0,
         },
         notes=[
-            "log cost = CPU time of the calling thread inside RunRecorder calls / (setpoint ticks x vehicles), "
-            "best of the repeats; wall time shown too (it includes preemption by other jobs); includes zstd chunk "
-            "compression (~1.5 ms per 256 KiB chunk, about once a second)",
+            (
+                "log cost = CPU time of the calling thread inside RunRecorder calls / (setpoint ticks x vehicles), "
+                "best of the repeats; wall time shown too (it includes preemption by other jobs); includes zstd chunk "
+                "compression (~1.5 ms per 256 KiB chunk, about once a second)"
+            ),
             "% of 20ms = cost per vehicle-step x vehicles / 20 ms setpoint period",
-            "with_live adds RerunLiveView (send_columns batched every 1 s) to the same calls; Rerun encodes and "
-            "ships batches on its own native threads, which this per-thread CPU figure does not include",
+            (
+                "with_live adds RerunLiveView (send_columns batched every 1 s) to the same calls; Rerun encodes and "
+                "ships batches on its own native threads, which this per-thread CPU figure does not include"
+            ),
             "machine shared with other jobs: compare rows within one run",
         ],
     )

@@ -16,13 +16,23 @@ from sitl_peg.recorder.summary import format_summary, summarize_log
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="sitl-peg log", description="Inspect a sitl-peg flight log (MCAP).")
+    parser = argparse.ArgumentParser(
+        prog="sitl-peg log", description="Inspect a sitl-peg flight log (MCAP)."
+    )
     sub = parser.add_subparsers(dest="cmd", required=True)
-    p_check = sub.add_parser("check", help="integrity report; --recover salvages a damaged file")
+    p_check = sub.add_parser(
+        "check", help="integrity report; --recover salvages a damaged file"
+    )
     p_check.add_argument("file")
-    p_check.add_argument("--recover", metavar="OUT", help="write what the file still holds to OUT (a closed MCAP)")
+    p_check.add_argument(
+        "--recover",
+        metavar="OUT",
+        help="write what the file still holds to OUT (a closed MCAP)",
+    )
     p_check.add_argument("--json", action="store_true")
-    p_sum = sub.add_parser("summary", help="match result and statistics from the log alone")
+    p_sum = sub.add_parser(
+        "summary", help="match result and statistics from the log alone"
+    )
     p_sum.add_argument("file")
     p_sum.add_argument("--json", action="store_true")
     try:
@@ -32,13 +42,24 @@ def main(argv: list[str]) -> int:
     try:
         if args.cmd == "check":
             report = check_log(args.file)
-            print(json.dumps(report_dict(report), indent=2) if args.json else report.to_text())
+            print(
+                json.dumps(report_dict(report), indent=2)
+                if args.json
+                else report.to_text()
+            )
             if args.recover:
                 n = recover_log(args.file, args.recover)
-                print(f"recovered {n} messages into {args.recover}", file=sys.stderr if args.json else sys.stdout)
+                print(
+                    f"recovered {n} messages into {args.recover}",
+                    file=sys.stderr if args.json else sys.stdout,
+                )
             return 0 if report.intact else 1
         summary = summarize_log(args.file)
-        print(json.dumps(summary, indent=2, default=float) if args.json else format_summary(summary))
+        print(
+            json.dumps(summary, indent=2, default=float)
+            if args.json
+            else format_summary(summary)
+        )
         return 0
     except (LogReadError, ValueError, OSError) as e:
         print(f"sitl-peg log {args.cmd}: {e}", file=sys.stderr)

@@ -11,13 +11,25 @@ from __future__ import annotations
 import json
 import struct
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema, Statistics
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    Schema,
+    Statistics,
+)
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 
@@ -47,19 +59,31 @@ class LogScan:
     attachments: dict[str, bytes] = field(default_factory=dict)
     attachment_media_types: dict[str, str] = field(default_factory=dict)
     chunks_ok: int = 0
-    chunks_bad: list[str] = field(default_factory=list)  # one reason per chunk that failed CRC/decompression
+    chunks_bad: list[str] = field(
+        default_factory=list
+    )  # one reason per chunk that failed CRC/decompression
     compression: set[str] = field(default_factory=set)
     data_end: bool = False
     footer: bool = False
     statistics: Statistics | None = None
-    truncated_at: int | None = None  # byte offset of the first unreadable record, None if read to the end
+    truncated_at: int | None = (
+        None  # byte offset of the first unreadable record, None if read to the end
+    )
     error: str | None = None
 
     @property
     def intact(self) -> bool:
         """Read to the footer, every chunk's CRC good, and as many messages as the writer's statistics claim."""
-        counted_ok = self.statistics is None or self.statistics.message_count == len(self.messages)
-        return self.footer and self.data_end and not self.chunks_bad and self.truncated_at is None and counted_ok
+        counted_ok = self.statistics is None or self.statistics.message_count == len(
+            self.messages
+        )
+        return (
+            self.footer
+            and self.data_end
+            and not self.chunks_bad
+            and self.truncated_at is None
+            and counted_ok
+        )
 
     def topic(self, channel_id: int) -> str:
         return self.channels[channel_id].topic
@@ -83,8 +107,13 @@ def scan(path: str | Path) -> LogScan:
         if magic != b"\x89MCAP0\r\n":
             raise LogReadError(f"{p}: not an MCAP file (bad magic {magic!r})")
         f.seek(0)
-        reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=False,
-                              record_size_limit=max(result.file_size, 1))
+        reader = StreamReader(
+            f,
+            skip_magic=False,
+            emit_chunks=True,
+            validate_crcs=False,
+            record_size_limit=max(result.file_size, 1),
+        )
         last_good = 8
         try:
             for record in reader.records:
@@ -101,15 +130,19 @@ def _take(result: LogScan, record: Any) -> None:
     if isinstance(record, Chunk):
         try:
             inner = breakup_chunk(record, validate_crc=True)
-        except Exception as e:  # CRC mismatch, corrupt zstd frame, ...
-            result.chunks_bad.append(f"chunk {record.message_start_time}-{record.message_end_time}: {e}")
+        except Exception as e:  # noqa: BLE001  (CRC mismatch, corrupt zstd frame, bad inner record: skip the chunk)
+            result.chunks_bad.append(
+                f"chunk {record.message_start_time}-{record.message_end_time}: {e}"
+            )
             return
         result.chunks_ok += 1
         result.compression.add(record.compression or "none")
         for r in inner:
             _take(result, r)
     elif isinstance(record, Message):
-        result.messages.append(RawMessage(record.channel_id, record.log_time, record.data))
+        result.messages.append(
+            RawMessage(record.channel_id, record.log_time, record.data)
+        )
     elif isinstance(record, Schema):
         result.schemas[record.id] = record
     elif isinstance(record, Channel):
@@ -144,12 +177,16 @@ class _Decoders:
                 if fdp.name not in self._added:
                     self._pool.Add(fdp)
                     self._added.add(fdp.name)
-            self._classes[sid] = message_factory.GetMessageClass(self._pool.FindMessageTypeByName(schema.name))
+            self._classes[sid] = message_factory.GetMessageClass(
+                self._pool.FindMessageTypeByName(schema.name)
+            )
 
     def decode(self, schema_id: int, data: bytes) -> Any:
         cls = self._classes.get(schema_id)
         if cls is None:
-            raise LogReadError(f"schema id {schema_id} is not a protobuf schema in this log")
+            raise LogReadError(
+                f"schema id {schema_id} is not a protobuf schema in this log"
+            )
         return cls.FromString(data)
 
 
@@ -164,7 +201,9 @@ class FlightLog:
         if "wall_epoch_ns" in info:
             self.wall_epoch_ns = int(info["wall_epoch_ns"])
         else:  # a log cut before run info: fall back to the first message (the writer's t=0 /tf record)
-            self.wall_epoch_ns = self.scan.messages[0].log_time_ns if self.scan.messages else 0
+            self.wall_epoch_ns = (
+                self.scan.messages[0].log_time_ns if self.scan.messages else 0
+            )
         self._decoders = _Decoders(self.scan.schemas)
         self._by_topic: dict[str, list[RawMessage]] = defaultdict(list)
         for m in self.scan.messages:
@@ -180,7 +219,9 @@ class FlightLog:
     @property
     def result(self) -> dict[str, Any] | None:
         meta = self.scan.metadata.get("result")
-        return json.loads(meta["result_json"]) if meta and "result_json" in meta else None
+        return (
+            json.loads(meta["result_json"]) if meta and "result_json" in meta else None
+        )
 
     def topics(self) -> dict[str, int]:
         return {t: len(v) for t, v in sorted(self._by_topic.items())}
@@ -193,7 +234,11 @@ class FlightLog:
 
     def vehicles(self) -> list[str]:
         """Vehicle names, from topics ``/<vehicle>/...`` (excluding ``/game`` and ``/events``)."""
-        names = {t.split("/")[1] for t in self._by_topic if t.count("/") >= 2 and not t.startswith("/game/")}
+        names = {
+            t.split("/")[1]
+            for t in self._by_topic
+            if t.count("/") >= 2 and not t.startswith("/game/")
+        }
         return sorted(names)
 
     def t_s(self, log_time_ns: int) -> float:
@@ -206,11 +251,17 @@ class FlightLog:
         out = []
         for m in self._by_topic.get(topic, []):
             ch = self.scan.channels[m.channel_id]
-            out.append((self.t_s(m.log_time_ns), self._decoders.decode(ch.schema_id, m.data)))
+            out.append(
+                (self.t_s(m.log_time_ns), self._decoders.decode(ch.schema_id, m.data))
+            )
         self._cache[topic] = out
         return out
 
     def iter_all(self) -> Iterator[tuple[str, float, Any]]:
         for m in self.scan.messages:
             ch = self.scan.channels[m.channel_id]
-            yield ch.topic, self.t_s(m.log_time_ns), self._decoders.decode(ch.schema_id, m.data)
+            yield (
+                ch.topic,
+                self.t_s(m.log_time_ns),
+                self._decoders.decode(ch.schema_id, m.data),
+            )

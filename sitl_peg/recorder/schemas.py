@@ -37,8 +37,14 @@ MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         + [(f"v{a[0]}_mps", "double", False) for a in _XYZ]
         + [("speed_mps", "double", False)]
         + [(f"{a}_rate_radps", "double", False) for a in ("roll", "pitch", "yaw")]
-        + [("roll_rad", "double", False), ("pitch_rad", "double", False), ("yaw_rad", "double", False)]
-        + [("source", "string", False)]  # "truth" (simulator) or "telemetry" (as received through MAVSDK)
+        + [
+            ("roll_rad", "double", False),
+            ("pitch_rad", "double", False),
+            ("yaw_rad", "double", False),
+        ]
+        + [
+            ("source", "string", False)
+        ]  # "truth" (simulator) or "telemetry" (as received through MAVSDK)
     ),
     "Setpoint": (
         [("vehicle", "string", False), ("kind", "string", False)]
@@ -71,7 +77,11 @@ MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("plan_dt_s", "double", False),
         ("thrust_normalised", "double", False),
     ],
-    "Distance": [("pursuer", "string", False), ("evader", "string", False), ("distance_m", "double", False)],
+    "Distance": [
+        ("pursuer", "string", False),
+        ("evader", "string", False),
+        ("distance_m", "double", False),
+    ],
     "GameState": [
         ("min_distance_m", "double", False),
         ("distances", ".sitl_peg.Distance", True),
@@ -85,14 +95,22 @@ MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("evader_sets", "uint32", False),
         ("is_over", "bool", False),
         ("winner", "string", False),
-        ("snapshot_json", "string", False),  # the complete scoreboard snapshot, so nothing is lost
+        (
+            "snapshot_json",
+            "string",
+            False,
+        ),  # the complete scoreboard snapshot, so nothing is lost
     ],
     "ScoreEvent": [
         ("kind", "string", False),
         ("side", "string", False),  # "" when the event has no side (e.g. a void game)
         ("detail", "string", False),
         ("t_s", "double", False),
-        ("vehicle", "string", False),  # the breaching vehicle of a breach event, else ""
+        (
+            "vehicle",
+            "string",
+            False,
+        ),  # the breaching vehicle of a breach event, else ""
     ],
     "Breach": [
         ("vehicle", "string", False),
@@ -103,7 +121,9 @@ MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
 
 
 def _file_descriptor_proto() -> descriptor_pb2.FileDescriptorProto:
-    fdp = descriptor_pb2.FileDescriptorProto(name=FILE_NAME, package=PACKAGE, syntax="proto3")
+    fdp = descriptor_pb2.FileDescriptorProto(
+        name=FILE_NAME, package=PACKAGE, syntax="proto3"
+    )
     for msg_name, fields in MESSAGES.items():
         mp = fdp.message_type.add(name=msg_name)
         for number, (fname, ftype, repeated) in enumerate(fields, start=1):
@@ -111,7 +131,13 @@ def _file_descriptor_proto() -> descriptor_pb2.FileDescriptorProto:
             if ftype in _TYPES:
                 mp.field.add(name=fname, number=number, type=_TYPES[ftype], label=label)
             else:
-                mp.field.add(name=fname, number=number, type=_T.TYPE_MESSAGE, type_name=ftype, label=label)
+                mp.field.add(
+                    name=fname,
+                    number=number,
+                    type=_T.TYPE_MESSAGE,
+                    type_name=ftype,
+                    label=label,
+                )
     return fdp
 
 
@@ -121,7 +147,9 @@ _POOL.Add(_file_descriptor_proto())
 
 def message_class(name: str) -> Any:
     """The generated Python class of ``sitl_peg.<name>``."""
-    return message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
+    return message_factory.GetMessageClass(
+        _POOL.FindMessageTypeByName(f"{PACKAGE}.{name}")
+    )
 
 
 VehicleState = message_class("VehicleState")

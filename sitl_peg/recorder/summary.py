@@ -28,7 +28,13 @@ def _scoring_rules(log: FlightLog) -> Any:
 def score_events(log: FlightLog) -> list[dict[str, Any]]:
     """The logged score events in the game layer's ``ScoreEvent.to_dict`` form."""
     return [
-        {"t_s": m.t_s, "kind": m.kind, "side": m.side or None, "detail": m.detail, "vehicle": m.vehicle or None}
+        {
+            "t_s": m.t_s,
+            "kind": m.kind,
+            "side": m.side or None,
+            "detail": m.detail,
+            "vehicle": m.vehicle or None,
+        }
         for _, m in log.messages("/game/score_events")
     ]
 
@@ -51,7 +57,14 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
     breaches) as a JSON-ready dict."""
     log = FlightLog(path)
     info = log.run_info
-    span = (log.t_s(log.scan.messages[0].log_time_ns), log.t_s(log.scan.messages[-1].log_time_ns)) if log.scan.messages else (0.0, 0.0)
+    span = (
+        (
+            log.t_s(log.scan.messages[0].log_time_ns),
+            log.t_s(log.scan.messages[-1].log_time_ns),
+        )
+        if log.scan.messages
+        else (0.0, 0.0)
+    )
     out: dict[str, Any] = {
         "path": str(log.path),
         "intact": log.scan.intact,
@@ -73,7 +86,10 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
     min_dist: dict[str, tuple[float, float]] = {}
     for t, gs in log.messages("/game/state"):
         for d in gs.distances:
-            if d.distance_m == d.distance_m and d.distance_m < min_dist.get(d.pursuer, (math.inf, 0.0))[0]:
+            if (
+                d.distance_m == d.distance_m
+                and d.distance_m < min_dist.get(d.pursuer, (math.inf, 0.0))[0]
+            ):
                 min_dist[d.pursuer] = (d.distance_m, t)
     breaches = Counter(m.vehicle for _, m in log.messages("/game/breaches"))
     vehicles: dict[str, Any] = {}
@@ -110,9 +126,18 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
 
 def format_summary(s: dict[str, Any]) -> str:
     """Human-readable form of :func:`summarize_log`."""
-    lines = [f"{s['path']}" + ("" if s["intact"] else "  (DAMAGED log: statistics cover what could be read)")]
+    lines = [
+        f"{s['path']}"
+        + (
+            ""
+            if s["intact"]
+            else "  (DAMAGED log: statistics cover what could be read)"
+        )
+    ]
     a, b = s["sim_time_s"]
-    lines.append(f"mission {s['mission'] or '?'}  seed {s['seed']}  speed x{s['speed_factor']}  sim time {a:.1f}..{b:.1f} s")
+    lines.append(
+        f"mission {s['mission'] or '?'}  seed {s['seed']}  speed x{s['speed_factor']}  sim time {a:.1f}..{b:.1f} s"
+    )
     sb = s.get("scoreboard")
     if sb:
         winner = sb.get("winner") or ("draw" if sb.get("is_over") else "undecided")

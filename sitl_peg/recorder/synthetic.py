@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -26,8 +27,13 @@ from sitl_peg.rotations import GRAVITY_MPS2, attitude_from_thrust_direction
 
 DEFAULT_VOLUME = EngagementVolume((-10.0, -10.0, -12.0), (10.0, 10.0, -2.0))
 DEFAULT_RULES = ScoringRules(
-    time_point_period_s=0.1, capture_radius_m=3.0, time_points_per_game=20, set_win_lead=2, set_win_games=3,
-    sets_per_match=5, sets_to_win_match=3,
+    time_point_period_s=0.1,
+    capture_radius_m=3.0,
+    time_points_per_game=20,
+    set_win_lead=2,
+    set_win_games=3,
+    sets_per_match=5,
+    sets_to_win_match=3,
 )
 MISSION_TOML = """[mission]
 name = "synthetic"
@@ -95,10 +101,21 @@ def run_synthetic_match(
     plans: dict[str, Plan] = {}
     rates = {n: np.zeros(3) for n in names}
 
-    _timed(acc, rec.write_run_info, mission_name="synthetic", mission_toml=MISSION_TOML,
-           airframes={n: f'name = "{"x500" if roles[n] is Role.PURSUER else "agile"}"\n' for n in names},
-           seed=seed, speed_factor=1.0, software_versions={"sitl_peg": "synthetic"},
-           command_line=["synthetic", str(path)], scoring_rules=rules)
+    _timed(
+        acc,
+        rec.write_run_info,
+        mission_name="synthetic",
+        mission_toml=MISSION_TOML,
+        airframes={
+            n: f'name = "{"x500" if roles[n] is Role.PURSUER else "agile"}"\n'
+            for n in names
+        },
+        seed=seed,
+        speed_factor=1.0,
+        software_versions={"sitl_peg": "synthetic"},
+        command_line=["synthetic", str(path)],
+        scoring_rules=rules,
+    )
     _timed(acc, rec.volume, 0.0, volume)
     for n in names:
         _timed(acc, rec.vehicle_status, 0.0, n, "OFFBOARD", True, True, True)
@@ -109,13 +126,21 @@ def run_synthetic_match(
         e = pos["evader"]
         if roles[n] is Role.PURSUER:
             rel, rv = e - pos[n], vel["evader"] - vel[n]
-            t_go = min(2.0, float(np.linalg.norm(rel)) / max(1.0, float(np.linalg.norm(rv)) + 1.0))
+            t_go = min(
+                2.0,
+                float(np.linalg.norm(rel)) / max(1.0, float(np.linalg.norm(rv)) + 1.0),
+            )
             a = 2.0 * (rel + rv * t_go) - 1.0 * vel[n]
         else:
-            closest = min((p for p in names if roles[p] is Role.PURSUER), key=lambda p: np.linalg.norm(pos[p] - e))
+            closest = min(
+                (p for p in names if roles[p] is Role.PURSUER),
+                key=lambda p: np.linalg.norm(pos[p] - e),
+            )
             away = e - pos[closest]
             a = 4.0 * away / max(0.5, float(np.linalg.norm(away))) - 0.5 * vel[n]
-            a += 3.0 * np.maximum(0.0, volume.lower + 2.5 - e) - 3.0 * np.maximum(0.0, e - (volume.upper - 2.5))
+            a += 3.0 * np.maximum(0.0, volume.lower + 2.5 - e) - 3.0 * np.maximum(
+                0.0, e - (volume.upper - 2.5)
+            )
         nrm = float(np.linalg.norm(a))
         return a if nrm <= a_max[n] else a * (a_max[n] / nrm)
 
@@ -133,7 +158,7 @@ def run_synthetic_match(
         u = np.tile(a - np.array([0.0, 0.0, GRAVITY_MPS2]), (horizon_steps, 1))
         return Plan(t0, plan_dt, np.array(ps), np.array(vs), u)
 
-    n_steps = int(round(duration_s * setpoint_hz))
+    n_steps = round(duration_s * setpoint_hz)
     breached = False
     cmd = {n: np.zeros(3) for n in names}
     for k in range(n_steps + 1):
@@ -147,13 +172,19 @@ def run_synthetic_match(
                 u = plans[n].specific_thrust_ned_mps2[0]
                 fallback = "shifted_plan" if rng.random() < 0.02 else None
                 stats = SolverStats(
-                    status="fallback" if fallback else "solved", iterations=int(rng.integers(8, 25)),
-                    solve_time_s=float(rng.lognormal(math.log(0.006), 0.35)), fallback=fallback,
-                    level_k=1 if roles[n] is Role.PURSUER else 0, solves=2,
+                    status="fallback" if fallback else "solved",
+                    iterations=int(rng.integers(8, 25)),
+                    solve_time_s=float(rng.lognormal(math.log(0.006), 0.35)),
+                    fallback=fallback,
+                    level_k=1 if roles[n] is Role.PURSUER else 0,
+                    solves=2,
                 )
                 dec = GuidanceDecision(
-                    acceleration_ned_mps2=cmd[n], attitude_q_wxyz=attitude_from_thrust_direction(-u, 0.0),
-                    thrust_normalised=float(np.linalg.norm(u)) / 30.0, plan=plans[n], stats=stats,
+                    acceleration_ned_mps2=cmd[n],
+                    attitude_q_wxyz=attitude_from_thrust_direction(-u, 0.0),
+                    thrust_normalised=float(np.linalg.norm(u)) / 30.0,
+                    plan=plans[n],
+                    stats=stats,
                     predicted_opponents=opp,
                 )
                 _timed(acc, rec.guidance, t, n, dec)
@@ -170,29 +201,65 @@ def run_synthetic_match(
             _timed(acc, rec.vehicle_truth, t, n, pos[n], vel[n], q, rates[n])
             _timed(acc, rec.vehicle_telemetry, t, n, prev[n][0], prev[n][1], q)
             p_sp, v_sp, a_sp = plans[n].sample(t + dt)
-            _timed(acc, rec.setpoint, t, n, "position_velocity_acceleration", p_sp, v_sp, a_sp, 0.0)
+            _timed(
+                acc,
+                rec.setpoint,
+                t,
+                n,
+                "position_velocity_acceleration",
+                p_sp,
+                v_sp,
+                a_sp,
+                0.0,
+            )
         if breach_at_s is not None and not breached and t >= breach_at_s:
             breached = True
             pos["evader"] = volume.upper + np.array([0.0, 0.0, 0.8])
             depth = volume.breach_depth_m(pos["evader"])
             evs = score.apply_breach(t, "evader", Role.EVADER, depth)
-            _timed(acc, rec.breach, t, "evader", depth, score.breach_action(Role.EVADER))
+            _timed(
+                acc, rec.breach, t, "evader", depth, score.breach_action(Role.EVADER)
+            )
             _timed(acc, rec.score_events, evs)
             pos = starts()
             vel = {n: np.zeros(3) for n in names}
         if k % steps_per_point == 0 and k > 0 and not score.is_over:
-            dists = {p: float(np.linalg.norm(pos[p] - pos["evader"])) for p in names if roles[p] is Role.PURSUER}
+            dists = {
+                p: float(np.linalg.norm(pos[p] - pos["evader"]))
+                for p in names
+                if roles[p] is Role.PURSUER
+            }
             evs = score.award_time_point(t, min(dists.values()))
             _timed(acc, rec.score_events, evs)
-            _timed(acc, rec.game_state, t, score.snapshot(), {f"{p}->evader": d for p, d in dists.items()})
-            if any(e.kind.value in ("game_point", "set") for e in evs):  # new game: reposition
+            _timed(
+                acc,
+                rec.game_state,
+                t,
+                score.snapshot(),
+                {f"{p}->evader": d for p, d in dists.items()},
+            )
+            if any(
+                e.kind.value in ("game_point", "set") for e in evs
+            ):  # new game: reposition
                 pos = starts()
                 vel = {n: np.zeros(3) for n in names}
-                _timed(acc, rec.event, t, "repositioning for the next game", "info", "synthetic")
+                _timed(
+                    acc,
+                    rec.event,
+                    t,
+                    "repositioning for the next game",
+                    "info",
+                    "synthetic",
+                )
     snap = score.snapshot()
     if close:
         _timed(acc, rec.close, {"scoreboard": snap, "reason": "synthetic run finished"})
     return SyntheticResult(
-        path=Path(path), duration_s=n_steps * dt, vehicle_steps=(n_steps + 1) * len(names), write_time_s=acc[0], write_cpu_s=acc[1],
-        snapshot=snap, score_events=len(score.events),
+        path=Path(path),
+        duration_s=n_steps * dt,
+        vehicle_steps=(n_steps + 1) * len(names),
+        write_time_s=acc[0],
+        write_cpu_s=acc[1],
+        snapshot=snap,
+        score_events=len(score.events),
     )

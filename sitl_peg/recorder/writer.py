@@ -29,8 +29,10 @@ import re
 import threading
 import time
 import weakref
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from types import TracebackType
+from typing import Any, Self
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -62,7 +64,13 @@ WORLD_FRAME = "world"
 # Rotation taking NED coordinates to Foxglove's ENU/z-up world: x_enu = y_ned, y_enu = x_ned, z_enu = -z_ned.
 NED_TO_WORLD_Q_WXYZ = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
 
-LOG_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR, "fatal": Log.FATAL}
+LOG_LEVELS = {
+    "debug": Log.DEBUG,
+    "info": Log.INFO,
+    "warning": Log.WARNING,
+    "error": Log.ERROR,
+    "fatal": Log.FATAL,
+}
 _NAME_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _RESERVED_NAMES = frozenset({"game", "events", "tf"})
 
@@ -123,7 +131,9 @@ def _quat(name: str, value: Any) -> tuple[float, float, float, float]:
         w, x, y, z = value
         return float(w), float(x), float(y), float(z)
     except (TypeError, ValueError):
-        raise RecorderError(f"{name} must be four numbers (w, x, y, z), got {value!r}") from None
+        raise RecorderError(
+            f"{name} must be four numbers (w, x, y, z), got {value!r}"
+        ) from None
 
 
 def _rgba(c: tuple[float, float, float, float]) -> Color:
@@ -131,10 +141,13 @@ def _rgba(c: tuple[float, float, float, float]) -> Color:
 
 
 def _pose(p: tuple[float, float, float], q: tuple[float, float, float, float]) -> Pose:
-    return Pose(position=Vector3(x=p[0], y=p[1], z=p[2]), orientation=Quaternion(x=q[1], y=q[2], z=q[3], w=q[0]))
+    return Pose(
+        position=Vector3(x=p[0], y=p[1], z=p[2]),
+        orientation=Quaternion(x=q[1], y=q[2], z=q[3], w=q[0]),
+    )
 
 
-_LIVE: "weakref.WeakSet[RunRecorder]" = weakref.WeakSet()
+_LIVE: weakref.WeakSet[RunRecorder] = weakref.WeakSet()
 
 
 @atexit.register
@@ -164,17 +177,23 @@ class RunRecorder:
         live: Any = None,
     ) -> None:
         if chunk_size_bytes < 1024:
-            raise RecorderError(f"chunk_size_bytes must be >= 1024, got {chunk_size_bytes}")
+            raise RecorderError(
+                f"chunk_size_bytes must be >= 1024, got {chunk_size_bytes}"
+            )
         if not (max_chunk_age_s > 0):
             raise RecorderError(f"max_chunk_age_s must be > 0, got {max_chunk_age_s}")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.wall_epoch_ns = int(time.time_ns() if wall_epoch_ns is None else wall_epoch_ns)
+        self.wall_epoch_ns = int(
+            time.time_ns() if wall_epoch_ns is None else wall_epoch_ns
+        )
         if self.wall_epoch_ns < 0:
             raise RecorderError(f"wall_epoch_ns must be >= 0, got {wall_epoch_ns}")
         self._max_chunk_age_s = float(max_chunk_age_s)
         self._file = _UnbufferedFile(self.path)
-        self._mcap = McapWriter(self._file, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD)
+        self._mcap = McapWriter(
+            self._file, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD
+        )
         self._mcap.start(profile=PROFILE, library="sitl-peg recorder")
         self._lock = threading.RLock()
         self._channels: dict[str, int] = {}
@@ -199,7 +218,9 @@ class RunRecorder:
                         child_frame_id=NED_FRAME,
                         translation=Vector3(x=0.0, y=0.0, z=0.0),
                         rotation=Quaternion(
-                            x=NED_TO_WORLD_Q_WXYZ[1], y=NED_TO_WORLD_Q_WXYZ[2], z=NED_TO_WORLD_Q_WXYZ[3],
+                            x=NED_TO_WORLD_Q_WXYZ[1],
+                            y=NED_TO_WORLD_Q_WXYZ[2],
+                            z=NED_TO_WORLD_Q_WXYZ[3],
                             w=NED_TO_WORLD_Q_WXYZ[0],
                         ),
                     )
@@ -209,15 +230,29 @@ class RunRecorder:
         )
 
     # ------------------------------------------------------------------ plumbing
-    def __enter__(self) -> "RunRecorder":
+    def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         if exc_type is not None and not self.closed:
-            reason = "interrupted" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}"
+            reason = (
+                "interrupted"
+                if exc_type is KeyboardInterrupt
+                else f"{exc_type.__name__}: {exc}"
+            )
             try:
-                self.event(self._last_t_s, f"run ended abnormally: {reason}", level="error", source="recorder")
-            except Exception:  # never mask the original exception
+                self.event(
+                    self._last_t_s,
+                    f"run ended abnormally: {reason}",
+                    level="error",
+                    source="recorder",
+                )
+            except Exception:  # noqa: BLE001, S110  (never mask the exception that ended the run)
                 pass
         self.close()
 
@@ -225,7 +260,9 @@ class RunRecorder:
         try:
             t = float(t_s)
         except (TypeError, ValueError):
-            raise RecorderError(f"t_s must be a number of sim seconds, got {t_s!r}") from None
+            raise RecorderError(
+                f"t_s must be a number of sim seconds, got {t_s!r}"
+            ) from None
         if not math.isfinite(t):
             raise RecorderError(f"t_s must be finite, got {t_s!r}")
         ns = self.wall_epoch_ns + round(t * 1e9)
@@ -241,9 +278,13 @@ class RunRecorder:
         if isinstance(vehicle, str) and vehicle in self._names:
             return vehicle
         if not isinstance(vehicle, str) or not _NAME_RE.match(vehicle):
-            raise RecorderError(f"vehicle must be a name of 1-64 letters, digits, '_' or '-', got {vehicle!r}")
+            raise RecorderError(
+                f"vehicle must be a name of 1-64 letters, digits, '_' or '-', got {vehicle!r}"
+            )
         if vehicle in _RESERVED_NAMES:
-            raise RecorderError(f"vehicle name {vehicle!r} is reserved for the log's own topics {sorted(_RESERVED_NAMES)}")
+            raise RecorderError(
+                f"vehicle name {vehicle!r} is reserved for the log's own topics {sorted(_RESERVED_NAMES)}"
+            )
         self._names.add(vehicle)
         return vehicle
 
@@ -256,21 +297,31 @@ class RunRecorder:
         sid = self._schemas.get(name)
         if sid is None:
             sid = self._mcap.register_schema(
-                name=name, encoding="protobuf", data=build_file_descriptor_set(cls).SerializeToString()
+                name=name,
+                encoding="protobuf",
+                data=build_file_descriptor_set(cls).SerializeToString(),
             )
             self._schemas[name] = sid
-        cid = self._mcap.register_channel(topic=topic, message_encoding="protobuf", schema_id=sid)
+        cid = self._mcap.register_channel(
+            topic=topic, message_encoding="protobuf", schema_id=sid
+        )
         self._channels[topic] = cid
         return cid
 
-    def _write(self, topic: str, message: Any, t_s: float, log_time_ns: int | None = None) -> None:
+    def _write(
+        self, topic: str, message: Any, t_s: float, log_time_ns: int | None = None
+    ) -> None:
         ns = self._log_time_ns(t_s) if log_time_ns is None else log_time_ns
         data = message.SerializeToString()
         with self._lock:
             if self.closed:
-                raise RecorderError(f"recorder for {self.path} is closed; cannot write {topic}")
+                raise RecorderError(
+                    f"recorder for {self.path} is closed; cannot write {topic}"
+                )
             cid = self._channel(topic, message)
-            self._mcap.add_message(channel_id=cid, log_time=ns, data=data, publish_time=ns)
+            self._mcap.add_message(
+                channel_id=cid, log_time=ns, data=data, publish_time=ns
+            )
             self.message_count += 1
             self._last_t_s = float(t_s)
             now = time.monotonic()
@@ -284,9 +335,14 @@ class RunRecorder:
             return
         try:
             getattr(live, method)(*args)
-        except Exception as e:  # a viewer problem must never stop the recording
+        except Exception as e:  # noqa: BLE001  (a viewer problem must never stop the recording)
             self._live = None
-            self.event(self._last_t_s, f"live view stopped: {type(e).__name__}: {e}", "error", "recorder")
+            self.event(
+                self._last_t_s,
+                f"live view stopped: {type(e).__name__}: {e}",
+                "error",
+                "recorder",
+            )
 
     # ------------------------------------------------------------------ run info
     def write_run_info(
@@ -312,7 +368,9 @@ class RunRecorder:
         for k, v in airframes.items():
             self._vehicle(k)
             if not isinstance(v, str):
-                raise RecorderError(f"airframes[{k!r}] must be the airframe TOML text, got {type(v).__name__}")
+                raise RecorderError(
+                    f"airframes[{k!r}] must be the airframe TOML text, got {type(v).__name__}"
+                )
         info = {
             "mission_name": str(mission_name),
             "seed": str(int(seed)),
@@ -324,22 +382,38 @@ class RunRecorder:
             "mission_toml": mission_toml,
         }
         if scoring_rules is not None:
-            rules = scoring_rules.to_dict() if hasattr(scoring_rules, "to_dict") else dict(scoring_rules)
-            info["scoring_rules"] = json.dumps(rules, sort_keys=True, default=_json_default)
+            rules = (
+                scoring_rules.to_dict()
+                if hasattr(scoring_rules, "to_dict")
+                else dict(scoring_rules)
+            )
+            info["scoring_rules"] = json.dumps(
+                rules, sort_keys=True, default=_json_default
+            )
         ns = self.wall_epoch_ns
         with self._lock:
             if self.closed:
                 raise RecorderError(f"recorder for {self.path} is closed")
             self._mcap.add_metadata("run_info", info)
-            self._mcap.add_attachment(ns, ns, "mission.toml", "application/toml", mission_toml.encode())
+            self._mcap.add_attachment(
+                ns, ns, "mission.toml", "application/toml", mission_toml.encode()
+            )
             for vehicle, text in airframes.items():
-                self._mcap.add_attachment(ns, ns, f"airframes/{vehicle}.toml", "application/toml", text.encode())
+                self._mcap.add_attachment(
+                    ns,
+                    ns,
+                    f"airframes/{vehicle}.toml",
+                    "application/toml",
+                    text.encode(),
+                )
 
     # ------------------------------------------------------------------ geometry
     def volume(self, t_s: float, volume: EngagementVolume) -> None:
         """The engagement volume as a translucent cube on ``/game/arena`` (write at start and on change)."""
         if not isinstance(volume, EngagementVolume):
-            raise RecorderError(f"volume must be an EngagementVolume, got {type(volume).__name__}")
+            raise RecorderError(
+                f"volume must be an EngagementVolume, got {type(volume).__name__}"
+            )
         c, s = volume.centre_ned_m, volume.size_m
         cube = CubePrimitive(
             pose=_pose((float(c[0]), float(c[1]), float(c[2])), (1.0, 0.0, 0.0, 0.0)),
@@ -347,7 +421,10 @@ class RunRecorder:
             color=_rgba(_ARENA_RGBA),
         )
         entity = SceneEntity(
-            timestamp=self._stamp(t_s), frame_id=NED_FRAME, id="arena", cubes=[cube],
+            timestamp=self._stamp(t_s),
+            frame_id=NED_FRAME,
+            id="arena",
+            cubes=[cube],
             metadata=[],
         )
         self._write("/game/arena", SceneUpdate(entities=[entity]), t_s)
@@ -371,16 +448,29 @@ class RunRecorder:
         ns = self._log_time_ns(t_s)
         stamp = Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
         tf = FrameTransform(
-            timestamp=stamp, parent_frame_id=NED_FRAME, child_frame_id=v,
-            translation=Vector3(x=p[0], y=p[1], z=p[2]), rotation=Quaternion(x=q[1], y=q[2], z=q[3], w=q[0]),
+            timestamp=stamp,
+            parent_frame_id=NED_FRAME,
+            child_frame_id=v,
+            translation=Vector3(x=p[0], y=p[1], z=p[2]),
+            rotation=Quaternion(x=q[1], y=q[2], z=q[3], w=q[0]),
         )
         self._write("/tf", FrameTransforms(transforms=[tf]), t_s, ns)
-        self._write(f"/{v}/pose", PoseInFrame(timestamp=stamp, frame_id=NED_FRAME, pose=_pose(p, q)), t_s, ns)
+        self._write(
+            f"/{v}/pose",
+            PoseInFrame(timestamp=stamp, frame_id=NED_FRAME, pose=_pose(p, q)),
+            t_s,
+            ns,
+        )
         self._write(f"/{v}/state", self._state(v, p, vel, q, w, "truth"), t_s, ns)
         self._forward("vehicle_truth", t_s, v, p, vel, q, w)
 
     def vehicle_telemetry(
-        self, t_s: float, vehicle: str, position_ned_m: Any, velocity_ned_mps: Any, attitude_q_wxyz: Any
+        self,
+        t_s: float,
+        vehicle: str,
+        position_ned_m: Any,
+        velocity_ned_mps: Any,
+        attitude_q_wxyz: Any,
     ) -> None:
         """State as received through MAVSDK: ``/<v>/telemetry/pose`` and ``/<v>/telemetry/state``."""
         v = self._vehicle(vehicle)
@@ -389,24 +479,51 @@ class RunRecorder:
         q = _quat("attitude_q_wxyz", attitude_q_wxyz)
         ns = self._log_time_ns(t_s)
         stamp = Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
-        self._write(f"/{v}/telemetry/pose", PoseInFrame(timestamp=stamp, frame_id=NED_FRAME, pose=_pose(p, q)), t_s, ns)
+        self._write(
+            f"/{v}/telemetry/pose",
+            PoseInFrame(timestamp=stamp, frame_id=NED_FRAME, pose=_pose(p, q)),
+            t_s,
+            ns,
+        )
         nan3 = (math.nan, math.nan, math.nan)
-        self._write(f"/{v}/telemetry/state", self._state(v, p, vel, q, nan3, "telemetry"), t_s, ns)
+        self._write(
+            f"/{v}/telemetry/state",
+            self._state(v, p, vel, q, nan3, "telemetry"),
+            t_s,
+            ns,
+        )
         self._forward("vehicle_telemetry", t_s, v, p, vel, q)
 
     @staticmethod
     def _state(v: str, p: tuple, vel: tuple, q: tuple, w: tuple, source: str) -> Any:
         roll, pitch, yaw = quat_to_euler_zyx(q)
         return S.VehicleState(
-            vehicle=v, north_m=p[0], east_m=p[1], down_m=p[2], vn_mps=vel[0], ve_mps=vel[1], vd_mps=vel[2],
+            vehicle=v,
+            north_m=p[0],
+            east_m=p[1],
+            down_m=p[2],
+            vn_mps=vel[0],
+            ve_mps=vel[1],
+            vd_mps=vel[2],
             speed_mps=math.sqrt(vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]),
-            roll_rate_radps=w[0], pitch_rate_radps=w[1], yaw_rate_radps=w[2],
-            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, source=source,
+            roll_rate_radps=w[0],
+            pitch_rate_radps=w[1],
+            yaw_rate_radps=w[2],
+            roll_rad=roll,
+            pitch_rad=pitch,
+            yaw_rad=yaw,
+            source=source,
         )
 
     # ------------------------------------------------------------------ autopilot edge
     def vehicle_status(
-        self, t_s: float, vehicle: str, flight_mode: str, armed: bool, in_air: bool, connected: bool
+        self,
+        t_s: float,
+        vehicle: str,
+        flight_mode: str,
+        armed: bool,
+        in_air: bool,
+        connected: bool,
     ) -> None:
         """``/<v>/status``, written only when something changed; arming/mode/connection changes also go to
         ``/events``. Safe to call at any rate."""
@@ -420,7 +537,13 @@ class RunRecorder:
         self._last_status[v] = new
         self._write(
             f"/{v}/status",
-            S.VehicleStatus(vehicle=v, flight_mode=new[0], armed=new[1], in_air=new[2], connected=new[3]),
+            S.VehicleStatus(
+                vehicle=v,
+                flight_mode=new[0],
+                armed=new[1],
+                in_air=new[2],
+                connected=new[3],
+            ),
             t_s,
         )
         changes = []
@@ -453,20 +576,46 @@ class RunRecorder:
             raise RecorderError(f"kind must name the setpoint type, got {kind!r}")
         nan3 = (math.nan, math.nan, math.nan)
         p = nan3 if position_ned_m is None else _vec3("position_ned_m", position_ned_m)
-        vel = nan3 if velocity_ned_mps is None else _vec3("velocity_ned_mps", velocity_ned_mps)
-        a = nan3 if acceleration_ned_mps2 is None else _vec3("acceleration_ned_mps2", acceleration_ned_mps2)
-        q = (math.nan,) * 4 if attitude_q_wxyz is None else _quat("attitude_q_wxyz", attitude_q_wxyz)
+        vel = (
+            nan3
+            if velocity_ned_mps is None
+            else _vec3("velocity_ned_mps", velocity_ned_mps)
+        )
+        a = (
+            nan3
+            if acceleration_ned_mps2 is None
+            else _vec3("acceleration_ned_mps2", acceleration_ned_mps2)
+        )
+        q = (
+            (math.nan,) * 4
+            if attitude_q_wxyz is None
+            else _quat("attitude_q_wxyz", attitude_q_wxyz)
+        )
         try:
             yaw = math.nan if yaw_rad is None else float(yaw_rad)
             thrust = math.nan if thrust_normalised is None else float(thrust_normalised)
         except (TypeError, ValueError):
-            raise RecorderError(f"yaw_rad and thrust_normalised must be numbers, got {yaw_rad!r}, {thrust_normalised!r}") from None
+            raise RecorderError(
+                f"yaw_rad and thrust_normalised must be numbers, got {yaw_rad!r}, {thrust_normalised!r}"
+            ) from None
         msg = S.Setpoint(
-            vehicle=v, kind=kind,
-            position_north_m=p[0], position_east_m=p[1], position_down_m=p[2],
-            velocity_north_mps=vel[0], velocity_east_mps=vel[1], velocity_down_mps=vel[2],
-            acceleration_north_mps2=a[0], acceleration_east_mps2=a[1], acceleration_down_mps2=a[2],
-            yaw_rad=yaw, q_w=q[0], q_x=q[1], q_y=q[2], q_z=q[3], thrust_normalised=thrust,
+            vehicle=v,
+            kind=kind,
+            position_north_m=p[0],
+            position_east_m=p[1],
+            position_down_m=p[2],
+            velocity_north_mps=vel[0],
+            velocity_east_mps=vel[1],
+            velocity_down_mps=vel[2],
+            acceleration_north_mps2=a[0],
+            acceleration_east_mps2=a[1],
+            acceleration_down_mps2=a[2],
+            yaw_rad=yaw,
+            q_w=q[0],
+            q_x=q[1],
+            q_y=q[2],
+            q_z=q[3],
+            thrust_normalised=thrust,
         )
         self._write(f"/{v}/setpoint", msg, t_s)
 
@@ -475,7 +624,9 @@ class RunRecorder:
     def _line(plan: Plan, rgba: tuple[float, float, float, float]) -> LinePrimitive:
         pts = np.asarray(plan.positions_ned_m, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 3:
-            raise RecorderError(f"plan.positions_ned_m must have shape (N+1, 3), got {pts.shape}")
+            raise RecorderError(
+                f"plan.positions_ned_m must have shape (N+1, 3), got {pts.shape}"
+            )
         return LinePrimitive(
             type=LinePrimitive.LINE_STRIP,
             pose=_pose((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
@@ -490,51 +641,87 @@ class RunRecorder:
         (one line per predicted opponent) and ``/<v>/solver`` (SolverStats)."""
         v = self._vehicle(vehicle)
         if not isinstance(decision, GuidanceDecision):
-            raise RecorderError(f"decision must be a GuidanceDecision, got {type(decision).__name__}")
+            raise RecorderError(
+                f"decision must be a GuidanceDecision, got {type(decision).__name__}"
+            )
         ns = self._log_time_ns(t_s)
         stamp = Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
-        own = SceneEntity(timestamp=stamp, frame_id=NED_FRAME, id=f"{v}/prediction",
-                          lines=[self._line(decision.plan, _PREDICTION_RGBA)])
+        own = SceneEntity(
+            timestamp=stamp,
+            frame_id=NED_FRAME,
+            id=f"{v}/prediction",
+            lines=[self._line(decision.plan, _PREDICTION_RGBA)],
+        )
         self._write(f"/{v}/mpc/prediction", SceneUpdate(entities=[own]), t_s, ns)
-        opp = SceneEntity(timestamp=stamp, frame_id=NED_FRAME, id=f"{v}/opponent_prediction",
-                          lines=[self._line(p, _OPPONENT_RGBA) for p in decision.predicted_opponents])
-        self._write(f"/{v}/mpc/opponent_prediction", SceneUpdate(entities=[opp]), t_s, ns)
+        opp = SceneEntity(
+            timestamp=stamp,
+            frame_id=NED_FRAME,
+            id=f"{v}/opponent_prediction",
+            lines=[self._line(p, _OPPONENT_RGBA) for p in decision.predicted_opponents],
+        )
+        self._write(
+            f"/{v}/mpc/opponent_prediction", SceneUpdate(entities=[opp]), t_s, ns
+        )
         st = decision.stats
         fallback = st.fallback or ""
         self._write(
             f"/{v}/solver",
             S.SolverStats(
-                vehicle=v, status=str(st.status), iterations=max(0, int(st.iterations)),
-                solve_time_ms=float(st.solve_time_s) * 1e3, fallback=fallback, fallback_used=bool(fallback),
-                level_k=max(0, int(st.level_k)), keepout_iterations=max(0, int(st.keepout_iterations)),
-                relaxation_gap_mps2=float(st.relaxation_gap_mps2), solves=max(0, int(st.solves)),
-                horizon_steps=decision.plan.horizon_steps, plan_dt_s=float(decision.plan.dt_s),
+                vehicle=v,
+                status=str(st.status),
+                iterations=max(0, int(st.iterations)),
+                solve_time_ms=float(st.solve_time_s) * 1e3,
+                fallback=fallback,
+                fallback_used=bool(fallback),
+                level_k=max(0, int(st.level_k)),
+                keepout_iterations=max(0, int(st.keepout_iterations)),
+                relaxation_gap_mps2=float(st.relaxation_gap_mps2),
+                solves=max(0, int(st.solves)),
+                horizon_steps=decision.plan.horizon_steps,
+                plan_dt_s=float(decision.plan.dt_s),
                 thrust_normalised=float(decision.thrust_normalised),
             ),
-            t_s, ns,
+            t_s,
+            ns,
         )
         self._forward("guidance", t_s, v, decision)
         if fallback != self._last_fallback.get(v, ""):
             self._last_fallback[v] = fallback
             if fallback:
-                self.event(t_s, f"{v}: guidance fallback '{fallback}' (status {st.status})", "warning", v)
+                self.event(
+                    t_s,
+                    f"{v}: guidance fallback '{fallback}' (status {st.status})",
+                    "warning",
+                    v,
+                )
             else:
-                self.event(t_s, f"{v}: guidance back to solved plans (status {st.status})", "info", v)
+                self.event(
+                    t_s,
+                    f"{v}: guidance back to solved plans (status {st.status})",
+                    "info",
+                    v,
+                )
 
     # ------------------------------------------------------------------ game
-    def game_state(self, t_s: float, snapshot: Mapping[str, Any], distances_m: Mapping[str, float]) -> None:
+    def game_state(
+        self, t_s: float, snapshot: Mapping[str, Any], distances_m: Mapping[str, float]
+    ) -> None:
         """``/game/state``: pursuer->evader distances plus the scoreboard snapshot (task D's ``snapshot()``).
 
         ``distances_m`` maps a pursuer name (or ``"pursuer->evader"``) to its distance to the evader."""
         if not isinstance(snapshot, Mapping):
-            raise RecorderError(f"snapshot must be a dict (MatchScore.snapshot()), got {type(snapshot).__name__}")
+            raise RecorderError(
+                f"snapshot must be a dict (MatchScore.snapshot()), got {type(snapshot).__name__}"
+            )
         dists = []
         for key, d in distances_m.items():
             pursuer, _, evader = str(key).partition("->")
             try:
                 dv = float(d)
             except (TypeError, ValueError):
-                raise RecorderError(f"distances_m[{key!r}] must be a number, got {d!r}") from None
+                raise RecorderError(
+                    f"distances_m[{key!r}] must be a number, got {d!r}"
+                ) from None
             dists.append(S.Distance(pursuer=pursuer, evader=evader, distance_m=dv))
         try:
             snapshot_json = json.dumps(snapshot, sort_keys=True, default=_json_default)
@@ -543,7 +730,9 @@ class RunRecorder:
         fields = scoreboard_fields(snapshot)
         msg = S.GameState(
             min_distance_m=min((d.distance_m for d in dists), default=math.nan),
-            distances=dists, snapshot_json=snapshot_json, **fields,
+            distances=dists,
+            snapshot_json=snapshot_json,
+            **fields,
         )
         self._write("/game/state", msg, t_s)
         self._forward("game_state", t_s, snapshot, distances_m)
@@ -564,18 +753,28 @@ class RunRecorder:
             self._vehicle(vehicle)
         self._write(
             "/game/score_events",
-            S.ScoreEvent(kind=kind_s, side=side_s or "", detail=str(detail), t_s=float(t_s), vehicle=vehicle or ""),
+            S.ScoreEvent(
+                kind=kind_s,
+                side=side_s or "",
+                detail=str(detail),
+                t_s=float(t_s),
+                vehicle=vehicle or "",
+            ),
             t_s,
         )
         self._forward("score_event", t_s, kind_s, side_s, str(detail), vehicle)
         if kind_s != "time_point":
             who = f" ({side_s})" if side_s else ""
-            self.event(t_s, f"score: {kind_s}{who} {detail}".rstrip(), "info", "referee")
+            self.event(
+                t_s, f"score: {kind_s}{who} {detail}".rstrip(), "info", "referee"
+            )
 
     def score_events(self, events: Iterable[Any]) -> None:
         """Record a batch of the game layer's ``ScoreEvent`` objects (as returned by ``MatchScore``/``Referee``)."""
         for ev in events:
-            self.score_event(ev.t_s, ev.kind, ev.side, ev.detail, getattr(ev, "vehicle", None))
+            self.score_event(
+                ev.t_s, ev.kind, ev.side, ev.detail, getattr(ev, "vehicle", None)
+            )
 
     def breach(self, t_s: float, vehicle: str, depth_m: float, action: str) -> None:
         """``/game/breaches`` and a warning on ``/events``."""
@@ -584,16 +783,35 @@ class RunRecorder:
             depth = float(depth_m)
         except (TypeError, ValueError):
             raise RecorderError(f"depth_m must be a number, got {depth_m!r}") from None
-        self._write("/game/breaches", S.Breach(vehicle=v, depth_m=depth, action=str(action)), t_s)
+        self._write(
+            "/game/breaches",
+            S.Breach(vehicle=v, depth_m=depth, action=str(action)),
+            t_s,
+        )
         self._forward("breach", t_s, v, depth, str(action))
-        self.event(t_s, f"{v}: volume breach {depth:.2f} m -> {action}", "warning", "referee")
+        self.event(
+            t_s, f"{v}: volume breach {depth:.2f} m -> {action}", "warning", "referee"
+        )
 
-    def event(self, t_s: float, text: str, level: str = "info", source: str = "orchestrator") -> None:
+    def event(
+        self, t_s: float, text: str, level: str = "info", source: str = "orchestrator"
+    ) -> None:
         """A human-readable line on ``/events`` (foxglove.Log: Rerun shows it as a TextLog)."""
         lv = LOG_LEVELS.get(level)
         if lv is None:
-            raise RecorderError(f"level must be one of {sorted(LOG_LEVELS)}, got {level!r}")
-        self._write("/events", Log(timestamp=self._stamp(t_s), level=lv, message=str(text), name=str(source)), t_s)
+            raise RecorderError(
+                f"level must be one of {sorted(LOG_LEVELS)}, got {level!r}"
+            )
+        self._write(
+            "/events",
+            Log(
+                timestamp=self._stamp(t_s),
+                level=lv,
+                message=str(text),
+                name=str(source),
+            ),
+            t_s,
+        )
         self._forward("event", t_s, str(text), level, str(source))
 
     # ------------------------------------------------------------------ lifecycle
@@ -617,7 +835,9 @@ class RunRecorder:
                     text = json.dumps(result, sort_keys=True, default=_json_default)
                     self._mcap.add_metadata("result", {"result_json": text})
                     ns = self._log_time_ns(self._last_t_s)
-                    self._mcap.add_attachment(ns, ns, "result.json", "application/json", text.encode())
+                    self._mcap.add_attachment(
+                        ns, ns, "result.json", "application/json", text.encode()
+                    )
                 self._mcap.finish()
                 self._file.fsync()
             finally:
@@ -630,7 +850,7 @@ def _json_default(o: Any) -> Any:
         return o.tolist()
     if isinstance(o, (np.floating, np.integer, np.bool_)):
         return o.item()
-    if hasattr(o, "value") and isinstance(getattr(o, "value"), (str, int)):  # enums
+    if hasattr(o, "value") and isinstance(o.value, (str, int)):  # enums
         return o.value
     raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
 
@@ -645,14 +865,21 @@ def scoreboard_fields(snapshot: Mapping[str, Any]) -> dict[str, Any]:
             raise RecorderError(f"snapshot[{key!r}] must map side -> count, got {d!r}")
         return int(d.get("pursuer", 0)), int(d.get("evader", 0))
 
-    points, games, sets = side_counts("points"), side_counts("games"), side_counts("sets")
+    points, games, sets = (
+        side_counts("points"),
+        side_counts("games"),
+        side_counts("sets"),
+    )
     winner = snapshot.get("winner")
     return {
         "set_number": int(snapshot.get("set", 0) or 0),
         "game_number": int(snapshot.get("game", 0) or 0),
-        "pursuer_time_points": points[0], "evader_time_points": points[1],
-        "pursuer_game_points": games[0], "evader_game_points": games[1],
-        "pursuer_sets": sets[0], "evader_sets": sets[1],
+        "pursuer_time_points": points[0],
+        "evader_time_points": points[1],
+        "pursuer_game_points": games[0],
+        "evader_game_points": games[1],
+        "pursuer_sets": sets[0],
+        "evader_sets": sets[1],
         "is_over": bool(snapshot.get("is_over", False)),
         "winner": "" if winner is None else str(getattr(winner, "value", winner)),
     }

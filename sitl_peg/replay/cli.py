@@ -14,8 +14,16 @@ from sitl_peg.recorder.reader import LogReadError
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="sitl-peg replay", description=__doc__)
     parser.add_argument("file", help="flight log (.mcap) written by sitl-peg run")
-    parser.add_argument("--save", metavar="OUT.rrd", help="write the recording here and do not open a viewer")
-    parser.add_argument("--no-open", action="store_true", help="convert (next to FILE unless --save) but do not open")
+    parser.add_argument(
+        "--save",
+        metavar="OUT.rrd",
+        help="write the recording here and do not open a viewer",
+    )
+    parser.add_argument(
+        "--no-open",
+        action="store_true",
+        help="convert (next to FILE unless --save) but do not open",
+    )
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:
@@ -24,7 +32,10 @@ def main(argv: list[str]) -> int:
 
     src = Path(args.file)
     if src.suffix == ".rrd":
-        print(f"sitl-peg replay: {src} is already a Rerun recording; open it with: rerun {src}", file=sys.stderr)
+        print(
+            f"sitl-peg replay: {src} is already a Rerun recording; open it with: rerun {src}",
+            file=sys.stderr,
+        )
         return 2
     out = Path(args.save) if args.save else src.with_suffix(".rrd")
     try:
@@ -32,7 +43,11 @@ def main(argv: list[str]) -> int:
     except (LogReadError, OSError, ValueError) as e:
         print(f"sitl-peg replay: {e}", file=sys.stderr)
         return 2
-    damaged = "" if stats.intact_source else " (source log damaged: converted what it still holds)"
+    damaged = (
+        ""
+        if stats.intact_source
+        else " (source log damaged: converted what it still holds)"
+    )
     print(
         f"wrote {stats.rrd_path}: {stats.sim_duration_s:.1f} s of flight, {len(stats.vehicles)} vehicles, "
         f"{stats.messages} messages in {stats.seconds:.2f} s{damaged}"
@@ -43,8 +58,13 @@ def main(argv: list[str]) -> int:
     from sitl_peg.replay.screenshot import rerun_executable
 
     try:
-        subprocess.Popen([rerun_executable(), str(stats.rrd_path)], start_new_session=True)
+        subprocess.Popen(
+            [rerun_executable(), str(stats.rrd_path)], start_new_session=True
+        )
     except OSError as e:
-        print(f"sitl-peg replay: could not start the viewer ({e}); open it with: rerun {stats.rrd_path}", file=sys.stderr)
+        print(
+            f"sitl-peg replay: could not start the viewer ({e}); open it with: rerun {stats.rrd_path}",
+            file=sys.stderr,
+        )
         return 1
     return 0

@@ -55,56 +55,114 @@ def send_log(log: FlightLog, rec: rr.RecordingStream) -> int:
     for t, m in log.messages("/game/arena"):
         for ent in m.entities:
             for c in ent.cubes:
-                centre = np.array([c.pose.position.x, c.pose.position.y, c.pose.position.z])
+                centre = np.array(
+                    [c.pose.position.x, c.pose.position.y, c.pose.position.z]
+                )
                 half = 0.5 * np.array([c.size.x, c.size.y, c.size.z])
                 L.send_arena(rec, t, centre - half, centre + half)
                 used += 1
     for v in vehicles:
-        poses = log.messages(f"/{v}/pose") or log.messages(f"/{v}/telemetry/pose")  # truth, else telemetry
+        poses = log.messages(f"/{v}/pose") or log.messages(
+            f"/{v}/telemetry/pose"
+        )  # truth, else telemetry
         if poses:
             t = np.array([p[0] for p in poses])
-            pos = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for _, m in poses])
-            q = np.array([[m.pose.orientation.w, m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z]
-                          for _, m in poses])
+            pos = np.array(
+                [
+                    [m.pose.position.x, m.pose.position.y, m.pose.position.z]
+                    for _, m in poses
+                ]
+            )
+            q = np.array(
+                [
+                    [
+                        m.pose.orientation.w,
+                        m.pose.orientation.x,
+                        m.pose.orientation.y,
+                        m.pose.orientation.z,
+                    ]
+                    for _, m in poses
+                ]
+            )
             L.send_poses(rec, v, t, pos, q)
             rows, strips = L.trail_strips(t, pos)
             L.send_strips(rec, f"world/trails/{v}", rows, [[s] for s in strips])
             used += len(poses)
         states = log.messages(f"/{v}/state") or log.messages(f"/{v}/telemetry/state")
         if states:
-            L.send_scalars(rec, f"plots/speed/{v}", np.array([s[0] for s in states]),
-                           np.array([m.speed_mps for _, m in states]))
+            L.send_scalars(
+                rec,
+                f"plots/speed/{v}",
+                np.array([s[0] for s in states]),
+                np.array([m.speed_mps for _, m in states]),
+            )
             used += len(states)
         preds = log.messages(f"/{v}/mpc/prediction")
         if preds:
-            L.send_strips(rec, f"world/predictions/{v}", np.array([p[0] for p in preds]),
-                          [_strips(m) for _, m in preds])
+            L.send_strips(
+                rec,
+                f"world/predictions/{v}",
+                np.array([p[0] for p in preds]),
+                [_strips(m) for _, m in preds],
+            )
             used += len(preds)
         opps = log.messages(f"/{v}/mpc/opponent_prediction")
         if opps:
-            L.send_strips(rec, f"world/predictions/{v}/opponents", np.array([p[0] for p in opps]),
-                          [_strips(m) for _, m in opps])
+            L.send_strips(
+                rec,
+                f"world/predictions/{v}/opponents",
+                np.array([p[0] for p in opps]),
+                [_strips(m) for _, m in opps],
+            )
             used += len(opps)
         solver = log.messages(f"/{v}/solver")
         if solver:
-            L.send_scalars(rec, f"plots/solver/{v}", np.array([s[0] for s in solver]),
-                           np.array([m.solve_time_ms for _, m in solver]))
+            L.send_scalars(
+                rec,
+                f"plots/solver/{v}",
+                np.array([s[0] for s in solver]),
+                np.array([m.solve_time_ms for _, m in solver]),
+            )
             used += len(solver)
     states = log.messages("/game/state")
     if states:
         t = np.array([s[0] for s in states])
         for p in pursuers:
-            d = np.array([next((x.distance_m for x in m.distances if x.pursuer == p), np.nan) for _, m in states])
+            d = np.array(
+                [
+                    next((x.distance_m for x in m.distances if x.pursuer == p), np.nan)
+                    for _, m in states
+                ]
+            )
             L.send_scalars(rec, f"plots/distance/{p}", t, d)
         for side in ("pursuer", "evader"):
-            L.send_scalars(rec, f"plots/points/{side}", t, np.array([getattr(m, f"{side}_time_points") for _, m in states]))
-            L.send_scalars(rec, f"plots/score/{side}_games", t, np.array([getattr(m, f"{side}_game_points") for _, m in states]))
-            L.send_scalars(rec, f"plots/score/{side}_sets", t, np.array([getattr(m, f"{side}_sets") for _, m in states]))
+            L.send_scalars(
+                rec,
+                f"plots/points/{side}",
+                t,
+                np.array([getattr(m, f"{side}_time_points") for _, m in states]),
+            )
+            L.send_scalars(
+                rec,
+                f"plots/score/{side}_games",
+                t,
+                np.array([getattr(m, f"{side}_game_points") for _, m in states]),
+            )
+            L.send_scalars(
+                rec,
+                f"plots/score/{side}_sets",
+                t,
+                np.array([getattr(m, f"{side}_sets") for _, m in states]),
+            )
         used += len(states)
     _send_markers(log, rec, pursuers)
     events = log.messages("/events")
-    L.send_text(rec, np.array([e[0] for e in events]), [m.message for _, m in events],
-                [L.TEXT_LEVELS.get(int(m.level), "INFO") for _, m in events])
+    L.send_text(
+        rec,
+        np.array([e[0] for e in events]),
+        [m.message for _, m in events],
+        [L.TEXT_LEVELS.get(int(m.level), "INFO") for _, m in events],
+    )
     used += len(events)
     return used
 
@@ -113,7 +171,11 @@ def _strips(scene_update: object) -> list[np.ndarray]:
     out = []
     for ent in scene_update.entities:  # type: ignore[attr-defined]
         for line in ent.lines:
-            out.append(np.array([[p.x, p.y, p.z] for p in line.points], dtype=np.float32).reshape(-1, 3))
+            out.append(
+                np.array(
+                    [[p.x, p.y, p.z] for p in line.points], dtype=np.float32
+                ).reshape(-1, 3)
+            )
     return out
 
 
@@ -136,17 +198,28 @@ def _send_markers(log: FlightLog, rec: rr.RecordingStream, pursuers: list[str]) 
             p = _position_at(log, evaders[0], t)
             if p is not None:
                 ct.append(t), cp.append(p), cl.append(f"capture {t:.1f} s")
-    L.send_points_accumulated(rec, "world/captures", np.array(ct), np.array(cp).reshape(-1, 3), cl)
+    L.send_points_accumulated(
+        rec, "world/captures", np.array(ct), np.array(cp).reshape(-1, 3), cl
+    )
     bt, bp, bl = [], [], []
     for t, b in log.messages("/game/breaches"):
         p = _position_at(log, b.vehicle, t)
         if p is not None:
-            bt.append(t), bp.append(p), bl.append(f"breach {b.vehicle} {b.depth_m:.1f} m")
-    L.send_points_accumulated(rec, "world/breaches", np.array(bt), np.array(bp).reshape(-1, 3), bl)
+            (
+                bt.append(t),
+                bp.append(p),
+                bl.append(f"breach {b.vehicle} {b.depth_m:.1f} m"),
+            )
+    L.send_points_accumulated(
+        rec, "world/breaches", np.array(bt), np.array(bp).reshape(-1, 3), bl
+    )
 
 
 def convert_log(
-    mcap_path: str | Path, rrd_path: str | Path | None = None, *, application_id: str = APPLICATION_ID
+    mcap_path: str | Path,
+    rrd_path: str | Path | None = None,
+    *,
+    application_id: str = APPLICATION_ID,
 ) -> ConvertStats:
     """Convert ``mcap_path`` to ``rrd_path`` (default: next to it, ``.rrd``) with the blueprint embedded."""
     t0 = time.perf_counter()
@@ -162,5 +235,9 @@ def convert_log(
     rec.flush()
     rec.disconnect()
     msgs = log.scan.messages
-    duration = log.t_s(msgs[-1].log_time_ns) - log.t_s(msgs[0].log_time_ns) if msgs else 0.0
-    return ConvertStats(out, used, duration, time.perf_counter() - t0, tuple(vehicles), log.scan.intact)
+    duration = (
+        log.t_s(msgs[-1].log_time_ns) - log.t_s(msgs[0].log_time_ns) if msgs else 0.0
+    )
+    return ConvertStats(
+        out, used, duration, time.perf_counter() - t0, tuple(vehicles), log.scan.intact
+    )

@@ -15,7 +15,7 @@ y east, z down):
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import rerun as rr
@@ -28,7 +28,14 @@ BODY_HALF_SIZE_M = (0.35, 0.35, 0.08)
 
 _PURSUER_COLORS = [(30, 144, 255), (0, 200, 120), (160, 90, 255), (0, 200, 220)]
 _EVADER_COLOR = (255, 80, 40)
-TEXT_LEVELS = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}  # foxglove.Log.Level
+TEXT_LEVELS = {
+    0: "TRACE",
+    1: "DEBUG",
+    2: "INFO",
+    3: "WARN",
+    4: "ERROR",
+    5: "CRITICAL",
+}  # foxglove.Log.Level
 
 
 def vehicle_color(name: str, pursuers: Sequence[str]) -> tuple[int, int, int]:
@@ -47,9 +54,15 @@ def blueprint(vehicles: Sequence[str]) -> rrb.Blueprint:
         rrb.Horizontal(
             rrb.Spatial3DView(name="Engagement volume (NED)", origin="world"),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="Pursuer-evader distance [m]", origin="plots/distance"),
-                rrb.TimeSeriesView(name="Time-points in the current game", origin="plots/points"),
-                rrb.TimeSeriesView(name="Games in set / sets won", origin="plots/score"),
+                rrb.TimeSeriesView(
+                    name="Pursuer-evader distance [m]", origin="plots/distance"
+                ),
+                rrb.TimeSeriesView(
+                    name="Time-points in the current game", origin="plots/points"
+                ),
+                rrb.TimeSeriesView(
+                    name="Games in set / sets won", origin="plots/score"
+                ),
                 rrb.TimeSeriesView(name="Solve time [ms]", origin="plots/solver"),
                 rrb.TextLogView(name="Events", origin="events"),
                 row_shares=[2, 1, 1, 2, 2],
@@ -61,54 +74,124 @@ def blueprint(vehicles: Sequence[str]) -> rrb.Blueprint:
     )
 
 
-def log_static(rec: rr.RecordingStream, vehicles: Sequence[str], pursuers: Sequence[str]) -> None:
+def log_static(
+    rec: rr.RecordingStream, vehicles: Sequence[str], pursuers: Sequence[str]
+) -> None:
     """Frame convention and per-vehicle bodies (static: they do not change during a run)."""
     rec.log("world", rr.ViewCoordinates.FRD, static=True)
     for v in vehicles:
         c = vehicle_color(v, pursuers)
         rec.log(
             f"world/vehicles/{v}/body",
-            rr.Boxes3D(half_sizes=[BODY_HALF_SIZE_M], colors=[c], labels=[v], fill_mode="solid"),
+            rr.Boxes3D(
+                half_sizes=[BODY_HALF_SIZE_M], colors=[c], labels=[v], fill_mode="solid"
+            ),
             static=True,
         )
-        rec.log(f"world/vehicles/{v}/body/heading", rr.Arrows3D(vectors=[[0.8, 0.0, 0.0]], colors=[c]), static=True)
-        rec.log(f"world/trails/{v}", rr.LineStrips3D.from_fields(colors=[c], radii=[0.03]), static=True)
-        rec.log(f"world/predictions/{v}", rr.LineStrips3D.from_fields(colors=[c], radii=[0.05]), static=True)
+        rec.log(
+            f"world/vehicles/{v}/body/heading",
+            rr.Arrows3D(vectors=[[0.8, 0.0, 0.0]], colors=[c]),
+            static=True,
+        )
+        rec.log(
+            f"world/trails/{v}",
+            rr.LineStrips3D.from_fields(colors=[c], radii=[0.03]),
+            static=True,
+        )
+        rec.log(
+            f"world/predictions/{v}",
+            rr.LineStrips3D.from_fields(colors=[c], radii=[0.05]),
+            static=True,
+        )
         rec.log(
             f"world/predictions/{v}/opponents",
-            rr.LineStrips3D.from_fields(colors=[(c[0], c[1], c[2], 110)], radii=[0.025]),
+            rr.LineStrips3D.from_fields(
+                colors=[(c[0], c[1], c[2], 110)], radii=[0.025]
+            ),
             static=True,
         )
-        rec.log(f"plots/solver/{v}", rr.SeriesLines.from_fields(colors=[c], names=[v]), static=True)
-        rec.log(f"plots/speed/{v}", rr.SeriesLines.from_fields(colors=[c], names=[v]), static=True)
+        rec.log(
+            f"plots/solver/{v}",
+            rr.SeriesLines.from_fields(colors=[c], names=[v]),
+            static=True,
+        )
+        rec.log(
+            f"plots/speed/{v}",
+            rr.SeriesLines.from_fields(colors=[c], names=[v]),
+            static=True,
+        )
         if v in pursuers:
-            rec.log(f"plots/distance/{v}", rr.SeriesLines.from_fields(colors=[c], names=[v]), static=True)
+            rec.log(
+                f"plots/distance/{v}",
+                rr.SeriesLines.from_fields(colors=[c], names=[v]),
+                static=True,
+            )
     for side, c in (("pursuer", _PURSUER_COLORS[0]), ("evader", _EVADER_COLOR)):
-        rec.log(f"plots/points/{side}", rr.SeriesLines.from_fields(colors=[c], names=[side]), static=True)
-        rec.log(f"plots/score/{side}_games", rr.SeriesLines.from_fields(colors=[c], names=[f"{side} games"]), static=True)
-        rec.log(f"plots/score/{side}_sets", rr.SeriesLines.from_fields(colors=[c], names=[f"{side} sets"], widths=[3.0]),
-                static=True)
-    rec.log("world/captures", rr.Points3D.from_fields(colors=[(255, 215, 0)], radii=[0.25]), static=True)
-    rec.log("world/breaches", rr.Points3D.from_fields(colors=[(255, 0, 0)], radii=[0.3]), static=True)
-
-
-def send_arena(rec: rr.RecordingStream, t_s: float, lower: np.ndarray, upper: np.ndarray) -> None:
-    rec.set_time(TIMELINE, duration=float(t_s))
+        rec.log(
+            f"plots/points/{side}",
+            rr.SeriesLines.from_fields(colors=[c], names=[side]),
+            static=True,
+        )
+        rec.log(
+            f"plots/score/{side}_games",
+            rr.SeriesLines.from_fields(colors=[c], names=[f"{side} games"]),
+            static=True,
+        )
+        rec.log(
+            f"plots/score/{side}_sets",
+            rr.SeriesLines.from_fields(
+                colors=[c], names=[f"{side} sets"], widths=[3.0]
+            ),
+            static=True,
+        )
     rec.log(
-        "world/arena",
-        rr.Boxes3D(centers=[0.5 * (lower + upper)], half_sizes=[0.5 * (upper - lower)], colors=[(180, 180, 180)],
-                   labels=["engagement volume"], radii=[0.02]),
+        "world/captures",
+        rr.Points3D.from_fields(colors=[(255, 215, 0)], radii=[0.25]),
+        static=True,
+    )
+    rec.log(
+        "world/breaches",
+        rr.Points3D.from_fields(colors=[(255, 0, 0)], radii=[0.3]),
+        static=True,
     )
 
 
-def send_poses(rec: rr.RecordingStream, v: str, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wxyz: np.ndarray) -> None:
+def send_arena(
+    rec: rr.RecordingStream, t_s: float, lower: np.ndarray, upper: np.ndarray
+) -> None:
+    rec.set_time(TIMELINE, duration=float(t_s))
+    rec.log(
+        "world/arena",
+        rr.Boxes3D(
+            centers=[0.5 * (lower + upper)],
+            half_sizes=[0.5 * (upper - lower)],
+            colors=[(180, 180, 180)],
+            labels=["engagement volume"],
+            radii=[0.02],
+        ),
+    )
+
+
+def send_poses(
+    rec: rr.RecordingStream,
+    v: str,
+    t_s: np.ndarray,
+    pos_ned_m: np.ndarray,
+    q_wxyz: np.ndarray,
+) -> None:
     if len(t_s) == 0:
         return
     quat_xyzw = np.asarray(q_wxyz, dtype=float)[:, [1, 2, 3, 0]]
-    rec.send_columns(f"world/vehicles/{v}", times(t_s), rr.Transform3D.columns(translation=pos_ned_m, quaternion=quat_xyzw))
+    rec.send_columns(
+        f"world/vehicles/{v}",
+        times(t_s),
+        rr.Transform3D.columns(translation=pos_ned_m, quaternion=quat_xyzw),
+    )
 
 
-def trail_strips(t_s: np.ndarray, pos_ned_m: np.ndarray, t_end_s: float | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+def trail_strips(
+    t_s: np.ndarray, pos_ned_m: np.ndarray, t_end_s: float | None = None
+) -> tuple[np.ndarray, list[np.ndarray]]:
     """Trail rows at :data:`TRAIL_HZ`: for each row time, the truth positions of the last :data:`TRAIL_S`."""
     if len(t_s) < 2:
         return np.zeros(0), []
@@ -116,42 +199,75 @@ def trail_strips(t_s: np.ndarray, pos_ned_m: np.ndarray, t_end_s: float | None =
     rows = np.arange(float(t_s[0]) + 1.0 / TRAIL_HZ, t_last + 1e-9, 1.0 / TRAIL_HZ)
     strips = []
     for tr in rows:
-        lo, hi = np.searchsorted(t_s, tr - TRAIL_S), np.searchsorted(t_s, tr, side="right")
+        lo, hi = (
+            np.searchsorted(t_s, tr - TRAIL_S),
+            np.searchsorted(t_s, tr, side="right"),
+        )
         seg = pos_ned_m[lo:hi]
         step = max(1, len(seg) // 60)  # ~60 vertices per trail is plenty to draw
-        strips.append(np.vstack([seg[::step], seg[-1:]]) if len(seg) else pos_ned_m[lo : lo + 1])
+        strips.append(
+            np.vstack([seg[::step], seg[-1:]]) if len(seg) else pos_ned_m[lo : lo + 1]
+        )
     return rows, strips
 
 
-def send_strips(rec: rr.RecordingStream, entity: str, t_s: np.ndarray, strips_per_row: Sequence[Sequence[np.ndarray]]) -> None:
+def send_strips(
+    rec: rr.RecordingStream,
+    entity: str,
+    t_s: np.ndarray,
+    strips_per_row: Sequence[Sequence[np.ndarray]],
+) -> None:
     """One row per time; each row holds any number of strips (0 clears the entity at that time)."""
     if len(t_s) == 0:
         return
     flat = [s for row in strips_per_row for s in row]
     lengths = [len(row) for row in strips_per_row]
-    rec.send_columns(entity, times(t_s), rr.LineStrips3D.columns(strips=flat).partition(lengths=lengths))
+    rec.send_columns(
+        entity,
+        times(t_s),
+        rr.LineStrips3D.columns(strips=flat).partition(lengths=lengths),
+    )
 
 
-def send_points_accumulated(rec: rr.RecordingStream, entity: str, t_s: np.ndarray, points: np.ndarray, labels: Sequence[str]) -> None:
+def send_points_accumulated(
+    rec: rr.RecordingStream,
+    entity: str,
+    t_s: np.ndarray,
+    points: np.ndarray,
+    labels: Sequence[str],
+) -> None:
     """Row i shows points 0..i (markers that stay once they happened)."""
     n = len(t_s)
     if n == 0:
         return
     idx = np.concatenate([np.arange(i + 1) for i in range(n)])
     rec.send_columns(
-        entity, times(t_s),
-        rr.Points3D.columns(positions=np.asarray(points)[idx], labels=[labels[i] for i in idx]).partition(
-            lengths=list(range(1, n + 1))),
+        entity,
+        times(t_s),
+        rr.Points3D.columns(
+            positions=np.asarray(points)[idx], labels=[labels[i] for i in idx]
+        ).partition(lengths=list(range(1, n + 1))),
     )
 
 
-def send_scalars(rec: rr.RecordingStream, entity: str, t_s: np.ndarray, values: np.ndarray) -> None:
+def send_scalars(
+    rec: rr.RecordingStream, entity: str, t_s: np.ndarray, values: np.ndarray
+) -> None:
     if len(t_s) == 0:
         return
-    rec.send_columns(entity, times(t_s), rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
+    rec.send_columns(
+        entity, times(t_s), rr.Scalars.columns(scalars=np.asarray(values, dtype=float))
+    )
 
 
-def send_text(rec: rr.RecordingStream, t_s: np.ndarray, texts: Sequence[str], levels: Sequence[str]) -> None:
+def send_text(
+    rec: rr.RecordingStream,
+    t_s: np.ndarray,
+    texts: Sequence[str],
+    levels: Sequence[str],
+) -> None:
     if len(t_s) == 0:
         return
-    rec.send_columns("events", times(t_s), rr.TextLog.columns(text=list(texts), level=list(levels)))
+    rec.send_columns(
+        "events", times(t_s), rr.TextLog.columns(text=list(texts), level=list(levels))
+    )

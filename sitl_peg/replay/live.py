@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -23,7 +24,13 @@ from sitl_peg.guidance.base import GuidanceDecision
 from sitl_peg.replay import layout as L
 from sitl_peg.replay.convert import APPLICATION_ID
 
-_LEVELS = {"debug": "DEBUG", "info": "INFO", "warning": "WARN", "error": "ERROR", "fatal": "CRITICAL"}
+_LEVELS = {
+    "debug": "DEBUG",
+    "info": "INFO",
+    "warning": "WARN",
+    "error": "ERROR",
+    "fatal": "CRITICAL",
+}
 
 
 class RerunLiveView:
@@ -61,16 +68,25 @@ class RerunLiveView:
             if sink == "spawn":
                 from sitl_peg.replay.screenshot import rerun_executable
 
-                rr.spawn(port=spawn_port, executable_path=rerun_executable(), default_blueprint=bp, recording=self.rec)
+                rr.spawn(
+                    port=spawn_port,
+                    executable_path=rerun_executable(),
+                    default_blueprint=bp,
+                    recording=self.rec,
+                )
             elif sink == "serve":
                 self.url = self.rec.serve_grpc(default_blueprint=bp)
             elif sink.startswith("connect:"):
                 self.rec.connect_grpc(sink.split(":", 1)[1], default_blueprint=bp)
             else:
-                raise ValueError(f"sink must be 'spawn', 'serve', 'connect:<url>' or a RecordingStream, got {sink!r}")
+                raise ValueError(
+                    f"sink must be 'spawn', 'serve', 'connect:<url>' or a RecordingStream, got {sink!r}"
+                )
         L.log_static(self.rec, self.vehicles, self.pursuers)
         self._reset()
-        self._trail: dict[str, deque[tuple[float, np.ndarray]]] = {v: deque() for v in self.vehicles}
+        self._trail: dict[str, deque[tuple[float, np.ndarray]]] = {
+            v: deque() for v in self.vehicles
+        }
         self._next_trail_t = {v: 0.0 for v in self.vehicles}
         self._last_pos: dict[str, np.ndarray] = {}
         self._has_truth: set[str] = set()
@@ -80,15 +96,30 @@ class RerunLiveView:
         self.closed = False
 
     def _reset(self) -> None:
-        self._poses: dict[str, list[tuple[float, Any, Any]]] = {v: [] for v in self.vehicles}
-        self._speed: dict[str, list[tuple[float, float]]] = {v: [] for v in self.vehicles}
-        self._trails: dict[str, list[tuple[float, np.ndarray]]] = {v: [] for v in self.vehicles}
-        self._pred: dict[str, list[tuple[float, list[np.ndarray]]]] = {v: [] for v in self.vehicles}
-        self._opp: dict[str, list[tuple[float, list[np.ndarray]]]] = {v: [] for v in self.vehicles}
-        self._solver: dict[str, list[tuple[float, float]]] = {v: [] for v in self.vehicles}
+        self._poses: dict[str, list[tuple[float, Any, Any]]] = {
+            v: [] for v in self.vehicles
+        }
+        self._speed: dict[str, list[tuple[float, float]]] = {
+            v: [] for v in self.vehicles
+        }
+        self._trails: dict[str, list[tuple[float, np.ndarray]]] = {
+            v: [] for v in self.vehicles
+        }
+        self._pred: dict[str, list[tuple[float, list[np.ndarray]]]] = {
+            v: [] for v in self.vehicles
+        }
+        self._opp: dict[str, list[tuple[float, list[np.ndarray]]]] = {
+            v: [] for v in self.vehicles
+        }
+        self._solver: dict[str, list[tuple[float, float]]] = {
+            v: [] for v in self.vehicles
+        }
         self._game: list[tuple[float, dict[str, float], Mapping[str, Any]]] = []
         self._text: list[tuple[float, str, str]] = []
-        self._marker_times: dict[str, list[float]] = {"world/captures": [], "world/breaches": []}
+        self._marker_times: dict[str, list[float]] = {
+            "world/captures": [],
+            "world/breaches": [],
+        }
 
     # ---------------------------------------------------------------- recorder-shaped inputs
     def volume(self, t_s: float, volume: EngagementVolume) -> None:
@@ -99,12 +130,26 @@ class RerunLiveView:
             raise ValueError(f"vehicle {vehicle!r} is not one of {self.vehicles}")
         return vehicle
 
-    def vehicle_truth(self, t_s: float, vehicle: str, position_ned_m: Any, velocity_ned_mps: Any,
-                      attitude_q_wxyz: Any, body_rates_radps: Any = None) -> None:
+    def vehicle_truth(
+        self,
+        t_s: float,
+        vehicle: str,
+        position_ned_m: Any,
+        velocity_ned_mps: Any,
+        attitude_q_wxyz: Any,
+        body_rates_radps: Any = None,
+    ) -> None:
         self._has_truth.add(self._vehicle(vehicle))
         self._add_pose(t_s, vehicle, position_ned_m, velocity_ned_mps, attitude_q_wxyz)
 
-    def _add_pose(self, t_s: float, vehicle: str, position_ned_m: Any, velocity_ned_mps: Any, attitude_q_wxyz: Any) -> None:
+    def _add_pose(
+        self,
+        t_s: float,
+        vehicle: str,
+        position_ned_m: Any,
+        velocity_ned_mps: Any,
+        attitude_q_wxyz: Any,
+    ) -> None:
         p = np.asarray(position_ned_m, dtype=float)
         self._poses[vehicle].append((t_s, p, attitude_q_wxyz))
         self._speed[vehicle].append((t_s, float(np.linalg.norm(velocity_ned_mps))))
@@ -120,41 +165,75 @@ class RerunLiveView:
             self._trails[vehicle].append((t_s, np.vstack([pts[::step], pts[-1:]])))
         self._maybe_send()
 
-    def vehicle_telemetry(self, t_s: float, vehicle: str, position_ned_m: Any, velocity_ned_mps: Any,
-                          attitude_q_wxyz: Any) -> None:
+    def vehicle_telemetry(
+        self,
+        t_s: float,
+        vehicle: str,
+        position_ned_m: Any,
+        velocity_ned_mps: Any,
+        attitude_q_wxyz: Any,
+    ) -> None:
         """Shown only for vehicles without a truth stream (``--connect`` runs)."""
         if self._vehicle(vehicle) not in self._has_truth:
-            self._add_pose(t_s, vehicle, position_ned_m, velocity_ned_mps, attitude_q_wxyz)
+            self._add_pose(
+                t_s, vehicle, position_ned_m, velocity_ned_mps, attitude_q_wxyz
+            )
 
     def guidance(self, t_s: float, vehicle: str, decision: GuidanceDecision) -> None:
         self._vehicle(vehicle)
-        self._pred[vehicle].append((t_s, [np.asarray(decision.plan.positions_ned_m, dtype=np.float32)]))
+        self._pred[vehicle].append(
+            (t_s, [np.asarray(decision.plan.positions_ned_m, dtype=np.float32)])
+        )
         self._opp[vehicle].append(
-            (t_s, [np.asarray(p.positions_ned_m, dtype=np.float32) for p in decision.predicted_opponents]))
+            (
+                t_s,
+                [
+                    np.asarray(p.positions_ned_m, dtype=np.float32)
+                    for p in decision.predicted_opponents
+                ],
+            )
+        )
         self._solver[vehicle].append((t_s, float(decision.stats.solve_time_s) * 1e3))
         self._maybe_send()
 
-    def game_state(self, t_s: float, snapshot: Mapping[str, Any], distances_m: Mapping[str, float]) -> None:
+    def game_state(
+        self, t_s: float, snapshot: Mapping[str, Any], distances_m: Mapping[str, float]
+    ) -> None:
         d = {str(k).partition("->")[0]: float(v) for k, v in distances_m.items()}
         self._game.append((t_s, d, snapshot))
         self._maybe_send()
 
-    def score_event(self, t_s: float, kind: Any, side: Any, detail: str, vehicle: str | None = None) -> None:
+    def score_event(
+        self, t_s: float, kind: Any, side: Any, detail: str, vehicle: str | None = None
+    ) -> None:
         kind_s, side_s = getattr(kind, "value", kind), getattr(side, "value", side)
-        if kind_s == "game_point" and side_s == "pursuer" and self.evaders and self.evaders[0] in self._last_pos:
-            self._captures.append((self._last_pos[self.evaders[0]], f"capture {t_s:.1f} s"))
+        if (
+            kind_s == "game_point"
+            and side_s == "pursuer"
+            and self.evaders
+            and self.evaders[0] in self._last_pos
+        ):
+            self._captures.append(
+                (self._last_pos[self.evaders[0]], f"capture {t_s:.1f} s")
+            )
             self._marker_times["world/captures"].append(t_s)
 
     def score_events(self, events: Any) -> None:
         for ev in events:
-            self.score_event(ev.t_s, ev.kind, ev.side, ev.detail, getattr(ev, "vehicle", None))
+            self.score_event(
+                ev.t_s, ev.kind, ev.side, ev.detail, getattr(ev, "vehicle", None)
+            )
 
     def breach(self, t_s: float, vehicle: str, depth_m: float, action: str) -> None:
         if vehicle in self._last_pos:
-            self._breaches.append((self._last_pos[vehicle], f"breach {vehicle} {depth_m:.1f} m"))
+            self._breaches.append(
+                (self._last_pos[vehicle], f"breach {vehicle} {depth_m:.1f} m")
+            )
             self._marker_times["world/breaches"].append(t_s)
 
-    def event(self, t_s: float, text: str, level: str = "info", source: str = "orchestrator") -> None:
+    def event(
+        self, t_s: float, text: str, level: str = "info", source: str = "orchestrator"
+    ) -> None:
         self._text.append((t_s, str(text), _LEVELS.get(level, "INFO")))
         self._maybe_send()
 
@@ -170,44 +249,111 @@ class RerunLiveView:
         for v in self.vehicles:
             poses = self._poses[v]
             if poses:
-                L.send_poses(rec, v, np.array([p[0] for p in poses]), np.array([p[1] for p in poses]),
-                             np.array([np.asarray(p[2], dtype=float) for p in poses]))
+                L.send_poses(
+                    rec,
+                    v,
+                    np.array([p[0] for p in poses]),
+                    np.array([p[1] for p in poses]),
+                    np.array([np.asarray(p[2], dtype=float) for p in poses]),
+                )
             sp = self._speed[v]
-            L.send_scalars(rec, f"plots/speed/{v}", np.array([s[0] for s in sp]), np.array([s[1] for s in sp]))
+            L.send_scalars(
+                rec,
+                f"plots/speed/{v}",
+                np.array([s[0] for s in sp]),
+                np.array([s[1] for s in sp]),
+            )
             tr = self._trails[v]
-            L.send_strips(rec, f"world/trails/{v}", np.array([t for t, _ in tr]), [[s] for _, s in tr])
+            L.send_strips(
+                rec,
+                f"world/trails/{v}",
+                np.array([t for t, _ in tr]),
+                [[s] for _, s in tr],
+            )
             pr = self._pred[v]
-            L.send_strips(rec, f"world/predictions/{v}", np.array([t for t, _ in pr]), [s for _, s in pr])
+            L.send_strips(
+                rec,
+                f"world/predictions/{v}",
+                np.array([t for t, _ in pr]),
+                [s for _, s in pr],
+            )
             op = self._opp[v]
-            L.send_strips(rec, f"world/predictions/{v}/opponents", np.array([t for t, _ in op]), [s for _, s in op])
+            L.send_strips(
+                rec,
+                f"world/predictions/{v}/opponents",
+                np.array([t for t, _ in op]),
+                [s for _, s in op],
+            )
             so = self._solver[v]
-            L.send_scalars(rec, f"plots/solver/{v}", np.array([s[0] for s in so]), np.array([s[1] for s in so]))
+            L.send_scalars(
+                rec,
+                f"plots/solver/{v}",
+                np.array([s[0] for s in so]),
+                np.array([s[1] for s in so]),
+            )
         if self._game:
             t = np.array([g[0] for g in self._game])
             for p in self.pursuers:
-                L.send_scalars(rec, f"plots/distance/{p}", t, np.array([g[1].get(p, np.nan) for g in self._game]))
+                L.send_scalars(
+                    rec,
+                    f"plots/distance/{p}",
+                    t,
+                    np.array([g[1].get(p, np.nan) for g in self._game]),
+                )
             for side in ("pursuer", "evader"):
-                L.send_scalars(rec, f"plots/points/{side}", t,
-                               np.array([(g[2].get("points") or {}).get(side, 0) for g in self._game]))
-                L.send_scalars(rec, f"plots/score/{side}_games", t,
-                               np.array([(g[2].get("games") or {}).get(side, 0) for g in self._game]))
-                L.send_scalars(rec, f"plots/score/{side}_sets", t,
-                               np.array([(g[2].get("sets") or {}).get(side, 0) for g in self._game]))
-        for entity, markers in (("world/captures", self._captures), ("world/breaches", self._breaches)):
+                L.send_scalars(
+                    rec,
+                    f"plots/points/{side}",
+                    t,
+                    np.array(
+                        [(g[2].get("points") or {}).get(side, 0) for g in self._game]
+                    ),
+                )
+                L.send_scalars(
+                    rec,
+                    f"plots/score/{side}_games",
+                    t,
+                    np.array(
+                        [(g[2].get("games") or {}).get(side, 0) for g in self._game]
+                    ),
+                )
+                L.send_scalars(
+                    rec,
+                    f"plots/score/{side}_sets",
+                    t,
+                    np.array(
+                        [(g[2].get("sets") or {}).get(side, 0) for g in self._game]
+                    ),
+                )
+        for entity, markers in (
+            ("world/captures", self._captures),
+            ("world/breaches", self._breaches),
+        ):
             times = self._marker_times[entity]
             if times:  # each new marker row shows every marker so far
                 n_old = len(markers) - len(times)
-                rows = [[m for m, _ in markers[: n_old + i + 1]] for i in range(len(times))]
-                labels = [[lab for _, lab in markers[: n_old + i + 1]] for i in range(len(times))]
+                rows = [
+                    [m for m, _ in markers[: n_old + i + 1]] for i in range(len(times))
+                ]
+                labels = [
+                    [lab for _, lab in markers[: n_old + i + 1]]
+                    for i in range(len(times))
+                ]
                 rec.send_columns(
-                    entity, L.times(np.array(times)),
-                    rr.Points3D.columns(positions=np.vstack([np.vstack(r) for r in rows]),
-                                        labels=[x for lab in labels for x in lab]).partition(
-                        lengths=[len(r) for r in rows]),
+                    entity,
+                    L.times(np.array(times)),
+                    rr.Points3D.columns(
+                        positions=np.vstack([np.vstack(r) for r in rows]),
+                        labels=[x for lab in labels for x in lab],
+                    ).partition(lengths=[len(r) for r in rows]),
                 )
         if self._text:
-            L.send_text(rec, np.array([x[0] for x in self._text]), [x[1] for x in self._text],
-                        [x[2] for x in self._text])
+            L.send_text(
+                rec,
+                np.array([x[0] for x in self._text]),
+                [x[1] for x in self._text],
+                [x[2] for x in self._text],
+            )
         self._reset()
 
     def close(self, result: Mapping[str, Any] | None = None) -> None:

@@ -18,7 +18,10 @@ from sitl_peg.replay.layout import TIMELINE
 
 def vulkan_available() -> bool:
     """True if a Vulkan ICD (driver manifest) is installed."""
-    return bool(glob.glob("/usr/share/vulkan/icd.d/*.json") or glob.glob("/etc/vulkan/icd.d/*.json"))
+    return bool(
+        glob.glob("/usr/share/vulkan/icd.d/*.json")
+        or glob.glob("/etc/vulkan/icd.d/*.json")
+    )
 
 
 def rerun_executable() -> str:
@@ -30,7 +33,9 @@ def rerun_executable() -> str:
         return str(exe)
     found = shutil.which("rerun")
     if found is None:
-        raise FileNotFoundError("no rerun viewer executable found (rerun-sdk's rerun_cli/rerun or 'rerun' on PATH)")
+        raise FileNotFoundError(
+            "no rerun viewer executable found (rerun-sdk's rerun_cli/rerun or 'rerun' on PATH)"
+        )
     return found
 
 
@@ -40,18 +45,29 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def screenshot(rrd_path: str | Path, png_path: str | Path, *, at_s: float | None = None, settle_s: float = 6.0) -> list[str]:
+def screenshot(
+    rrd_path: str | Path,
+    png_path: str | Path,
+    *,
+    at_s: float | None = None,
+    settle_s: float = 6.0,
+) -> list[str]:
     """Open ``rrd_path`` in a headless viewer, pause at sim time ``at_s`` and save ``png_path``.
 
     Returns the text of every view report (errors/warnings the views show; empty when all views draw)."""
     from rerun.experimental import ViewerClient
 
     viewer = ViewerClient.spawn(
-        headless=True, port=_free_port(), hide_welcome_screen=True, executable_path=rerun_executable()
+        headless=True,
+        port=_free_port(),
+        hide_welcome_screen=True,
+        executable_path=rerun_executable(),
     )
     try:
         viewer.open(str(Path(rrd_path).resolve()))
-        time.sleep(settle_s)  # let the viewer ingest the file before moving the time cursor
+        time.sleep(
+            settle_s
+        )  # let the viewer ingest the file before moving the time cursor
         if at_s is not None:
             viewer.set_time(TIMELINE, duration=float(at_s), play_state="paused")
             time.sleep(2.0)
