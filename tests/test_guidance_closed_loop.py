@@ -3,13 +3,19 @@ machine never cuts a solve short): capture, escape, level-k, keep-out."""
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pytest
 
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.guidance import GuidanceDecision, Plan, PointMassState, Role, build_guidance
+from sitl_peg.guidance import (
+    GuidanceDecision,
+    Plan,
+    PointMassState,
+    Role,
+    build_guidance,
+)
 from sitl_peg.guidance.problem import GRAVITY_NED_MPS2, VehicleLimits, saturate_thrust
 
 VOL = EngagementVolume((-25.0, -25.0, -15.0), (25.0, 25.0, -2.0))
@@ -63,7 +69,7 @@ def _play(agents: list[Any], init: list[tuple[Any, Any]], duration_s: float) -> 
     pur = [i for i, a in enumerate(agents) if a.role is Role.PURSUER]
     dist, sep = [], []
     t = 0.0
-    for _ in range(int(round(duration_s / DT_S))):
+    for _ in range(round(duration_s / DT_S)):
         states = [PointMassState(P[i].copy(), V[i].copy()) for i in range(len(agents))]
         accs = []
         broadcast = list(plans)

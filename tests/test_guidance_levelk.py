@@ -18,6 +18,7 @@ from sitl_peg.guidance import (
     GuidanceConfigError,
     GuidanceDecision,
     LevelKGuidance,
+    Plan,
     PointMassState,
     Role,
     build_guidance,
@@ -195,6 +196,21 @@ def test_failed_solve_after_a_good_one_shifts_the_previous_plan() -> None:
     np.testing.assert_allclose(bad.plan.specific_thrust_ned_mps2[:-1], good.plan.specific_thrust_ned_mps2[1:], atol=1e-9)
     np.testing.assert_allclose(bad.plan.positions_ned_m[0], [0.1, 0, -8])
     _assert_sane(bad, g)
+
+
+def test_malformed_teammate_plans_are_ignored() -> None:
+    g = _pursuer(keepout_separation_m=2.0)
+    good = g.decide(0.0, _state([0, 0, -8]), [_state([6, 0, -8])], [])
+    n = g.mpc.horizon_steps
+    broken = [
+        Plan(0.0, 0.0, np.zeros((n + 1, 3)), np.zeros((n + 1, 3)), np.zeros((n, 3))),  # dt = 0
+        Plan(0.0, 0.1, np.full((n + 1, 3), np.nan), np.zeros((n + 1, 3)), np.zeros((n, 3))),
+        Plan(0.0, 0.1, np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((1, 2))),  # wrong shapes
+    ]
+    g.reset()
+    d = g.decide(0.0, _state([0, 0, -8]), [_state([6, 0, -8])], broken)
+    assert d.stats.fallback is None and d.stats.keepout_iterations == 0
+    np.testing.assert_allclose(d.acceleration_ned_mps2, good.acceleration_ned_mps2, atol=1e-6)
 
 
 def test_exhausted_time_budget_falls_back() -> None:

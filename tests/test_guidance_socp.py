@@ -56,7 +56,13 @@ def test_update_path_matches_fresh_build_with_varying_normals() -> None:
         x0, ref, u_last = _scenario(rng)
         rbar = make_discretisation("zoh", CFG.dt_s).propagate(x0, np.tile(hover_input(), (CFG.horizon_steps, 1)))[1:, :3]
         mates = rbar[None] + rng.normal(0, 1.5, (2, 1, 3))
-        kw = dict(reference_ned_m=ref, linearisation_ned_m=rbar, keepout_plans_ned_m=mates, keepout_separation_m=2.0, trust_radius_m=3.0)
+        kw = {
+            "reference_ned_m": ref,
+            "linearisation_ned_m": rbar,
+            "keepout_plans_ned_m": mates,
+            "keepout_separation_m": 2.0,
+            "trust_radius_m": 3.0,
+        }
         a = reused.solve(x0, u_last, **kw)
         b = SocpTemplate(CFG, LIM, VOL, n_keepout=2, trust_region=True).solve(x0, u_last, **kw)
         assert a.ok and b.ok

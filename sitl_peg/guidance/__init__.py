@@ -9,11 +9,19 @@ in ``_PLUGIN_MODULES`` (the baselines) are imported on first use so their kinds 
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable, Mapping
 from dataclasses import fields
-from typing import TYPE_CHECKING, Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any
 
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.guidance.base import Guidance, GuidanceDecision, Plan, PointMassState, Role, SolverStats
+from sitl_peg.guidance.base import (
+    Guidance,
+    GuidanceDecision,
+    Plan,
+    PointMassState,
+    Role,
+    SolverStats,
+)
 from sitl_peg.guidance.levelk import LevelKConfig, LevelKGuidance
 from sitl_peg.guidance.problem import GuidanceConfigError, MpcConfig, VehicleLimits
 
@@ -71,7 +79,7 @@ def build_guidance(
     kind: str,
     role: Role,
     params: Mapping[str, Any],
-    airframe: "Airframe | None",
+    airframe: Airframe | None,
     volume: EngagementVolume,
     name: str = "",
 ) -> Guidance:
@@ -96,7 +104,7 @@ _LIMIT_KEYS = frozenset(f.name for f in fields(VehicleLimits))
 
 
 def _levelk_factory(
-    role: Role, params: Mapping[str, Any], airframe: "Airframe | None", volume: EngagementVolume, name: str
+    role: Role, params: Mapping[str, Any], airframe: Airframe | None, volume: EngagementVolume, name: str
 ) -> Guidance:
     """``levelk_mpc``: keys of MpcConfig, LevelKConfig and (overrides of) VehicleLimits."""
     unknown = sorted(set(params) - _MPC_KEYS - _GAME_KEYS - _LIMIT_KEYS)

@@ -20,14 +20,20 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.guidance.base import GuidanceDecision, Plan, PointMassState, Role, SolverStats
+from sitl_peg.guidance.base import (
+    GuidanceDecision,
+    Plan,
+    PointMassState,
+    Role,
+    SolverStats,
+)
 from sitl_peg.guidance.evader import EvaderPlanner
 from sitl_peg.guidance.problem import (
     YAW_MODES,
@@ -102,8 +108,8 @@ def constant_velocity_prediction(
 ) -> FloatArray:
     """Positions (N+1, 3) at k = 0..N of a vehicle holding its velocity, clamped to the volume."""
     k = np.arange(horizon_steps + 1)[:, None] * dt_s
-    p = np.asarray(state.position_ned_m, float)[None] + k * np.asarray(state.velocity_ned_mps, float)[None]
-    return p if volume is None else np.clip(p, volume.lower, volume.upper)
+    p: FloatArray = np.asarray(state.position_ned_m, float)[None] + k * np.asarray(state.velocity_ned_mps, float)[None]
+    return p if volume is None else np.asarray(np.clip(p, volume.lower, volume.upper), dtype=np.float64)
 
 
 def _finite_state(s: PointMassState) -> bool:
@@ -148,14 +154,20 @@ class LevelKGuidance:
 
     # ------------------------------------------------------------------ helpers
     def _grid(self, t_s: float) -> FloatArray:
-        return t_s + self.mpc.dt_s * np.arange(1, self.mpc.horizon_steps + 1)
+        return t_s + self.mpc.dt_s * np.arange(1, self.mpc.horizon_steps + 1, dtype=np.float64)
 
     def _sample_plans(self, plans: Sequence[Plan], t_s: float) -> FloatArray:
         """Teammates' broadcast plans at this vehicle's k = 1..N (clamped at the plans' ends)."""
         out = []
         for plan in plans:
-            pts = np.array([plan.sample(t)[0] for t in self._grid(t_s)])
-            if np.all(np.isfinite(pts)):
+            # a malformed broadcast (bad dt, wrong shapes, NaN) is ignored rather than trusted
+            try:
+                if not (math.isfinite(plan.dt_s) and plan.dt_s > 0 and math.isfinite(plan.t0_s)):
+                    continue
+                pts = np.array([plan.sample(t)[0] for t in self._grid(t_s)], dtype=float)
+            except (ValueError, IndexError, TypeError, AttributeError):
+                continue
+            if pts.shape == (self.mpc.horizon_steps, 3) and np.all(np.isfinite(pts)):
                 out.append(pts)
         return np.array(out).reshape(len(out), self.mpc.horizon_steps, 3)
 
@@ -180,7 +192,7 @@ class LevelKGuidance:
         plan: Plan | None = None
         kind = "braking"
         if self._last_plan is not None and self._last_inputs is not None and _finite_state(own):
-            shift = int(round((t_s - self._last_plan.t0_s) / self.mpc.dt_s))
+            shift = round((t_s - self._last_plan.t0_s) / self.mpc.dt_s)
             if 0 <= shift < N:
                 U = self._last_inputs[shift:]
                 pad = np.repeat(U[-1:], self._last_inputs.shape[0] - U.shape[0], axis=0)
@@ -284,7 +296,8 @@ class LevelKGuidance:
     def _decide_pursuer(
         self, t_s: float, x0: FloatArray, evader: PointMassState, teammate_plans: Sequence[Plan], deadline: float
     ) -> tuple[PlanOutcome | None, list[Plan], int, tuple[int, int, float]]:
-        assert self._own_pursuer is not None and self._opp_evader is not None
+        own_planner, opp_planner = self._own_pursuer, self._opp_evader
+        assert own_planner is not None and opp_planner is not None
         N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
         mates = self._sample_plans(teammate_plans, t_s)
         e_x0 = np.concatenate([evader.position_ned_m, evader.velocity_ned_mps])
@@ -294,7 +307,7 @@ class LevelKGuidance:
         totals = [0, 0, 0.0]
 
         def own_plan(reference: FloatArray) -> PlanOutcome:
-            out = self._own_pursuer.plan(
+            out = own_planner.plan(
                 x0, self._last_u, reference, mates, g.keepout_separation_m, g.trust_region_m,
                 g.keepout_max_iterations, g.keepout_tolerance_m, deadline,
             )
@@ -312,7 +325,7 @@ class LevelKGuidance:
             if time.perf_counter() > deadline - 2e-3:
                 break
             pursuers = np.concatenate([best.solution.positions_ned_m[None, 1:], mates], axis=0)
-            br = self._opp_evader.plan(
+            br = opp_planner.plan(
                 e_x0, hover_input(), pursuers, e_guess, g.prediction_iterations, g.trust_region_m, g.evader_tolerance, deadline
             )
             totals[0] += br.solves
@@ -331,14 +344,15 @@ class LevelKGuidance:
     def _decide_evader(
         self, t_s: float, x0: FloatArray, pursuers: Sequence[PointMassState], deadline: float
     ) -> tuple[PlanOutcome | None, list[Plan], int, tuple[int, int, float]]:
-        assert self._own_evader is not None and self._opp_pursuer is not None
+        own_planner, opp_planner = self._own_evader, self._opp_pursuer
+        assert own_planner is not None and opp_planner is not None
         N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
         preds = np.array([constant_velocity_prediction(p, N, dt, self.volume)[1:] for p in pursuers])
         guess = self._initial_guess(t_s, x0)
         totals = [0, 0, 0.0]
 
         def own_plan(targets: FloatArray, start: FloatArray, iterations: int) -> PlanOutcome:
-            out = self._own_evader.plan(
+            out = own_planner.plan(
                 x0, self._last_u, targets, start, iterations, g.trust_region_m, g.evader_tolerance, deadline
             )
             totals[0] += out.solves
@@ -356,7 +370,7 @@ class LevelKGuidance:
             responses = []
             for p in pursuers:
                 p_x0 = np.concatenate([p.position_ned_m, p.velocity_ned_mps])
-                out = self._opp_pursuer.plan(p_x0, hover_input(), best.solution.positions_ned_m[1:], deadline_s=deadline)
+                out = opp_planner.plan(p_x0, hover_input(), best.solution.positions_ned_m[1:], deadline_s=deadline)
                 totals[0] += out.solves
                 totals[1] += out.ipm_iterations
                 totals[2] += out.solve_time_s
@@ -382,7 +396,7 @@ class LevelKGuidance:
         nu = self.mpc.n_input_nodes
         U = np.tile(hover_input(), (nu, 1))
         if self._last_plan is not None and self._last_inputs is not None:
-            shift = int(round((t_s - self._last_plan.t0_s) / self.mpc.dt_s))
+            shift = round((t_s - self._last_plan.t0_s) / self.mpc.dt_s)
             if 0 <= shift < self.mpc.horizon_steps:
                 tail = self._last_inputs[shift:]
                 U = np.vstack([tail, np.repeat(tail[-1:], nu - tail.shape[0], axis=0)])

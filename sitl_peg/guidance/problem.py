@@ -95,7 +95,7 @@ class VehicleLimits:
         return math.cos(self.max_tilt_rad)
 
     @classmethod
-    def from_airframe(cls, airframe: "Airframe", thrust_margin: float = 0.85) -> "VehicleLimits":
+    def from_airframe(cls, airframe: Airframe, thrust_margin: float = 0.85) -> VehicleLimits:
         """Limits from an airframe. ``thrust_margin`` (0, 1] keeps ``1 - margin`` of the full thrust as
         headroom for the attitude loop (PX4's mixer needs differential thrust to keep rotating the vehicle
         while guidance saturates the collective)."""

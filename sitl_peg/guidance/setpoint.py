@@ -9,7 +9,7 @@ the body -z axis along u_0 (``sitl_peg.rotations.attitude_from_thrust_direction`
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -74,7 +74,7 @@ def make_decision(
     return GuidanceDecision(
         acceleration_ned_mps2=u0 + GRAVITY_NED_MPS2,
         attitude_q_wxyz=attitude_from_thrust_direction(u0, yaw_rad),
-        thrust_normalised=float(min(1.0, max(0.0, np.linalg.norm(u0) / limits.u_max_vehicle_mps2))),
+        thrust_normalised=min(1.0, max(0.0, float(np.linalg.norm(u0)) / limits.u_max_vehicle_mps2)),
         plan=plan,
         stats=stats,
         predicted_opponents=tuple(predicted_opponents),
