@@ -9,7 +9,7 @@ from typing import Callable
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import Phase, given, settings, strategies as st
 
 from sitl_peg.airframe import Airframe, load_airframe
 from sitl_peg.autopilot.control import ControlCascade
@@ -396,3 +396,66 @@ def test_param_set_either_stores_an_in_range_value_or_refuses(name: str, value: 
         stored, spec.max, rel_tol=1e-6
     )
     assert pt.get(name) == stored
+
+
+# ---- closed-loop properties ---------------------------------------------------------------------
+
+
+@settings(max_examples=12, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])  # no slow shrinking
+@given(
+    st.sampled_from(["x500", "agile_evader"]),
+    st.tuples(st.floats(-25, 25), st.floats(-25, 25), st.floats(-20, -3)),
+    st.floats(-math.pi, math.pi),
+)
+def test_any_reachable_position_setpoint_is_reached_within_the_envelope(
+    model: str, target: tuple[float, float, float], yaw: float
+) -> None:
+    sp = TrajectorySetpoint(position_ned_m=np.array(target), yaw_rad=yaw)
+    f = fly(model, lambda t: sp, 20.0)
+    af = _airframe(model)
+    assert np.linalg.norm(f.pos[-1] - target) < 0.15
+    # the tilt *setpoint* is limited; yawing up to 180 deg while tilted adds a few degrees of tracking error
+    assert f.max_tilt_rad <= af.max_tilt_rad + math.radians(5.0)
+    assert np.linalg.norm(f.vel[:, :2], axis=1).max() <= af.max_horizontal_speed_mps * 1.1
+    yaw_err = (quat_to_euler_zyx(f.q[-1])[2] - yaw + math.pi) % (2 * math.pi) - math.pi
+    assert abs(yaw_err) < math.radians(1.0)
+
+
+def test_yaw_setpoint_across_pi_takes_the_short_way() -> None:
+    start_yaw = math.radians(170.0)
+
+    def sp(t: float) -> TrajectorySetpoint:
+        return TrajectorySetpoint(position_ned_m=np.array([0.0, 0.0, -10.0]), yaw_rad=start_yaw if t < 3 else math.radians(-170.0))
+
+    f = fly("x500", sp, 6.0)
+    yaws = np.array([quat_to_euler_zyx(q)[2] for q in f.q])
+    after = yaws[f.at(3.0) :]
+    # the short way is through +-180 deg: |yaw| stays above 160 deg the whole time
+    assert np.abs(after).min() > math.radians(160.0)
+    assert abs(after[-1] - math.radians(-170.0)) < math.radians(1.0)
+
+
+def test_takeoff_from_the_ground_and_landing_without_windup() -> None:
+    """Sitting on the ground with a setpoint below it must not wind up the integrators (landed flag),
+    so a later climb command lifts off promptly and does not overshoot wildly."""
+    af = _airframe("x500")
+    pt = ParamTable.for_airframe(af)
+    ph = QuadrotorPhysics(af, (0.0, 0.0, 0.0))
+    cc = ControlCascade(af, pt)
+    below = TrajectorySetpoint(position_ned_m=np.array([0.0, 0.0, 1.0]))
+    up = TrajectorySetpoint(position_ned_m=np.array([0.0, 0.0, -3.0]))
+    for _ in range(int(5.0 / DT)):
+        ph.step(cc.update(ph.state, below, DT, landed=ph.landed), DT)
+        assert ph.landed
+    z_min, t_liftoff = 0.0, None
+    for k in range(int(8.0 / DT)):
+        ph.step(cc.update(ph.state, up, DT, landed=ph.landed), DT)
+        z_min = min(z_min, ph.state.position_ned_m[2])
+        if t_liftoff is None and ph.state.position_ned_m[2] < -0.05:
+            t_liftoff = k * DT
+    assert t_liftoff is not None and t_liftoff < 0.5
+    assert z_min > -3.0 - 0.3 and abs(ph.state.position_ned_m[2] + 3.0) < 0.05
+    # and back down onto the ground: rests there, landed, level
+    for _ in range(int(6.0 / DT)):
+        ph.step(cc.update(ph.state, below, DT, landed=ph.landed), DT)
+    assert ph.landed and ph.state.position_ned_m[2] == 0.0
