@@ -39,7 +39,8 @@ from sitl_peg.physics import QuadrotorPhysics
 log = logging.getLogger("sitl_peg.vehicle")
 
 PHYSICS_RATE_HZ = 250.0
-MAX_LAG_WALL_S = 0.1  # behind schedule by more than this: count an overrun and re-base instead of bursting
+MAX_LAG_WALL_S = 0.1
+PACING_QUANTUM_WALL_S = 0.008  # behind schedule by more than this: count an overrun and re-base instead of bursting
 MAX_SPEED_FACTOR = 1000.0
 
 
@@ -202,30 +203,43 @@ class Vehicle:
         fds = self.link.fds()
         eps = {fd: self.link.endpoint_for_fd(fd) for fd in fds}
         mono = time.monotonic
-        wall0 = mono()
+        wall0 = mono()  # pacing origin (moves forward on overruns)
+        start_wall = wall0
         cpu0 = time.process_time()
         steps_done = 0
         next_report = wall0 + 10.0
         last_total = 0
+        # Sleep until a batch of steps is due (at most PACING_QUANTUM_WALL_S of wall time), then run every
+        # step that is due. Input wakes the loop at once, so batching costs no latency; it only halves the
+        # wake-ups (each one a context switch) at K = 1.
+        batch = max(1, int(PACING_QUANTUM_WALL_S / dt_wall))
         while not self._stop:
             if max_sim_time_s is not None and self.t_s >= max_sim_time_s - 1e-9:
                 break
             now = mono()
-            wait = wall0 + steps_done * dt_wall - now
+            wait = wall0 + (steps_done + batch - 1) * dt_wall - now
             if wait > 0:
                 ready, _, _ = select.select(fds, [], [], min(wait, 0.5))
-                for fd in ready:
-                    self.link.handle_input(eps[fd], self.t_s, mono())  # type: ignore[arg-type]
-                continue
-            if wait < -MAX_LAG_WALL_S:
-                self.stats.overruns += 1
-                wall0 -= wait  # run slower than asked rather than skip or burst physics steps
+                if ready:
+                    for fd in ready:
+                        self.link.handle_input(eps[fd], self.t_s, mono())  # type: ignore[arg-type]
+                    continue
+                now = mono()
             else:
-                ready, _, _ = select.select(fds, [], [], 0)  # behind schedule: still read input every step
+                lag = now - (wall0 + steps_done * dt_wall)
+                if lag > MAX_LAG_WALL_S:
+                    self.stats.overruns += 1
+                    wall0 += lag  # run slower than asked rather than skip or burst physics steps
+                ready, _, _ = select.select(fds, [], [], 0)  # behind schedule: still read input every batch
                 for fd in ready:
                     self.link.handle_input(eps[fd], self.t_s, now)  # type: ignore[arg-type]
-            self.step(now)
-            steps_done += 1
+            for _ in range(batch):
+                if wall0 + steps_done * dt_wall > now:
+                    break
+                self.step(now)
+                steps_done += 1
+                if max_sim_time_s is not None and self.t_s >= max_sim_time_s - 1e-9:
+                    break
             if now >= next_report:
                 next_report = now + 10.0
                 total = self.counters.total()
@@ -233,7 +247,7 @@ class Vehicle:
                     last_total = total
                     log.warning("rejected input so far: %s", json.dumps(self.counters.as_dict()))
         self.stats.sim_time_s = self.t_s
-        self.stats.wall_time_s = mono() - wall0 + 0.0
+        self.stats.wall_time_s = mono() - start_wall
         self.stats.cpu_time_s = time.process_time() - cpu0
         return self.stats
 
@@ -282,6 +296,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-yaw-deg", type=float, default=0.0, help="start heading, degrees")
     p.add_argument("--param", type=_parse_param, action="append", default=[], metavar="NAME=VALUE", help="set a parameter at boot")
     p.add_argument("--max-sim-time", type=float, help="exit after this many simulated seconds")
+    p.add_argument(
+        "--setpoint-log", type=Path,
+        help="on exit, write one JSON line per accepted SET_POSITION_TARGET_LOCAL_NED: CLOCK_MONOTONIC receive time "
+        "and yaw (the latency benchmark encodes a sequence number in the yaw)",
+    )  # fmt: skip
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -324,6 +343,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     def _on_signal(signum: int, _frame: Any) -> None:
         vehicle.stop()
 
+    received: list[tuple[float, float]] = []
+    if args.setpoint_log is not None:
+
+        def _record(msg: Any, wall_s: float) -> None:
+            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                received.append((wall_s, float(msg.yaw)))
+
+        vehicle.link.setpoint_observer = _record
+
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     # one line on stdout tells a parent process which ports were bound (useful with port 0)
@@ -332,6 +360,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         stats = vehicle.run(args.max_sim_time)
     finally:
         vehicle.close()
+        if args.setpoint_log is not None:
+            with args.setpoint_log.open("w") as fh:
+                for wall_s, yaw in received:
+                    fh.write(json.dumps({"recv_monotonic_s": wall_s, "yaw_rad": yaw}) + "\n")
     summary = {
         "event": "exit",
         "sim_time_s": round(stats.sim_time_s, 3),

@@ -168,7 +168,6 @@ class AutopilotLink:
         self._t_s = 0.0
         self._wall_s = 0.0
         self._pending: dict[int, list[Any]] = {}
-        self.last_setpoint_receive_wall_s = 0.0
         self.setpoint_observer: Callable[[Any, float], None] | None = None  # bench hook: (msg, receive wall time)
 
     # ----------------------------------------------------------------------------------- plumbing
