@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 import subprocess
@@ -267,10 +268,21 @@ def test_run_info_reproduces_the_run(tmp_path: Path) -> None:
         and float(info["speed_factor"]) == 3.0
         and int(info["wall_epoch_ns"]) == EPOCH_NS
     )
-    assert ScoringRules(**__import__("json").loads(info["scoring_rules"])) == rules
+    assert ScoringRules(**json.loads(info["scoring_rules"])) == rules
     assert log.scan.attachments["mission.toml"] == b"[mission]\nname='m'\n"
     assert log.scan.attachments["airframes/p.toml"] == b"mass_kg = 2.0\n"
     assert log.result == {"winner": "evader"}
+    out = tmp_path / "extracted"
+    assert log_main(["extract", str(path), str(out)]) == 0
+    assert (out / "mission.toml").read_text() == "[mission]\nname='m'\n"
+    assert (out / "airframes" / "p.toml").read_text() == "mass_kg = 2.0\n"
+    extracted = json.loads((out / "run_info.json").read_text())
+    assert extracted["seed"] == "42" and extracted["command_line"] == [
+        "sitl-peg",
+        "run",
+        "m.toml",
+    ]
+    assert ScoringRules(**extracted["scoring_rules"]) == rules
 
 
 def _chunk_offsets(path: Path) -> list[tuple[int, int]]:

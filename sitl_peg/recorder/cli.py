@@ -1,4 +1,5 @@
-"""``sitl-peg log check FILE [--recover OUT] [--json]`` and ``sitl-peg log summary FILE [--json]``.
+"""``sitl-peg log check FILE [--recover OUT] [--json]``, ``sitl-peg log summary FILE [--json]`` and
+``sitl-peg log extract FILE DIR`` (the mission, airframes, result and run info stored in the log).
 
 Exit codes: 0 log intact (check) / summary printed; 1 log damaged (check; with ``--recover`` the salvage was
 written); 2 usage error or not a readable MCAP file.
@@ -11,7 +12,7 @@ import json
 import sys
 
 from sitl_peg.recorder.check import check_log, recover_log, report_dict
-from sitl_peg.recorder.reader import LogReadError
+from sitl_peg.recorder.reader import LogReadError, extract_run_files
 from sitl_peg.recorder.summary import format_summary, summarize_log
 
 
@@ -35,6 +36,12 @@ def main(argv: list[str]) -> int:
     )
     p_sum.add_argument("file")
     p_sum.add_argument("--json", action="store_true")
+    p_ext = sub.add_parser(
+        "extract",
+        help="write the mission, airframes, result and run info stored in the log to DIR",
+    )
+    p_ext.add_argument("file")
+    p_ext.add_argument("dir")
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:
@@ -54,6 +61,10 @@ def main(argv: list[str]) -> int:
                     file=sys.stderr if args.json else sys.stdout,
                 )
             return 0 if report.intact else 1
+        if args.cmd == "extract":
+            for p in extract_run_files(args.file, args.dir):
+                print(p)
+            return 0
         summary = summarize_log(args.file)
         print(
             json.dumps(summary, indent=2, default=float)

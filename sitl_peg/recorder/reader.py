@@ -265,3 +265,31 @@ class FlightLog:
                 self.t_s(m.log_time_ns),
                 self._decoders.decode(ch.schema_id, m.data),
             )
+
+
+def extract_run_files(path: str | Path, out_dir: str | Path) -> list[Path]:
+    """Write the run's attachments (``mission.toml``, ``airframes/<vehicle>.toml``, ``result.json``) and a
+    ``run_info.json`` (seed, speed factor, versions, command line) into ``out_dir``: what is needed to fly the run
+    again. Attachment names that would escape ``out_dir`` are refused."""
+    s = scan(path)
+    root = Path(out_dir).resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, blob in sorted(s.attachments.items()):
+        target = (root / name).resolve()
+        if root not in target.parents:
+            raise LogReadError(
+                f"{s.path}: attachment name {name!r} points outside {root}"
+            )
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(blob)
+        written.append(target)
+    info = dict(s.metadata.get("run_info", {}))
+    info.pop("mission_toml", None)  # already written as mission.toml
+    for key in ("vehicles", "software_versions", "command_line", "scoring_rules"):
+        if key in info:
+            info[key] = json.loads(info[key])
+    out = root / "run_info.json"
+    out.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+    written.append(out)
+    return written
