@@ -340,3 +340,20 @@ def test_float_attitude_from_body_z_matches_the_shared_helper(yaw: float, fx: fl
     bz = tuple((-thrust_dir / np.linalg.norm(thrust_dir)).tolist())
     q = np.array(fm.attitude_from_body_z(bz, yaw))
     assert min(np.linalg.norm(q - q_ref), np.linalg.norm(q + q_ref)) < 1e-9
+
+
+def test_reported_acceleration_is_kinematic_including_the_ground_reaction(x500: Airframe) -> None:
+    ph = QuadrotorPhysics(x500, (0.0, 0.0, -50.0))
+    ph.step([0, 0, 0, 0], DT)
+    assert ph.acceleration_ned_mps2 == pytest.approx([0.0, 0.0, GRAVITY_MPS2], rel=1e-3)  # free fall
+    ph = QuadrotorPhysics(x500)  # resting on the ground
+    for _ in range(10):
+        ph.step([0.3] * 4, DT)
+    assert np.all(ph.acceleration_ned_mps2 == 0.0) and ph.landed
+
+
+def test_non_numeric_commands_are_rejected(x500: Airframe) -> None:
+    ph = QuadrotorPhysics(x500)
+    with pytest.raises(ValueError, match=r"motor_commands_normalised\[0\]"):
+        ph.step(["fast", 0.5, 0.5, 0.5], DT)  # type: ignore[list-item]
+    ph.step(np.full((4, 1), 0.5), DT)  # any array shape with four entries is accepted
