@@ -15,11 +15,34 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.guidance import GUIDANCE_KINDS, GuidanceConfigError, PointMassState, Role, available_kinds, build_guidance
-from sitl_peg.guidance.baselines import ReactiveConfig, ReactivePursuit, line_of_sight
+from sitl_peg.guidance import (
+    GUIDANCE_KINDS,
+    GuidanceConfigError,
+    PointMassState,
+    Role,
+    available_kinds,
+    build_guidance,
+)
+from sitl_peg.guidance.baselines import (
+    BaselineMpcGuidance,
+    ReactiveConfig,
+    ReactivePursuit,
+    line_of_sight,
+)
 from sitl_peg.guidance.nmpc import NmpcSlsqpPlanner
-from sitl_peg.guidance.problem import GRAVITY_NED_MPS2, MpcConfig, VehicleLimits, check_plan, make_discretisation
-from sitl_peg.guidance.qp_mpc import QpMpcPlanner, QpOptions, available_qp_solvers, thrust_polytope
+from sitl_peg.guidance.problem import (
+    GRAVITY_NED_MPS2,
+    MpcConfig,
+    VehicleLimits,
+    check_plan,
+    make_discretisation,
+)
+from sitl_peg.guidance.qp_mpc import (
+    QpMpcPlanner,
+    QpOptions,
+    available_qp_solvers,
+    thrust_polytope,
+)
 from sitl_peg.guidance.socp import SocpTemplate
 
 VOL = EngagementVolume((-40.0, -40.0, -20.0), (40.0, 40.0, -1.0))
@@ -216,6 +239,7 @@ def test_nmpc_respects_the_nonconvex_thrust_bound_at_every_step_of_a_closed_loop
     g = build_guidance("nmpc_slsqp", Role.PURSUER, {"horizon_steps": 8}, None, VOL)
     p, v = np.array([-15.0, 0.0, -8.0]), np.array([0.0, 0.0, 2.5])  # descending: pulls ||u|| towards u_min
     pt, vt = np.array([10.0, 5.0, -3.0]), np.array([0.0, -2.0, 0.0])
+    assert isinstance(g, BaselineMpcGuidance)
     lim = g.limits
     solved = 0
     for i in range(25):

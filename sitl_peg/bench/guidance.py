@@ -29,7 +29,8 @@ import math
 import os
 import sys
 import time
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -121,7 +122,7 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
     try:
         from sitl_peg.guidance.cvxpy_reference import CvxpyPursuerSocp
     except ImportError:  # cvxpy is a test extra
-        CvxpyPursuerSocp = None  # type: ignore[assignment,misc]  # noqa: N806
+        CvxpyPursuerSocp = None  # type: ignore[assignment,misc]
         notes.append("cvxpy not installed: reference columns empty")
     backends = [b for b in (("clarabel",) if quick else ("clarabel", "osqp", "highs", "scs")) if b in available_qp_solvers()]
     rng = np.random.default_rng(SEED)
@@ -133,9 +134,10 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
         problems = [_problem(rng, N, cfg.dt_s, lim) for _ in range(n_ours)]
         tpl = SocpTemplate(cfg, lim, VOLUME)
         tpl.solve(*problems[0][:2], reference_ned_m=problems[0][2])  # build + first solve, not timed
-        t_ours, it_ours, f_ours, c_ours = _time_solver(
-            lambda x, u, r: tpl.solve(x, u, reference_ned_m=r, time_limit_s=1.0), problems
-        )
+        def ours(x: np.ndarray, u: np.ndarray, r: np.ndarray, tpl: SocpTemplate = tpl) -> Any:
+            return tpl.solve(x, u, reference_ned_m=r, time_limit_s=1.0)
+
+        t_ours, it_ours, f_ours, c_ours = _time_solver(ours, problems)
         row: dict[str, Any] = {"N": N}
         row["ours_ms"], row["ours_p99_ms"] = _stats_ms(t_ours)
         row["ours_cpu_ms"] = _stats_ms(c_ours)[0]
@@ -153,8 +155,11 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
         qp_medians = []
         with _quiet_native_stdout():
             for b in backends:
-                t_qp, it_qp, _, _ = _time_solver(lambda x, u, r, b=b: qp.solve(x, u, r, solver=b), problems[:n_qp])
-                med, p99 = _stats_ms(t_qp)
+                def via(x: np.ndarray, u: np.ndarray, r: np.ndarray, b: str = b, qp: QpMpcPlanner = qp) -> Any:
+                    return qp.solve(x, u, r, solver=b)
+
+                t_qp, it_qp, _, _ = _time_solver(via, problems[:n_qp])
+                med = _stats_ms(t_qp)[0]
                 row[f"qp_{b}_ms"] = med
                 if b == "osqp":
                     row["qp_osqp_it"] = _median_int(it_qp)
@@ -168,9 +173,10 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
             hover = np.tile(-GRAVITY_NED_MPS2, (cfg.n_input_nodes, 1))
             budget = 2.0 if quick else (20.0 if N <= 40 else 40.0)
             n_nm = 1 if quick else 10
-            t_nm, it_nm, f_nm, _ = _time_solver(
-                lambda x, u, r: nm.solve(x, u, r, initial_inputs=hover), problems[:n_nm], budget_s=budget
-            )
+            def nmpc(x: np.ndarray, u: np.ndarray, r: np.ndarray, nm: NmpcSlsqpPlanner = nm, hover: np.ndarray = hover) -> Any:
+                return nm.solve(x, u, r, initial_inputs=hover)
+
+            t_nm, it_nm, f_nm, _ = _time_solver(nmpc, problems[:n_nm], budget_s=budget)
             row["nmpc_ms"], row["nmpc_p99_ms"] = _stats_ms(t_nm)
             row["nmpc_it"] = _median_int(it_nm)
             row["nmpc/ours"] = row["nmpc_ms"] / row["ours_ms"]

@@ -25,14 +25,21 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
-from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.guidance.base import GuidanceDecision, PointMassState, Plan, Role, SolverStats
+from sitl_peg.guidance.base import (
+    GuidanceDecision,
+    Plan,
+    PointMassState,
+    Role,
+    SolverStats,
+)
 from sitl_peg.guidance.levelk import constant_velocity_prediction
 from sitl_peg.guidance.problem import (
     YAW_MODES,
@@ -253,7 +260,8 @@ class ReactivePursuit:
             raise GuidanceConfigError(f"law: must be one of {self.LAWS}, got {law!r}")
         if role is not Role.PURSUER:
             raise GuidanceConfigError(f"role: {law} is a pursuit law; it cannot fly the {role.value} role")
-        self.law, self.config, self.limits, self.volume, self.role, self.name = law, config, limits, volume, role, name
+        self.law, self.config, self.limits, self.volume, self.name = law, config, limits, volume, name
+        self.role: Role = role
         self._disc = make_discretisation("zoh", config.dt_s)
         self._last_yaw_rad = 0.0
         self._last_position = volume.centre_ned_m
@@ -321,12 +329,16 @@ class ReactivePursuit:
 class BaselineSolution(Protocol):
     """What a baseline planner returns (NmpcSolution, QpSolution)."""
 
-    status: str
-    ok: bool
-    states: FloatArray
-    inputs: FloatArray
-    iterations: int
-    solve_time_s: float
+    @property
+    def status(self) -> str: ...
+    @property
+    def ok(self) -> bool: ...
+    @property
+    def states(self) -> FloatArray: ...
+    @property
+    def inputs(self) -> FloatArray: ...
+    @property
+    def iterations(self) -> int: ...
 
 
 class BaselinePlanner(Protocol):
@@ -376,7 +388,8 @@ class BaselineMpcGuidance:
         if role is not Role.PURSUER:
             raise GuidanceConfigError(f"role: {kind} tracks an opponent and flies only the pursuer role, not {role.value}")
         self.kind, self.planner, self.mpc, self.options = kind, planner, mpc, options
-        self.limits, self.volume, self.role, self.name = limits, volume, role, name
+        self.limits, self.volume, self.name = limits, volume, name
+        self.role: Role = role
         self.disc = make_discretisation(mpc.discretisation, mpc.dt_s)
         self.reset()
 
@@ -435,7 +448,7 @@ class BaselineMpcGuidance:
         kind = "braking"
         own_ok = self._plausible(own)
         if own_ok and self._last_plan is not None and self._last_inputs is not None:
-            shift = int(round((t_s - self._last_plan.t0_s) / self.mpc.dt_s))
+            shift = round((t_s - self._last_plan.t0_s) / self.mpc.dt_s)
             if 0 <= shift < N:
                 U = self._last_inputs[shift:]
                 U = np.vstack([U, np.repeat(U[-1:], self._last_inputs.shape[0] - U.shape[0], axis=0)])
@@ -473,7 +486,7 @@ class BaselineMpcGuidance:
 _LIMIT_KEYS = frozenset(f.name for f in fields(VehicleLimits))
 
 
-def limits_for(airframe: "Airframe | None", thrust_margin: float, overrides: Mapping[str, Any]) -> VehicleLimits:
+def limits_for(airframe: Airframe | None, thrust_margin: float, overrides: Mapping[str, Any]) -> VehicleLimits:
     """The airframe's limits (or the defaults without one) with mission-file overrides, validated."""
     base = VehicleLimits.from_airframe(airframe, thrust_margin) if airframe is not None else VehicleLimits()
     return replace(base, **dict(overrides)) if overrides else base
@@ -494,7 +507,7 @@ def split_params(kind: str, params: Mapping[str, Any], groups: Sequence[type | f
 
 def _reactive_factory(law: str) -> Any:
     def factory(
-        role: Role, params: Mapping[str, Any], airframe: "Airframe | None", volume: EngagementVolume, name: str = ""
+        role: Role, params: Mapping[str, Any], airframe: Airframe | None, volume: EngagementVolume, name: str = ""
     ) -> ReactivePursuit:
         own, overrides = split_params(law, params, [ReactiveConfig, _LIMIT_KEYS])
         try:

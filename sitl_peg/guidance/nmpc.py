@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,8 +34,20 @@ from scipy.optimize import minimize
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import Role
-from sitl_peg.guidance.baselines import _LIMIT_KEYS, BaselineMpcGuidance, BaselineOptions, limits_for, split_params
-from sitl_peg.guidance.problem import GuidanceConfigError, MpcConfig, VehicleLimits, hover_input, make_discretisation
+from sitl_peg.guidance.baselines import (
+    _LIMIT_KEYS,
+    BaselineMpcGuidance,
+    BaselineOptions,
+    limits_for,
+    split_params,
+)
+from sitl_peg.guidance.problem import (
+    GuidanceConfigError,
+    MpcConfig,
+    VehicleLimits,
+    hover_input,
+    make_discretisation,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -151,7 +164,6 @@ class NmpcSlsqpPlanner:
         N, nu = self.N, self.nu
         nU = 3 * nu
         rows = []
-        self._lin_kind = []
         for k in range(N):
             for i in range(3):
                 for sign in (-1.0, 1.0):  # -1: hi - r + s >= 0, +1: r - lo + s >= 0
@@ -372,7 +384,7 @@ class SlsqpOptions:
 
 
 def make_nmpc_slsqp(
-    role: Role, params: Mapping[str, Any], airframe: "Airframe | None", volume: EngagementVolume, name: str = ""
+    role: Role, params: Mapping[str, Any], airframe: Airframe | None, volume: EngagementVolume, name: str = ""
 ) -> BaselineMpcGuidance:
     """``nmpc_slsqp``: keys of MpcConfig, BaselineOptions, SlsqpOptions and (overrides of) VehicleLimits."""
     mpc_p, opt_p, slsqp_p, overrides = split_params("nmpc_slsqp", params, [MpcConfig, BaselineOptions, SlsqpOptions, _LIMIT_KEYS])
