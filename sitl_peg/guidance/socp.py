@@ -236,12 +236,11 @@ class SocpTemplate:
             rr = new_row(0.0)
             At.add(rr, o_g + k, cos_t)
             At.add(rr, o_u + 3 * k + 2, 1.0)
-        lo = volume_lo = self.volume.lower + cfg.volume_margin_m
+        lo = self.volume.lower + cfg.volume_margin_m
         hi = self.volume.upper - cfg.volume_margin_m
-        # a margin wider than half the box would invert it: fall back to the centre plane
+        # a margin wider than half the box would invert it: collapse that axis to the centre plane
         centre = self.volume.centre_ned_m
-        lo = np.where(volume_lo < hi, volume_lo, centre)
-        hi = np.where(volume_lo < hi, hi, centre)
+        lo, hi = np.where(lo < hi, lo, centre), np.where(lo < hi, hi, centre)
         for k in range(N):
             for i in range(3):
                 rr = new_row(float(hi[i]))
