@@ -332,6 +332,28 @@ def test_qp_mpc_captures_a_constant_velocity_target() -> None:
     assert t_capture < 15.0
 
 
+_NMPC = build_guidance("nmpc_slsqp", Role.PURSUER, {"horizon_steps": 5}, None, VOL)
+_QP = build_guidance("qp_mpc", Role.PURSUER, {"horizon_steps": 10}, None, VOL)
+
+
+@pytest.mark.parametrize("guidance", [_NMPC, _QP], ids=["nmpc_slsqp", "qp_mpc"])
+@settings(max_examples=10, deadline=None)
+@given(p=state_p, v=state_v, pt=state_p, vt=state_v, t=st.floats(0.0, 100.0))
+def test_property_mpc_baseline_decisions_are_finite_and_inside_the_true_thrust_set(guidance, p, v, pt, vt, t) -> None:  # type: ignore[no-untyped-def]
+    """Random states, some outside the hall or above the speed limits (soft constraints) on a law with
+    memory: whatever happens, the command is finite and in the true non-convex thrust set, and an unusable
+    solve is flagged as a fallback."""
+    d = guidance.decide(t, PointMassState(p, v), [PointMassState(pt, vt)], [])
+    u0 = d.acceleration_ned_mps2 - GRAVITY_NED_MPS2
+    assert _thrust_ok(u0, LIM)
+    assert np.all(np.isfinite(d.plan.positions_ned_m)) and np.all(np.isfinite(d.plan.specific_thrust_ned_mps2))
+    assert (d.stats.fallback is None) == (not d.stats.status.startswith("fallback"))
+    if d.stats.fallback is None:
+        np.testing.assert_allclose(d.plan.positions_ned_m[0], p, atol=1e-9)
+        for u in d.plan.specific_thrust_ned_mps2:
+            assert _thrust_ok(u, LIM, tol=1e-4)
+
+
 # ------------------------------------------------------------------------------------------ CVXPY cross-check
 @pytest.mark.parametrize("discretisation", ["zoh", "foh", "trapezoidal"])
 def test_cvxpy_reference_and_native_clarabel_socp_agree(discretisation: str) -> None:
