@@ -5,8 +5,14 @@ Pursuer (Algorithm 1), decentralised for N pursuers vs one evader:
   broadcast plans); level l = 1..k: predict the evader's best response (:class:`EvaderPlanner`) to this
   pursuer's level l-1 plan together with the teammates' plans, then plan against that prediction.
 Evader (Algorithm 2), the mirror: level 0 plans against constant-velocity pursuers; level l predicts each
-pursuer's tracking response to the evader's level l-1 plan (from that pursuer's observed state), then
-re-plans against all of them.
+pursuer's tracking response to the evader's level l-1 plan (from that pursuer's observed state, without the
+pursuers' mutual keep-out), then re-plans against all of them.
+
+Measured (seeded point-mass games, see tests/test_guidance_closed_loop.py): a level-1 pursuer stays closer to
+a re-planning evader than a level-0 one. The mirror does not hold for the evader here: against level-0 and
+level-1 pursuers a level-1 evader kept a slightly *smaller* mean distance than a level-0 one over the same
+six seeded games. It assumes pursuers that know its plan and intercept it, a more pessimistic opponent than
+the ones it meets; level 0 is the better default for the evader.
 
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``. Failure is never garbage: invalid inputs
