@@ -216,6 +216,16 @@ def test_mpc_xy_vel_max_limits_the_achieved_speed() -> None:
     assert np.linalg.norm(slow.vel[:, :2], axis=1).max() < 3.3
 
 
+def test_velocity_integrator_anti_windup_bounds_the_speed_overshoot() -> None:
+    """A long tilt-saturated dash with a strong velocity I gain: the tracking anti-windup keeps the
+    integrator from charging while saturated, so the speed stays near MPC_XY_VEL_MAX (without it the
+    x500 overshoots to ~18 m/s here)."""
+    sp = TrajectorySetpoint(position_ned_m=np.array([60.0, 0.0, -10.0]))
+    f = fly("x500", lambda t: sp, 16.0, params={"MPC_XY_VEL_I_ACC": 2.0})
+    assert np.abs(f.vel[:, 0]).max() < 1.2 * _airframe("x500").max_horizontal_speed_mps
+    assert abs(f.pos[-1, 0] - 60.0) < 0.1
+
+
 def test_mpc_tiltmax_air_set_in_flight_takes_effect_at_the_next_update() -> None:
     sp = TrajectorySetpoint(position_ned_m=np.array([60.0, 0.0, -10.0]))
 
