@@ -199,7 +199,7 @@ def _levelk_timings(quick: bool, summary: dict[str, Any]) -> None:
     seeds = (1,) if quick else (1, 2, 3)
     for k in (0, 1, 2):
         for keepout in (False, True):
-            times, solves, ko_iters, levels = [], [], [], []
+            times, cpu, solves, ko_iters, levels = [], [], [], [], []
             params = {"level_k": k, "time_budget_s": 1.0, "keepout_separation_m": 3.0 if keepout else 0.0}
             for seed in seeds:
                 rng = np.random.default_rng(1000 + seed)
@@ -216,11 +216,12 @@ def _levelk_timings(quick: bool, summary: dict[str, Any]) -> None:
                     new_plans = []
                     for i, g in enumerate(pursuers):
                         mates = [plans[j] for j in range(3) if j != i and plans[j] is not None] if keepout else []
-                        t0 = time.perf_counter()
+                        c0, t0 = time.process_time(), time.perf_counter()
                         d = g.decide(t, states[i], [states[3]], mates)
-                        elapsed = time.perf_counter() - t0
+                        elapsed, elapsed_cpu = time.perf_counter() - t0, time.process_time() - c0
                         if i == 0 and step > 0:  # pursuer 0, after its first (cold) decision
                             times.append(elapsed)
+                            cpu.append(elapsed_cpu)
                             solves.append(d.stats.solves)
                             ko_iters.append(d.stats.keepout_iterations)
                             levels.append(d.stats.level_k)
@@ -235,6 +236,7 @@ def _levelk_timings(quick: bool, summary: dict[str, Any]) -> None:
             med, p99 = _stats_ms(times)
             summary[f"{key}_median_ms"] = med
             summary[f"{key}_p99_ms"] = p99
+            summary[f"{key}_cpu_median_ms"] = _stats_ms(cpu)[0]
             summary[f"{key}_solves"] = float(np.median(solves)) if solves else math.nan
             summary[f"{key}_min_level_reached"] = int(min(levels)) if levels else -1
             if keepout:
@@ -256,6 +258,7 @@ def run(quick: bool) -> BenchResult:
         summary["aim_3x_faster_than_cvxpy"] = bool(r20["cvxpy/ours"] >= 3.0)
     _levelk_timings(quick, summary)
     summary["aim_level2_decision_le_10ms"] = bool(summary["levelk_k2_free_median_ms"] <= 10.0)
+    summary["aim_level2_decision_cpu_le_10ms"] = bool(summary["levelk_k2_free_cpu_median_ms"] <= 10.0)
     notes.append("times are wall clock on a shared machine: compare within this table, not across runs")
     return BenchResult(
         area="guidance",
