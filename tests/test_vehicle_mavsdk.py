@@ -34,8 +34,15 @@ async def until(cond: Callable[[], Awaitable[bool]], timeout_s: float, what: str
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-async def sim_sleep(handle: VehicleHandle, sim_s: float) -> None:
-    await asyncio.sleep(sim_s / handle.speed_factor)
+async def sim_sleep(c: MavsdkClient, sim_s: float) -> None:
+    """Wait ``sim_s`` of the vehicle's own clock (ATTITUDE_QUATERNION stamps), robust to a loaded machine
+    running the vehicle slower than its speed factor."""
+    t0 = (await c.telemetry.attitude_quaternion()).timestamp_us
+
+    async def elapsed() -> bool:
+        return (await c.telemetry.attitude_quaternion()).timestamp_us - t0 >= sim_s * 1e6
+
+    await until(elapsed, 10.0 + 4.0 * sim_s, f"{sim_s} s of vehicle time", period_s=0.01)
 
 
 async def connected(handle: VehicleHandle) -> MavsdkClient:
@@ -96,10 +103,11 @@ def test_discovery_health_arm_takeoff_land_autodisarm(vehicle: Any) -> None:
                 await c.action.disarm()
             await c.action.land()
             await c.wait_for("landed_state", lambda s: s.name == "ON_GROUND", 30.0)
-            t_landed = time.monotonic()
+            t_landed_us = (await c.telemetry.attitude_quaternion()).timestamp_us
             await c.wait_for("armed", lambda a: not a, 30.0)
-            waited_sim_s = (time.monotonic() - t_landed) * h.speed_factor
-            assert waited_sim_s == pytest.approx(2.0, abs=1.3)  # COM_DISARM_LAND = 2 s of sim time (+1 Hz heartbeat)
+            waited_sim_s = ((await c.telemetry.attitude_quaternion()).timestamp_us - t_landed_us) * 1e-6
+            # COM_DISARM_LAND = 2 s of vehicle time; landed_state and armed both arrive at 1 Hz of sim time
+            assert waited_sim_s == pytest.approx(2.0, abs=1.1)
             assert abs((await c.position_ned())[2]) < 0.05
         finally:
             await c.close()
@@ -165,22 +173,22 @@ def test_offboard_every_setpoint_type_moves_the_vehicle(vehicle: Any) -> None:
 
             # velocity NED (0x9C7): 1.5 m/s north, level
             await off.set_velocity_ned(VelocityNedYaw(1.5, 0.0, 0.0, 90.0))
-            await sim_sleep(h, 4.0)
+            await sim_sleep(c, 4.0)
             v = await c.velocity_ned()
             assert v[0] == pytest.approx(1.5, abs=0.2) and abs(v[1]) < 0.2 and abs(v[2]) < 0.2
 
             # velocity body (0x5C7, frame BODY_NED): nose east (yaw 90), forward 1 m/s = east 1 m/s
             await off.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
-            await sim_sleep(h, 4.0)
+            await sim_sleep(c, 4.0)
             v = await c.velocity_ned()
             assert v[1] == pytest.approx(1.0, abs=0.2) and abs(v[0]) < 0.25
 
             # acceleration (0xC3F): 1 m/s^2 south from rest -> speed grows ~1 m/s per s
             await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 90.0))
-            await sim_sleep(h, 3.0)
+            await sim_sleep(c, 3.0)
             await off.set_acceleration_ned(AccelerationNed(-1.0, 0.0, 0.0))
             v0 = await c.velocity_ned()
-            await sim_sleep(h, 1.5)
+            await sim_sleep(c, 1.5)
             v1 = await c.velocity_ned()
             assert v1[0] < v0[0] - 0.6 and abs(v1[2]) < 0.5
 
@@ -195,13 +203,13 @@ def test_offboard_every_setpoint_type_moves_the_vehicle(vehicle: Any) -> None:
             # attitude + thrust (SET_ATTITUDE_TARGET mask 7): 8 deg roll held
             hover = 0.5  # x500: weight / max thrust
             await off.set_attitude(Attitude(8.0, 0.0, 0.0, hover))
-            await sim_sleep(h, 1.0)
+            await sim_sleep(c, 1.0)
             att = await c.telemetry.attitude_euler()
             assert att.roll_deg == pytest.approx(8.0, abs=1.5) and abs(att.pitch_deg) < 1.5
 
             # body rates + thrust (mask 128, q = 0): yaw at 30 deg/s
             await off.set_attitude_rate(AttitudeRate(0.0, 0.0, 30.0, hover))
-            await sim_sleep(h, 1.0)
+            await sim_sleep(c, 1.0)
             rates = await c.telemetry.attitude_angular_velocity_body()
             assert math.degrees(rates.yaw_rad_s) == pytest.approx(30.0, abs=5.0)
 
