@@ -192,17 +192,20 @@ def test_body_rate_setpoint_is_tracked() -> None:
 
 
 def test_tilt_has_priority_over_yaw() -> None:
-    """A large yaw error must not slow the tilt response (reduced attitude + yaw-last mixer)."""
+    """A large yaw error must neither slow nor distort the tilt response: the reduced attitude
+    (MC_YAW_WEIGHT) keeps the tilt path straight and the mixer gives yaw only the headroom left."""
 
-    def roll_rise_time(yaw_sp: float) -> float:
+    def roll_response(yaw_sp: float) -> tuple[float, float]:
         q_sp = euler_zyx_to_quat(0.5, 0.0, yaw_sp)
         f = fly("x500", lambda t: AttitudeSetpoint(thrust_normalised=0.55, attitude_q_wxyz=q_sp), 1.5)
         tilts = np.array([_tilt_rad(q) for q in f.q])
-        return float(f.t_s[np.argmax(tilts >= 0.9 * 0.5)])
+        return float(f.t_s[np.argmax(tilts >= 0.9 * 0.5)]), float(tilts.max())
 
-    pure = roll_rise_time(0.0)
-    with_yaw = roll_rise_time(math.radians(170.0))
-    assert with_yaw <= pure * 1.25 + DT
+    pure_rise, pure_peak = roll_response(0.0)
+    rise, peak = roll_response(math.radians(170.0))
+    assert rise <= pure_rise * 1.05 + DT  # yaw given priority in the mixer: ~1.16x slower
+    assert peak <= 0.5 + math.radians(3.0)  # full-attitude control (MC_YAW_WEIGHT=1): peak tilt ~53 deg
+    assert pure_peak <= 0.5 + math.radians(1.0)
 
 
 # ---- parameters change behaviour -----------------------------------------------------------------
