@@ -327,3 +327,41 @@ def test_attitude_target_masks() -> None:
         fields.update(bad)
         with pytest.raises(SetpointRejected):
             decode_attitude_target(SimpleNamespace(**fields))
+
+
+def test_truth_stream_carries_the_exact_simulated_state() -> None:
+    truth_port = free_udp_port()
+    v = Vehicle(VehicleConfig(AIRFRAME, api_port=free_udp_port(), local_port=0, gcs_port=0, truth_port=truth_port))
+    rx = m.MAVLink(None)
+    rx.robust_parsing = True
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", truth_port))
+            s.setblocking(False)
+            v.commander.arm(0.0)
+            v.commander.takeoff(0.0, None)
+            for _ in range(250):  # 1 s of sim time: 50 truth datagrams
+                v.step()
+            frames: list[Any] = []
+            while True:
+                try:
+                    frames += rx.parse_buffer(s.recv(65535)) or []
+                except BlockingIOError:
+                    break
+        hil = [f for f in frames if f.get_type() == "HIL_STATE_QUATERNION"]
+        lpn = [f for f in frames if f.get_type() == "LOCAL_POSITION_NED"]
+        act = [f for f in frames if f.get_type() == "ACTUATOR_OUTPUT_STATUS"]
+        assert len(hil) == pytest.approx(50, abs=1) and len(lpn) == len(hil) == len(act)
+        last, last_lp = hil[-1], lpn[-1]
+        st_ = v.physics.state
+        # the last sample was taken after the last step: it is the current state, stamped with sim time
+        assert last.time_usec == pytest.approx(v.t_s * 1e6, abs=1)
+        assert last_lp.time_boot_ms == int(v.t_s * 1000)
+        np.testing.assert_allclose([last_lp.x, last_lp.y, last_lp.z], st_.position_ned_m, atol=1e-5)
+        np.testing.assert_allclose(last.attitude_quaternion, st_.attitude_q_wxyz, atol=1e-6)
+        np.testing.assert_allclose([last.vx, last.vy, last.vz], st_.velocity_ned_mps * 100, atol=0.51)
+        assert last.alt == pytest.approx((DEFAULT_HOME.altitude_amsl_m - st_.position_ned_m[2]) * 1000, abs=1)
+        assert last.zacc == pytest.approx(-1000.0 * (9.80665 - v.physics.acceleration_ned_mps2[2]) / 9.80665, abs=60)
+        np.testing.assert_allclose(act[-1].actuator[:4], v.motors, atol=1e-6)
+    finally:
+        v.close()

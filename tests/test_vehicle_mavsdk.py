@@ -13,6 +13,7 @@ from typing import Any, Awaitable, Callable
 
 import pytest
 
+from sitl_peg.airframe import load_airframe
 from vehicle_helpers import EVADER, X500, MavsdkClient, VehicleHandle, distance, start_vehicle
 
 pytestmark = pytest.mark.slow
@@ -201,7 +202,7 @@ def test_offboard_every_setpoint_type_moves_the_vehicle(vehicle: Any) -> None:
             await until(home_ish, 40.0, "position+velocity setpoint reached")
 
             # attitude + thrust (SET_ATTITUDE_TARGET mask 7): 8 deg roll held
-            hover = 0.5  # x500: weight / max thrust
+            hover = load_airframe(X500).hover_thrust_normalised  # PX4 thrust mapping: hover thrust holds altitude
             await off.set_attitude(Attitude(8.0, 0.0, 0.0, hover))
             await sim_sleep(c, 1.0)
             att = await c.telemetry.attitude_euler()

@@ -17,6 +17,7 @@ import logging
 import math
 import struct
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any, Callable
 
 import numpy as np
@@ -164,6 +165,7 @@ class AutopilotLink:
         self._next_truth_s = 0.0
         self.fence = FenceMissionServer(home, self._apply_fence, on_log=lambda m: log.info("%s", m))
         self.commands_handled = 0
+        self._announced = (commander.armed, commander.mode)  # state the last heartbeat told the links
         self.setpoints_accepted = 0
         self._t_s = 0.0
         self._wall_s = 0.0
@@ -305,14 +307,9 @@ class AutopilotLink:
             alt += self.home.altitude_amsl_m - float(self.commander.home_position_ned_m[2])
         n, e, d = global_to_ned(self.home, lat, lon, alt)
 
-        class _Local:
-            pass
-
-        loc = _Local()
-        for name in ("type_mask", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate"):
-            setattr(loc, name, getattr(msg, name))
-        loc.x, loc.y, loc.z, loc.coordinate_frame = n, e, d, 1  # type: ignore[attr-defined]
-        return decode_position_target_local_ned(loc, st.position_ned_m, 0.0)
+        fields = {name: getattr(msg, name) for name in ("type_mask", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate")}
+        local = SimpleNamespace(x=n, y=e, z=d, coordinate_frame=1, **fields)
+        return decode_position_target_local_ned(local, st.position_ned_m, 0.0)
 
     # ------------------------------------------------------------------------------------ commands
     def _ack(self, ep: MavlinkEndpoint, msg: Any, command: int, result: int, reason: str = "") -> None:
@@ -322,10 +319,11 @@ class AutopilotLink:
 
     def _on_command(self, ep: MavlinkEndpoint, msg: Any, is_int: bool) -> None:
         self.commands_handled += 1
-        before = (self.commander.armed, self.commander.mode)
         self._run_command(ep, msg, is_int)
-        if (self.commander.armed, self.commander.mode) != before:
-            # tell every link at once instead of at the next 1 Hz heartbeat (MAVSDK reads armed/mode from it)
+        announced = (self.commander.armed, self.commander.mode)
+        if announced != self._announced:
+            # tell every link at once, right after the ack, instead of at the next 1 Hz heartbeat
+            self._announced = announced
             for lk in self.links:
                 self._queue(lk.endpoint, self._heartbeat())
 
@@ -654,6 +652,12 @@ class AutopilotLink:
         for severity, text in self.commander.drain_events():
             self.statustext(int(severity), text)
             log.info("status: %s", text)
+        announced = (self.commander.armed, self.commander.mode)
+        if announced != self._announced:
+            # failsafes and auto-disarm change state without a command: tell every link now, not at 1 Hz
+            self._announced = announced
+            for lk in self.links:
+                self._queue(lk.endpoint, self._heartbeat())
         st = None
         for lk in self.links:
             assert lk.streams is not None
