@@ -9,7 +9,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from sitl_peg.airframe import Airframe, AirframeError, load_airframe
 from sitl_peg.rotations import GRAVITY_MPS2

@@ -4,19 +4,25 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
-from hypothesis import Phase, given, settings, strategies as st
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
 
 from sitl_peg.airframe import Airframe, load_airframe
 from sitl_peg.autopilot.control import ControlCascade
 from sitl_peg.autopilot.params import ParamSpec, ParamTable, ParamType
 from sitl_peg.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
 from sitl_peg.physics import QuadrotorPhysics, RigidBodyState
-from sitl_peg.rotations import GRAVITY_MPS2, euler_zyx_to_quat, quat_to_euler_zyx, quat_to_rotation_matrix
+from sitl_peg.rotations import (
+    GRAVITY_MPS2,
+    euler_zyx_to_quat,
+    quat_to_euler_zyx,
+    quat_to_rotation_matrix,
+)
 
 MODELS = Path(__file__).resolve().parents[1] / "vehicle_models"
 DT = 1.0 / 250.0

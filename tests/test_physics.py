@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sitl_peg.airframe import Airframe, load_airframe
 from sitl_peg.physics import QuadrotorPhysics, RigidBodyState

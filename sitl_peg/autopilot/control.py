@@ -387,7 +387,7 @@ class ControlCascade:
         out = []
         for i in range(4):
             f = base[i] + ys * _MIX[i][2] * yaw
-            f = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+            f = 0.0 if f < 0.0 else (min(f, 1.0))
             out.append(math.sqrt(f))
         return out
 
@@ -440,8 +440,7 @@ class ControlCascade:
         self._cos_tilt, self._tan_tilt = math.cos(tilt), math.tan(tilt)
         self._hover = float(g("MPC_THR_HOVER"))
         self._thr_min, self._thr_max = float(g("MPC_THR_MIN")), float(g("MPC_THR_MAX"))
-        if self._thr_max < self._thr_min:
-            self._thr_max = self._thr_min  # PX4 also lets MIN win over a MAX set below it
+        self._thr_max = max(self._thr_max, self._thr_min)  # PX4 also lets MIN win over a MAX set below it
         self._xy_margin = float(g("MPC_THR_XY_MARG"))
         self._roll_p, self._pitch_p = float(g("MC_ROLL_P")), float(g("MC_PITCH_P"))
         yaw_w = float(g("MC_YAW_WEIGHT"))

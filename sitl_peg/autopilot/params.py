@@ -14,8 +14,9 @@ from __future__ import annotations
 import enum
 import math
 import struct
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Iterable
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from sitl_peg.airframe import Airframe

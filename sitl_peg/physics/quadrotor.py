@@ -26,8 +26,8 @@ through ``external_force_ned_n`` / ``external_torque_body_nm`` deterministically
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -252,9 +252,8 @@ class QuadrotorPhysics:
         landed = False
         if contact:
             pz = gz
-            if v[2] > 0.0:
-                v[2] = 0.0
-            qw, qx, qy, qz = q
+            v[2] = min(v[2], 0.0)
+            qx, qy = q[1], q[2]
             r22 = 1.0 - 2.0 * (qx * qx + qy * qy)  # cos(tilt)
             normal_n = m * fez - thrust * r22  # what the ground must push up to hold the vehicle
             if normal_n > 0.0 and v[2] >= 0.0:  # pressed onto the ground, not separating from it
