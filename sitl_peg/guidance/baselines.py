@@ -78,16 +78,28 @@ def line_of_sight(
     return r_hat, rng, omega, float(-r_hat @ v_rel)
 
 
+def clip_velocity(velocity_ned_mps: FloatArray, limits: VehicleLimits) -> FloatArray:
+    """The nearest velocity inside the speed limits: horizontal norm, climb (-z) and descent (+z)."""
+    v = np.array(velocity_ned_mps, dtype=float)
+    h = float(math.hypot(v[0], v[1]))
+    if h > limits.max_horizontal_speed_mps:
+        v[:2] *= limits.max_horizontal_speed_mps / h
+    v[2] = min(max(v[2], -limits.max_climb_speed_mps), limits.max_descent_speed_mps)
+    return v
+
+
+
+
 def pure_pursuit_acceleration(
-    own: PointMassState, target: PointMassState, max_speed_mps: float, speed_gain_per_s: float
+    own: PointMassState, target: PointMassState, limits: VehicleLimits, speed_gain_per_s: float
 ) -> FloatArray:
-    """Velocity pursuit: steer the velocity to full speed along the current line of sight."""
+    """Velocity pursuit: steer the velocity to full speed along the current line of sight (the desired
+    velocity clipped to the horizontal/climb/descent limits); on top of the target, match its velocity."""
     r_hat, rng, _, _ = line_of_sight(
         own.position_ned_m, own.velocity_ned_mps, target.position_ned_m, target.velocity_ned_mps
     )
-    if rng < 1e-9:  # on top of the target: match its velocity
-        return speed_gain_per_s * (np.asarray(target.velocity_ned_mps, float) - own.velocity_ned_mps)
-    return speed_gain_per_s * (max_speed_mps * r_hat - np.asarray(own.velocity_ned_mps, float))
+    v_des = limits.max_horizontal_speed_mps * r_hat if rng > 1e-9 else np.asarray(target.velocity_ned_mps, float)
+    return speed_gain_per_s * (clip_velocity(v_des, limits) - np.asarray(own.velocity_ned_mps, float))
 
 
 def proportional_navigation_acceleration(
@@ -161,18 +173,6 @@ def constant_velocity_plan(t0_s: float, dt_s: float, steps: int, state: PointMas
     pos = state.position_ned_m + k * state.velocity_ned_mps
     vel = np.tile(state.velocity_ned_mps, (steps + 1, 1))
     return Plan(t0_s, dt_s, pos, vel, np.tile(-_G_E3, (steps, 1)))
-
-
-def clip_velocity(velocity_ned_mps: FloatArray, limits: VehicleLimits) -> FloatArray:
-    """The nearest velocity inside the speed limits: horizontal norm, climb (-z) and descent (+z)."""
-    v = np.array(velocity_ned_mps, dtype=float)
-    h = float(math.hypot(v[0], v[1]))
-    if h > limits.max_horizontal_speed_mps:
-        v[:2] *= limits.max_horizontal_speed_mps / h
-    v[2] = min(max(v[2], -limits.max_climb_speed_mps), limits.max_descent_speed_mps)
-    return v
-
-
 
 
 def _number(name: str, value: Any, lo: float, strict: bool) -> None:
@@ -272,9 +272,7 @@ class ReactivePursuit:
         v_max = lim.max_horizontal_speed_mps
         v = np.asarray(own.velocity_ned_mps, float)
         if self.law == "pure_pursuit":
-            r_hat, rng, _, _ = line_of_sight(own.position_ned_m, v, target.position_ned_m, target.velocity_ned_mps)
-            v_des = clip_velocity(v_max * r_hat if rng > 1e-9 else np.asarray(target.velocity_ned_mps, float), lim)
-            return cfg.speed_gain_per_s * (v_des - v)
+            return pure_pursuit_acceleration(own, target, lim, cfg.speed_gain_per_s)
         a = proportional_navigation_acceleration(
             own, target, cfg.navigation_constant, v_max, cfg.speed_gain_per_s, cfg.closing_speed_floor_fraction
         )
