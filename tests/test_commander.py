@@ -4,12 +4,13 @@
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from vehicle_helpers import X500, free_udp_port
 
 from sitl_peg.airframe import load_airframe
 from sitl_peg.autopilot.commander import (
@@ -22,7 +23,6 @@ from sitl_peg.autopilot.commander import (
 )
 from sitl_peg.autopilot.setpoints import TrajectorySetpoint
 from sitl_peg.vehicle import Vehicle, VehicleConfig
-from vehicle_helpers import X500, free_udp_port
 
 AIRFRAME = load_airframe(X500)
 STEP = 1.0 / 250.0

@@ -16,15 +16,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as m
+from vehicle_helpers import X500, MavlinkClient, free_udp_port
 
 from sitl_peg.airframe import load_airframe
 from sitl_peg.autopilot.commander import FlightMode
 from sitl_peg.autopilot.params import ParamType
 from sitl_peg.link.autopilot_link import param_from_wire, param_to_wire
 from sitl_peg.link.geo import DEFAULT_HOME, ned_to_global
-from sitl_peg.link.setpoint_decode import SetpointRejected, decode_attitude_target, decode_position_target_local_ned
+from sitl_peg.link.setpoint_decode import (
+    SetpointRejected,
+    decode_attitude_target,
+    decode_position_target_local_ned,
+)
 from sitl_peg.vehicle import Vehicle, VehicleConfig
-from vehicle_helpers import X500, MavlinkClient, free_udp_port
 
 AIRFRAME = load_airframe(X500)
 

@@ -6,7 +6,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-
 from vehicle_helpers import MavlinkClient, TruthListener, start_vehicle
 
 pytestmark = pytest.mark.slow

@@ -14,10 +14,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
+from vehicle_helpers import X500, MavlinkClient, free_udp_port, start_vehicle
 
 from sitl_peg.airframe import load_airframe
 from sitl_peg.vehicle import Vehicle, VehicleConfig
-from vehicle_helpers import X500, MavlinkClient, free_udp_port, start_vehicle
 
 AIRFRAME = load_airframe(X500)
 _TX = mavlink2.MAVLink(None, srcSystem=245, srcComponent=190)

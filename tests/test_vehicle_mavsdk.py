@@ -9,12 +9,20 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from typing import Any, Awaitable, Callable
+from collections.abc import Awaitable, Callable
+from typing import Any
 
 import pytest
+from vehicle_helpers import (
+    EVADER,
+    X500,
+    MavsdkClient,
+    VehicleHandle,
+    distance,
+    start_vehicle,
+)
 
 from sitl_peg.airframe import load_airframe
-from vehicle_helpers import EVADER, X500, MavsdkClient, VehicleHandle, distance, start_vehicle
 
 pytestmark = pytest.mark.slow
 
@@ -247,7 +255,6 @@ def test_offboard_loss_failsafe_switches_to_com_obl_rc_act_mode(vehicle: Any) ->
         t_lost = time.monotonic()
         await until(lambda: _mode_is(observer, "LAND"), 15.0, "offboard-loss failsafe to LAND")
         assert (time.monotonic() - t_lost) * h.speed_factor >= 0.9  # COM_OF_LOSS_T = 1 s sim
-        texts: list[str] = []
 
         async def landed() -> bool:
             return not await observer.telemetry.in_air()

@@ -18,9 +18,10 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 X500 = REPO / "vehicle_models" / "x500.toml"
@@ -155,7 +156,7 @@ class MavsdkClient:
         self.mavsdk: Any = None
         self.system: Any = None
 
-    async def connect(self, timeout_s: float = 30.0) -> "MavsdkClient":
+    async def connect(self, timeout_s: float = 30.0) -> MavsdkClient:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.geofence import GeofenceAsync

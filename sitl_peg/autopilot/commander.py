@@ -77,7 +77,7 @@ class FlightMode(enum.Enum):
         return (main << 16) | (sub << 24)
 
     @classmethod
-    def from_main_sub(cls, main: int, sub: int) -> "FlightMode | None":
+    def from_main_sub(cls, main: int, sub: int) -> FlightMode | None:
         for mode in cls:
             if mode.value == (main, sub):
                 return mode

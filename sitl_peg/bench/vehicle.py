@@ -252,8 +252,10 @@ def run(quick: bool) -> BenchResult:
         },
         notes=[
             "CPU: psutil user+sys of each vehicle process over the window / wall time (100 % = one core).",
-            "Latency: CLOCK_MONOTONIC before the MAVSDK set_position_ned call -> when the vehicle's loop picked the "
-            "datagram up; sequence number carried in the yaw.",
+            (
+                "Latency: CLOCK_MONOTONIC before the MAVSDK set_position_ned call -> when the vehicle's loop picked the "
+                "datagram up; sequence number carried in the yaw."
+            ),
             f"Load on this machine during the run: {os.getloadavg()[0]:.1f} (1-min load average, {os.cpu_count()} CPUs).",
         ],
     )

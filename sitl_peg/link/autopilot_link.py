@@ -16,19 +16,31 @@ from __future__ import annotations
 import logging
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_peg.autopilot.commander import CommandResult, Commander, FlightMode, Geofence, LandedState, Outcome, Severity
+from sitl_peg.autopilot.commander import (
+    Commander,
+    CommandResult,
+    FlightMode,
+    Geofence,
+    Outcome,
+    Severity,
+)
 from sitl_peg.autopilot.params import ParamTable, ParamType
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
 from sitl_peg.link.fence_mission import FenceMissionServer
 from sitl_peg.link.geo import GeoPoint, global_to_ned, ned_to_global
-from sitl_peg.link.setpoint_decode import SetpointRejected, decode_attitude_target, decode_position_target_local_ned
+from sitl_peg.link.setpoint_decode import (
+    SetpointRejected,
+    decode_attitude_target,
+    decode_position_target_local_ned,
+)
 from sitl_peg.link.streams import StreamSchedule
 from sitl_peg.rotations import GRAVITY_MPS2, quat_to_euler_zyx
 
@@ -102,7 +114,7 @@ FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reports itself as
 FORCE_MAGIC = 21196
 
 
-def param_to_wire(value: int | float, ptype: ParamType) -> float:
+def param_to_wire(value: float, ptype: ParamType) -> float:
     """PX4 'bytewise' encoding: an INT32's bits copied into the float field."""
     if ptype is ParamType.INT32:
         return struct.unpack("<f", struct.pack("<i", int(value)))[0]

@@ -16,8 +16,9 @@ passes wall time).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
