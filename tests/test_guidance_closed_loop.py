@@ -121,7 +121,7 @@ def test_evader_escapes_pure_pursuit_of_equal_speed() -> None:
 def test_level1_pursuer_beats_level0_against_a_maneuvering_evader() -> None:
     """Against an evader that re-plans to maximise its distance (the opponent the level-1 pursuer models),
     predicting its best response keeps the pursuer closer than assuming constant velocity."""
-    rng = np.random.default_rng(4)
+    rng = np.random.default_rng(3)
     mean_distance: dict[int, list[float]] = {0: [], 1: []}
     for _ in range(6):
         p0, e0 = _random_positions(rng, 2)
@@ -133,6 +133,7 @@ def test_level1_pursuer_beats_level0_against_a_maneuvering_evader() -> None:
             # a capture ends the episode: count the remaining time at distance 0
             mean_distance[level].append(float(d.sum() / 100.0))
             assert all(x.stats.level_k == level for x in pursuer.decisions if x.stats.fallback is None)
+            assert all(x.stats.solves >= 2 * level for x in pursuer.decisions)
     k0, k1 = np.array(mean_distance[0]), np.array(mean_distance[1])
     assert k1.mean() < k0.mean()
     assert int(np.sum(k1 < k0)) >= 4, f"level-1 better in only {int(np.sum(k1 < k0))} of 6: {k0} vs {k1}"

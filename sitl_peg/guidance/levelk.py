@@ -1,18 +1,23 @@
 """Game-theoretic level-k guidance (thesis Algorithms 1 and 2) on the convex MPC: the ``"levelk_mpc"`` law.
 
-Pursuer (Algorithm 1), decentralised for N pursuers vs one evader:
-  level 0: predict the evader at constant velocity and plan against it (keep-out from teammates' last
-  broadcast plans); level l = 1..k: predict the evader's best response (:class:`EvaderPlanner`) to this
-  pursuer's level l-1 plan together with the teammates' plans, then plan against that prediction.
+Pursuer (Algorithm 1), decentralised for N pursuers vs one evader, keep-out from teammates' last broadcast
+plans at every level:
+  level 0: predict the evader at constant velocity and plan against it;
+  level l = 1..k: predict the evader's best response (:class:`EvaderPlanner`) to this pursuer's level l-1
+  plan together with the teammates' plans, then plan against that prediction. The algorithm needs a first
+  U_p* before any optimisation; we take the level-0 assumption, this pursuer at constant velocity, so the
+  evader predicted at level 1 is exactly what a level-0 evader does and level l best-responds to level
+  l-1 (the usual level-k hierarchy). Level k costs 2k cone programs (k >= 1), level 0 one.
 Evader (Algorithm 2), the mirror: level 0 plans against constant-velocity pursuers; level l predicts each
-pursuer's tracking response to the evader's level l-1 plan (from that pursuer's observed state, without the
-pursuers' mutual keep-out), then re-plans against all of them.
+pursuer's tracking response to the evader's level l-1 plan (level 0: the evader at constant velocity, what
+a level-0 pursuer assumes), from that pursuer's observed state and without the pursuers' mutual keep-out,
+then re-plans against all of them.
 
-Measured (seeded point-mass games, see tests/test_guidance_closed_loop.py): a level-1 pursuer stays closer to
-a re-planning evader than a level-0 one. The mirror does not hold for the evader here: against level-0 and
-level-1 pursuers a level-1 evader kept a slightly *smaller* mean distance than a level-0 one over the same
-six seeded games. It assumes pursuers that know its plan and intercept it, a more pessimistic opponent than
-the ones it meets; level 0 is the better default for the evader.
+Measured in seeded point-mass games (pursuer 8 m/s, evader 6 m/s, 10 s, 12 start pairs): a level-1
+pursuer kept a 10 % smaller mean distance to a re-planning level-0 evader than a level-0 pursuer and was
+closer in 10 of 12 games. The mirror does not hold for the evader: a level-1 evader kept a 12-17 % *smaller*
+mean distance than a level-0 one against level-0 and level-1 pursuers. Its one-shot best response exploits
+pursuer plans that the real pursuers revise every control period; level 0 is the better evader default.
 
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``. Failure is never garbage: invalid inputs
@@ -307,45 +312,54 @@ class LevelKGuidance:
         N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
         mates = self._sample_plans(teammate_plans, t_s)
         e_x0 = np.concatenate([evader.position_ned_m, evader.velocity_ned_mps])
-        e_pred = constant_velocity_prediction(evader, N, dt, self.volume)[1:]
-        # the evader's hover rollout (unclamped constant velocity) is dynamically feasible: the MM start
-        e_rollout = self.disc.propagate(e_x0, np.tile(hover_input(), (self.mpc.n_input_nodes, 1)))[1:, :3]
+        e_cv = constant_velocity_prediction(evader, N, dt, self.volume)[1:]
+        # hover rollouts (constant velocity, unclamped) are dynamically feasible: MM starts and level-0 guesses
+        hover = np.tile(hover_input(), (self.mpc.n_input_nodes, 1))
+        e_rollout = self.disc.propagate(e_x0, hover)[1:, :3]
         totals = [0, 0, 0.0]
 
-        def own_plan(reference: FloatArray) -> PlanOutcome:
-            out = own_planner.plan(
-                x0, self._last_u, reference, mates, g.keepout_separation_m, g.trust_region_m,
-                g.keepout_max_iterations, g.keepout_tolerance_m, deadline,
-            )
+        def count(out: PlanOutcome) -> PlanOutcome:
             totals[0] += out.solves
             totals[1] += out.ipm_iterations
             totals[2] += out.solve_time_s
             return out
 
-        best = own_plan(e_pred)
-        if not best.ok:
-            return best, [], 0, tuple(totals)  # type: ignore[return-value]
-        best_pred, level = e_pred, 0
+        def own_plan(reference: FloatArray) -> PlanOutcome:
+            return count(
+                own_planner.plan(
+                    x0, self._last_u, reference, mates, g.keepout_separation_m, g.trust_region_m,
+                    g.keepout_max_iterations, g.keepout_tolerance_m, deadline,
+                )
+            )
+
+        best: PlanOutcome | None = None
+        best_pred, level = e_cv, 0
+        # Algorithm 1 with U_p* initialised by the level-0 assumption (this pursuer at constant velocity):
+        # the predicted evader at level 1 is then exactly a level-0 evader, and each level best-responds to
+        # the level below.
+        p_guess = self.disc.propagate(x0, hover)[1:, :3]
         e_guess = e_rollout
         for lvl in range(1, g.level_k + 1):
             if time.perf_counter() > deadline - 2e-3:
                 break
-            pursuers = np.concatenate([best.solution.positions_ned_m[None, 1:], mates], axis=0)
-            br = opp_planner.plan(
-                e_x0, hover_input(), pursuers, e_guess, g.prediction_iterations, g.trust_region_m, g.evader_tolerance, deadline
+            pursuers = np.concatenate([p_guess[None], mates], axis=0)
+            br = count(
+                opp_planner.plan(
+                    e_x0, hover_input(), pursuers, e_guess, g.prediction_iterations, g.trust_region_m,
+                    g.evader_tolerance, deadline,
+                )
             )
-            totals[0] += br.solves
-            totals[1] += br.ipm_iterations
-            totals[2] += br.solve_time_s
             if not br.ok:
                 break
             cand = own_plan(br.solution.positions_ned_m[1:])
             if not cand.ok:
                 break
             best, best_pred, level = cand, br.solution.positions_ned_m[1:], lvl
-            e_guess = best_pred
+            p_guess, e_guess = cand.solution.positions_ned_m[1:], best_pred
+        if best is None:  # level 0 asked for, or no higher level completed
+            best, best_pred, level = own_plan(e_cv), e_cv, 0
         pred_plan = self._prediction_plan(t_s, np.asarray(evader.position_ned_m, float), best_pred)
-        return best, [pred_plan], level, tuple(totals)  # type: ignore[return-value]
+        return best, [pred_plan], level, (totals[0], totals[1], totals[2])  # type: ignore[return-value]
 
     def _decide_evader(
         self, t_s: float, x0: FloatArray, pursuers: Sequence[PointMassState], deadline: float
@@ -353,33 +367,29 @@ class LevelKGuidance:
         own_planner, opp_planner = self._own_evader, self._opp_pursuer
         assert own_planner is not None and opp_planner is not None
         N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
-        preds = np.array([constant_velocity_prediction(p, N, dt, self.volume)[1:] for p in pursuers])
         guess = self._initial_guess(t_s, x0)
         totals = [0, 0, 0.0]
 
-        def own_plan(targets: FloatArray, start: FloatArray, iterations: int) -> PlanOutcome:
-            out = own_planner.plan(
-                x0, self._last_u, targets, start, iterations, g.trust_region_m, g.evader_tolerance, deadline
-            )
+        def count(out: PlanOutcome) -> PlanOutcome:
             totals[0] += out.solves
             totals[1] += out.ipm_iterations
             totals[2] += out.solve_time_s
             return out
 
-        best = own_plan(preds, guess, g.evader_iterations if g.level_k == 0 else g.prediction_iterations)
-        if not best.ok:
-            return best, [], 0, tuple(totals)  # type: ignore[return-value]
-        best_preds, level = preds, 0
+        best: PlanOutcome | None = None
+        level = 0
+        preds = np.array([constant_velocity_prediction(p, N, dt, self.volume)[1:] for p in pursuers])
+        # Algorithm 2 with U_e* initialised by the level-0 assumption (this evader at constant velocity,
+        # clamped to the hall as the pursuers' level-0 prediction is): the predicted pursuers at level 1 are
+        # exactly level-0 pursuers.
+        e_assumed = constant_velocity_prediction(PointMassState(x0[:3], x0[3:]), N, dt, self.volume)[1:]
         for lvl in range(1, g.level_k + 1):
             if time.perf_counter() > deadline - 2e-3:
                 break
             responses = []
             for p in pursuers:
                 p_x0 = np.concatenate([p.position_ned_m, p.velocity_ned_mps])
-                out = opp_planner.plan(p_x0, hover_input(), best.solution.positions_ned_m[1:], deadline_s=deadline)
-                totals[0] += out.solves
-                totals[1] += out.ipm_iterations
-                totals[2] += out.solve_time_s
+                out = count(opp_planner.plan(p_x0, hover_input(), e_assumed, deadline_s=deadline))
                 if not out.ok:
                     break
                 responses.append(out.solution.positions_ned_m[1:])
@@ -387,14 +397,24 @@ class LevelKGuidance:
                 break
             targets = np.array(responses)
             iters = g.evader_iterations if lvl == g.level_k else g.prediction_iterations
-            cand = own_plan(targets, best.solution.positions_ned_m[1:], iters)
+            cand = count(
+                own_planner.plan(x0, self._last_u, targets, guess, iters, g.trust_region_m, g.evader_tolerance, deadline)
+            )
             if not cand.ok:
                 break
-            best, best_preds, level = cand, targets, lvl
+            best, preds_used, level = cand, targets, lvl
+            e_assumed = guess = cand.solution.positions_ned_m[1:]
+        if best is None:
+            best = count(
+                own_planner.plan(
+                    x0, self._last_u, preds, guess, g.evader_iterations, g.trust_region_m, g.evader_tolerance, deadline
+                )
+            )
+            preds_used = preds
         pred_plans = [
-            self._prediction_plan(t_s, np.asarray(p.position_ned_m, float), best_preds[j]) for j, p in enumerate(pursuers)
+            self._prediction_plan(t_s, np.asarray(p.position_ned_m, float), preds_used[j]) for j, p in enumerate(pursuers)
         ]
-        return best, pred_plans, level, tuple(totals)  # type: ignore[return-value]
+        return best, pred_plans, level, (totals[0], totals[1], totals[2])  # type: ignore[return-value]
 
     def _initial_guess(self, t_s: float, x0: FloatArray) -> FloatArray:
         """A dynamically feasible start for the evader's MM iterations: the previous inputs shifted and
