@@ -167,12 +167,14 @@ def constant_input_plan(
     return Plan(t0_s, dt_s, pos, vel, np.tile(specific_thrust_ned_mps2, (steps, 1)))
 
 
-def constant_velocity_plan(t0_s: float, dt_s: float, steps: int, state: PointMassState) -> Plan:
-    """The opponent prediction these laws implicitly make; thrust is hover (zero acceleration)."""
-    k = np.arange(steps + 1, dtype=float)[:, None] * dt_s
-    pos = state.position_ned_m + k * state.velocity_ned_mps
-    vel = np.tile(state.velocity_ned_mps, (steps + 1, 1))
-    return Plan(t0_s, dt_s, pos, vel, np.tile(-_G_E3, (steps, 1)))
+def constant_velocity_plan(
+    t0_s: float, dt_s: float, steps: int, state: PointMassState, volume: EngagementVolume
+) -> Plan:
+    """The opponent prediction these laws implicitly make, as a Plan: C1's constant-velocity prediction
+    (clamped to the volume, which the opponent cannot leave without losing); thrust is hover."""
+    pos = constant_velocity_prediction(state, steps, dt_s, volume)
+    vel = np.gradient(pos, dt_s, axis=0) if steps > 1 else np.tile(state.velocity_ned_mps, (steps + 1, 1))
+    return Plan(t0_s, dt_s, pos, np.asarray(vel, float), np.tile(-_G_E3, (steps, 1)))
 
 
 def _number(name: str, value: Any, lo: float, strict: bool) -> None:
@@ -313,7 +315,7 @@ class ReactivePursuit:
             [o.position_ned_m for o in valid], self._last_yaw_rad, cfg.fixed_yaw_rad,
         )
         self._last_yaw_rad = yaw
-        predicted = tuple(constant_velocity_plan(t0, cfg.dt_s, cfg.horizon_steps, o) for o in valid)
+        predicted = tuple(constant_velocity_plan(t0, cfg.dt_s, cfg.horizon_steps, o, self.volume) for o in valid)
         stats = SolverStats(status=status, iterations=0, solve_time_s=time.perf_counter() - start, fallback=fallback, solves=0)
         return make_decision(plan, stats, lim, yaw, predicted)
 
@@ -420,21 +422,19 @@ class BaselineMpcGuidance:
         target = _nearest(np.asarray(own.position_ned_m, float), valid)
         if target is None:
             return self._fallback(t_s, own, "no_valid_opponent", start, [])
-        pred = constant_velocity_prediction(target, N, dt, self.volume)
+        predicted = constant_velocity_plan(float(t_s), dt, N, target, self.volume)
         x0 = np.concatenate([np.asarray(own.position_ned_m, float), np.asarray(own.velocity_ned_mps, float)])
-        sol = self.planner.solve(x0, self._last_u, pred[1:])
+        sol = self.planner.solve(x0, self._last_u, predicted.positions_ned_m[1:])
         if not sol.ok:
             return self._fallback(t_s, own, sol.status, start, valid)
         U = np.array([saturate_thrust(u, self.limits) for u in sol.inputs])
         X = self.disc.propagate(x0, U)
         plan = Plan(float(t_s), dt, X[:, :3].copy(), X[:, 3:].copy(), U[:N].copy())
-        gap = float(getattr(sol, "relaxation_gap_mps2", 0.0))
+        # neither baseline relaxes the thrust set (NMPC: exact non-convex bound, QP: inner polytope), so
+        # there is no relaxation gap to report
         stats = SolverStats(
-            status=sol.status, iterations=int(sol.iterations), solve_time_s=time.perf_counter() - start,
-            relaxation_gap_mps2=gap, solves=1,
+            status=sol.status, iterations=int(sol.iterations), solve_time_s=time.perf_counter() - start, solves=1
         )
-        predicted = Plan(float(t_s), dt, pred, np.tile(np.asarray(target.velocity_ned_mps, float), (N + 1, 1)),
-                         np.tile(hover_input(), (N, 1)))
         decision = self._finish(plan, stats, [predicted], valid)
         self._last_inputs = U
         return decision
