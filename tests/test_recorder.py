@@ -465,8 +465,29 @@ def test_corruption_anywhere_never_crashes_the_reader(
     bad = tmp_path / "c.mcap"
     bad.write_bytes(bytes(data))
     report = check_log(bad)  # must not raise
+    log = FlightLog(
+        bad
+    )  # decoding skips (and counts) damaged messages instead of raising
+    for topic in log.topics():
+        log.messages(topic)
+    summarize_log(bad)
     assert (
         report.messages <= 3 * 300 + 1
     )  # /tf, pose, state per sample + the static world->ned transform
     for t in report.topics:
         assert t.messages >= 1
+
+
+def test_extract_refuses_attachment_names_escaping_the_directory(
+    tmp_path: Path,
+) -> None:
+    from mcap.writer import Writer
+
+    evil = tmp_path / "evil.mcap"
+    with open(evil, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_attachment(0, 0, "../../escaped.txt", "text/plain", b"x")
+        w.finish()
+    assert log_main(["extract", str(evil), str(tmp_path / "out")]) == 2
+    assert not (tmp_path / "escaped.txt").exists()

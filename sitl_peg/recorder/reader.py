@@ -9,7 +9,6 @@ so any log can be read without this package's schema table.
 from __future__ import annotations
 
 import json
-import struct
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -17,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from mcap.exceptions import McapError
 from mcap.records import (
     Attachment,
     Channel,
@@ -119,7 +117,7 @@ def scan(path: str | Path) -> LogScan:
             for record in reader.records:
                 _take(result, record)
                 last_good = f.tell()
-        except (McapError, struct.error, ValueError, EOFError, MemoryError) as e:
+        except Exception as e:  # noqa: BLE001  (damaged bytes can fail any record parser: stop here, keep the rest)
             result.truncated_at = last_good
             result.error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
     result.messages.sort(key=lambda m: m.log_time_ns)
@@ -144,7 +142,9 @@ def _take(result: LogScan, record: Any) -> None:
             RawMessage(record.channel_id, record.log_time, record.data)
         )
     elif isinstance(record, Schema):
-        result.schemas[record.id] = record
+        result.schemas.setdefault(
+            record.id, record
+        )  # the data-section copy wins over the summary's
     elif isinstance(record, Channel):
         result.channels.setdefault(record.id, record)
     elif isinstance(record, Metadata):
@@ -169,25 +169,39 @@ class _Decoders:
         self._pool = descriptor_pool.DescriptorPool()
         self._added: set[str] = set()
         self._classes: dict[int, Any] = {}
+        self.errors: dict[int, str] = {}  # schema id -> why it cannot be used
         for sid, schema in schemas.items():
             if schema.encoding != "protobuf":
+                self.errors[sid] = (
+                    f"schema {schema.name!r} has encoding {schema.encoding!r}, not protobuf"
+                )
                 continue
-            fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
-            for fdp in fds.file:
-                if fdp.name not in self._added:
-                    self._pool.Add(fdp)
-                    self._added.add(fdp.name)
-            self._classes[sid] = message_factory.GetMessageClass(
-                self._pool.FindMessageTypeByName(schema.name)
-            )
+            try:
+                fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+                for fdp in fds.file:
+                    if fdp.name not in self._added:
+                        self._pool.Add(fdp)
+                        self._added.add(fdp.name)
+                self._classes[sid] = message_factory.GetMessageClass(
+                    self._pool.FindMessageTypeByName(schema.name)
+                )
+            except Exception as e:  # noqa: BLE001  (a damaged schema record: its topics become undecodable)
+                self.errors[sid] = (
+                    f"schema {schema.name!r} is unreadable: {type(e).__name__}: {e}"
+                )
 
     def decode(self, schema_id: int, data: bytes) -> Any:
         cls = self._classes.get(schema_id)
         if cls is None:
             raise LogReadError(
-                f"schema id {schema_id} is not a protobuf schema in this log"
+                self.errors.get(schema_id, f"schema id {schema_id} is not in this log")
             )
-        return cls.FromString(data)
+        try:
+            return cls.FromString(data)
+        except Exception as e:  # noqa: BLE001  (protobuf DecodeError on damaged bytes)
+            raise LogReadError(
+                f"undecodable {cls.DESCRIPTOR.full_name} message: {e}"
+            ) from None
 
 
 class FlightLog:
@@ -211,6 +225,9 @@ class FlightLog:
             if ch is not None:
                 self._by_topic[ch.topic].append(m)
         self._cache: dict[str, list[tuple[float, Any]]] = {}
+        self.undecodable: dict[
+            str, int
+        ] = {}  # topic -> messages skipped because they could not be decoded
 
     @property
     def run_info(self) -> dict[str, str]:
@@ -245,26 +262,38 @@ class FlightLog:
         return (log_time_ns - self.wall_epoch_ns) * 1e-9
 
     def messages(self, topic: str) -> list[tuple[float, Any]]:
+        """Decoded messages of ``topic`` in time order; damaged ones are skipped and counted in
+        :attr:`undecodable`."""
         cached = self._cache.get(topic)
         if cached is not None:
             return cached
         out = []
         for m in self._by_topic.get(topic, []):
             ch = self.scan.channels[m.channel_id]
-            out.append(
-                (self.t_s(m.log_time_ns), self._decoders.decode(ch.schema_id, m.data))
-            )
+            try:
+                out.append(
+                    (
+                        self.t_s(m.log_time_ns),
+                        self._decoders.decode(ch.schema_id, m.data),
+                    )
+                )
+            except LogReadError:
+                self.undecodable[topic] = self.undecodable.get(topic, 0) + 1
         self._cache[topic] = out
         return out
 
     def iter_all(self) -> Iterator[tuple[str, float, Any]]:
+        """Every decodable message as (topic, t_s, message), in time order."""
         for m in self.scan.messages:
             ch = self.scan.channels[m.channel_id]
-            yield (
-                ch.topic,
-                self.t_s(m.log_time_ns),
-                self._decoders.decode(ch.schema_id, m.data),
-            )
+            try:
+                yield (
+                    ch.topic,
+                    self.t_s(m.log_time_ns),
+                    self._decoders.decode(ch.schema_id, m.data),
+                )
+            except LogReadError:
+                continue
 
 
 def extract_run_files(path: str | Path, out_dir: str | Path) -> list[Path]:
