@@ -260,3 +260,18 @@ def test_property_evader_decisions_are_always_sane(own_p, own_v, opps) -> None: 
     _assert_sane(d, _EVADER)
     if d.stats.fallback is None:
         assert len(d.predicted_opponents) == len(opps)
+
+
+def test_guidance_survives_pickling_with_its_memory() -> None:
+    """A spawn-started worker receives the guidance by pickle: the copy must carry the memory and decide the
+    same (the native solver is rebuilt from the assembled data)."""
+    import pickle
+
+    g = _pursuer(level_k=1)
+    own, opp = _state([0, 0, -5]), _state([5, 0, -5], [0, 1, 0])
+    g.decide(0.0, own, [opp], [])
+    copy = pickle.loads(pickle.dumps(g))
+    a = g.decide(0.1, own, [opp], [])
+    b = copy.decide(0.1, own, [opp], [])
+    np.testing.assert_allclose(a.acceleration_ned_mps2, b.acceleration_ned_mps2, atol=1e-8)
+    np.testing.assert_allclose(a.plan.positions_ned_m, b.plan.positions_ned_m, atol=1e-8)

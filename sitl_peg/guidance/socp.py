@@ -294,17 +294,16 @@ class SocpTemplate:
         n_nonneg = row - n_zero
 
         # second-order cones
-        cones: list[object] = [clarabel.ZeroConeT(n_zero), clarabel.NonnegativeConeT(n_nonneg)]
         for k in range(nu):
             At.add(new_row(0.0), o_g + k, -1.0)
             for i in range(3):
                 At.add(new_row(0.0), o_u + 3 * k + i, -1.0)
-            cones.append(clarabel.SecondOrderConeT(4))
         for k in range(N):
             At.add(new_row(lim.max_horizontal_speed_mps), o_ss + k, -1.0)
             for i in range(2):
                 At.add(new_row(0.0), 6 * (k + 1) + 3 + i, -1.0)
-            cones.append(clarabel.SecondOrderConeT(3))
+        # (kind, dimension) in row order; the clarabel cone objects are made from it when the solver is built
+        self._cone_spec = [("zero", n_zero), ("nonneg", n_nonneg)] + [("soc", 4)] * nu + [("soc", 3)] * N
 
         self.n_con = row
         self._A, pos = At.to_csc((row, n))
@@ -312,7 +311,17 @@ class SocpTemplate:
         self._ep_data = pos[self._ep_entries] if self.n_targets else np.zeros((0, N, 3), dtype=np.int64)
         self._A_data = self._A.data.copy()
         self._b0 = np.asarray(b0, dtype=float)
-        self._cones = cones
+
+    def _make_cones(self) -> list[object]:
+        make = {"zero": clarabel.ZeroConeT, "nonneg": clarabel.NonnegativeConeT, "soc": clarabel.SecondOrderConeT}
+        return [make[kind](dim) for kind, dim in self._cone_spec]
+
+    def __getstate__(self) -> dict[str, object]:
+        """Picklable (e.g. for a spawn-started worker): the native solver is dropped and rebuilt on the next
+        solve from the assembled data, so the copy gives the same answers."""
+        state = self.__dict__.copy()
+        state["_solver"] = None
+        return state
 
     # ------------------------------------------------------------------ solving
     def _settings(self, time_limit_s: float, refine: bool = False) -> clarabel.DefaultSettings:
@@ -390,7 +399,7 @@ class SocpTemplate:
         if self._solver is None:
             A = self._A.copy()
             A.data = A_data.copy()
-            self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._cones, self._settings(budget))
+            self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._make_cones(), self._settings(budget))
         else:
             self._solver.update(q=q, b=b, A=A_data)
             self._solver.update(settings=self._settings(budget))
