@@ -14,7 +14,7 @@ from sitl_peg.recorder.reader import FlightLog
 from sitl_peg.recorder.synthetic import run_synthetic_match
 from sitl_peg.replay.cli import main as replay_main
 from sitl_peg.replay.convert import convert_log
-from sitl_peg.replay.screenshot import rerun_executable, screenshot, vulkan_available
+from sitl_peg.replay.screenshot import rerun_executable, vulkan_available
 
 RERUN = rerun_executable()
 
@@ -151,10 +151,21 @@ def test_raw_mcap_opens_in_rerun_natively(log_1v1: Path, tmp_path: Path) -> None
     not vulkan_available(),
     reason="no Vulkan driver: apt-get install mesa-vulkan-drivers libvulkan1",
 )
-def test_headless_screenshot_shows_the_scene(rrd_1v1: Path, tmp_path: Path) -> None:
+def test_headless_screenshot_shows_the_scene(log_1v1: Path, tmp_path: Path) -> None:
     png = tmp_path / "shot.png"
-    reports = screenshot(rrd_1v1, png, at_s=6.0)
-    assert reports == []
+    # `sitl-peg replay --screenshot` exits 0 only if no view reported an error
+    rc = replay_main(
+        [
+            str(log_1v1),
+            "--save",
+            str(tmp_path / "s.rrd"),
+            "--screenshot",
+            str(png),
+            "--at",
+            "6",
+        ]
+    )
+    assert rc == 0
     from PIL import Image  # pillow comes with rerun-sdk
 
     img = np.asarray(Image.open(png).convert("RGB"))

@@ -1,5 +1,7 @@
-"""``sitl-peg replay FILE.mcap [--save OUT.rrd] [--no-open]``: convert a flight log to a Rerun recording with the
-built-in layout and open it in the viewer (``--save`` alone converts without opening a window)."""
+"""``sitl-peg replay FILE.mcap [--save OUT.rrd] [--no-open] [--screenshot PNG [--at S]]``: convert a flight log
+to a Rerun recording with the built-in layout and open it in the viewer (``--save`` alone converts without
+opening a window; ``--screenshot`` renders the layout at sim time S with a headless viewer, which needs a Vulkan
+driver such as mesa-vulkan-drivers)."""
 
 from __future__ import annotations
 
@@ -23,6 +25,17 @@ def main(argv: list[str]) -> int:
         "--no-open",
         action="store_true",
         help="convert (next to FILE unless --save) but do not open",
+    )
+    parser.add_argument(
+        "--screenshot",
+        metavar="PNG",
+        help="save a headless screenshot of the layout (implies --no-open)",
+    )
+    parser.add_argument(
+        "--at",
+        type=float,
+        metavar="S",
+        help="sim time of the screenshot (default: mid-flight)",
     )
     try:
         args = parser.parse_args(argv)
@@ -52,6 +65,21 @@ def main(argv: list[str]) -> int:
         f"wrote {stats.rrd_path}: {stats.sim_duration_s:.1f} s of flight, {len(stats.vehicles)} vehicles, "
         f"{stats.messages} messages in {stats.seconds:.2f} s{damaged}"
     )
+    if args.screenshot:
+        from sitl_peg.replay.screenshot import screenshot, vulkan_available
+
+        if not vulkan_available():
+            print(
+                "sitl-peg replay: --screenshot needs a Vulkan driver (e.g. apt-get install mesa-vulkan-drivers libvulkan1)",
+                file=sys.stderr,
+            )
+            return 1
+        at = args.at if args.at is not None else stats.t0_s + 0.5 * stats.sim_duration_s
+        reports = screenshot(stats.rrd_path, args.screenshot, at_s=at)
+        print(f"screenshot at {at:.1f} s: {args.screenshot}")
+        for r in reports:
+            print(f"view report: {r}", file=sys.stderr)
+        return 0 if not reports else 1
     if args.save or args.no_open:
         print(f"open it with: rerun {stats.rrd_path}")
         return 0

@@ -25,6 +25,7 @@ class ConvertStats:
     rrd_path: Path
     messages: int
     sim_duration_s: float
+    t0_s: float  # sim time of the first message
     seconds: float  # wall time of the conversion
     vehicles: tuple[str, ...]
     intact_source: bool
@@ -239,5 +240,11 @@ def convert_log(
         log.t_s(msgs[-1].log_time_ns) - log.t_s(msgs[0].log_time_ns) if msgs else 0.0
     )
     return ConvertStats(
-        out, used, duration, time.perf_counter() - t0, tuple(vehicles), log.scan.intact
+        rrd_path=out,
+        messages=used,
+        sim_duration_s=duration,
+        t0_s=log.t_s(msgs[0].log_time_ns) if msgs else 0.0,
+        seconds=time.perf_counter() - t0,
+        vehicles=tuple(vehicles),
+        intact_source=log.scan.intact,
     )

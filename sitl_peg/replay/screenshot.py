@@ -8,6 +8,7 @@ the reason.
 from __future__ import annotations
 
 import glob
+import os
 import shutil
 import socket
 import time
@@ -57,12 +58,20 @@ def screenshot(
     Returns the text of every view report (errors/warnings the views show; empty when all views draw)."""
     from rerun.experimental import ViewerClient
 
-    viewer = ViewerClient.spawn(
-        headless=True,
-        port=_free_port(),
-        hide_welcome_screen=True,
-        executable_path=rerun_executable(),
-    )
+    previous = os.environ.get("RUST_LOG")
+    os.environ["RUST_LOG"] = (
+        previous or "warn"
+    )  # the viewer inherits it: no INFO chatter on our stderr
+    try:
+        viewer = ViewerClient.spawn(
+            headless=True,
+            port=_free_port(),
+            hide_welcome_screen=True,
+            executable_path=rerun_executable(),
+        )
+    finally:
+        if previous is None:
+            del os.environ["RUST_LOG"]
     try:
         viewer.open(str(Path(rrd_path).resolve()))
         time.sleep(
