@@ -109,6 +109,8 @@ class Vehicle:
         for name, value in cfg.params.items():
             if name not in self.params:
                 raise ValueError(f"--param {name}: unknown parameter")
+            if name == "MAV_SYS_ID" and value != cfg.system_id:
+                raise ValueError(f"--param MAV_SYS_ID={value:g}: the system id is --instance + 1 = {cfg.system_id}")
             try:
                 self.params.set(name, value)
             except ValueError as exc:

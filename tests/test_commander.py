@@ -269,3 +269,28 @@ def test_battery_discharges_at_the_hover_current(v: Vehicle) -> None:
     assert used == pytest.approx(AIRFRAME.battery_hover_current_a * 60.0 / 3.6, rel=0.05)
     assert bat.voltage_v < v0
     assert 0.0 < bat.remaining < 1.0
+
+
+@pytest.mark.parametrize(("action", "mode"), [(1, FlightMode.HOLD), (3, FlightMode.LAND), (2, FlightMode.RETURN_TO_LAUNCH)])
+def test_datalink_loss_applies_nav_dll_act_after_com_dl_loss_t(action: int, mode: FlightMode) -> None:
+    v = make_vehicle(NAV_DLL_ACT=action, COM_DL_LOSS_T=5.0, COM_OF_LOSS_T=60.0)
+    try:
+        c = v.commander
+        c.gcs_heartbeat(v.t_s)
+        takeoff(v)
+        sp = TrajectorySetpoint(position_ned_m=np.array([0.0, 0.0, -3.0]))
+        c.offboard_setpoint(sp, v.t_s)
+        assert c.set_mode(FlightMode.OFFBOARD, v.t_s).ok
+        t_last = v.t_s
+        c.gcs_heartbeat(t_last)
+        t = run(v, 10.0, each=feed(sp), until=lambda x: x.commander.mode != FlightMode.OFFBOARD)
+        assert (t - STEP) - t_last == pytest.approx(5.0, abs=1.5 * STEP)
+        assert c.mode == mode and c.failsafe_active
+    finally:
+        v.close()
+
+
+def test_datalink_loss_is_off_by_default_and_needs_a_gcs_first(v: Vehicle) -> None:
+    takeoff(v)
+    run(v, 12.0)  # no GCS ever seen, NAV_DLL_ACT = 0
+    assert v.commander.mode == FlightMode.HOLD and not v.commander.failsafe_active

@@ -12,6 +12,8 @@ Failsafe choices (documented where PX4 needs a pilot):
   mode-fallback chain; with no RC that ends in a loiter or RC-loss action). 3 Return, 4 Land, 5 Hold,
   6 Terminate (motors off), 7 Disarm.
 * geofence breach -> GF_ACTION: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land.
+* data-link loss (no GCS HEARTBEAT for COM_DL_LOSS_T, once one was seen) -> NAV_DLL_ACT: 0 off, 1 Hold,
+  2 Return, 3 Land, 5 Terminate, 6 Lockdown (motors off).
 * auto-disarm COM_DISARM_LAND s after a landing is detected, COM_DISARM_PRFLT s after arming without
   taking off (either disabled when <= 0).
 """
@@ -319,6 +321,8 @@ class Commander:
         self._still_since_s: float | None = None
         self._next_fence_check_s = 0.0
         self._battery_warned = 0  # 0 none, 1 low, 2 critical
+        self._gcs_seen_s: float | None = None
+        self._datalink_lost = False
         self.failsafe_active = False
         self.last_yaw_rad = 0.0
         self.last_position_ned_m = np.array(self.home_position_ned_m, dtype=float)
@@ -451,6 +455,40 @@ class Commander:
         self._emit(Severity.EMERGENCY, f"Flight termination: {reason}")
         self.disarm(t_s, force=True, reason=f"terminated: {reason}")
 
+    def gcs_heartbeat(self, t_s: float) -> None:
+        """A ground station's HEARTBEAT arrived (feeds the NAV_DLL_ACT datalink-loss failsafe)."""
+        self._gcs_seen_s = t_s
+        if self._datalink_lost:
+            self._datalink_lost = False
+            self._emit(Severity.INFO, "Data link regained")
+
+    def _check_datalink_loss(self, t_s: float) -> None:
+        """PX4: no GCS heartbeat for COM_DL_LOSS_T -> NAV_DLL_ACT (0 off, 1 Hold, 2 Return, 3 Land, 5 Terminate,
+        6 Lockdown = motors off). Only once a GCS has been seen, as PX4 does."""
+        action = int(self._p("NAV_DLL_ACT"))
+        if action == 0 or self._gcs_seen_s is None or self._datalink_lost:
+            return
+        if t_s - self._gcs_seen_s <= self._p("COM_DL_LOSS_T"):
+            return
+        self._datalink_lost = True
+        why = "data link lost"
+        self._emit(Severity.CRITICAL, f"Failsafe: {why}")
+        if action == 1:
+            self._enter(FlightMode.HOLD)
+        elif action == 2 and self._in_air:
+            self._enter(FlightMode.RETURN_TO_LAUNCH)
+        elif action == 3:
+            self._enter(FlightMode.LAND)
+        elif action == 5:
+            self.terminate(t_s, why)
+            self._enter(FlightMode.HOLD)
+        elif action == 6:
+            self.disarm(t_s, force=True, reason=f"failsafe: {why}")
+            self._enter(FlightMode.HOLD)
+        else:
+            self._enter(FlightMode.HOLD)
+        self.failsafe_active = True
+
     def offboard_setpoint(self, setpoint: Setpoint, t_s: float) -> None:
         """A valid offboard setpoint arrived (in any mode: PX4 needs the stream before OFFBOARD)."""
         self._offboard.setpoint = setpoint
@@ -533,6 +571,8 @@ class Commander:
             self._auto_disarm(t_s)
         if self.armed:
             self._check_offboard_loss(t_s)
+        if self.armed:
+            self._check_datalink_loss(t_s)
         if t_s >= self._next_fence_check_s:
             self._next_fence_check_s = t_s + 0.02
             self._check_geofence(t_s)

@@ -282,7 +282,10 @@ class AutopilotLink:
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:  # a request: answer with our (sim) clock in ns, PX4 style
                 self._queue(ep, M.MAVLink_timesync_message(int(self._t_s * 1e9), msg.ts1))
-        # every other valid message (GCS HEARTBEAT, ...) needs no action
+        elif kind == "HEARTBEAT":
+            if msg.type == M.MAV_TYPE_GCS:
+                self.commander.gcs_heartbeat(self._t_s)
+        # every other valid message needs no action
 
     # ----------------------------------------------------------------------------------- setpoints
     def _on_setpoint(self, msg: Any, kind: str) -> None:
