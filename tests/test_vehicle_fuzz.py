@@ -195,3 +195,26 @@ def test_live_vehicle_survives_a_junk_burst_and_keeps_answering(tmp_path: Any) -
     # 2250 datagrams were corrupt/truncated/unknown by construction; random ones may also count
     assert rej["bad_data"] + rej["unknown_message"] + rej["truncated"] >= 0.9 * 2250
     assert rej["truncated"] > 0 and rej["unknown_message"] > 0
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--model", "vehicle_models/nope.toml"], "nope.toml"),
+        (["--model", str(X500), "--param", "NO_SUCH=1"], "NO_SUCH"),
+        (["--model", str(X500), "--param", "MIS_TAKEOFF_ALT=-5"], "MIS_TAKEOFF_ALT"),
+        (["--model", str(X500), "--speed-factor", "0"], "speed_factor"),
+        (["--model", str(X500), "--start-ned", "1,2"], "--start-ned"),
+        (["--model", str(X500), "--instance", "300"], "instance"),
+        (["--model", str(X500), "--home-lat", "nan"], "latitude"),
+    ],
+)
+def test_vehicle_cli_rejects_bad_arguments_with_a_named_problem(args: list[str], needle: str, capsys: Any) -> None:
+    from sitl_peg.vehicle import main
+
+    try:
+        rc = main([*args, "--api-port", str(free_udp_port()), "--local-port", "0", "--gcs-port", "0"])
+    except SystemExit as exc:  # argparse errors
+        rc = int(exc.code or 0)
+    assert rc == 2
+    assert needle in capsys.readouterr().err
