@@ -324,11 +324,11 @@ class LevelKGuidance:
             totals[2] += out.solve_time_s
             return out
 
-        def own_plan(reference: FloatArray) -> PlanOutcome:
+        def own_plan(reference: FloatArray, until: float = deadline) -> PlanOutcome:
             return count(
                 own_planner.plan(
                     x0, self._last_u, reference, mates, g.keepout_separation_m, g.trust_region_m,
-                    g.keepout_max_iterations, g.keepout_tolerance_m, deadline,
+                    g.keepout_max_iterations, g.keepout_tolerance_m, until,
                 )
             )
 
@@ -356,8 +356,8 @@ class LevelKGuidance:
                 break
             best, best_pred, level = cand, br.solution.positions_ned_m[1:], lvl
             p_guess, e_guess = cand.solution.positions_ned_m[1:], best_pred
-        if best is None:  # level 0 asked for, or no higher level completed
-            best, best_pred, level = own_plan(e_cv), e_cv, 0
+        if best is None:  # level 0 asked for, or no higher level completed in the budget
+            best, best_pred, level = own_plan(e_cv, self._rescue_deadline(deadline)), e_cv, 0
         pred_plan = self._prediction_plan(t_s, np.asarray(evader.position_ned_m, float), best_pred)
         return best, [pred_plan], level, (totals[0], totals[1], totals[2])  # type: ignore[return-value]
 
@@ -404,10 +404,11 @@ class LevelKGuidance:
                 break
             best, preds_used, level = cand, targets, lvl
             e_assumed = guess = cand.solution.positions_ned_m[1:]
-        if best is None:
+        if best is None:  # level 0 asked for, or no higher level completed in the budget
             best = count(
                 own_planner.plan(
-                    x0, self._last_u, preds, guess, g.evader_iterations, g.trust_region_m, g.evader_tolerance, deadline
+                    x0, self._last_u, preds, guess, g.evader_iterations, g.trust_region_m, g.evader_tolerance,
+                    self._rescue_deadline(deadline),
                 )
             )
             preds_used = preds
@@ -415,6 +416,11 @@ class LevelKGuidance:
             self._prediction_plan(t_s, np.asarray(p.position_ned_m, float), preds_used[j]) for j, p in enumerate(pursuers)
         ]
         return best, pred_plans, level, (totals[0], totals[1], totals[2])  # type: ignore[return-value]
+
+    def _rescue_deadline(self, deadline: float) -> float:
+        """The level-0 plan is the last resort before a fallback: if higher levels used up the budget it still
+        gets a quarter of the budget (a short overrun beats flying a stale plan)."""
+        return max(deadline, time.perf_counter() + 0.25 * self.mpc.time_budget_s)
 
     def _initial_guess(self, t_s: float, x0: FloatArray) -> FloatArray:
         """A dynamically feasible start for the evader's MM iterations: the previous inputs shifted and
