@@ -127,34 +127,19 @@ def send_log(log: FlightLog, rec: rr.RecordingStream) -> int:
             used += len(solver)
     states = log.messages("/game/state")
     if states:
-        t = np.array([s[0] for s in states])
-        for p in pursuers:
-            d = np.array(
+        distances = {
+            p: np.array(
                 [
                     next((x.distance_m for x in m.distances if x.pursuer == p), np.nan)
                     for _, m in states
                 ]
             )
-            L.send_scalars(rec, f"plots/distance/{p}", t, d)
-        for side in ("pursuer", "evader"):
-            L.send_scalars(
-                rec,
-                f"plots/points/{side}",
-                t,
-                np.array([getattr(m, f"{side}_time_points") for _, m in states]),
-            )
-            L.send_scalars(
-                rec,
-                f"plots/score/{side}_games",
-                t,
-                np.array([getattr(m, f"{side}_game_points") for _, m in states]),
-            )
-            L.send_scalars(
-                rec,
-                f"plots/score/{side}_sets",
-                t,
-                np.array([getattr(m, f"{side}_sets") for _, m in states]),
-            )
+            for p in pursuers
+        }
+        score = {
+            f: np.array([getattr(m, f) for _, m in states]) for f in L.SCORE_SERIES
+        }
+        L.send_game(rec, np.array([s[0] for s in states]), distances, score)
         used += len(states)
     _send_markers(log, rec, pursuers)
     events = log.messages("/events")

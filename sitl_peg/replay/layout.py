@@ -15,7 +15,7 @@ y east, z down):
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import rerun as rr
@@ -235,19 +235,50 @@ def send_points_accumulated(
     t_s: np.ndarray,
     points: np.ndarray,
     labels: Sequence[str],
+    n_before: int = 0,
 ) -> None:
-    """Row i shows points 0..i (markers that stay once they happened)."""
+    """Markers that stay once they happened: ``points``/``labels`` hold every marker so far, the last
+    ``len(t_s)`` of them new (at ``t_s``); row i shows markers ``0 .. n_before + i``."""
     n = len(t_s)
     if n == 0:
         return
-    idx = np.concatenate([np.arange(i + 1) for i in range(n)])
+    if len(points) != n_before + n or len(labels) != n_before + n:
+        raise ValueError(
+            f"{entity}: expected {n_before + n} markers, got {len(points)} points, {len(labels)} labels"
+        )
+    idx = np.concatenate([np.arange(n_before + i + 1) for i in range(n)])
     rec.send_columns(
         entity,
         times(t_s),
         rr.Points3D.columns(
-            positions=np.asarray(points)[idx], labels=[labels[i] for i in idx]
-        ).partition(lengths=list(range(1, n + 1))),
+            positions=np.asarray(points, dtype=float).reshape(-1, 3)[idx],
+            labels=[labels[i] for i in idx],
+        ).partition(lengths=[n_before + i + 1 for i in range(n)]),
     )
+
+
+# GameState field (== writer.scoreboard_fields key) -> the plot entity that shows it
+SCORE_SERIES = {
+    "pursuer_time_points": "plots/points/pursuer",
+    "evader_time_points": "plots/points/evader",
+    "pursuer_game_points": "plots/score/pursuer_games",
+    "evader_game_points": "plots/score/evader_games",
+    "pursuer_sets": "plots/score/pursuer_sets",
+    "evader_sets": "plots/score/evader_sets",
+}
+
+
+def send_game(
+    rec: rr.RecordingStream,
+    t_s: np.ndarray,
+    distances_m: Mapping[str, np.ndarray],
+    score: Mapping[str, np.ndarray],
+) -> None:
+    """Distance per pursuer and the score series (keys of :data:`SCORE_SERIES`), one value per time."""
+    for pursuer, d in distances_m.items():
+        send_scalars(rec, f"plots/distance/{pursuer}", t_s, d)
+    for field, entity in SCORE_SERIES.items():
+        send_scalars(rec, entity, t_s, score[field])
 
 
 def send_scalars(

@@ -21,6 +21,7 @@ import rerun as rr
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import GuidanceDecision
+from sitl_peg.recorder.writer import scoreboard_fields
 from sitl_peg.replay import layout as L
 from sitl_peg.replay.convert import APPLICATION_ID
 
@@ -200,7 +201,7 @@ class RerunLiveView:
         self, t_s: float, snapshot: Mapping[str, Any], distances_m: Mapping[str, float]
     ) -> None:
         d = {str(k).partition("->")[0]: float(v) for k, v in distances_m.items()}
-        self._game.append((t_s, d, snapshot))
+        self._game.append((t_s, d, scoreboard_fields(snapshot)))
         self._maybe_send()
 
     def score_event(
@@ -217,12 +218,6 @@ class RerunLiveView:
                 (self._last_pos[self.evaders[0]], f"capture {t_s:.1f} s")
             )
             self._marker_times["world/captures"].append(t_s)
-
-    def score_events(self, events: Any) -> None:
-        for ev in events:
-            self.score_event(
-                ev.t_s, ev.kind, ev.side, ev.detail, getattr(ev, "vehicle", None)
-            )
 
     def breach(self, t_s: float, vehicle: str, depth_m: float, action: str) -> None:
         if vehicle in self._last_pos:
@@ -293,60 +288,25 @@ class RerunLiveView:
             )
         if self._game:
             t = np.array([g[0] for g in self._game])
-            for p in self.pursuers:
-                L.send_scalars(
-                    rec,
-                    f"plots/distance/{p}",
-                    t,
-                    np.array([g[1].get(p, np.nan) for g in self._game]),
-                )
-            for side in ("pursuer", "evader"):
-                L.send_scalars(
-                    rec,
-                    f"plots/points/{side}",
-                    t,
-                    np.array(
-                        [(g[2].get("points") or {}).get(side, 0) for g in self._game]
-                    ),
-                )
-                L.send_scalars(
-                    rec,
-                    f"plots/score/{side}_games",
-                    t,
-                    np.array(
-                        [(g[2].get("games") or {}).get(side, 0) for g in self._game]
-                    ),
-                )
-                L.send_scalars(
-                    rec,
-                    f"plots/score/{side}_sets",
-                    t,
-                    np.array(
-                        [(g[2].get("sets") or {}).get(side, 0) for g in self._game]
-                    ),
-                )
+            distances = {
+                p: np.array([g[1].get(p, np.nan) for g in self._game])
+                for p in self.pursuers
+            }
+            score = {f: np.array([g[2][f] for g in self._game]) for f in L.SCORE_SERIES}
+            L.send_game(rec, t, distances, score)
         for entity, markers in (
             ("world/captures", self._captures),
             ("world/breaches", self._breaches),
         ):
-            times = self._marker_times[entity]
-            if times:  # each new marker row shows every marker so far
-                n_old = len(markers) - len(times)
-                rows = [
-                    [m for m, _ in markers[: n_old + i + 1]] for i in range(len(times))
-                ]
-                labels = [
-                    [lab for _, lab in markers[: n_old + i + 1]]
-                    for i in range(len(times))
-                ]
-                rec.send_columns(
-                    entity,
-                    L.times(np.array(times)),
-                    rr.Points3D.columns(
-                        positions=np.vstack([np.vstack(r) for r in rows]),
-                        labels=[x for lab in labels for x in lab],
-                    ).partition(lengths=[len(r) for r in rows]),
-                )
+            new_times = self._marker_times[entity]
+            L.send_points_accumulated(
+                rec,
+                entity,
+                np.array(new_times),
+                np.array([m for m, _ in markers]),
+                [lab for _, lab in markers],
+                n_before=len(markers) - len(new_times),
+            )
         if self._text:
             L.send_text(
                 rec,
