@@ -21,17 +21,9 @@ import rerun as rr
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import GuidanceDecision
-from sitl_peg.recorder.writer import scoreboard_fields
+from sitl_peg.recorder.writer import LOG_LEVELS, scoreboard_fields
 from sitl_peg.replay import layout as L
 from sitl_peg.replay.convert import APPLICATION_ID
-
-_LEVELS = {
-    "debug": "DEBUG",
-    "info": "INFO",
-    "warning": "WARN",
-    "error": "ERROR",
-    "fatal": "CRITICAL",
-}
 
 
 class RerunLiveView:
@@ -115,7 +107,9 @@ class RerunLiveView:
         self._solver: dict[str, list[tuple[float, float]]] = {
             v: [] for v in self.vehicles
         }
-        self._game: list[tuple[float, dict[str, float], Mapping[str, Any]]] = []
+        self._game: list[
+            tuple[float, dict[str, float], dict[str, Any]]
+        ] = []  # t, distances, score fields
         self._text: list[tuple[float, str, str]] = []
         self._marker_times: dict[str, list[float]] = {
             "world/captures": [],
@@ -229,7 +223,9 @@ class RerunLiveView:
     def event(
         self, t_s: float, text: str, level: str = "info", source: str = "orchestrator"
     ) -> None:
-        self._text.append((t_s, str(text), _LEVELS.get(level, "INFO")))
+        self._text.append(
+            (t_s, str(text), L.TEXT_LEVELS[LOG_LEVELS.get(level, LOG_LEVELS["info"])])
+        )
         self._maybe_send()
 
     # ---------------------------------------------------------------- batching
