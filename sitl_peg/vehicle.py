@@ -168,6 +168,8 @@ class Vehicle:
             counters=self.counters,
             rate_log=rate_log,
         )
+        if cfg.speed_factor < 1.0:
+            self.link.wall_keepalive_s = 1.0
         self.stats = LoopStats()
         self._stop = False
 

@@ -60,3 +60,27 @@ def test_speed_factor_runs_sim_time_faster_with_the_same_trajectory(tmp_path: An
     z4 = np.interp(t4 + tau, sim4, alt4)
     assert z1[-1] > 1.5  # it really climbed
     assert np.max(np.abs(z1 - z4)) < 0.03
+
+
+def test_below_real_time_heartbeats_keep_one_hertz_of_wall_time(tmp_path: Any) -> None:
+    """At K < 1 the 1 Hz sim-time heartbeat would starve MAVSDK's 3 s link timeout; the vehicle keeps 1 Hz wall."""
+    import time
+
+    h = start_vehicle(speed_factor=0.25, tmp_dir=tmp_path)
+    client = MavlinkClient(h)
+    try:
+        t0 = time.monotonic()
+        beats: list[float] = []
+        stamps: list[tuple[float, int]] = []
+        while time.monotonic() - t0 < 3.5:
+            for msg in client.recv(0.05):
+                if msg.get_type() == "HEARTBEAT":
+                    beats.append(time.monotonic())
+                elif msg.get_type() == "ATTITUDE_QUATERNION":
+                    stamps.append((time.monotonic(), msg.time_boot_ms))
+    finally:
+        client.close()
+        h.stop()
+    assert len(beats) >= 3 and max(np.diff(beats)) < 1.3
+    (w0, s0), (w1, s1) = stamps[0], stamps[-1]
+    assert (s1 - s0) * 1e-3 / (w1 - w0) == pytest.approx(0.25, rel=0.15)  # sim time still runs at K

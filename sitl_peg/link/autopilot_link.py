@@ -178,6 +178,8 @@ class AutopilotLink:
         self.fence = FenceMissionServer(home, self._apply_fence, on_log=lambda m: log.info("%s", m))
         self.commands_handled = 0
         self._announced = (commander.armed, commander.mode)  # state the last heartbeat told the links
+        self._last_heartbeat_wall_s = -1e9
+        self.wall_keepalive_s: float | None = None  # the vehicle sets 1.0 when it runs slower than real time
         self.setpoints_accepted = 0
         self._t_s = 0.0
         self._wall_s = 0.0
@@ -668,8 +670,12 @@ class AutopilotLink:
             self.statustext(int(severity), text)
             log.info("status: %s", text)
         announced = (self.commander.armed, self.commander.mode)
-        if announced != self._announced:
-            # failsafes and auto-disarm change state without a command: tell every link now, not at 1 Hz
+        keepalive = self.wall_keepalive_s is not None and wall_s - self._last_heartbeat_wall_s >= self.wall_keepalive_s
+        if keepalive:
+            self._last_heartbeat_wall_s = wall_s
+        if announced != self._announced or keepalive:
+            # failsafes and auto-disarm change state without a command: tell every link now, not at 1 Hz;
+            # below real time also keep 1 Hz of wall time (MAVSDK drops a link after 3 s without one)
             self._announced = announced
             for lk in self.links:
                 self._queue(lk.endpoint, self._heartbeat())
@@ -677,6 +683,8 @@ class AutopilotLink:
         for lk in self.links:
             assert lk.streams is not None
             due = lk.streams.due(t_s)
+            if MSG_HEARTBEAT in due:
+                self._last_heartbeat_wall_s = wall_s
             if not due:
                 continue
             if st is None:
