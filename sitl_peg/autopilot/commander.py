@@ -30,12 +30,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.autopilot.params import ParamSpec, ParamTable, ParamType
-from sitl_peg.autopilot.setpoints import AttitudeSetpoint, Setpoint, TrajectorySetpoint
+from sitl_peg.autopilot.setpoints import Setpoint, TrajectorySetpoint
 from sitl_peg.rotations import quat_to_euler_zyx
 
 FloatArray = NDArray[np.float64]
-
-FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that skips the checks
 
 
 class ParamReader(Protocol):
@@ -750,13 +748,3 @@ class Commander:
             return None
         return self._land_setpoint(home[:2])
 
-
-def offboard_setpoint_kind(sp: Setpoint) -> str:
-    """Short label for logs and the debug status: 'position', 'velocity', 'acceleration', 'attitude', 'rates'."""
-    if isinstance(sp, AttitudeSetpoint):
-        return "rates" if sp.attitude_q_wxyz is None else "attitude"
-    if not np.all(np.isnan(sp.position_ned_m)):
-        return "position"
-    if not np.all(np.isnan(sp.velocity_ned_mps)):
-        return "velocity"
-    return "acceleration"
