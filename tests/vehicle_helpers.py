@@ -23,16 +23,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sitl_peg.orchestrator.fleet import free_udp_ports
+
 REPO = Path(__file__).resolve().parent.parent
 X500 = REPO / "vehicle_models" / "x500.toml"
 EVADER = REPO / "vehicle_models" / "agile_evader.toml"
 
 
 def free_udp_port() -> int:
-    """A UDP port that was free a moment ago (bind to 0, read, close)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A UDP port that was free a moment ago."""
+    return free_udp_ports(1)[0]
 
 
 @dataclass

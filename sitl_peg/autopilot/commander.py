@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from sitl_peg.autopilot.params import ParamSpec, ParamTable, ParamType
 from sitl_peg.autopilot.setpoints import Setpoint, TrajectorySetpoint
-from sitl_peg.rotations import quat_to_euler_zyx
+from sitl_peg.physics.floatmath import yaw_of
 
 FloatArray = NDArray[np.float64]
 
@@ -563,7 +563,7 @@ class Commander:
         self._now_s = t_s
         self.last_position_ned_m = position_ned_m
         self.last_velocity_ned_mps = velocity_ned_mps
-        self.last_yaw_rad = quat_to_euler_zyx(attitude_q_wxyz)[2]
+        self.last_yaw_rad = yaw_of(attitude_q_wxyz)
         self._update_land_detector(t_s, ground_contact, velocity_ned_mps)
         if self.armed:
             self._auto_disarm(t_s)

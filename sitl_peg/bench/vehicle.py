@@ -35,15 +35,14 @@ import numpy as np
 import psutil
 
 from sitl_peg.bench import BenchResult
+from sitl_peg.orchestrator.fleet import free_udp_ports
 
 REPO = Path(__file__).resolve().parents[2]
 MODEL = REPO / "vehicle_models" / "x500.toml"
 
 
 def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    return free_udp_ports(1)[0]
 
 
 def _start(instance: int, speed_factor: float, tmp: Path, extra: list[str]) -> tuple[subprocess.Popen[str], int, Path]:

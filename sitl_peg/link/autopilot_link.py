@@ -42,6 +42,7 @@ from sitl_peg.link.setpoint_decode import (
     decode_position_target_local_ned,
 )
 from sitl_peg.link.streams import StreamSchedule
+from sitl_peg.physics.floatmath import qrotate_inv
 from sitl_peg.rotations import GRAVITY_MPS2, quat_to_euler_zyx
 
 log = logging.getLogger("sitl_peg.link")
@@ -626,7 +627,7 @@ class AutopilotLink:
             p, v, q, w = st.position_ned_m, st.velocity_ned_mps, st.attitude_q_wxyz, st.body_rates_radps
             # velocity in the body frame (PX4 sends child frame BODY_FRD; MAVSDK only maps 8/16/18, so 8 here)
             qw, qx, qy, qz = (float(x) for x in q)
-            vb = _rotate_ned_to_body(qw, qx, qy, qz, float(v[0]), float(v[1]), float(v[2]))
+            vb = qrotate_inv((qw, qx, qy, qz), (float(v[0]), float(v[1]), float(v[2])))
             nan21 = [float("nan")] * 21
             return M.MAVLink_odometry_message(
                 self._time_usec(), 18, 8,  # MAV_FRAME_ESTIM_NED, MAV_FRAME_BODY_NED
@@ -647,7 +648,7 @@ class AutopilotLink:
         lat, lon, alt = ned_to_global(self.home, float(p[0]), float(p[1]), float(p[2]))
         a = self._accel_fn()
         qw, qx, qy, qz = (float(x) for x in q)
-        f_body = _rotate_ned_to_body(qw, qx, qy, qz, float(a[0]), float(a[1]), float(a[2]) - GRAVITY_MPS2)
+        f_body = qrotate_inv((qw, qx, qy, qz), (float(a[0]), float(a[1]), float(a[2]) - GRAVITY_MPS2))
         to_mg = 1000.0 / GRAVITY_MPS2
         speed_cm = min(65535, int(math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2) * 100))
         motors = [float(m) for m in self._motors_fn()]
@@ -702,16 +703,3 @@ class AutopilotLink:
         self.fence.poll(wall_s)
         self._flush()
 
-
-def _rotate_ned_to_body(qw: float, qx: float, qy: float, qz: float, x: float, y: float, z: float) -> tuple[float, float, float]:
-    """R(q)^T v for a unit quaternion (w, x, y, z) body->NED, in plain floats (cheap in the hot path)."""
-    r00 = 1 - 2 * (qy * qy + qz * qz)
-    r01 = 2 * (qx * qy - qw * qz)
-    r02 = 2 * (qx * qz + qw * qy)
-    r10 = 2 * (qx * qy + qw * qz)
-    r11 = 1 - 2 * (qx * qx + qz * qz)
-    r12 = 2 * (qy * qz - qw * qx)
-    r20 = 2 * (qx * qz - qw * qy)
-    r21 = 2 * (qy * qz + qw * qx)
-    r22 = 1 - 2 * (qx * qx + qy * qy)
-    return (r00 * x + r10 * y + r20 * z, r01 * x + r11 * y + r21 * z, r02 * x + r12 * y + r22 * z)
