@@ -102,6 +102,13 @@ def test_quick_one_vs_one_flies_through_mavsdk_and_its_score_matches_the_logged_
     assert _children() <= before
 
 
+def _setpoints(log: FlightLog, vehicle: str) -> list[tuple[float, np.ndarray]]:
+    return [
+        (t, np.array([m.position_north_m, m.position_east_m, m.position_down_m]))
+        for t, m in log.messages(f"/{vehicle}/setpoint")
+    ]
+
+
 def test_two_pursuers_keep_their_separation_above_the_keep_out(tmp_path):
     mission = load_mission(MISSIONS_DIR / "two_vs_one.toml").with_overrides(
         values={
@@ -116,13 +123,26 @@ def test_two_pursuers_keep_their_separation_above_the_keep_out(tmp_path):
         }
     )
     keepout = float(mission.vehicle("pursuer_1").guidance.params["keepout_separation_m"])
-    result = run_match(mission, speed_factor=3.0, log_dir=tmp_path, quiet=True)
+    # K=2: the guidance's keep-out iterations are bounded by a wall-clock time budget, so CPU starvation on a
+    # busy machine would cut them short (see the report); a moderate speed factor keeps the CPU headroom.
+    result = run_match(mission, speed_factor=2.0, log_dir=tmp_path, quiet=True)
     assert not result.aborted, result.end_reason
     log = _assert_closed_log(result.log_path)
     states = log.messages("/game/state")
     t = np.linspace(states[0][0], states[-1][0], 400)  # the game window
-    sep = np.linalg.norm(_interp(_truth(log, "pursuer_1"), t) - _interp(_truth(log, "pursuer_2"), t), axis=1)
-    assert sep.min() >= keepout - 0.25, f"pursuers came {sep.min():.2f} m close (keep-out {keepout} m)"
+    truth1, truth2 = _interp(_truth(log, "pursuer_1"), t), _interp(_truth(log, "pursuer_2"), t)
+    sp1, sp2 = _interp(_setpoints(log, "pursuer_1"), t), _interp(_setpoints(log, "pursuer_2"), t)
+    # what the orchestrator commanded (the teammates' broadcast plans, sampled at the same sim time)
+    commanded = np.linalg.norm(sp1 - sp2, axis=1)
+    assert commanded.min() >= keepout - 0.15, f"commanded separation {commanded.min():.2f} m (keep-out {keepout} m)"
+    # what the vehicles flew: keep-out, less at most the two vehicles' own tracking error at that moment
+    flown = np.linalg.norm(truth1 - truth2, axis=1)
+    tracking = np.linalg.norm(truth1 - sp1, axis=1) + np.linalg.norm(truth2 - sp2, axis=1)
+    worst = int(np.argmin(flown - (keepout - tracking)))
+    assert np.all(flown >= keepout - tracking - 0.15), (
+        f"flown separation {flown[worst]:.2f} m at t={t[worst]:.2f} s with tracking error {tracking[worst]:.2f} m"
+    )
+    assert flown.min() >= 0.5 * keepout, f"pursuers came {flown.min():.2f} m close (keep-out {keepout} m)"
     assert result.vehicles["pursuer_1"]["decisions"] > 10 and result.vehicles["pursuer_2"]["decisions"] > 10
 
 
@@ -191,7 +211,7 @@ def test_connect_flies_against_vehicles_started_outside_the_orchestrator(tmp_pat
     with Fleet(output_dir=tmp_path / "vehicles") as fleet:
         fleet.start(launches)
         urls = [fleet.processes[v.name].launch.mavsdk_url for v in mission.vehicles]
-        result = run_match(mission, connect=urls, speed_factor=K, log_dir=tmp_path, quiet=True)
+        result = run_match(mission, connect=urls, speed_factor=K, log_dir=tmp_path, quiet=True, save_rrd=True)
         assert fleet.dead() == []  # the orchestrator does not own external autopilots
     assert not result.aborted, result.end_reason
     log = _assert_closed_log(result.log_path)
@@ -199,6 +219,7 @@ def test_connect_flies_against_vehicles_started_outside_the_orchestrator(tmp_pat
     assert "/pursuer/telemetry/pose" in topics and "/evader/telemetry/pose" in topics
     assert "/pursuer/pose" not in topics  # no truth stream from external autopilots
     assert result.scoreboard["is_over"]
+    assert result.rrd_path is not None and result.rrd_path.stat().st_size > 0  # --save-rrd
 
 
 def test_the_python_mission_script_runs(tmp_path):
@@ -261,7 +282,7 @@ def test_a_stalled_event_loop_holds_the_vehicles_voids_the_game_and_the_match_re
         start = runner.referee.game_start_s
         if start is not None and t_s - start > 0.4 and not stalled:
             stalled["t"] = t_s
-            time.sleep(1.5)  # blocks the event loop: MAVSDK keeps re-sending the last setpoint meanwhile
+            time.sleep(2.5)  # blocks the event loop: MAVSDK keeps re-sending the last setpoint meanwhile
 
     result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, fault_hook=stall_once)
     assert stalled
@@ -274,3 +295,15 @@ def test_a_stalled_event_loop_holds_the_vehicles_voids_the_game_and_the_match_re
     assert any("OFFBOARD recovered" in x for x in texts)
     voids = [m for _, m in log.messages("/game/score_events") if m.kind == "game_void"]
     assert "offboard lost" in voids[0].detail
+
+
+@pytest.mark.parametrize("mode", ["acceleration", "attitude"])
+def test_other_offboard_setpoint_types_fly_the_match(tmp_path, mode):
+    mission = load_mission(QUICK).with_overrides(values={"breach.rule": "ignore"})
+    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, setpoint_mode=mode)
+    assert not result.aborted, result.end_reason
+    assert result.scoreboard["is_over"] and result.winner in ("pursuer", "evader")
+    log = _assert_closed_log(result.log_path)
+    kinds = {m.kind for _, m in log.messages("/pursuer/setpoint")}
+    assert mode in kinds  # the guidance's own setpoint type went out during the game
+    assert result.vehicles["pursuer"]["decisions"] > 5

@@ -13,6 +13,7 @@ setpoint ticks missed and < 5 % of plans later than one control period.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import tempfile
@@ -60,16 +61,37 @@ def run_once(scenario: str, speed_factor: float, match_sim_s: float, log_dir: Pa
     def hook(runner: Any, t_s: float) -> None:
         if "t0_wall" not in marks:
             procs = _tree()
-            marks.update(t0_wall=time.monotonic(), t0_sim=t_s, procs=procs, cpu0=_cpu_s(procs))
+            marks.update(t0_wall=time.monotonic(), t0_sim=t_s, procs=procs)
             marks["cpu_base"] = {pid: _cpu_s({pid: p}) for pid, p in procs.items()}
+            marks["cpu0"] = sum(marks["cpu_base"].values())
+            cmds = {}
+            for pid, p in procs.items():
+                try:
+                    cmds[pid] = " ".join(p.cmdline())
+                except (psutil.NoSuchProcess, psutil.AccessDenied):
+                    cmds[pid] = ""
+            marks["cmds"] = cmds
             for a in runner.agents.values():
                 a.setpoint_ticker.reset_history()
                 a.control_ticker.reset_history()
                 a.stats.late_plans = 0
                 a.stats.decisions = 0
-        marks.update(t1_wall=time.monotonic(), t1_sim=t_s, cpu1=_cpu_s(marks["procs"]))
+        marks.update(t1_wall=time.monotonic(), t1_sim=t_s)
+        marks["cpu_end"] = {pid: _cpu_s({pid: p}) for pid, p in marks["procs"].items()}
+        marks["cpu1"] = sum(marks["cpu_end"].values())
 
-    result = run_match(mission, speed_factor=speed_factor, log_dir=log_dir, quiet=True, fault_hook=hook, handle_signals=False)
+    result = run_match(
+        mission, speed_factor=speed_factor, log_dir=log_dir, quiet=True, fault_hook=hook, handle_signals=False,
+        output=io.StringIO(),
+    )  # fmt: skip
+    split = {"orchestrator": 0.0, "workers": 0.0, "vehicles": 0.0}
+    for pid, proc in marks.get("procs", {}).items():
+        try:
+            cmd = " ".join(proc.cmdline())
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            cmd = marks.get("cmds", {}).get(pid, "")
+        kind = "orchestrator" if pid == os.getpid() else ("vehicles" if "vehicle" in cmd else "workers")
+        split[kind] += marks.get("cpu_end", {}).get(pid, 0.0) - marks["cpu_base"].get(pid, 0.0)
     k = speed_factor
     wall = marks.get("t1_wall", 0.0) - marks.get("t0_wall", 0.0)
     sim = marks.get("t1_sim", 0.0) - marks.get("t0_sim", 0.0)
@@ -102,6 +124,10 @@ def run_once(scenario: str, speed_factor: float, match_sim_s: float, log_dir: Pa
         "speed_factor": k,
         "real_time_factor": sim / wall if wall > 0 else math.nan,
         "cpu_pct": 100.0 * (marks.get("cpu1", 0.0) - marks.get("cpu0", 0.0)) / wall if wall > 0 else math.nan,
+        "cpu_orch_pct": 100.0 * split["orchestrator"] / wall if wall > 0 else math.nan,
+        "cpu_workers_pct": 100.0 * split["workers"] / wall if wall > 0 else math.nan,
+        "cpu_vehicles_pct": 100.0 * split["vehicles"] / wall if wall > 0 else math.nan,
+        "load_avg_1min": os.getloadavg()[0],
         "setpoint_ms_p50": sp_p50,
         "setpoint_ms_p99": sp_p99,
         "replan_ms_p50": cp_p50,
@@ -143,6 +169,7 @@ def run(quick: bool) -> BenchResult:
         summary=summary,
         notes=[
             "jitter columns are sim milliseconds (wall x speed factor); nominal 20 ms setpoints, 100 ms replanning",
-            "cpu_pct: 100 = one core, all processes of the run; the machine is shared, so figures are noisy",
+            "cpu_pct: 100 = one core, all processes of the run (split: orchestrator, guidance workers, vehicles)",
+            "load_avg_1min: the machine is shared with other jobs; solve times and jitter include their contention",
         ],
     )

@@ -58,10 +58,13 @@ class Ticker:
     If a tick is more than one period late the schedule re-anchors (the missed ticks are counted, not
     replayed in a burst)."""
 
-    def __init__(self, period_wall_s: float, history: int = 20000) -> None:
+    def __init__(self, period_wall_s: float, history: int = 20000, phase_wall_s: float = 0.0) -> None:
         if not (period_wall_s > 0):
             raise ValueError(f"period must be > 0, got {period_wall_s}")
+        if not (0.0 <= phase_wall_s < period_wall_s):
+            raise ValueError(f"phase must be in [0, period), got {phase_wall_s}")
         self.period_wall_s = period_wall_s
+        self.phase_wall_s = phase_wall_s
         self._next: float | None = None
         self._last: float | None = None
         self.periods_wall_s: deque[float] = deque(maxlen=history)
@@ -71,7 +74,7 @@ class Ticker:
     async def wait(self) -> None:
         now = time.monotonic()
         if self._next is None:
-            self._next = now
+            self._next = now + self.phase_wall_s
         delay = self._next - now
         if delay > 0:
             await asyncio.sleep(delay)
@@ -276,6 +279,7 @@ class Agent:
         on_decision: Callable[[str, float, GuidanceDecision, float], None] | None = None,
         on_setpoint: Callable[[str, float, str, dict[str, Any]], None] | None = None,
         on_error: Callable[[str, float, BaseException], None] | None = None,
+        control_phase: float = 0.0,
     ) -> None:
         if setpoint_mode not in SETPOINT_MODES:
             raise ValueError(f"setpoint_mode must be one of {SETPOINT_MODES}, got {setpoint_mode!r}")
@@ -299,7 +303,12 @@ class Agent:
         self.hold_position_ned_m: np.ndarray | None = None  # when set, stream this position instead of the plan
         self.guidance_enabled = False
         self.stats = AgentStats()
-        self.control_ticker = Ticker(clock.wall_period(1.0 / control_hz))
+        if not (0.0 <= control_phase < 1.0):
+            raise ValueError(f"control_phase must be a fraction of the period in [0, 1), got {control_phase}")
+        # Teammates replan staggered (phase = index / team size): each plan then accounts for the newest plan
+        # of every teammate, instead of all of them deciding at once against each other's older plans.
+        period_wall_s = clock.wall_period(1.0 / control_hz)
+        self.control_ticker = Ticker(period_wall_s, phase_wall_s=control_phase * period_wall_s)
         self.setpoint_ticker = Ticker(clock.wall_period(1.0 / setpoint_hz))
         self._tasks: list[asyncio.Task[None]] = []
 

@@ -65,9 +65,9 @@ class RunOptions:
     setpoint_mode: str | None = None  # None = the mission's (default position_velocity_acceleration)
     reposition_tolerance_m: float = 0.6
     reposition_timeout_s: float | None = None  # sim seconds per reposition; None = the mission's limit
-    telemetry_timeout_s: float = 1.5  # sim seconds without position telemetry = vehicle lost
+    telemetry_timeout_s: float = 1.5  # sim seconds without position telemetry = vehicle lost (>= 0.75 s wall)
     max_offboard_recoveries: int = 2
-    loop_stall_timeout_s: float | None = None  # wall; None = max(0.5, 1 sim-second / speed factor)
+    loop_stall_timeout_s: float | None = None  # wall; None = max(1.0, 1 sim-second / speed factor)
     connect_timeout_s: float = 30.0  # wall
     health_timeout_s: float = 60.0  # wall
     land_timeout_s: float = 60.0  # wall, for the final landing
@@ -179,8 +179,8 @@ class MatchRunner:
     async def run(self) -> MatchResult:
         wall0 = time.monotonic()
         self.clock.start_wall_s = wall0  # sim time 0 = start of the run, shared by every vehicle's speed factor
-        self._start_workers()  # fork before MAVSDK creates threads
         loop = asyncio.get_running_loop()
+        error: Exception | None = None
 
         def mavsdk_log(level: str, text: str) -> None:  # MAVSDK thread -> loop
             try:
@@ -188,10 +188,13 @@ class MatchRunner:
             except RuntimeError:
                 pass
 
-        route_mavsdk_log(mavsdk_log)
         try:
+            self._start_workers()  # fork before MAVSDK creates any thread
+            route_mavsdk_log(mavsdk_log)
             self._open_log()
             self._main = asyncio.create_task(self._fly(), name="match")
+            if self._stop_requests:  # a signal arrived while setting up
+                self._main.cancel()
             try:
                 await self._main
             except asyncio.CancelledError:
@@ -209,13 +212,15 @@ class MatchRunner:
                 self.aborted = True
                 self._event(self.end_reason, "error")
                 self._end_match_score(self.end_reason)
-                await self._cleanup_shielded()
-                raise
+                error = exc
             await self._cleanup_shielded()
         finally:
             self._final_close()
             route_mavsdk_log(None)
-        return self._result(time.monotonic() - wall0)
+        result = self._result(time.monotonic() - wall0)
+        if error is not None:
+            raise error
+        return result
 
     # ------------------------------------------------------------------ setup
     def _start_workers(self) -> None:
@@ -328,7 +333,7 @@ class MatchRunner:
             agent.start()
         await self._all("offboard start", lambda v: v.start_offboard(v.position_ned_m, 0.0))
         self._event("all vehicles in OFFBOARD")
-        stall = self.options.loop_stall_timeout_s or max(0.5, 1.0 / self.options.speed_factor)
+        stall = self.options.loop_stall_timeout_s or max(1.0, 1.0 / self.options.speed_factor)
         self._watchdog = LoopWatchdog(lambda age: self._on_loop_stall(age, loop), stall)
         self._watchdog.start()
         _ = loop
@@ -377,6 +382,7 @@ class MatchRunner:
 
     def _make_agent(self, name: str, vehicle: MavsdkVehicle) -> Agent:
         mode = self.options.setpoint_mode or "position_velocity_acceleration"
+        team = [v.name for v in self.mission.vehicles if v.role is self.roles[name]]
         return Agent(
             name,
             self.roles[name],
@@ -390,6 +396,7 @@ class MatchRunner:
             on_decision=self._on_decision,
             on_setpoint=self._on_setpoint,
             on_error=self._on_agent_error,
+            control_phase=team.index(name) / len(team),
         )
 
     # ------------------------------------------------------------------ what each agent sees
@@ -545,8 +552,10 @@ class MatchRunner:
                 return "vehicle_lost", f"vehicle lost: {name} (process exited)", name
             if not v.connected:
                 return "vehicle_lost", f"vehicle lost: {name} (MAVSDK connection lost)", name
-            age_sim = v.telemetry_age_wall_s() * self.options.speed_factor
-            if age_sim > self.options.telemetry_timeout_s:
+            age_wall = v.telemetry_age_wall_s()
+            # sim-time rule, with a wall floor: a process briefly descheduled on a busy machine is not lost
+            if age_wall > max(self.options.telemetry_timeout_s / self.options.speed_factor, 0.75):
+                age_sim = age_wall * self.options.speed_factor
                 return "vehicle_lost", f"vehicle lost: {name} (no telemetry for {age_sim:.1f} s)", name
             if v.flight_mode != "OFFBOARD":
                 return "offboard_lost", f"offboard lost: {name} (flight mode {v.flight_mode})", name
