@@ -78,16 +78,10 @@ API_STREAMS_HZ: dict[int, float] = {
     MSG_ODOMETRY: 10.0,
 }
 GCS_STREAMS_HZ: dict[int, float] = {
-    MSG_HEARTBEAT: 1.0,
-    MSG_SYS_STATUS: 1.0,
-    MSG_EXTENDED_SYS_STATE: 1.0,
-    MSG_BATTERY_STATUS: 1.0,
-    MSG_HOME_POSITION: 0.5,
-    MSG_FENCE_STATUS: 1.0,
+    **API_STREAMS_HZ,  # a ground station needs the picture, not the control-rate streams
     MSG_LOCAL_POSITION_NED: 5.0,
     MSG_ATTITUDE_QUATERNION: 0.0,
     MSG_ATTITUDE: 10.0,
-    MSG_GLOBAL_POSITION_INT: 5.0,
     MSG_ODOMETRY: 0.0,
 }
 TRUTH_RATE_HZ = 50.0
