@@ -307,3 +307,26 @@ def test_other_offboard_setpoint_types_fly_the_match(tmp_path, mode):
     kinds = {m.kind for _, m in log.messages("/pursuer/setpoint")}
     assert mode in kinds  # the guidance's own setpoint type went out during the game
     assert result.vehicles["pursuer"]["decisions"] > 5
+
+
+def test_a_vehicle_that_stops_answering_is_detected_by_telemetry_age(tmp_path):
+    mission = _longer_game(**{"breach.rule": "ignore"})
+    frozen: dict[str, int] = {}
+
+    def freeze_evader(runner, t_s: float) -> None:
+        start = runner.referee.game_start_s
+        if start is not None and t_s - start > 1.0 and not frozen:
+            proc = runner.fleet.processes["evader"]
+            frozen["pid"] = proc.pid
+            proc.popen.send_signal(signal.SIGSTOP)  # alive, but silent: no heartbeat, no telemetry
+
+    before = _children()
+    t0 = time.monotonic()
+    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, fault_hook=freeze_evader)
+    assert frozen and result.aborted
+    fault = result.faults[0]
+    assert fault["kind"] == "vehicle_lost" and fault["vehicle"] == "evader" and "no telemetry" in fault["reason"]
+    log = _assert_closed_log(result.log_path)
+    assert any("pursuer: landed and disarmed" in x for _, x in _events(log))
+    assert time.monotonic() - t0 < 90
+    assert _children() <= before  # the stopped process was killed at shutdown

@@ -607,9 +607,11 @@ class MatchRunner:
             self._watchdog.stop()
         for a in self.agents.values():
             a.hold(a.vehicle.position_ned_m)
+        lost = {f["vehicle"] for f in self.faults if f["kind"] == "vehicle_lost"}  # not answering: do not wait on it
         live = [
             v for n, v in self.vehicles.items()
-            if v.connected and v.armed and (self.fleet is None or n not in self.fleet.processes or self.fleet.processes[n].alive())
+            if n not in lost and v.connected and v.armed
+            and (self.fleet is None or n not in self.fleet.processes or self.fleet.processes[n].alive())
         ]  # fmt: skip
 
         async def land(v: MavsdkVehicle) -> None:
