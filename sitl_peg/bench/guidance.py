@@ -60,6 +60,11 @@ def _problem(rng: np.random.Generator, N: int, dt: float, lim: VehicleLimits) ->
     return x0, u_last, ref
 
 
+def _progress(message: str) -> None:
+    """Progress on stderr (the table and ``--json`` go to stdout)."""
+    print(f"bench guidance: {message}", file=sys.stderr, flush=True)
+
+
 def _stats_ms(times_s: list[float]) -> tuple[float, float]:
     if not times_s:
         return math.nan, math.nan
@@ -127,6 +132,7 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
     backends = [b for b in (("clarabel",) if quick else ("clarabel", "osqp", "highs", "scs")) if b in available_qp_solvers()]
     rng = np.random.default_rng(SEED)
     for N in HORIZONS:
+        _progress(f"solves at N={N}")
         cfg = MpcConfig(horizon_steps=N)
         n_ours = 15 if quick else (300 if N <= 40 else 120)
         n_cvx = 3 if quick else (40 if N <= 40 else 15)
@@ -195,8 +201,8 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
 def _levelk_timings(quick: bool, summary: dict[str, Any]) -> None:
     """One pursuer's full decision in 3-vs-1 point-mass games; keys ``levelk_k{K}_{free|keepout}_*``."""
     dt = 0.1
-    steps = 4 if quick else 40
-    seeds = (1,) if quick else (1, 2, 3)
+    steps = 4 if quick else 30
+    seeds = (1,) if quick else (1, 2)
     for k in (0, 1, 2):
         for keepout in (False, True):
             times, cpu, solves, ko_iters, levels = [], [], [], [], []
@@ -233,6 +239,7 @@ def _levelk_timings(quick: bool, summary: dict[str, Any]) -> None:
                     for i in range(4):
                         P[i], V[i] = P[i] + V[i] * dt + 0.5 * accs[i] * dt * dt, V[i] + accs[i] * dt
             key = f"levelk_k{k}_{'keepout' if keepout else 'free'}"
+            _progress(f"{key}: {len(times)} decisions")
             med, p99 = _stats_ms(times)
             summary[f"{key}_median_ms"] = med
             summary[f"{key}_p99_ms"] = p99
