@@ -4,7 +4,9 @@ factor > 1 and checks what a user would see: the score, the log, the processes."
 
 from __future__ import annotations
 
+import io
 import json
+import os
 import re
 import signal
 import subprocess
@@ -330,3 +332,12 @@ def test_a_vehicle_that_stops_answering_is_detected_by_telemetry_age(tmp_path):
     assert any("pursuer: landed and disarmed" in x for _, x in _events(log))
     assert time.monotonic() - t0 < 90
     assert _children() <= before  # the stopped process was killed at shutdown
+
+
+@pytest.mark.skipif(bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")), reason="needs a headless machine")
+def test_live_view_without_a_display_serves_grpc_and_the_run_still_finishes(tmp_path):
+    out = io.StringIO()
+    result = run_match(QUICK, speed_factor=K, log_dir=tmp_path, quiet=True, view=True, output=out)
+    assert not result.aborted, result.end_reason
+    assert "rerun --connect rerun+http://" in out.getvalue()
+    _assert_closed_log(result.log_path)

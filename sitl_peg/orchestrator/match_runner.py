@@ -24,7 +24,9 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -107,6 +109,23 @@ class MatchResult:
             "vehicles": self.vehicles,
             "faults": self.faults,
         }
+
+
+class _BoundedClose:
+    """Forwards to the live view; its ``close`` (a final network flush) may take at most ``timeout_s`` so a
+    viewer that went away cannot keep the run from finishing."""
+
+    def __init__(self, view: Any, timeout_s: float = 5.0) -> None:
+        self._view = view
+        self._timeout_s = timeout_s
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._view, name)
+
+    def close(self, result: Any = None) -> None:
+        t = threading.Thread(target=self._view.close, args=(result,), name="live-view-close", daemon=True)
+        t.start()
+        t.join(self._timeout_s)
 
 
 class _Abort(Exception):
@@ -246,7 +265,15 @@ class MatchRunner:
                 from sitl_peg.replay.live import RerunLiveView
 
                 pursuers = [v.name for v in self.mission.vehicles if v.role is Role.PURSUER]
-                self.live_view = RerunLiveView([v.name for v in self.mission.vehicles], pursuers, sink="spawn")
+                # No display (SSH, container, CI): a spawned viewer dies at once and sends would block, so
+                # serve over gRPC instead and say how to connect a viewer from elsewhere.
+                headless = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+                view = RerunLiveView(
+                    [v.name for v in self.mission.vehicles], pursuers, sink="serve" if headless else "spawn"
+                )
+                if view.url:
+                    self.scoreboard.message(f"live view: no display here; connect a viewer with: rerun --connect {view.url}", "view")
+                self.live_view = _BoundedClose(view)
             except Exception as exc:
                 self.scoreboard.message(f"--view unavailable: {type(exc).__name__}: {exc}", "warning")
         # the recorder forwards every recorded sample to the live view (one place decides what is shown)
