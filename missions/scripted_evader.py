@@ -13,12 +13,18 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
-from sitl_peg.guidance.base import GuidanceDecision, Plan, PointMassState, Role, SolverStats
+from sitl_peg.guidance.base import (
+    GuidanceDecision,
+    Plan,
+    PointMassState,
+    Role,
+    SolverStats,
+)
 from sitl_peg.rotations import attitude_from_thrust_direction
 
 GRAVITY_MPS2 = 9.80665

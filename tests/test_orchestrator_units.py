@@ -13,10 +13,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_peg.guidance.base import GuidanceDecision, Plan, PointMassState, Role, SolverStats
+from sitl_peg.guidance.base import (
+    GuidanceDecision,
+    Plan,
+    PointMassState,
+    Role,
+    SolverStats,
+)
 from sitl_peg.link.geo import GeoPoint, ned_to_global
 from sitl_peg.orchestrator.agent import GuidanceWorker, SimClock, Ticker
 from sitl_peg.orchestrator.fleet import VehicleLaunch, free_udp_ports

@@ -95,7 +95,7 @@ def run_once(scenario: str, speed_factor: float, match_sim_s: float, log_dir: Pa
     k = speed_factor
     wall = marks.get("t1_wall", 0.0) - marks.get("t0_wall", 0.0)
     sim = marks.get("t1_sim", 0.0) - marks.get("t0_sim", 0.0)
-    sp, cp, missed, ticks, late, decisions = [], [], 0, 0, 0, 0
+    missed, ticks, late, decisions = 0, 0, 0, 0
     runner_stats = result.vehicles
     for v in runner_stats.values():
         late += v["late_plans"]
@@ -118,7 +118,6 @@ def run_once(scenario: str, speed_factor: float, match_sim_s: float, log_dir: Pa
         and missed / ticks < 0.02
         and (late_frac < 0.05 if decisions else False)
     )
-    del sp, cp
     return {
         "scenario": scenario,
         "speed_factor": k,

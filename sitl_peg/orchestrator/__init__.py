@@ -7,6 +7,13 @@ Public API for mission scripts (see :mod:`sitl_peg.orchestrator.api`)::
     result = run_match("missions/quick_one_vs_one.toml", speed_factor=4, guidance_overrides={...})
 """
 
-from sitl_peg.orchestrator.api import MatchResult, MissionLoadError, RunOptions, prepare, run_match, run_match_async
+from sitl_peg.orchestrator.api import (
+    MatchResult,
+    MissionLoadError,
+    RunOptions,
+    prepare,
+    run_match,
+    run_match_async,
+)
 
 __all__ = ["MatchResult", "MissionLoadError", "RunOptions", "prepare", "run_match", "run_match_async"]

@@ -24,13 +24,20 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
-from sitl_peg.guidance.base import Guidance, GuidanceDecision, PointMassState, Plan, Role
+from sitl_peg.guidance.base import (
+    Guidance,
+    GuidanceDecision,
+    Plan,
+    PointMassState,
+    Role,
+)
 from sitl_peg.rotations import quat_to_euler_zyx
 
 SETPOINT_MODES = ("position_velocity_acceleration", "acceleration", "attitude")
@@ -313,7 +320,7 @@ class Agent:
         self._tasks: list[asyncio.Task[None]] = []
 
     # -- modes ------------------------------------------------------------
-    def hold(self, position_ned_m: Sequence[float]) -> None:
+    def hold(self, position_ned_m: Sequence[float] | np.ndarray) -> None:
         """Stream a fixed position setpoint (repositioning, holding after a fault); guidance paused."""
         self.guidance_enabled = False
         self.hold_position_ned_m = np.asarray(position_ned_m, dtype=float).copy()

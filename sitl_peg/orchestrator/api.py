@@ -14,14 +14,19 @@ from __future__ import annotations
 
 import asyncio
 import signal
-
 import threading
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from sitl_peg.guidance.base import Guidance
 from sitl_peg.mission import Mission, MissionError, load_mission
-from sitl_peg.orchestrator.match_runner import MatchError, MatchResult, MatchRunner, RunOptions
+from sitl_peg.orchestrator.match_runner import (
+    MatchError,
+    MatchResult,
+    MatchRunner,
+    RunOptions,
+)
 
 
 class MissionLoadError(ValueError):
@@ -104,7 +109,7 @@ async def run_match_async(
     except (MatchError, ValueError) as exc:
         raise MissionLoadError(str(exc)) from None
     loop = asyncio.get_running_loop()
-    installed: list[int] = []
+    installed: list[signal.Signals] = []
     if handle_signals and threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:

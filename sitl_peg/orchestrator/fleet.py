@@ -20,9 +20,10 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Sequence
+from typing import IO
 
 
 class FleetError(RuntimeError):
@@ -71,7 +72,7 @@ class VehicleLaunch:
         if not (self.speed_factor > 0):
             raise ValueError(f"vehicle {self.name!r}: speed_factor must be > 0, got {self.speed_factor}")
 
-    def with_free_ports(self) -> "VehicleLaunch":
+    def with_free_ports(self) -> VehicleLaunch:
         want = [self.api_port, self.local_port, self.gcs_port, self.gcs_local_port]
         if self.truth_port is not None:
             want.append(self.truth_port)
@@ -226,7 +227,7 @@ class Fleet:
                 proc._output.close()
         return {name: p.popen.returncode for name, p in self.processes.items()}
 
-    def __enter__(self) -> "Fleet":
+    def __enter__(self) -> Fleet:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -28,22 +28,39 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from sitl_peg import __version__
 from sitl_peg.game.match import Referee, RefereePhase, RefereeUpdate, Reposition
-from sitl_peg.guidance.base import Guidance, GuidanceDecision, Plan, PointMassState, Role
+from sitl_peg.guidance.base import (
+    Guidance,
+    GuidanceDecision,
+    Plan,
+    PointMassState,
+    Role,
+)
 from sitl_peg.link.geo import GeoPoint
 from sitl_peg.mission import Mission, sample_initial_positions
-from sitl_peg.orchestrator.agent import SETPOINT_MODES, Agent, GuidanceWorker, LoopWatchdog, SimClock
+from sitl_peg.orchestrator.agent import (
+    SETPOINT_MODES,
+    Agent,
+    GuidanceWorker,
+    LoopWatchdog,
+    SimClock,
+)
 from sitl_peg.orchestrator.fleet import Fleet, FleetError, VehicleLaunch, free_udp_ports
-from sitl_peg.orchestrator.mavsdk_vehicle import MavsdkVehicle, VehicleError, route_mavsdk_log
+from sitl_peg.orchestrator.mavsdk_vehicle import (
+    MavsdkVehicle,
+    VehicleError,
+    route_mavsdk_log,
+)
 from sitl_peg.orchestrator.scoreboard import Scoreboard
 from sitl_peg.orchestrator.truth import TruthReceiver, TruthSample
 
@@ -74,7 +91,7 @@ class RunOptions:
     health_timeout_s: float = 60.0  # wall
     land_timeout_s: float = 60.0  # wall, for the final landing
     output: Any = None  # stream for the scoreboard (default sys.stdout)
-    fault_hook: Callable[["MatchRunner", float], None] | None = None  # tests: called every referee tick
+    fault_hook: Callable[[MatchRunner, float], None] | None = None  # tests: called every referee tick
 
 
 @dataclass
@@ -251,7 +268,7 @@ class MatchRunner:
     def _open_log(self) -> None:
         from sitl_peg.recorder import RunRecorder
 
-        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         log_dir = Path(self.options.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
         path = log_dir / f"{stamp}_{self.mission.name}.mcap"

@@ -19,19 +19,25 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable, Iterable
 from concurrent.futures import Executor
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
-
-from mavsdk.asyncio import Configuration, ComponentType, Mavsdk, System
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, System
 from mavsdk.plugins.action import Action
 from mavsdk.plugins.geofence import FenceType, Geofence, GeofenceData, Point, Polygon
-from mavsdk.plugins.offboard import AccelerationNed, Attitude, Offboard, PositionNedYaw, VelocityNedYaw
+from mavsdk.plugins.offboard import (
+    AccelerationNed,
+    Attitude,
+    Offboard,
+    PositionNedYaw,
+    VelocityNedYaw,
+)
 from mavsdk.plugins.param import Param
 from mavsdk.plugins.telemetry import FlightMode, Telemetry
+from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.link.geo import GeoPoint, ned_to_global
@@ -79,7 +85,7 @@ class MavsdkVehicle:
         url: str,
         executor: Executor | None = None,
         policy: CommandPolicy = CommandPolicy(),
-        on_status_change: Callable[["MavsdkVehicle", str, Any], None] | None = None,
+        on_status_change: Callable[[MavsdkVehicle, str, Any], None] | None = None,
     ) -> None:
         self.name = name
         self.url = url
@@ -240,7 +246,7 @@ class MavsdkVehicle:
                 break
             try:
                 return await asyncio.wait_for(loop.run_in_executor(self._executor, fn), timeout=remaining)
-            except asyncio.TimeoutError as exc:
+            except TimeoutError as exc:
                 last = exc
                 break
             except Exception as exc:  # MAVSDK raises its own *Error types with a .result
@@ -263,24 +269,29 @@ class MavsdkVehicle:
         await self.wait_until("health (health_all_ok and is_armable)", lambda: self.health_ok and self.armable, timeout_s)
 
     async def set_param_int(self, name: str, value: int) -> None:
-        assert self._param is not None
-        await self._run(f"set parameter {name}={value}", lambda: self._param.set_param_int(name, int(value)))
+        param = self._param
+        assert param is not None
+        await self._run(f"set parameter {name}={value}", lambda: param.set_param_int(name, int(value)))
 
     async def set_param_float(self, name: str, value: float) -> None:
-        assert self._param is not None
-        await self._run(f"set parameter {name}={value}", lambda: self._param.set_param_float(name, float(value)))
+        param = self._param
+        assert param is not None
+        await self._run(f"set parameter {name}={value}", lambda: param.set_param_float(name, float(value)))
 
     async def get_param_float(self, name: str) -> float:
-        assert self._param is not None
-        return float(await self._run(f"get parameter {name}", lambda: self._param.get_param_float(name)))
+        param = self._param
+        assert param is not None
+        return float(await self._run(f"get parameter {name}", lambda: param.get_param_float(name)))
 
     async def get_param_int(self, name: str) -> int:
-        assert self._param is not None
-        return int(await self._run(f"get parameter {name}", lambda: self._param.get_param_int(name)))
+        param = self._param
+        assert param is not None
+        return int(await self._run(f"get parameter {name}", lambda: param.get_param_int(name)))
 
     async def upload_geofence(self, volume: EngagementVolume, home: GeoPoint) -> None:
         """The volume's horizontal rectangle as an inclusion polygon; its ceiling as GF_MAX_VER_DIST."""
-        assert self._geofence is not None
+        geofence = self._geofence
+        assert geofence is not None
         lo, hi = volume.lower, volume.upper
         corners = [(lo[0], lo[1]), (lo[0], hi[1]), (hi[0], hi[1]), (hi[0], lo[1])]
         points = []
@@ -288,7 +299,7 @@ class MavsdkVehicle:
             lat, lon, _ = ned_to_global(home, float(n), float(e), 0.0)
             points.append(Point(latitude_deg=lat, longitude_deg=lon))
         data = GeofenceData(polygons=[Polygon(points=points, fence_type=FenceType.INCLUSION)], circles=[])
-        await self._run("geofence upload", lambda: self._geofence.upload_geofence(data))
+        await self._run("geofence upload", lambda: geofence.upload_geofence(data))
         await self.set_param_float("GF_MAX_VER_DIST", float(-lo[2]))
 
     async def arm(self, timeout_s: float = 10.0) -> None:

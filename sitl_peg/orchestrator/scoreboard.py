@@ -6,7 +6,8 @@ from __future__ import annotations
 import math
 import sys
 import time
-from typing import Any, Mapping, Sequence, TextIO
+from collections.abc import Mapping, Sequence
+from typing import Any, TextIO
 
 from sitl_peg.guidance.base import Role
 

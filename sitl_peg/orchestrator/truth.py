@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,7 +58,7 @@ class TruthParser:
         for msg in msgs:
             kind = msg.get_type()
             if kind == "LOCAL_POSITION_NED":
-                self._local = (msg.time_boot_ms * 1e-3, np.array((msg.x, msg.y, msg.z), dtype=float))
+                self._local = (msg.time_boot_ms * 1e-3, np.array((msg.x, msg.y, msg.z), dtype=np.float64))
             elif kind == "HIL_STATE_QUATERNION":
                 sample = self._from_hil(msg)
                 if sample is None:
@@ -72,15 +72,15 @@ class TruthParser:
 
     def _from_hil(self, msg: object) -> TruthSample | None:
         t_s = msg.time_usec * 1e-6  # type: ignore[attr-defined]
-        q = np.array(msg.attitude_quaternion, dtype=float)  # type: ignore[attr-defined]
-        rates = np.array((msg.rollspeed, msg.pitchspeed, msg.yawspeed), dtype=float)  # type: ignore[attr-defined]
-        vel = np.array((msg.vx, msg.vy, msg.vz), dtype=float) * 0.01  # type: ignore[attr-defined]
+        q = np.array(msg.attitude_quaternion, dtype=np.float64)  # type: ignore[attr-defined]
+        rates = np.array((msg.rollspeed, msg.pitchspeed, msg.yawspeed), dtype=np.float64)  # type: ignore[attr-defined]
+        vel = np.array((msg.vx, msg.vy, msg.vz), dtype=np.float64) * 0.01  # type: ignore[attr-defined]
         if self._local is not None and abs(self._local[0] - t_s) < 0.0015:
             pos = self._local[1]
         else:
             pos = np.array(
                 global_to_ned(self.home, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3),  # type: ignore[attr-defined]
-                dtype=float,
+                dtype=np.float64,
             )
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and math.isfinite(t_s)):
             return None
