@@ -287,6 +287,7 @@ class Agent:
         on_setpoint: Callable[[str, float, str, dict[str, Any]], None] | None = None,
         on_error: Callable[[str, float, BaseException], None] | None = None,
         control_phase: float = 0.0,
+        team_token: asyncio.Lock | None = None,
     ) -> None:
         if setpoint_mode not in SETPOINT_MODES:
             raise ValueError(f"setpoint_mode must be one of {SETPOINT_MODES}, got {setpoint_mode!r}")
@@ -316,6 +317,10 @@ class Agent:
         # of every teammate, instead of all of them deciding at once against each other's older plans.
         period_wall_s = clock.wall_period(1.0 / control_hz)
         self.control_ticker = Ticker(period_wall_s, phase_wall_s=control_phase * period_wall_s)
+        # Teammates also replan in turn (one team token, like a TDMA broadcast slot): a decision observes the
+        # teammates' plans only once no teammate is mid-solve, so the newest plan always accounts for every
+        # teammate's current plan and the keep-out holds between the plans actually being flown.
+        self.team_token = team_token
         self.setpoint_ticker = Ticker(clock.wall_period(1.0 / setpoint_hz))
         self._tasks: list[asyncio.Task[None]] = []
 
@@ -354,20 +359,26 @@ class Agent:
             await self.control_ticker.wait()
             if not self.guidance_enabled:
                 continue
-            t_s = self.clock.now()
-            own, opponents, plans = self.observe(self.name)
-            try:
-                decision, solve_s = await self.worker.decide(t_s, own, opponents, plans)
-            except asyncio.CancelledError:
-                raise
-            except Exception as exc:  # a broken guidance must not take the match down silently
-                self.stats.failures += 1
-                self.stats.last_error = f"{type(exc).__name__}: {exc}"
-                if self.on_error is not None:
-                    self.on_error(self.name, t_s, exc)
-                continue
-            if not self.guidance_enabled:  # paused while solving
-                continue
+            if self.team_token is None:
+                await self._decide_once(period_sim_s)
+            else:
+                async with self.team_token:
+                    await self._decide_once(period_sim_s)
+
+    async def _decide_once(self, period_sim_s: float) -> None:
+        t_s = self.clock.now()
+        own, opponents, plans = self.observe(self.name)
+        try:
+            decision, solve_s = await self.worker.decide(t_s, own, opponents, plans)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # a broken guidance must not take the match down silently
+            self.stats.failures += 1
+            self.stats.last_error = f"{type(exc).__name__}: {exc}"
+            if self.on_error is not None:
+                self.on_error(self.name, t_s, exc)
+            return
+        if self.guidance_enabled:  # not paused while solving
             self._accept(t_s, decision, solve_s, period_sim_s)
 
     def _accept(self, t_s: float, decision: GuidanceDecision, solve_s: float, period_sim_s: float) -> None:

@@ -200,6 +200,7 @@ class MatchRunner:
         self._in_game = False
         self._cleanup_task: asyncio.Task[None] | None = None
         self._watchdog: LoopWatchdog | None = None
+        self._team_tokens: dict[Role, asyncio.Lock] = {}
 
     # ------------------------------------------------------------------ public
     def request_stop(self, reason: str = "interrupted") -> None:
@@ -441,6 +442,7 @@ class MatchRunner:
             on_setpoint=self._on_setpoint,
             on_error=self._on_agent_error,
             control_phase=team.index(name) / len(team),
+            team_token=self._team_tokens.setdefault(self.roles[name], asyncio.Lock()) if len(team) > 1 else None,
         )
 
     # ------------------------------------------------------------------ what each agent sees
