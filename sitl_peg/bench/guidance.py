@@ -129,7 +129,9 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
     except ImportError:  # cvxpy is a test extra
         CvxpyPursuerSocp = None  # type: ignore[assignment,misc]
         notes.append("cvxpy not installed: reference columns empty")
-    backends = [b for b in (("clarabel",) if quick else ("clarabel", "osqp", "highs", "scs")) if b in available_qp_solvers()]
+    # scs (a first-order conic solver) is left out of the timing: at the accuracy the backends need to agree
+    # it runs up to its iteration cap for minutes at N >= 40
+    backends = [b for b in (("clarabel",) if quick else ("clarabel", "osqp", "highs")) if b in available_qp_solvers()]
     rng = np.random.default_rng(SEED)
     for N in HORIZONS:
         _progress(f"solves at N={N}")
@@ -177,10 +179,15 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
         else:
             nm = NmpcSlsqpPlanner(cfg, lim, VOLUME)
             hover = np.tile(-GRAVITY_NED_MPS2, (cfg.n_input_nodes, 1))
-            budget = 2.0 if quick else (20.0 if N <= 40 else 40.0)
+            budget = 2.0 if quick else 30.0
             n_nm = 1 if quick else 10
-            def nmpc(x: np.ndarray, u: np.ndarray, r: np.ndarray, nm: NmpcSlsqpPlanner = nm, hover: np.ndarray = hover) -> Any:
-                return nm.solve(x, u, r, initial_inputs=hover)
+            per_solve_limit_s = 5.0 if quick else 60.0
+
+            def nmpc(
+                x: np.ndarray, u: np.ndarray, r: np.ndarray,
+                nm: NmpcSlsqpPlanner = nm, hover: np.ndarray = hover, limit_s: float = per_solve_limit_s,
+            ) -> Any:
+                return nm.solve(x, u, r, initial_inputs=hover, time_limit_s=limit_s)
 
             t_nm, it_nm, f_nm, _ = _time_solver(nmpc, problems[:n_nm], budget_s=budget)
             row["nmpc_ms"], row["nmpc_p99_ms"] = _stats_ms(t_nm)
@@ -188,7 +195,10 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
             row["nmpc/ours"] = row["nmpc_ms"] / row["ours_ms"]
             row["nmpc_reps"] = len(t_nm)
             if f_nm:
-                notes.append(f"N={N}: SLSQP failed on {f_nm} of {f_nm + len(t_nm)} instances (excluded from its times)")
+                notes.append(
+                    f"N={N}: SLSQP failed or exceeded {per_solve_limit_s:.0f} s on {f_nm} of {f_nm + len(t_nm)}"
+                    " instances (excluded from its times)"
+                )
         row["reps"] = len(t_ours)
         if f_ours:
             notes.append(f"N={N}: Clarabel SOCP failed on {f_ours} instances (excluded)")

@@ -115,6 +115,7 @@ class NmpcSlsqpPlanner:
         max_iterations: int = 100,
         ftol: float = 1e-7,
         feasibility_tol: float = 1e-4,
+        time_limit_s: float | None = None,
     ) -> None:
         if not (isinstance(max_iterations, int) and max_iterations >= 1):
             raise ValueError(f"max_iterations: must be an integer >= 1, got {max_iterations!r}")
@@ -122,7 +123,10 @@ class NmpcSlsqpPlanner:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
         self.config, self.limits, self.volume = config, limits, volume
+        if time_limit_s is not None and not (math.isfinite(time_limit_s) and time_limit_s > 0):
+            raise ValueError(f"time_limit_s: must be a finite number > 0 or None, got {time_limit_s!r}")
         self.max_iterations, self.ftol, self.feasibility_tol = max_iterations, float(ftol), float(feasibility_tol)
+        self.time_limit_s = time_limit_s
         N, nu = config.horizon_steps, config.n_input_nodes
         self.N, self.nu = N, nu
         self.n_var = 3 * nu + 2 * N
@@ -196,10 +200,13 @@ class NmpcSlsqpPlanner:
         u_last: FloatArray,
         reference_ned_m: FloatArray,
         initial_inputs: FloatArray | None = None,
+        time_limit_s: float | None = None,
     ) -> NmpcSolution:
         """Track ``reference_ned_m`` (N, 3: the opponent's predicted positions at k = 1..N) from the
         measured state ``x0`` (6,), with ``u_last`` (3,) the last applied input. ``initial_inputs`` (n_u, 3)
-        overrides the warm start (default: the previous solution shifted, else hover)."""
+        overrides the warm start (default: the previous solution shifted, else hover). ``time_limit_s``
+        stops SLSQP after the first iteration past it (status ``"time_limit"``, not ok); default no limit
+        (``self.time_limit_s``)."""
         cfg, lim = self.config, self.limits
         N, nu = self.N, self.nu
         nU = 3 * nu
@@ -281,6 +288,14 @@ class NmpcSlsqpPlanner:
         T = self._precondition * math.sqrt(f_scale)
         T_inv = self._precondition_inv / math.sqrt(f_scale)
         A_lin_y = self._A_lin @ T
+        limit = self.time_limit_s if time_limit_s is None else time_limit_s
+        deadline = math.inf if limit is None else t_start + float(limit)
+        timed_out = [False]
+
+        def stop_at_deadline(intermediate_result: Any) -> None:
+            if time.perf_counter() > deadline:
+                timed_out[0] = True
+                raise StopIteration
         # rows scaled to O(1) so SLSQP's least-squares subproblem is well conditioned
         row_scale = np.concatenate(
             [np.full(2 * nu, 1.0 / umax2), np.full(nu, 1.0 / lim.u_max_mps2), np.full(N, 1.0 / vmax**2)]
@@ -300,6 +315,7 @@ class NmpcSlsqpPlanner:
                 },
             ],
             options={"maxiter": self.max_iterations, "ftol": self.ftol},
+            callback=stop_at_deadline,
         )
         res.x = T @ np.asarray(res.x, float)
         wall = time.perf_counter() - t_start
@@ -307,7 +323,9 @@ class NmpcSlsqpPlanner:
         if not np.all(np.isfinite(z)):
             return self._failed("numerical_error", str(res.message), int(res.nit), wall)
         violation = self._violation(self._A_lin @ z + b_lin, nonlinear(z))
-        if res.success:
+        if timed_out[0]:
+            status = "time_limit"
+        elif res.success:
             status = "solved"
         elif res.status == 9:  # iteration limit
             status = "max_iterations"
@@ -373,8 +391,12 @@ class SlsqpOptions:
 
     slsqp_max_iterations: int = 100
     slsqp_ftol: float = 1e-7
+    slsqp_time_limit_s: float = 0.0  # 0: no limit (SLSQP is slow; a limit makes late solves fall back)
 
     def __post_init__(self) -> None:
+        t = self.slsqp_time_limit_s
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t >= 0):
+            raise GuidanceConfigError(f"slsqp_time_limit_s: must be a finite number >= 0, got {t!r}")
         v = self.slsqp_max_iterations
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 10000:
             raise GuidanceConfigError(f"slsqp_max_iterations: must be an integer in [1, 10000], got {v!r}")
@@ -393,7 +415,10 @@ def make_nmpc_slsqp(
         limits = limits_for(airframe, options.thrust_margin, overrides)
     except TypeError as exc:
         raise GuidanceConfigError(f"params: {exc}") from exc
-    planner = NmpcSlsqpPlanner(mpc, limits, volume, slsqp.slsqp_max_iterations, slsqp.slsqp_ftol)
+    planner = NmpcSlsqpPlanner(
+        mpc, limits, volume, slsqp.slsqp_max_iterations, slsqp.slsqp_ftol,
+        time_limit_s=slsqp.slsqp_time_limit_s or None,
+    )
     return BaselineMpcGuidance("nmpc_slsqp", planner, mpc, options, limits, volume, role=role, name=name)
 
 

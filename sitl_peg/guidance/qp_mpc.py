@@ -26,8 +26,9 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import qpsolvers
@@ -37,8 +38,19 @@ from scipy.spatial import ConvexHull
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import Role
-from sitl_peg.guidance.baselines import _LIMIT_KEYS, BaselineMpcGuidance, BaselineOptions, limits_for, split_params
-from sitl_peg.guidance.problem import GuidanceConfigError, MpcConfig, VehicleLimits, make_discretisation
+from sitl_peg.guidance.baselines import (
+    _LIMIT_KEYS,
+    BaselineMpcGuidance,
+    BaselineOptions,
+    limits_for,
+    split_params,
+)
+from sitl_peg.guidance.problem import (
+    GuidanceConfigError,
+    MpcConfig,
+    VehicleLimits,
+    make_discretisation,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -48,7 +60,7 @@ FloatArray = NDArray[np.float64]
 #: Accuracy settings per backend so that different solvers agree to ~1e-5 on this problem.
 _SOLVER_SETTINGS: dict[str, dict[str, Any]] = {
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 40000, "polish": True},
-    "scs": {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iters": 100000},
+    "scs": {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iters": 50000},
     "clarabel": {},
     "highs": {"output_flag": False},
 }
@@ -178,7 +190,7 @@ class QpMpcPlanner:
         Sel_vz = sp.kron(sp.eye(N, N + 1, k=1), sp.csc_matrix(([1.0], ([0], [5])), shape=(1, 6)))
         Sel_vxy = sp.kron(sp.eye(N, N + 1, k=1), sp.hstack([sp.csc_matrix((2, 3)), sp.eye(2, 3)]))
         ones3 = sp.kron(sp.eye(N), np.ones((3, 1)))
-        Z = lambda r, c: sp.csc_matrix((r, c))  # noqa: E731
+        Z = lambda r, c: sp.csc_matrix((r, c))
         lo = volume_lo = self.volume.lower + cfg.volume_margin_m
         hi = self.volume.upper - cfg.volume_margin_m
         centre = self.volume.centre_ned_m
@@ -280,7 +292,7 @@ def _iterations(solver: str, extras: Mapping[str, Any] | None) -> int:
 
 
 def make_qp_mpc(
-    role: Role, params: Mapping[str, Any], airframe: "Airframe | None", volume: EngagementVolume, name: str = ""
+    role: Role, params: Mapping[str, Any], airframe: Airframe | None, volume: EngagementVolume, name: str = ""
 ) -> BaselineMpcGuidance:
     """``qp_mpc``: keys of MpcConfig, BaselineOptions, QpOptions and (overrides of) VehicleLimits."""
     mpc_p, opt_p, qp_p, overrides = split_params("qp_mpc", params, [MpcConfig, BaselineOptions, QpOptions, _LIMIT_KEYS])
