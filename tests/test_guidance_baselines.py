@@ -278,6 +278,17 @@ def test_nmpc_matches_the_convex_optimum_where_the_relaxation_is_tight() -> None
     assert tight >= 2
 
 
+def test_nmpc_time_limit_is_flagged_and_the_guidance_falls_back() -> None:
+    cfg = MpcConfig(horizon_steps=20)
+    x0, u_last, ref = _random_problem(np.random.default_rng(2), cfg.horizon_steps, cfg.dt_s)
+    out = NmpcSlsqpPlanner(cfg, LIM, VOL).solve(x0, u_last, ref, time_limit_s=1e-6)
+    assert out.status == "time_limit" and not out.ok and out.iterations <= 2
+    g = build_guidance("nmpc_slsqp", Role.PURSUER, {"horizon_steps": 20, "slsqp_time_limit_s": 1e-6}, None, VOL)
+    d = g.decide(0.0, PointMassState(x0[:3], x0[3:]), [PointMassState(ref[0], np.zeros(3))], [])
+    assert d.stats.status == "fallback:time_limit" and d.stats.fallback == "braking"
+    assert _thrust_ok(d.acceleration_ned_mps2 - GRAVITY_NED_MPS2, LIM)
+
+
 def test_nmpc_bad_inputs_are_flagged_not_solved() -> None:
     nm = NmpcSlsqpPlanner(MpcConfig(horizon_steps=5), LIM, VOL)
     out = nm.solve(np.full(6, np.nan), np.zeros(3), np.zeros((5, 3)))
