@@ -14,7 +14,9 @@ Schema (``*`` = required; the rest defaults as shown)::
     [scoring]             time_point_period_s*, capture_radius_m*, time_points_per_game*, set_win_lead = 2,
                           set_win_games = 3, sets_per_match = 5, sets_to_win_match = 3,
                           after_match_decided = "stop" | "play_out"
-    [rates]               control_hz = 10, setpoint_hz = 50 (>= control_hz), telemetry_hz = 50
+    [rates]               control_hz = 10, setpoint_hz = 50 (>= control_hz), telemetry_hz = 50 (requested from
+                          the autopilot per stream, like PX4's SET_MESSAGE_INTERVAL),
+                          setpoint_mode = "position_velocity_acceleration" | "acceleration" | "attitude"
     [limits]              game_time_limit_s, match_time_limit_s (absent = no limit), takeoff_timeout_s = 30,
                           reposition_timeout_s = 30
     [initial_conditions]  margin_m = 1.0, min_separation_m = 1.0, min_pursuer_evader_distance_m = 0,
@@ -85,11 +87,17 @@ class Home:
     alt_m_amsl: float
 
 
+# The offboard setpoint types the orchestrator can stream (MAVSDK offboard.set_position_velocity_acceleration_ned,
+# set_acceleration_ned, set_attitude); the first is the default.
+SETPOINT_MODES: tuple[str, ...] = ("position_velocity_acceleration", "acceleration", "attitude")
+
+
 @dataclass(frozen=True)
 class Rates:
     control_hz: float = 10.0  # replanning rate of every guidance agent
     setpoint_hz: float = 50.0  # offboard setpoint stream
-    telemetry_hz: float = 50.0  # requested telemetry rate
+    telemetry_hz: float = 50.0  # position/velocity and attitude telemetry requested from each autopilot
+    setpoint_mode: str = SETPOINT_MODES[0]  # which offboard setpoint type the guidance is flown with
 
 
 @dataclass(frozen=True)
@@ -220,6 +228,7 @@ class Mission:
                 "control_hz": self.rates.control_hz,
                 "setpoint_hz": self.rates.setpoint_hz,
                 "telemetry_hz": self.rates.telemetry_hz,
+                "setpoint_mode": self.rates.setpoint_mode,
             },
             "limits": {
                 k: v
@@ -464,6 +473,7 @@ def parse_mission(
         control_hz=rt.number("control_hz", 10.0, lo=0.0, hi=1000.0, lo_open=True),
         setpoint_hz=rt.number("setpoint_hz", 50.0, lo=0.0, hi=1000.0, lo_open=True),
         telemetry_hz=rt.number("telemetry_hz", 50.0, lo=0.0, hi=1000.0, lo_open=True),
+        setpoint_mode=rt.string("setpoint_mode", SETPOINT_MODES[0], choices=SETPOINT_MODES),
     )
     rt.done()
     if rates.setpoint_hz < rates.control_hz:

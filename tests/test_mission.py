@@ -108,6 +108,7 @@ def test_defaults_fill_optional_tables() -> None:
         del d[table]
     m = parse(d)
     assert (m.rates.control_hz, m.rates.setpoint_hz) == (10.0, 50.0)
+    assert (m.rates.telemetry_hz, m.rates.setpoint_mode) == (50.0, "position_velocity_acceleration")
     assert m.limits.game_time_limit_s is None and m.scoring.breach_rule.value == "game_point_to_opponent"
 
 
@@ -126,6 +127,9 @@ def test_defaults_fill_optional_tables() -> None:
         ("breach.rearm_margin_m", 6.0, "breach.rearm_margin_m", "no room"),
         ("rates.setpoint_hz", 5.0, "rates.setpoint_hz", "control_hz"),
         ("rates.control_hz", 0.0, "rates.control_hz", "> 0"),
+        ("rates.setpoint_mode", "velocity", "rates.setpoint_mode", "one of 'position_velocity_acceleration'"),
+        ("rates.setpoint_mode", 3, "rates.setpoint_mode", "must be a string"),
+        ("rates.telemetry_hz", -20.0, "rates.telemetry_hz", "> 0"),
         ("limits.game_time_limit_s", 0.01, "limits.game_time_limit_s", "time-point period"),
         ("home.lat_deg", 91.0, "home.lat_deg", "<= 90"),
         ("mission.name", "bad name/x", "mission.name", "letters"),
@@ -141,6 +145,18 @@ def test_bad_values_name_the_field(path: str, value: Any, field: str, reason: st
     table, key = path.split(".")
     d[table][key] = value
     expect_field(d, field, reason)
+
+
+@pytest.mark.parametrize("mode", ["position_velocity_acceleration", "acceleration", "attitude"])
+def test_setpoint_mode_is_read_and_survives_overrides_and_toml(mode: str) -> None:
+    d = base_dict()
+    d["rates"]["setpoint_mode"] = mode
+    m = parse(d)
+    assert m.rates.setpoint_mode == mode
+    again = parse_mission(tomllib.loads(m.to_toml()), source="again.toml", base_dir=MISSIONS_DIR, check_guidance=False)
+    assert again.rates == m.rates
+    other = "attitude" if mode != "attitude" else "acceleration"
+    assert m.with_overrides(values={"rates.setpoint_mode": other}).rates.setpoint_mode == other
 
 
 def test_impossible_start_distribution_is_rejected() -> None:

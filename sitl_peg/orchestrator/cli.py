@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from sitl_peg.mission import SETPOINT_MODES
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -27,8 +29,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no live scoreboard (the final table is still printed)")
     p.add_argument(
         "--setpoint-mode", default=None,
-        choices=("position_velocity_acceleration", "acceleration", "attitude"),
-        help="override the mission's offboard setpoint type",
+        choices=SETPOINT_MODES,
+        help="override the mission's [rates] setpoint_mode (offboard setpoint type)",
     )  # fmt: skip
     p.add_argument("--worker", default="process", choices=("process", "thread"), help="where guidance solves run")
     return p

@@ -81,7 +81,7 @@ class RunOptions:
     save_rrd: bool = False
     quiet: bool = False
     worker_mode: str = "process"
-    setpoint_mode: str | None = None  # None = the mission's (default position_velocity_acceleration)
+    setpoint_mode: str | None = None  # None = the mission's [rates] setpoint_mode
     reposition_tolerance_m: float = 0.6
     reposition_timeout_s: float | None = None  # sim seconds per reposition; None = the mission's limit
     telemetry_timeout_s: float = 1.5  # sim seconds without position telemetry = vehicle lost (>= 0.75 s wall)
@@ -169,7 +169,7 @@ class MatchRunner:
         self.command_line = list(command_line)
         self.guidances = dict(guidances)
         if options.setpoint_mode is not None and options.setpoint_mode not in SETPOINT_MODES:
-            raise MatchError(f"setpoint_mode must be one of {SETPOINT_MODES}, got {options.setpoint_mode!r}")
+            raise MatchError(f"setpoint_mode must be one of {', '.join(SETPOINT_MODES)}, got {options.setpoint_mode!r}")
         if options.connect is not None and len(options.connect) != len(self.mission.vehicles):
             raise MatchError(
                 f"--connect: got {len(options.connect)} URL(s) for {len(self.mission.vehicles)} vehicle(s) "
@@ -426,7 +426,7 @@ class MatchRunner:
         return sim_s / self.options.speed_factor
 
     def _make_agent(self, name: str, vehicle: MavsdkVehicle) -> Agent:
-        mode = self.options.setpoint_mode or "position_velocity_acceleration"
+        mode = self.options.setpoint_mode or self.mission.rates.setpoint_mode
         team = [v.name for v in self.mission.vehicles if v.role is self.roles[name]]
         return Agent(
             name,
