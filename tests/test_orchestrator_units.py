@@ -92,6 +92,56 @@ def test_truth_parser_never_raises_on_garbage(data):
         assert np.all(np.isfinite(s.position_ned_m))
 
 
+def _vehicle_truth_datagram(mav: mavlink2.MAVLink, k: int, pos, vel, q, rates) -> bytes:
+    """What the vehicle sends on its truth link: LOCAL_POSITION_NED + HIL_STATE_QUATERNION + ACTUATOR_OUTPUT_STATUS."""
+    t_ms = 1000 + 20 * k
+    lat, lon, alt = ned_to_global(HOME, *pos)
+    return b"".join((
+        mavlink2.MAVLink_local_position_ned_message(t_ms, *pos, *vel).pack(mav),
+        mavlink2.MAVLink_hil_state_quaternion_message(
+            t_ms * 1000, list(q), *rates, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            *(int(round(x * 100)) for x in vel), 0, 0, 0, 0, 0,
+        ).pack(mav),
+        mavlink2.MAVLink_actuator_output_status_message(t_ms * 1000, 4, [0.6, 0.61, 0.59, 0.6] + [0.0] * 28).pack(mav),
+    ))  # fmt: skip
+
+
+class _PymavlinkOnly(TruthParser):
+    """The reference: every datagram through pymavlink's byte-wise parser."""
+
+    def _feed_frames(self, data, out):  # type: ignore[override]
+        return False
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.tuples(*[st.floats(-50, 50)] * 3), st.tuples(*[st.floats(-20, 20)] * 3), st.floats(-3, 3)),
+        min_size=1, max_size=5,
+    ),
+    st.integers(0, 4),
+)  # fmt: skip
+def test_fast_truth_decoding_matches_pymavlink_and_rejects_corruption(states, corrupt_at):
+    """The struct fast path decodes exactly what pymavlink decodes; a datagram with a flipped bit in a used
+    frame gives no sample (it falls back to pymavlink, which drops the frame on its CRC)."""
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    grams = []
+    for k, (pos, vel, yaw) in enumerate(states):
+        q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        grams.append(_vehicle_truth_datagram(mav, k, pos, vel, q, (0.1, -0.2, yaw)))
+    fast, ref = TruthParser(HOME), _PymavlinkOnly(HOME)
+    for g in grams:
+        a, b = fast.feed(g), ref.feed(g)
+        assert len(a) == len(b) == 1
+        for f in ("vehicle_time_s", "position_ned_m", "velocity_ned_mps", "attitude_q_wxyz", "body_rates_radps"):
+            assert np.array_equal(getattr(a[0], f), getattr(b[0], f)), f
+    g = bytearray(grams[corrupt_at % len(grams)])
+    g[len(g) // 3] ^= 0x10  # inside the HIL_STATE_QUATERNION frame
+    parser = TruthParser(HOME)
+    assert parser.feed(bytes(g)) == [] and parser.samples == 0
+    assert len(parser.feed(grams[0])) == 1  # and the next good datagram decodes again
+
+
 def test_free_udp_ports_are_distinct_and_bindable():
     import socket
 

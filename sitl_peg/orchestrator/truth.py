@@ -14,16 +14,27 @@ from __future__ import annotations
 
 import asyncio
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.generator.mavcrc import x25crc
 
 from sitl_peg.link.geo import GeoPoint, global_to_ned
 
 FloatArray = NDArray[np.float64]
+
+_STX_V2 = 0xFD
+# msgid -> (CRC_EXTRA, payload layout) of the two messages used; everything else on the link is skipped
+_LOCAL_POSITION_NED = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_HIL_STATE_QUATERNION = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+_FAST: dict[int, tuple[int, struct.Struct]] = {
+    cls.id: (cls.crc_extra, struct.Struct(cls.unpacker.format))
+    for cls in (mavlink2.MAVLink_local_position_ned_message, mavlink2.MAVLink_hil_state_quaternion_message)
+}
 
 
 @dataclass(frozen=True)
@@ -49,7 +60,13 @@ class TruthParser:
         self.bad = 0
 
     def feed(self, data: bytes) -> list[TruthSample]:
+        """Samples in ``data`` (one UDP datagram). A datagram of whole, CRC-checked MAVLink 2 frames, which is
+        what the vehicle sends, is decoded with ``struct`` directly (pymavlink's byte-wise parser cost ~5 % of a
+        core per vehicle at speed factor 3); anything else goes through pymavlink's robust parser."""
         out: list[TruthSample] = []
+        if self._mav.buf_len() == 0 and self._feed_frames(data, out):
+            return out
+        out.clear()
         try:
             msgs = self._mav.parse_buffer(data) or []
         except Exception:
@@ -60,31 +77,68 @@ class TruthParser:
             if kind == "LOCAL_POSITION_NED":
                 self._local = (msg.time_boot_ms * 1e-3, np.array((msg.x, msg.y, msg.z), dtype=np.float64))
             elif kind == "HIL_STATE_QUATERNION":
-                sample = self._from_hil(msg)
-                if sample is None:
-                    self.bad += 1
-                else:
-                    self.samples += 1
-                    out.append(sample)
+                self._add(out, msg.time_usec, msg.attitude_quaternion, (msg.rollspeed, msg.pitchspeed, msg.yawspeed),
+                          (msg.lat, msg.lon, msg.alt), (msg.vx, msg.vy, msg.vz))  # fmt: skip
             elif kind == "BAD_DATA":
                 self.bad += 1
         return out
 
-    def _from_hil(self, msg: object) -> TruthSample | None:
-        t_s = msg.time_usec * 1e-6  # type: ignore[attr-defined]
-        q = np.array(msg.attitude_quaternion, dtype=np.float64)  # type: ignore[attr-defined]
-        rates = np.array((msg.rollspeed, msg.pitchspeed, msg.yawspeed), dtype=np.float64)  # type: ignore[attr-defined]
-        vel = np.array((msg.vx, msg.vy, msg.vz), dtype=np.float64) * 0.01  # type: ignore[attr-defined]
-        if self._local is not None and abs(self._local[0] - t_s) < 0.0015:
-            pos = self._local[1]
+    def _feed_frames(self, data: bytes, out: list[TruthSample]) -> bool:
+        """Fast path; False (nothing consumed) unless ``data`` is exactly a sequence of MAVLink 2 frames whose
+        used messages pass their CRC."""
+        frames: list[tuple[int, bytes]] = []
+        i, n = 0, len(data)
+        while i < n:
+            if data[i] != _STX_V2 or n - i < 12:
+                return False
+            plen = data[i + 1]
+            end = i + 12 + plen + (13 if data[i + 2] & 1 else 0)  # incompat flag 1: 13-byte signature
+            if end > n:
+                return False
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            spec = _FAST.get(msgid)
+            if spec is not None:
+                crc = x25crc(data[i + 1 : i + 10 + plen])
+                crc.accumulate(bytes((spec[0],)))
+                if crc.crc != data[i + 10 + plen] | (data[i + 11 + plen] << 8):
+                    return False
+                payload = data[i + 10 : i + 10 + plen]
+                size = spec[1].size
+                frames.append((msgid, payload[:size] if plen >= size else payload + bytes(size - plen)))
+            i = end
+        for msgid, payload in frames:
+            f = _FAST[msgid][1].unpack(payload)
+            if msgid == _LOCAL_POSITION_NED:
+                self._local = (f[0] * 1e-3, np.array(f[1:4], dtype=np.float64))
+            else:
+                self._add(out, f[0], f[1:5], f[5:8], f[8:11], f[11:14])
+        return True
+
+    def _add(
+        self,
+        out: list[TruthSample],
+        time_usec: int,
+        q_wxyz: tuple[float, ...],
+        rates_radps: tuple[float, ...],
+        lat_lon_e7_alt_mm: tuple[int, ...],
+        vel_ned_cmps: tuple[int, ...],
+    ) -> None:
+        t_s = time_usec * 1e-6
+        local = self._local
+        if local is not None and abs(local[0] - t_s) < 0.0015:
+            pos = local[1]
         else:
-            pos = np.array(
-                global_to_ned(self.home, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3),  # type: ignore[attr-defined]
-                dtype=np.float64,
-            )
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and math.isfinite(t_s)):
-            return None
-        return TruthSample(t_s, pos, vel, q, rates)
+            lat, lon, alt = lat_lon_e7_alt_mm
+            pos = np.array(global_to_ned(self.home, lat * 1e-7, lon * 1e-7, alt * 1e-3), dtype=np.float64)
+        # velocities are integers (cm/s) and always finite; checked on plain floats (cheaper than numpy)
+        if not (all(map(math.isfinite, q_wxyz)) and all(map(math.isfinite, pos.tolist())) and math.isfinite(t_s)):
+            self.bad += 1
+            return
+        q = np.array(q_wxyz, dtype=np.float64)
+        rates = np.array(rates_radps, dtype=np.float64)
+        vel = np.array(vel_ned_cmps, dtype=np.float64) * 0.01
+        self.samples += 1
+        out.append(TruthSample(t_s, pos, vel, q, rates))
 
 
 class _TruthProtocol(asyncio.DatagramProtocol):
