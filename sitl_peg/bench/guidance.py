@@ -166,7 +166,9 @@ def _solve_table(quick: bool, lim: VehicleLimits, notes: list[str]) -> list[dict
                 def via(x: np.ndarray, u: np.ndarray, r: np.ndarray, b: str = b, qp: QpMpcPlanner = qp) -> Any:
                     return qp.solve(x, u, r, solver=b)
 
-                t_qp, it_qp, _, _ = _time_solver(via, problems[:n_qp])
+                t_qp, it_qp, f_qp, _ = _time_solver(via, problems[:n_qp])
+                if f_qp:
+                    notes.append(f"N={N}: qp via {b} not solved on {f_qp} of {n_qp} instances (2 s cap; excluded)")
                 med = _stats_ms(t_qp)[0]
                 row[f"qp_{b}_ms"] = med
                 if b == "osqp":

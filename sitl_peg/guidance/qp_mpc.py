@@ -59,10 +59,11 @@ FloatArray = NDArray[np.float64]
 
 #: Accuracy settings per backend so that different solvers agree to ~1e-5 on this problem.
 _SOLVER_SETTINGS: dict[str, dict[str, Any]] = {
-    "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 40000, "polish": True},
+    "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 40000, "polish": True, "time_limit": 2.0},
     "scs": {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iters": 50000},
     "clarabel": {},
-    "highs": {"output_flag": False},
+    # HiGHS's QP solver stalls for minutes on a few instances at N >= 40: bounded, reported as not solved
+    "highs": {"output_flag": False, "time_limit": 2.0},
 }
 
 
