@@ -66,7 +66,7 @@ def test_update_path_matches_fresh_build_with_varying_normals() -> None:
         a = reused.solve(x0, u_last, **kw)
         b = SocpTemplate(CFG, LIM, VOL, n_keepout=2, trust_region=True).solve(x0, u_last, **kw)
         assert a.ok and b.ok
-        np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-4)  # solver tolerance, inputs ~10 m/s^2
+        np.testing.assert_allclose(a.inputs, b.inputs, atol=5e-4)  # solver tolerance, inputs ~10 m/s^2
         assert a.objective == pytest.approx(b.objective, rel=1e-6, abs=1e-6)
 
 

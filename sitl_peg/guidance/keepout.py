@@ -1,10 +1,26 @@
-"""Cooperative keep-out between pursuers (thesis Problem 3, successive convexification).
+"""Cooperative keep-out between pursuers (thesis Problem 3, successive convexification), in continuous time.
 
-The keep-out ``||r_k - p_j,k|| >= d`` from teammate j's broadcast plan is non-convex. About the previous
-iterate rbar it is replaced by the half-space ``n' (r_k - p_j,k) >= d`` with ``n = (rbar_k - p_j,k) /
-||rbar_k - p_j,k||``. Because ``||x|| >= n' x`` for every unit n, the half-space lies inside the true feasible
-set: every iterate is keep-out safe (up to the penalised slack), and a trust region ``|r_k - rbar_k| <= rho``
-keeps the linearisation meaningful. Iterate until the plan stops moving (bounded iterations).
+The keep-out ``||r(t) - p_j(t)|| >= d`` from teammate j's broadcast plan is non-convex. Plans are flown as the
+orchestrator samples them (:meth:`~sitl_peg.guidance.base.Plan.sample`): positions linear between the plan
+points, so the relative position ``x(t) = r(t) - p_j(t)`` is piecewise linear with knots ``x_k``. About the
+previous iterate rbar, every segment k -> k+1 gets the normal m_k towards its point closest to the origin
+(:func:`~sitl_peg.guidance.socp.segment_normals`) and both of its end points must satisfy ``m_k' x >= d``. A
+half-space is convex, so the whole segment lies in it, and ``||x|| >= m_k' x`` makes it keep-out safe:
+
+    with zero keep-out slack, ``||x(t)|| >= d`` for every t on [t0 + dt, t0 + N dt], and on [t0, t0 + dt]
+    too when the measured state itself satisfies ``m_0' x_0 >= d``.
+
+The bound is exact when the teammate's plan has its knots on this vehicle's grid; with staggered replanning
+phases the teammate's sampled path deviates from the chord by at most ``a_mate dt^2 / 4`` (its change of
+velocity across one knot), ~0.04 m at 17 m/s^2 and dt = 0.1 s. Because the segment half-space contains the
+segment of rbar whenever rbar keeps clear, every safe iterate stays feasible for the next one, and a trust
+region ``|r_k - rbar_k| <= rho`` keeps the linearisation meaningful.
+
+Honesty under load: the loop is bounded by ``max_iterations`` first; the wall-clock deadline is only a guard
+after the first keep-out iteration, which always runs (its solver gets at least the full budget). The result
+reports whether it converged and the true continuous-time separation; when the iterations stop early the
+safest iterate is returned (the last one keeping the separation, else the one with the largest separation)
+and flagged (:attr:`PlanOutcome.keepout_status`).
 
 The thesis writes the constraint with a shape matrix H (``||H (r - p)|| >= 1``); a sphere of radius d is
 ``H = I / d``, which is what is implemented (the ellipsoidal case changes only the normal).
@@ -13,6 +29,7 @@ The thesis writes the constraint with a shape matrix H (``||H (r - p)|| >= 1``);
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +38,9 @@ from sitl_peg.guidance.socp import PlanOutcome, SocpSolution, SocpTemplate
 
 FloatArray = NDArray[np.float64]
 
+#: a plan counts as keeping the separation if it is at most this much short (solver tolerance, metres)
+SEPARATION_TOLERANCE_M = 1e-3
+
 
 def min_separation_m(positions_ned_m: FloatArray, others_ned_m: FloatArray) -> float:
     """Smallest distance between a trajectory (N, 3) and others (M, N, 3) at equal times (inf if M = 0)."""
@@ -28,6 +48,21 @@ def min_separation_m(positions_ned_m: FloatArray, others_ned_m: FloatArray) -> f
     if others.size == 0:
         return float("inf")
     return float(np.min(np.linalg.norm(others - np.asarray(positions_ned_m, float)[None], axis=2)))
+
+
+def min_separation_continuous_m(positions_ned_m: FloatArray, others_ned_m: FloatArray) -> float:
+    """Smallest distance between trajectories linearly interpolated between common knots: own (K, 3) and
+    others (M, K, 3). Exact for the piecewise-linear paths (closest point of each relative segment)."""
+    others = np.asarray(others_ned_m, float)
+    if others.size == 0:
+        return float("inf")
+    x = np.asarray(positions_ned_m, float)[None] - others  # (M, K, 3)
+    if x.shape[1] == 1:
+        return float(np.min(np.linalg.norm(x, axis=2)))
+    a, e = x[:, :-1], np.diff(x, axis=1)
+    ee = np.einsum("mki,mki->mk", e, e)
+    t = np.clip(-np.einsum("mki,mki->mk", a, e) / np.maximum(ee, 1e-12), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[..., None] * e, axis=2)))
 
 
 def plan_with_keepout(
@@ -42,38 +77,57 @@ def plan_with_keepout(
     max_iterations: int,
     tolerance_m: float,
     deadline_s: float,
+    teammates_start_ned_m: FloatArray | None = None,
 ) -> PlanOutcome:
-    """Pursuer plan tracking ``reference_ned_m`` (N, 3) that keeps ``separation_m`` from teammates (M, N, 3).
+    """Pursuer plan tracking ``reference_ned_m`` (N, 3) that keeps ``separation_m`` from teammates (M, N, 3) at
+    k = 1..N (``teammates_start_ned_m`` (M, 3) at k = 0, for the first segment) in continuous time.
 
     First the plan without keep-out; if it already keeps the separation it is the answer (0 keep-out
-    iterations). Otherwise successive convexification about the last iterate, until the positions move less
-    than ``tolerance_m`` or ``max_iterations``. ``deadline_s`` (``time.perf_counter`` clock) bounds the loop;
-    the last successful iterate is returned.
+    iterations, ``keepout_status = "not_needed"``). Otherwise successive convexification about the last
+    iterate until the positions move less than ``tolerance_m`` with no keep-out slack ("converged"), or
+    ``max_iterations`` or the ``deadline_s`` guard (``time.perf_counter`` clock, checked from the second
+    iteration on) stop it ("unconverged" if the returned plan keeps the separation, "violated" if not).
     """
-    solves = ipm = 0
-    t_solver = 0.0
-    sol = free.solve(x0, u_last, reference_ned_m=reference_ned_m, time_limit_s=max(1e-3, deadline_s - time.perf_counter()))
+    budget = free.config.time_budget_s
+    mates = np.asarray(teammates_ned_m, float)
+    starts = None if teammates_start_ned_m is None else np.asarray(teammates_start_ned_m, float)
+    sol = free.solve(x0, u_last, reference_ned_m=reference_ned_m, time_limit_s=max(budget, deadline_s - time.perf_counter()))
     solves, ipm, t_solver = 1, sol.iterations, sol.solve_time_s
-    if not sol.ok or teammates_ned_m.shape[0] == 0:
+    if not sol.ok or mates.shape[0] == 0:
         return PlanOutcome(sol, solves, ipm, t_solver)
-    if min_separation_m(sol.positions_ned_m[1:], teammates_ned_m) >= separation_m:
-        return PlanOutcome(sol, solves, ipm, t_solver)
+
+    def separation(s: SocpSolution) -> float:
+        own = s.positions_ned_m if starts is not None else s.positions_ned_m[1:]
+        others = np.concatenate([starts[:, None, :], mates], axis=1) if starts is not None else mates
+        # the first segment starts at the measured state, which no plan can change: judge the plan from r_1 on
+        # when the start itself is already inside the keep-out
+        if starts is not None and float(np.min(np.linalg.norm(starts - x0[None, :3], axis=1))) < separation_m:
+            own, others = own[1:], others[:, 1:]
+        return min_separation_continuous_m(own, others)
+
+    sep_free = separation(sol)
+    if sep_free >= separation_m - SEPARATION_TOLERANCE_M:
+        return PlanOutcome(sol, solves, ipm, t_solver, min_separation_m=sep_free)
     best: SocpSolution = sol
+    best_sep = sep_free
+    last_safe: tuple[SocpSolution, float] | None = None
     iterations = 0
+    converged = False
     rbar = sol.positions_ned_m[1:]
     for _ in range(max_iterations):
         remaining = deadline_s - time.perf_counter()
-        if remaining <= 1e-3:
-            break
+        if iterations >= 1 and remaining <= 1e-3:
+            break  # the guard: the first keep-out iteration always runs
         nxt = constrained.solve(
             x0,
             u_last,
             reference_ned_m=reference_ned_m,
             linearisation_ned_m=rbar,
-            keepout_plans_ned_m=teammates_ned_m,
+            keepout_plans_ned_m=mates,
             keepout_separation_m=separation_m,
             trust_radius_m=trust_radius_m,
-            time_limit_s=remaining,
+            time_limit_s=max(remaining, budget if iterations == 0 else 1e-3),
+            keepout_start_ned_m=starts,
         )
         solves += 1
         ipm += nxt.iterations
@@ -81,9 +135,20 @@ def plan_with_keepout(
         if not nxt.ok:
             break
         iterations += 1
-        best = nxt
+        sep = separation(nxt)
+        if sep >= separation_m - SEPARATION_TOLERANCE_M:
+            last_safe = (nxt, sep)
+        if sep > best_sep:
+            best, best_sep = nxt, sep
         step = float(np.max(np.abs(nxt.positions_ned_m[1:] - rbar)))
         rbar = nxt.positions_ned_m[1:]
-        if step < tolerance_m:
+        if step < tolerance_m and nxt.max_keepout_slack_m <= SEPARATION_TOLERANCE_M:
+            converged = last_safe is not None and last_safe[0] is nxt
             break
-    return PlanOutcome(best, solves, ipm, t_solver, keepout_iterations=iterations)
+    if last_safe is not None:
+        chosen, chosen_sep = last_safe
+        status = "converged" if converged else "unconverged"
+    else:
+        chosen, chosen_sep, status = best, best_sep, "violated"
+    out = PlanOutcome(chosen, solves, ipm, t_solver, keepout_iterations=iterations)
+    return replace(out, keepout_status=status, min_separation_m=chosen_sep)

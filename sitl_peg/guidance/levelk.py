@@ -164,23 +164,30 @@ class LevelKGuidance:
         self._last_position = self.volume.centre_ned_m
 
     # ------------------------------------------------------------------ helpers
-    def _grid(self, t_s: float) -> FloatArray:
-        return t_s + self.mpc.dt_s * np.arange(1, self.mpc.horizon_steps + 1, dtype=np.float64)
-
     def _sample_plans(self, plans: Sequence[Plan], t_s: float) -> FloatArray:
-        """Teammates' broadcast plans at this vehicle's k = 1..N (clamped at the plans' ends)."""
+        """Teammates' broadcast plans at this vehicle's k = 0..N, (M, N+1, 3), as ``Plan.sample`` interpolates
+        them (linear between their points, clamped at their ends), vectorised over the grid."""
+        N = self.mpc.horizon_steps
         out = []
         for plan in plans:
             # a malformed broadcast (bad dt, wrong shapes, NaN) is ignored rather than trusted
             try:
-                if not (math.isfinite(plan.dt_s) and plan.dt_s > 0 and math.isfinite(plan.t0_s)):
+                dt, t0 = float(plan.dt_s), float(plan.t0_s)
+                if not (math.isfinite(dt) and dt > 0 and math.isfinite(t0)):
                     continue
-                pts = np.array([plan.sample(t)[0] for t in self._grid(t_s)], dtype=float)
+                P = np.asarray(plan.positions_ned_m, float)
+                n = int(plan.horizon_steps)
+                if n < 1 or P.shape != (n + 1, 3):
+                    continue
+                tau = np.clip((t_s + self.mpc.dt_s * np.arange(N + 1) - t0) / dt, 0.0, float(n))
+                k = np.minimum(tau.astype(np.int64), n - 1)
+                a = (tau - k)[:, None]
+                pts = (1.0 - a) * P[k] + a * P[k + 1]
             except (ValueError, IndexError, TypeError, AttributeError):
                 continue
-            if pts.shape == (self.mpc.horizon_steps, 3) and np.all(np.isfinite(pts)):
+            if np.all(np.isfinite(pts)):
                 out.append(pts)
-        return np.array(out).reshape(len(out), self.mpc.horizon_steps, 3)
+        return np.array(out).reshape(len(out), N + 1, 3)
 
     def _plan_from(self, t_s: float, x0: FloatArray, sol: SocpSolution) -> tuple[Plan, float]:
         """Repair a non-tight relaxation (stretch ``||u_k|| < u_min``), re-propagate from x0, make a Plan."""
@@ -289,11 +296,16 @@ class LevelKGuidance:
         if final is None or not final.ok:
             return self._fallback(t_s, own, final.solution.status if final is not None else "no_solution", t_start, valid_opps)
         plan, gap = self._plan_from(t_s, x0, final.solution)
+        status, fallback = final.solution.status, None
+        if final.keepout_status == "unconverged":
+            status = "keepout_unconverged"  # safe (separation kept) but the iterations stopped early
+        elif final.keepout_status == "violated":
+            status, fallback = "keepout_violated", "keepout_least_violating"
         stats = SolverStats(
-            status=final.solution.status,
+            status=status,
             iterations=totals[1],
             solve_time_s=time.perf_counter() - t_start,
-            fallback=None,
+            fallback=fallback,
             level_k=level,
             keepout_iterations=final.keepout_iterations,
             relaxation_gap_mps2=gap,
@@ -310,7 +322,8 @@ class LevelKGuidance:
         own_planner, opp_planner = self._own_pursuer, self._opp_evader
         assert own_planner is not None and opp_planner is not None
         N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
-        mates = self._sample_plans(teammate_plans, t_s)
+        mates_all = self._sample_plans(teammate_plans, t_s)
+        mates, mates_start = mates_all[:, 1:], mates_all[:, 0]
         e_x0 = np.concatenate([evader.position_ned_m, evader.velocity_ned_mps])
         e_cv = constant_velocity_prediction(evader, N, dt, self.volume)[1:]
         # hover rollouts (constant velocity, unclamped) are dynamically feasible: MM starts and level-0 guesses
@@ -328,7 +341,7 @@ class LevelKGuidance:
             return count(
                 own_planner.plan(
                     x0, self._last_u, reference, mates, g.keepout_separation_m, g.trust_region_m,
-                    g.keepout_max_iterations, g.keepout_tolerance_m, until,
+                    g.keepout_max_iterations, g.keepout_tolerance_m, until, mates_start,
                 )
             )
 

@@ -120,7 +120,17 @@ class MpcConfig:
     ``r_weight`` the squared input change (thesis R = r I), with ``Delta u_0 = u_0 - u_last_applied``.
     ``gamma_weight`` is a small linear penalty on the thrust slack Gamma (it makes Gamma tight above u_min).
     Slack weights are exact-penalty weights for the soft volume, speed and keep-out constraints (per metre
-    or m/s of violation, per step) plus a quadratic term to keep the slack small once it is needed.
+    or m/s of violation, per step) plus a quadratic term to keep the slack small once it is needed. They are
+    two orders of magnitude above the largest tracking gradient in a hall of ~50 m (``2 q ||r - p||`` ~ 100
+    per step), so a slack is non-zero only when the hard constraint is physically infeasible.
+
+    ``volume_margin_m`` (0.5 m) keeps planned positions that far inside the walls: the real vehicle's
+    position-tracking error through PX4-style offboard control is 0.2-0.4 m at the speeds flown in the
+    missions, and the game scores a breach at ``breach.tolerance_m`` (0.2 m) outside the box.
+    ``wall_braking_fraction`` adds the condition ``lo + margin <= r_k + c v_k <= hi - margin`` per axis, with
+    ``c = v_max / (2 a)`` and a that fraction of the deceleration the limits allow
+    (:func:`sitl_peg.guidance.socp.braking_coefficients_s`): every planned state can still stop inside the
+    margin, also beyond the horizon, which a short horizon (N = 10, 1 s) otherwise does not see. 0 turns it off.
     """
 
     horizon_steps: int = 20
@@ -137,6 +147,7 @@ class MpcConfig:
     time_budget_s: float = 0.05
     max_solver_iterations: int = 60
     terminal_weight: float = 1.0
+    wall_braking_fraction: float = 0.8
 
     def __post_init__(self) -> None:
         _require(
@@ -160,6 +171,8 @@ class MpcConfig:
             f"must be an integer >= 5, got {self.max_solver_iterations!r}",
         )
         _finite_positive("terminal_weight", self.terminal_weight)
+        _finite_nonnegative("wall_braking_fraction", self.wall_braking_fraction)
+        _require(self.wall_braking_fraction <= 1.0, "wall_braking_fraction", f"must be in [0, 1], got {self.wall_braking_fraction}")
         _require(
             self.discretisation in DISCRETISATIONS,
             "discretisation",

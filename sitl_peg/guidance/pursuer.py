@@ -42,13 +42,16 @@ class PursuerPlanner:
         keepout_max_iterations: int = 4,
         keepout_tolerance_m: float = 0.05,
         deadline_s: float | None = None,
+        teammates_start_ned_m: FloatArray | None = None,
     ) -> PlanOutcome:
-        """Track ``evader_ned_m`` (N, 3); with teammates (M, N, 3) and ``separation_m > 0`` keep clear of them."""
+        """Track ``evader_ned_m`` (N, 3); with teammates (M, N, 3) at k = 1..N and ``separation_m > 0`` keep clear
+        of them in continuous time (``teammates_start_ned_m`` (M, 3): their positions at k = 0; see ``keepout``)."""
         deadline = time.perf_counter() + self.config.time_budget_s if deadline_s is None else deadline_s
         mates = np.zeros((0, self.config.horizon_steps, 3)) if teammates_ned_m is None else np.asarray(teammates_ned_m, float)
         if separation_m <= 0.0 or mates.shape[0] == 0:
             sol = self._free.solve(
-                x0, u_last, reference_ned_m=evader_ned_m, time_limit_s=max(1e-3, deadline - time.perf_counter())
+                x0, u_last, reference_ned_m=evader_ned_m,
+                time_limit_s=max(self.config.time_budget_s, deadline - time.perf_counter()),
             )
             return PlanOutcome(sol, 1, sol.iterations, sol.solve_time_s)
         return plan_with_keepout(
@@ -63,4 +66,5 @@ class PursuerPlanner:
             keepout_max_iterations,
             keepout_tolerance_m,
             deadline,
+            teammates_start_ned_m,
         )

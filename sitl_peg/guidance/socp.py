@@ -16,8 +16,10 @@ Constraints (Clarabel form A z + s = b, s in K):
 - zero cone: x_0 = measured state; the discretised dynamics (implicit two-node form of
   :class:`~sitl_peg.guidance.problem.Discretisation`);
 - non-negative cone: u_min <= Gamma_k <= u_max; tilt ``Gamma_k cos(theta_max) + e3' u_k <= 0`` (NED form of
-  the thesis's z-up cone); soft volume ``lo + margin - s_k <= r_k <= hi - margin + s_k``; soft vertical
-  speed; slacks >= 0; keep-out half-spaces ``n' (r_k - p_jk) >= d - s_ko,k``; trust region
+  the thesis's z-up cone); soft volume ``lo + margin - s_k <= r_k <= hi - margin + s_k`` and wall braking
+  ``lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k`` (:func:`braking_coefficients_s`); soft vertical
+  speed; slacks >= 0; keep-out half-spaces ``m' (r_k - p_jk) >= d - s_ko,k`` for the normals m of both
+  segments meeting at step k (:func:`segment_normals`, continuous-time keep-out); trust region
   ``|r_k - rbar_k|_inf <= rho``; evader epigraph ``t_k <= n_jk' (r_k - p_jk)``;
 - second-order cones: ``||u_k|| <= Gamma_k`` and ``||v_xy,k|| <= v_max + sigma_k``.
 
@@ -40,6 +42,7 @@ from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.problem import MpcConfig, VehicleLimits, make_discretisation
+from sitl_peg.rotations import GRAVITY_MPS2
 
 FloatArray = NDArray[np.float64]
 
@@ -260,16 +263,34 @@ class SocpTemplate:
         for off in slack_offsets:
             for k in range(N):
                 At.add(new_row(0.0), off + k, -1.0)
-        # keep-out: -n' r_k - s_ko,k <= -(d + n' p)   (normals and b per solve; inactive rows: n = 0, b = 0)
-        self._ko_rows = np.zeros((self.n_keepout, N), dtype=np.int64)
-        self._ko_entries = np.zeros((self.n_keepout, N, 3), dtype=np.int64)
+        # wall braking (viability): lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k per axis, c = v_max / (2 a)
+        # (b and the coefficients are fixed: see braking_coefficients_s)
+        c_brake = braking_coefficients_s(lim, cfg.wall_braking_fraction)
+        for k in range(N):
+            for i in range(3):
+                if c_brake[0, i] > 0.0:
+                    rr = new_row(float(hi[i]))
+                    At.add(rr, self._r_idx[k, i], 1.0)
+                    At.add(rr, 6 * (k + 1) + 3 + i, float(c_brake[0, i]))
+                    At.add(rr, o_sv + k, -1.0)
+                if c_brake[1, i] > 0.0:
+                    rr = new_row(float(-lo[i]))
+                    At.add(rr, self._r_idx[k, i], -1.0)
+                    At.add(rr, 6 * (k + 1) + 3 + i, -float(c_brake[1, i]))
+                    At.add(rr, o_sv + k, -1.0)
+        # keep-out on the segments of the linearly interpolated plan (see keepout.py): two rows per teammate j and
+        # step k, -m' r_k - s_ko,k <= -(d + m' p_jk), with m the normal of segment k-1 -> k (row 0) and of
+        # segment k -> k+1 (row 1). Normals and b per solve; inactive rows: m = 0, b = 0.
+        self._ko_rows = np.zeros((self.n_keepout, N, 2), dtype=np.int64)
+        self._ko_entries = np.zeros((self.n_keepout, N, 2, 3), dtype=np.int64)
         for j in range(self.n_keepout):
             for k in range(N):
-                rr = new_row(0.0)
-                self._ko_rows[j, k] = rr
-                for i in range(3):
-                    self._ko_entries[j, k, i] = At.add(rr, self._r_idx[k, i], 0.0)
-                At.add(rr, o_sk + k, -1.0)
+                for side in range(2):
+                    rr = new_row(0.0)
+                    self._ko_rows[j, k, side] = rr
+                    for i in range(3):
+                        self._ko_entries[j, k, side, i] = At.add(rr, self._r_idx[k, i], 0.0)
+                    At.add(rr, o_sk + k, -1.0)
         # trust region around rbar (b per solve)
         self._tr_rows = np.zeros((N, 3, 2), dtype=np.int64)
         if self.trust_region:
@@ -307,7 +328,7 @@ class SocpTemplate:
 
         self.n_con = row
         self._A, pos = At.to_csc((row, n))
-        self._ko_data = pos[self._ko_entries] if self.n_keepout else np.zeros((0, N, 3), dtype=np.int64)
+        self._ko_data = pos[self._ko_entries] if self.n_keepout else np.zeros((0, N, 2, 3), dtype=np.int64)
         self._ep_data = pos[self._ep_entries] if self.n_targets else np.zeros((0, N, 3), dtype=np.int64)
         self._A_data = self._A.data.copy()
         self._b0 = np.asarray(b0, dtype=float)
@@ -347,6 +368,7 @@ class SocpTemplate:
         keepout_separation_m: float = 0.0,
         trust_radius_m: float = 5.0,
         time_limit_s: float | None = None,
+        keepout_start_ned_m: FloatArray | None = None,
     ) -> SocpSolution:
         """Solve for the measured state ``x0`` (6,) and the last applied input ``u_last`` (3,).
 
@@ -354,7 +376,9 @@ class SocpTemplate:
         evade: ``targets_ned_m`` (n_targets, N, 3) are the pursuers' predicted positions.
         ``linearisation_ned_m`` (N, 3) is rbar: the previous iterate about which the distance (evader) and
         keep-out normals are taken and around which the trust region is centred.
-        ``keepout_plans_ned_m`` (n_keepout, N, 3) are teammates' broadcast positions at k = 1..N.
+        ``keepout_plans_ned_m`` (n_keepout, N, 3) are teammates' broadcast positions at k = 1..N and
+        ``keepout_start_ned_m`` (n_keepout, 3) their positions at k = 0 (without it the first segment, from the
+        measured state to r_1, is linearised at r_1 alone).
         """
         N = self.N
         x0 = np.asarray(x0, float)
@@ -381,12 +405,14 @@ class SocpTemplate:
             if keepout_plans_ned_m is None or rbar is None:
                 raise ValueError("keepout_plans_ned_m, linearisation_ned_m: keep-out needs teammates' plans and rbar")
             Pk = np.asarray(keepout_plans_ned_m, float).reshape(self.n_keepout, N, 3)
-            diff = rbar[None, :, :] - Pk
-            nrm = _unit_normals(diff, fallback=np.broadcast_to(x0[:3], diff.shape) - Pk[:, :1, :])
-            active = np.linalg.norm(diff, axis=2) < keepout_separation_m + 2.0 * trust_radius_m + 1.0
-            nrm = np.where(active[:, :, None], nrm, 0.0)
+            start = None if keepout_start_ned_m is None else np.asarray(keepout_start_ned_m, float).reshape(self.n_keepout, 3)
+            nrm, dist = segment_normals(x0[:3], rbar, start, Pk)  # (M, N, 2, 3), (M, N, 2)
+            active = dist < keepout_separation_m + 2.0 * trust_radius_m + 1.0
+            nrm = np.where(active[..., None], nrm, 0.0)
             A_data[self._ko_data] = -nrm
-            b[self._ko_rows] = np.where(active, -(keepout_separation_m + np.einsum("jki,jki->jk", nrm, Pk)), 0.0)
+            b[self._ko_rows] = np.where(
+                active, -(keepout_separation_m + np.einsum("jksi,jki->jks", nrm, Pk)), 0.0
+            )
         if self.trust_region:
             if rbar is None:
                 raise ValueError("linearisation_ned_m: the trust region needs a centre")
@@ -456,6 +482,64 @@ class SocpTemplate:
         )
 
 
+def braking_coefficients_s(limits: VehicleLimits, fraction: float) -> FloatArray:
+    """Coefficients c (2, 3) of the wall-braking condition ``lo <= r + c v`` (row 1) and ``r + c v <= hi`` (row 0).
+
+    A vehicle moving at v >= 0 towards a wall with deceleration a stops within ``v^2 / (2 a) <= v v_max / (2 a)``
+    (for v <= v_max), so ``r + (v_max / (2 a)) v <= hi`` is a linear, conservative "can still stop inside"
+    condition; moving away it is looser than ``r <= hi``, which holds separately. ``a`` is ``fraction`` of
+    what the limits allow while holding altitude (horizontal ``min(g tan(tilt), sqrt(u_max^2 - g^2))``, braking a
+    descent ``u_max - g``, braking a climb ``g - u_min``), leaving the rest for tracking error. Row 0 is the
+    upper wall (north, east, floor: NED z down), row 1 the lower. ``fraction = 0`` turns the condition off.
+    """
+    out = np.zeros((2, 3))
+    if fraction <= 0.0:
+        return out
+    g = GRAVITY_MPS2
+    a_h = fraction * min(g * math.tan(limits.max_tilt_rad), math.sqrt(max(limits.u_max_mps2**2 - g * g, 1e-9)))
+    a_up = fraction * (limits.u_max_mps2 - g)  # stops a descent (towards the floor, +z)
+    a_down = fraction * (g - limits.u_min_mps2)  # stops a climb (towards the ceiling, -z)
+    c_h = limits.max_horizontal_speed_mps / (2.0 * a_h)
+    out[:, :2] = c_h
+    out[0, 2] = limits.max_descent_speed_mps / (2.0 * a_up)
+    out[1, 2] = limits.max_climb_speed_mps / (2.0 * a_down)
+    return out
+
+
+def segment_normals(
+    own_start_ned_m: FloatArray, own_ned_m: FloatArray, mates_start_ned_m: FloatArray | None, mates_ned_m: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Keep-out normals of the relative segments, for both rows of every step.
+
+    Relative points ``d_k = rbar_k - p_jk`` (k = 1..N; k = 0 from the starts). For segment k -> k+1 the normal
+    is the unit vector to its point c closest to the origin; the whole segment lies in ``m' x >= ||c||``. Row 0
+    of step k uses segment k-1 -> k, row 1 segment k -> k+1 (the last step: the point normal). Returns the
+    normals (M, N, 2, 3) and the distances ||c|| (M, N, 2) used to switch far rows off.
+    """
+    P = np.asarray(mates_ned_m, float)
+    M, N = P.shape[0], P.shape[1]
+    d = np.asarray(own_ned_m, float)[None] - P  # (M, N, 3)
+    if mates_start_ned_m is None:
+        d0 = d[:, :1, :]
+    else:
+        d0 = (np.asarray(own_start_ned_m, float)[None] - np.asarray(mates_start_ned_m, float))[:, None, :]
+    a = np.concatenate([d0, d[:, :-1, :]], axis=1)  # segment starts for segments 0..N-1 (ending at k = 1..N)
+    e = d - a
+    ee = np.einsum("mki,mki->mk", e, e)
+    t = np.clip(-np.einsum("mki,mki->mk", a, e) / np.maximum(ee, 1e-12), 0.0, 1.0)
+    c = a + t[..., None] * e  # (M, N, 3): closest points of segments ending at k = 1..N
+    fallback = np.broadcast_to(np.asarray(own_start_ned_m, float)[None, None] - P[:, :1, :], c.shape)
+    m_seg = _unit_normals(c, fallback=fallback)
+    dist_seg = np.linalg.norm(c, axis=2)
+    nrm = np.empty((M, N, 2, 3))
+    dist = np.empty((M, N, 2))
+    nrm[:, :, 0], dist[:, :, 0] = m_seg, dist_seg
+    nrm[:, :-1, 1], dist[:, :-1, 1] = m_seg[:, 1:], dist_seg[:, 1:]
+    nrm[:, -1, 1] = _unit_normals(d[:, -1], fallback=fallback[:, -1])
+    dist[:, -1, 1] = np.linalg.norm(d[:, -1], axis=1)
+    return nrm, dist
+
+
 def _unit_normals(diff: FloatArray, fallback: FloatArray) -> FloatArray:
     """diff / ||diff|| row-wise; where diff ~ 0 use the fallback direction (any unit vector keeps the
     linearisation ``||x|| >= n' x`` a valid lower bound), and east if that is degenerate too."""
@@ -479,6 +563,11 @@ class PlanOutcome:
     solve_time_s: float
     keepout_iterations: int = 0
     objective_history: tuple[float, ...] = ()
+    #: keep-out outcome: "not_needed" (no teammate, or the free plan keeps clear), "converged", "unconverged"
+    #: (iteration or time limit reached; the plan keeps the separation), "violated" (it does not, beyond tolerance)
+    keepout_status: str = "not_needed"
+    #: smallest continuous-time separation of the plan from the teammates' plans (inf without teammates)
+    min_separation_m: float = math.inf
 
     @property
     def ok(self) -> bool:
