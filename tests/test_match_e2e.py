@@ -305,16 +305,34 @@ def test_a_stalled_event_loop_holds_the_vehicles_voids_the_game_and_the_match_re
     assert "offboard lost" in voids[0].detail
 
 
-@pytest.mark.parametrize("mode", ["acceleration", "attitude"])
-def test_other_offboard_setpoint_types_fly_the_match(tmp_path, mode):
-    mission = load_mission(QUICK).with_overrides(values={"breach.rule": "ignore"})
-    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, setpoint_mode=mode)
+def _telemetry_rate_sim_hz(log: FlightLog, vehicle: str) -> float:
+    """Telemetry samples per sim second in the log, over the span the setpoint stream covered."""
+    sp = [t for t, _ in log.messages(f"/{vehicle}/setpoint")]
+    tel = np.array([t for t, _ in log.messages(f"/{vehicle}/telemetry/state")])
+    inside = tel[(tel >= sp[0] + 1.0) & (tel <= sp[-1])]
+    return (len(inside) - 1) / (inside[-1] - inside[0])
+
+
+@pytest.mark.parametrize(
+    "mission_rates, override, flown, telemetry_hz",
+    [
+        ({"rates.setpoint_mode": "acceleration", "rates.telemetry_hz": 20.0}, None, "acceleration", 20.0),
+        ({"rates.setpoint_mode": "acceleration"}, "attitude", "attitude", 50.0),  # --setpoint-mode wins
+    ],
+)
+def test_mission_rates_choose_the_setpoint_type_and_the_telemetry_rate(tmp_path, mission_rates, override, flown, telemetry_hz):
+    mission = load_mission(QUICK).with_overrides(values={"breach.rule": "ignore", **mission_rates})
+    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, setpoint_mode=override)
     assert not result.aborted, result.end_reason
     assert result.scoreboard["is_over"] and result.winner in ("pursuer", "evader")
     log = _assert_closed_log(result.log_path)
-    kinds = {m.kind for _, m in log.messages("/pursuer/setpoint")}
-    assert mode in kinds  # the guidance's own setpoint type went out during the game
+    for vehicle in ("pursuer", "evader"):
+        kinds = {m.kind for _, m in log.messages(f"/{vehicle}/setpoint")}
+        assert kinds == {"position", flown}  # hold/reposition, then the guidance's setpoint type during the game
+        # the autopilot streamed what the mission asked for (SET_MESSAGE_INTERVAL), and the log shows it
+        assert _telemetry_rate_sim_hz(log, vehicle) == pytest.approx(telemetry_hz, rel=0.1)
     assert result.vehicles["pursuer"]["decisions"] > 5
+    assert not any("not applied" in x for _, x in _events(log))  # no stream was refused
 
 
 def test_a_vehicle_that_stops_answering_is_detected_by_telemetry_age(tmp_path):
@@ -347,3 +365,33 @@ def test_live_view_without_a_display_serves_grpc_and_the_run_still_finishes(tmp_
     assert not result.aborted, result.end_reason
     assert "rerun --connect rerun+http://" in out.getvalue()
     _assert_closed_log(result.log_path)
+
+
+def test_a_telemetry_stream_the_autopilot_refuses_is_reported_and_the_others_are_applied(tmp_path):
+    import asyncio
+
+    from sitl_peg.orchestrator.mavsdk_vehicle import MavsdkVehicle
+
+    mission = load_mission(QUICK)
+    v0 = mission.vehicles[0]
+    launch = VehicleLaunch(v0.name, v0.airframe_path, 0, mission.home.lat_deg, mission.home.lon_deg,
+                           mission.home.alt_m_amsl, 1.0, truth_port=None)  # fmt: skip
+
+    async def fly(url: str) -> tuple[list[str], float]:
+        v = MavsdkVehicle("probe", url)
+        try:
+            await v.connect(timeout_s=30.0)
+            problems = await v.set_telemetry_rate(10.0, streams=("position_velocity_ned", "scaled_imu"))
+            await asyncio.sleep(0.5)  # let the old rate drain
+            v.take_position_samples()
+            await asyncio.sleep(3.0)
+            t = [s[0] for s in v.take_position_samples()]
+            return problems, (len(t) - 1) / (t[-1] - t[0])
+        finally:
+            v.close()
+
+    with Fleet(output_dir=tmp_path / "vehicles") as fleet:
+        fleet.start([launch])
+        problems, rate_hz = asyncio.run(fly(fleet.processes[v0.name].launch.mavsdk_url))
+    assert len(problems) == 1 and problems[0].startswith("scaled_imu at 10 Hz not applied"), problems
+    assert rate_hz == pytest.approx(10.0, rel=0.15)  # speed factor 1: sim Hz = wall Hz

@@ -368,10 +368,12 @@ class MatchRunner:
         await self._all("connect", lambda v: self._connect_one(v))
         await self._all("health", lambda v: v.wait_healthy(self.options.health_timeout_s))
         await self._all("parameters", self._configure)
+        await self._all("telemetry rate", self._set_telemetry_rate)
         await self._all("arm", lambda v: v.arm())
         await self._all("takeoff", lambda v: v.takeoff(max(1.0, -float(starts0[v.name][2])), timeout_s=self._wall(self.mission.limits.takeoff_timeout_s) + 10.0))
         # agents stream a hold setpoint at the current position, then offboard starts on top of that stream
         for name, vehicle in self.vehicles.items():
+            vehicle.take_position_samples()  # the log's telemetry starts with the setpoint stream
             agent = self._make_agent(name, vehicle)
             agent.hold(vehicle.position_ned_m)
             self.agents[name] = agent
@@ -411,6 +413,11 @@ class MatchRunner:
         # vehicle only warns (GF_ACTION 1) instead of leaving OFFBOARD.
         await v.set_param_int("GF_ACTION", 1)
         await v.upload_geofence(self.mission.volume, self.home)
+
+    async def _set_telemetry_rate(self, v: MavsdkVehicle) -> None:
+        hz = self.mission.rates.telemetry_hz
+        for problem in await v.set_telemetry_rate(hz):
+            self._event(f"{v.name}: telemetry rate: {problem}", "warning", source=v.name)
 
     async def _all(self, step: str, fn: Callable[[MavsdkVehicle], Any]) -> None:
         results = await asyncio.gather(*(fn(v) for v in self.vehicles.values()), return_exceptions=True)
@@ -481,13 +488,21 @@ class MatchRunner:
             self.recorder.guidance(t_s, name, decision)
 
     def _on_setpoint(self, name: str, t_s: float, kind: str, info: dict[str, Any]) -> None:
+        """Log the setpoint, and every telemetry sample that arrived since the previous one (at its arrival
+        time, so the log shows the rate the autopilot actually streamed)."""
         rec = self.recorder
         if rec is None or rec.closed:
             return
         rec.setpoint(t_s, name, kind, **info)
         v = self.vehicles[name]
-        if np.all(np.isfinite(v.position_ned_m)):
-            rec.vehicle_telemetry(t_s, name, v.position_ned_m, v.velocity_ned_mps, v.attitude_q_wxyz)
+        samples = v.take_position_samples()
+        if samples:
+            q = v.attitude_q_wxyz_tuple
+            k, start = self.clock.speed_factor, self.clock.start_wall_s
+            isfinite = math.isfinite
+            for wall_s, n, e, d, vn, ve, vd in samples:
+                if isfinite(n) and isfinite(e) and isfinite(d):
+                    rec.vehicle_telemetry(min((wall_s - start) * k, t_s), name, (n, e, d), (vn, ve, vd), q)
 
     def _on_agent_error(self, name: str, t_s: float, exc: BaseException) -> None:
         self._event(f"{name}: {type(exc).__name__}: {exc}", "error", source=name)

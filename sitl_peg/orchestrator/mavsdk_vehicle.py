@@ -2,10 +2,13 @@
 
 Design (measured facts in /work/shared/notes/mavsdk-px4.md):
 
-- Telemetry: the native binding's callbacks run on MAVSDK's callback thread. They only assign the newest
-  value into plain attributes (atomic under the GIL), so there is no per-message hop into the event loop
-  and no unbounded queue (notes §8.5). Only status *changes* (mode, armed, in_air, connection) are
-  handed to the loop, to be logged and acted on.
+- Telemetry: the native binding's callbacks run on MAVSDK's callback thread. They only store the newest
+  value as a plain tuple (atomic under the GIL; numpy arrays are built on the loop when read) and append
+  it to a bounded deque the recorder drains, so there is no per-message hop into the event loop and no
+  unbounded queue (notes §8.5). Only status *changes* (mode, armed, in_air, connection) are handed to the
+  loop, to be logged and acted on.
+- Telemetry rate: requested after connecting with ``telemetry.set_rate_*`` (MAVLink SET_MESSAGE_INTERVAL),
+  as real PX4 gets it; an autopilot that refuses keeps its default rate (reported, not fatal).
 - Setpoints: the sync ``set_*`` of the native plugin is non-blocking (10-60 µs), so it is called straight
   from the event loop (notes §9); the asyncio wrapper's executor hop is avoided.
 - Commands (arm, takeoff, offboard start/stop, land, params, geofence) block for up to 2-3 s under loss,
@@ -19,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from concurrent.futures import Executor
 from dataclasses import dataclass
@@ -43,6 +47,13 @@ from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.link.geo import GeoPoint, ned_to_global
 
 FloatArray = NDArray[np.float64]
+
+# Telemetry streams whose rate the mission sets (MAVSDK set_rate_<name>): what the orchestrator subscribes to.
+TELEMETRY_RATE_STREAMS = ("position_velocity_ned", "attitude_quaternion")
+
+# A position/velocity sample as the callback stores it: (arrival time.monotonic(), n, e, d, vn, ve, vd).
+PositionVelocitySample = tuple[float, float, float, float, float, float, float]
+_NO_POSITION: PositionVelocitySample = (-math.inf, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
 
 # Results worth retrying: the command may simply have been lost or the vehicle was not ready yet.
 _RETRYABLE = {"TIMEOUT", "BUSY", "COMMAND_DENIED", "CONNECTION_ERROR", "NO_SYSTEM", "UNKNOWN", "FAILED"}
@@ -101,12 +112,17 @@ class MavsdkVehicle:
         self._param: Param | None = None
         self._geofence: Geofence | None = None
         self._subs: list[tuple[Any, str, Any]] = []
-        # latest-value holders (written on MAVSDK's callback thread)
+        # latest-value holders (written on MAVSDK's callback thread as tuples; arrays made on read)
+        self._pv: PositionVelocitySample = _NO_POSITION
+        self._pv_read: PositionVelocitySample | None = None  # the sample _pos/_vel were built from
         self._pos = np.full(3, np.nan)
         self._vel = np.full(3, np.nan)
-        self._q = np.array([1.0, 0.0, 0.0, 0.0])
-        self._pos_wall_s = -math.inf
+        self._q_raw: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+        self._q_read: tuple[float, float, float, float] | None = None
+        self._q = np.array(self._q_raw)
         self._vehicle_time_s = math.nan
+        # every position/velocity sample since the last take_position_samples() (for the log), bounded
+        self._pv_log: deque[PositionVelocitySample] = deque(maxlen=1024)
         self.flight_mode = "UNKNOWN"
         self.armed = False
         self.in_air = False
@@ -140,14 +156,17 @@ class MavsdkVehicle:
         tel = self._telemetry
         assert tel is not None
 
+        log = self._pv_log
+        monotonic = time.monotonic
+
         def pos_vel(data: Any, _ud: Any = None) -> None:
             p, v = data.position, data.velocity
-            self._pos = np.array((p.north_m, p.east_m, p.down_m))
-            self._vel = np.array((v.north_m_s, v.east_m_s, v.down_m_s))
-            self._pos_wall_s = time.monotonic()
+            sample = (monotonic(), p.north_m, p.east_m, p.down_m, v.north_m_s, v.east_m_s, v.down_m_s)
+            self._pv = sample
+            log.append(sample)
 
         def quat(data: Any, _ud: Any = None) -> None:
-            self._q = np.array((data.w, data.x, data.y, data.z))
+            self._q_raw = (data.w, data.x, data.y, data.z)
             self._vehicle_time_s = data.timestamp_us * 1e-6
 
         def mode(data: Any, _ud: Any = None) -> None:
@@ -204,12 +223,52 @@ class MavsdkVehicle:
             except RuntimeError:  # loop closed while shutting down
                 pass
 
+    async def set_telemetry_rate(self, rate_hz: float, streams: Iterable[str] = TELEMETRY_RATE_STREAMS) -> list[str]:
+        """Ask the autopilot to stream each of ``streams`` (MAVSDK telemetry names) at ``rate_hz`` (PX4: SET_MESSAGE_
+        INTERVAL; this vehicle counts it in sim time). Returns one problem text per stream that was refused or
+        timed out (UNSUPPORTED, TIMEOUT, ...): that stream keeps the autopilot's default rate."""
+        if not (rate_hz > 0 and math.isfinite(rate_hz)):
+            raise ValueError(f"vehicle {self.name!r}: telemetry rate must be a positive number of Hz, got {rate_hz!r}")
+        tel = self._telemetry
+        assert tel is not None
+        problems: list[str] = []
+        policy = CommandPolicy(attempts=2, timeout_s=min(self.policy.timeout_s, 6.0), backoff_s=self.policy.backoff_s)
+        for stream in streams:
+            setter = getattr(tel, f"set_rate_{stream}", None)
+            if setter is None:
+                raise ValueError(f"vehicle {self.name!r}: MAVSDK telemetry has no stream {stream!r}")
+            try:
+                await self._run(f"telemetry rate {stream} {rate_hz:g} Hz", lambda s=setter: s(float(rate_hz)), policy)
+            except VehicleError as exc:
+                problems.append(f"{stream} at {rate_hz:g} Hz not applied, default rate kept ({exc})")
+        return problems
+
     # ------------------------------------------------------------------ telemetry
+    def _arrays(self) -> None:
+        pv = self._pv
+        if pv is not self._pv_read:
+            self._pos = np.array(pv[1:4])
+            self._vel = np.array(pv[4:7])
+            self._pv_read = pv
+
+    def take_position_samples(self) -> list[PositionVelocitySample]:
+        """Every position/velocity sample that arrived since the last call (oldest first; at most the last
+        1024), for the log. Call from one place only: samples are handed out once."""
+        log = self._pv_log
+        out = []
+        while log:  # popleft is atomic against the callback thread's append
+            out.append(log.popleft())
+        return out
+
+    @property
+    def _pos_wall_s(self) -> float:
+        return self._pv[0]
+
     def snapshot(self) -> TelemetrySnapshot:
         return TelemetrySnapshot(
-            position_ned_m=self._pos,
-            velocity_ned_mps=self._vel,
-            attitude_q_wxyz=self._q,
+            position_ned_m=self.position_ned_m,
+            velocity_ned_mps=self.velocity_ned_mps,
+            attitude_q_wxyz=self.attitude_q_wxyz,
             position_wall_s=self._pos_wall_s,
             vehicle_time_s=self._vehicle_time_s,
             flight_mode=self.flight_mode,
@@ -220,15 +279,26 @@ class MavsdkVehicle:
 
     @property
     def position_ned_m(self) -> FloatArray:
+        """Newest telemetry position (NaN before the first sample). Treat as read-only: it is shared."""
+        self._arrays()
         return self._pos
 
     @property
     def velocity_ned_mps(self) -> FloatArray:
+        self._arrays()
         return self._vel
 
     @property
     def attitude_q_wxyz(self) -> FloatArray:
+        q = self._q_raw
+        if q is not self._q_read:
+            self._q = np.array(q)
+            self._q_read = q
         return self._q
+
+    @property
+    def attitude_q_wxyz_tuple(self) -> tuple[float, float, float, float]:
+        return self._q_raw
 
     def telemetry_age_wall_s(self) -> float:
         return time.monotonic() - self._pos_wall_s
@@ -314,7 +384,7 @@ class MavsdkVehicle:
         await self._run("takeoff", self._action.takeoff)
         await self.wait_until(
             f"takeoff to {altitude_m:.1f} m",
-            lambda: self.in_air and -float(self._pos[2]) > altitude_m - tolerance_m,
+            lambda: self.in_air and -float(self._pv[3]) > altitude_m - tolerance_m,
             timeout_s,
         )
 
