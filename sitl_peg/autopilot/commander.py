@@ -88,6 +88,10 @@ class FlightMode(enum.Enum):
 
 SUPPORTED_MODES = frozenset({FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.RETURN_TO_LAUNCH, FlightMode.LAND, FlightMode.OFFBOARD})
 
+# Acceleration limit of the takeoff ramp at its start and end (PX4 smooths the same ramp with its jerk-limited
+# trajectory generator; constant acceleration is the simplest profile without velocity steps).
+TAKEOFF_RAMP_ACCEL_MPS2 = 1.0
+
 
 class LandedState(enum.IntEnum):
     """MAV_LANDED_STATE."""
@@ -313,6 +317,7 @@ class Commander:
         self._target_sp = TrajectorySetpoint()  # reused for moving setpoints
         self._takeoff_target_z = 0.0
         self._takeoff_ramp_z = 0.0
+        self._takeoff_ramp_speed_mps = 0.0
         self._rtl_phase = ""
         self._rtl_alt_z = 0.0
         self._land_xy = np.zeros(2)
@@ -526,6 +531,7 @@ class Commander:
             height_m = self._p("MIS_TAKEOFF_ALT")
         self._takeoff_target_z = self._ground_z() - height_m
         self._takeoff_ramp_z = float(self.last_position_ned_m[2])
+        self._takeoff_ramp_speed_mps = 0.0
         self._hold_sp = TrajectorySetpoint(
             position_ned_m=np.array([self.last_position_ned_m[0], self.last_position_ned_m[1], self._takeoff_target_z]),
             yaw_rad=self.last_yaw_rad,
@@ -689,15 +695,30 @@ class Commander:
         return self._hold_sp
 
     def _takeoff_setpoint(self, dt_s: float) -> Setpoint:
-        """Vertical ramp at MPC_TKO_SPEED to the takeoff altitude (velocity feed-forward), then HOLD there."""
-        speed = self._p("MPC_TKO_SPEED")
+        """Vertical ramp at MPC_TKO_SPEED to the takeoff altitude (velocity feed-forward), then HOLD there.
+
+        The ramp's speed is acceleration-limited at both ends (TAKEOFF_RAMP_ACCEL_MPS2: it speeds up from rest
+        and slows down as sqrt(2 a d) for the remaining distance d), as PX4's jerk-limited takeoff does. A
+        velocity step at either end winds up the velocity integrator while the motors spin up and then
+        overshoots the takeoff altitude by ~0.2-0.3 m with PX4's default gains.
+        """
         target_z = self._takeoff_target_z
+        remaining_m = max(0.0, self._takeoff_ramp_z - target_z)
+        accel = TAKEOFF_RAMP_ACCEL_MPS2
+        speed = min(
+            self._p("MPC_TKO_SPEED"),
+            self._takeoff_ramp_speed_mps + accel * dt_s,
+            math.sqrt(2.0 * accel * remaining_m),
+        )
+        ramp_accel_up_mps2 = (speed - self._takeoff_ramp_speed_mps) / dt_s if dt_s > 0 else 0.0
+        self._takeoff_ramp_speed_mps = speed
         self._takeoff_ramp_z = max(target_z, self._takeoff_ramp_z - speed * dt_s)
         assert self._hold_sp is not None
         sp = self._target_sp
         sp.position_ned_m = np.array([self._hold_sp.position_ned_m[0], self._hold_sp.position_ned_m[1], self._takeoff_ramp_z])
-        sp.velocity_ned_mps = np.array([np.nan, np.nan, -speed if self._takeoff_ramp_z > target_z else 0.0])
-        sp.acceleration_ned_mps2 = np.full(3, np.nan)
+        climbing = self._takeoff_ramp_z > target_z
+        sp.velocity_ned_mps = np.array([np.nan, np.nan, -speed if climbing else 0.0])
+        sp.acceleration_ned_mps2 = np.array([np.nan, np.nan, -ramp_accel_up_mps2 if climbing else 0.0])
         sp.yaw_rad = self._hold_sp.yaw_rad
         sp.yaw_rate_radps = float("nan")
         if abs(float(self.last_position_ned_m[2]) - target_z) < 0.1 and self._takeoff_ramp_z <= target_z:
