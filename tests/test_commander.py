@@ -90,6 +90,22 @@ def test_takeoff_climbs_to_mis_takeoff_alt_then_holds() -> None:
         v.close()
 
 
+@pytest.mark.parametrize("model", ["x500.toml", "agile_evader.toml"])
+def test_takeoff_does_not_overshoot_the_takeoff_altitude(model: str) -> None:
+    """The ramp is acceleration-limited with feed-forward, so the climb stops at MIS_TAKEOFF_ALT (PX4 behaviour)
+    instead of overshooting by a fifth of a metre as a velocity-step ramp did."""
+    v = Vehicle(VehicleConfig(load_airframe(X500.parent / model), api_port=free_udp_port(), local_port=0, gcs_port=0))
+    try:
+        assert v.commander.arm(v.t_s).ok and v.commander.takeoff(v.t_s, None).ok
+        altitudes_m: list[float] = []
+        run(v, 8.0, each=lambda x: altitudes_m.append(-float(pos(x)[2])))
+        assert v.commander.mode == FlightMode.HOLD
+        assert max(altitudes_m) < 2.5 + 0.05
+        assert altitudes_m[-1] == pytest.approx(2.5, abs=0.03)
+    finally:
+        v.close()
+
+
 def test_takeoff_with_an_explicit_amsl_altitude(v: Vehicle) -> None:
     home_amsl = 488.0
     assert v.commander.arm(v.t_s).ok
