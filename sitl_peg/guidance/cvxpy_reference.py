@@ -12,7 +12,8 @@ The problem (track mode, thesis eq. 3.3 / Problem 2 with soft volume and speed, 
     subject to x_0 = measured state, the discretised dynamics (implicit two-node form),
                ||u_k|| <= Gamma_k, u_min <= Gamma_k <= u_max, Gamma_k cos(theta_max) <= -e3' u_k,
                lo + margin - s_k <= r_k <= hi - margin + s_k, -climb - sigma_k <= v_z,k <= descent + sigma_k,
-               ||v_xy,k|| <= v_max + sigma_k, s, sigma >= 0
+               ||v_xy,k|| <= v_max + sigma_k, s, sigma >= 0,
+               wall braking lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k (``socp.braking_coefficients_s``)
 
 with ``u_{-1}`` the last applied input. The problem is built once per shape with CVXPY parameters for the
 measured state, the last input and the reference (DPP), so a re-solve skips most canonicalisation.
@@ -31,6 +32,7 @@ from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.problem import MpcConfig, VehicleLimits, make_discretisation
+from sitl_peg.guidance.socp import braking_coefficients_s
 
 FloatArray = NDArray[np.float64]
 
@@ -86,6 +88,14 @@ class CvxpyPursuerSocp:
             -X[1:, 5] <= lim.max_climb_speed_mps + sig,
             cp.norm(X[1:, 3:5], 2, axis=1) <= lim.max_horizontal_speed_mps + sig,
         ]
+        # wall braking (socp): lo - s_k <= r_k + c v_k <= hi + s_k on the axes whose coefficient is > 0
+        c = braking_coefficients_s(lim, cfg.wall_braking_fraction)
+        S3 = cp.reshape(s, (N, 1), order="C") @ np.ones((1, 3))
+        for i in range(3):
+            if c[0, i] > 0.0:
+                cons.append(R[:, i] + c[0, i] * X[1:, 3 + i] <= hi[i] + S3[:, i])
+            if c[1, i] > 0.0:
+                cons.append(R[:, i] + c[1, i] * X[1:, 3 + i] >= lo[i] - S3[:, i])
         dU = cp.vstack([cp.reshape(U[0] - self.u_last, (1, 3), order="C"), U[1:] - U[:-1]])
         objective = (
             cp.sum(cp.multiply(np.repeat(w[:, None], 3, axis=1), cp.square(R - self.ref)))

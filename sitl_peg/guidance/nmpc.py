@@ -3,7 +3,7 @@
 It exists to reproduce the thesis's comparison of nonlinear vs convex optimisation (sec. 6: same tracking
 game, the convexified problem solved much faster). It optimises *the same objective and constraints* as the
 pursuer SOCP of :mod:`sitl_peg.guidance.socp` (same :class:`~sitl_peg.guidance.problem.MpcConfig`, limits,
-discretisation, soft volume and speed slacks with the same exact + quadratic penalties), except that the
+discretisation, soft volume, wall-braking and speed slacks with the same exact + quadratic penalties), except that the
 thrust set is written directly, without the lossless-convexification slack Gamma:
 
 - ``u_min^2 <= ||u_k||^2 <= u_max^2`` (the lower bound is the non-convex one),
@@ -48,6 +48,7 @@ from sitl_peg.guidance.problem import (
     hover_input,
     make_discretisation,
 )
+from sitl_peg.guidance.socp import braking_coefficients_s
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -164,9 +165,14 @@ class NmpcSlsqpPlanner:
 
     # ------------------------------------------------------------------ structure
     def _build_linear_constraints(self) -> None:
-        """Soft volume and vertical speed rows ``A_lin z + b_lin(x0) >= 0`` (b set per solve)."""
+        """Soft volume, wall-braking and vertical speed rows ``A_lin z + b_lin(x0) >= 0`` (b set per solve).
+
+        Per step: 6 volume rows (hi - r + s, r - lo + s per axis), 2 vertical speed rows, then the SOCP's wall
+        braking rows ``hi - (r + c v) + s >= 0`` / ``(r + c v) - lo + s >= 0`` for the axes with c > 0."""
         N, nu = self.N, self.nu
         nU = 3 * nu
+        c = braking_coefficients_s(self.limits, self.config.wall_braking_fraction)
+        self._brake = [(side, i, float(c[side, i])) for side in (0, 1) for i in range(3) if c[side, i] > 0.0]
         rows = []
         for k in range(N):
             for i in range(3):
@@ -180,17 +186,29 @@ class NmpcSlsqpPlanner:
                 row[:nU] = sign * self._V_u[k, 2]
                 row[nU + N + k] = 1.0
                 rows.append(row)
+            for side, i, ci in self._brake:
+                sign = -1.0 if side == 0 else 1.0
+                row = np.zeros(self.n_var)
+                row[:nU] = sign * (self._R_u[k, i] + ci * self._V_u[k, i])
+                row[nU + k] = 1.0
+                rows.append(row)
         self._A_lin = np.asarray(rows)
+        self._rows_per_step = 8 + len(self._brake)
 
     def _linear_offsets(self, x0: FloatArray) -> FloatArray:
         N = self.N
         r_free = self._R_x0 @ x0 + self._R_c  # (N, 3)
-        vz_free = (self._V_x0 @ x0 + self._V_c)[:, 2]
-        b = np.empty((N, 8))
+        v_free = self._V_x0 @ x0 + self._V_c
+        b = np.empty((N, self._rows_per_step))
         b[:, 0:6:2] = self._hi - r_free
         b[:, 1:6:2] = r_free - self._lo
-        b[:, 6] = self.limits.max_descent_speed_mps - vz_free
-        b[:, 7] = self.limits.max_climb_speed_mps + vz_free
+        b[:, 6] = self.limits.max_descent_speed_mps - v_free[:, 2]
+        b[:, 7] = self.limits.max_climb_speed_mps + v_free[:, 2]
+        for j, (side, i, ci) in enumerate(self._brake):
+            if side == 0:
+                b[:, 8 + j] = self._hi[i] - (r_free[:, i] + ci * v_free[:, i])
+            else:
+                b[:, 8 + j] = (r_free[:, i] + ci * v_free[:, i]) - self._lo[i]
         return b.reshape(-1)
 
     # ------------------------------------------------------------------ solving
@@ -279,8 +297,9 @@ class NmpcSlsqpPlanner:
             z0[:nU] = np.tile(hover_input(), nu)
         # start the slacks at the violation of the warm start so SLSQP begins feasible in them
         viol = -(self._A_lin[:, :nU] @ z0[:nU] + b_lin)
-        z0[nU : nU + N] = np.maximum(viol.reshape(N, 8)[:, :6].max(axis=1), 0.0)
-        z0[nU + N :] = np.maximum(viol.reshape(N, 8)[:, 6:].max(axis=1), 0.0)
+        viol = viol.reshape(N, self._rows_per_step)
+        z0[nU : nU + N] = np.maximum(np.concatenate([viol[:, :6], viol[:, 8:]], axis=1).max(axis=1), 0.0)
+        z0[nU + N :] = np.maximum(viol[:, 6:8].max(axis=1), 0.0)
         # Precondition: z = T y with T = sqrt(f_scale) * blockdiag(L^-T, (2 sqw)^-1/2 I), H = L L'. The scaled
         # objective then has an identity Hessian in y (up to the small gamma term), which is exactly SLSQP's
         # initial BFGS guess; without it SLSQP spends ~n iterations learning the badly scaled Hessian.

@@ -2,7 +2,7 @@
 QP solver that qpsolvers offers, selected by name (``qp_solver``: e.g. "clarabel", "osqp", "highs", "scs";
 :func:`available_qp_solvers` lists what is installed).
 
-Same objective, dynamics (C1's :class:`~sitl_peg.guidance.problem.Discretisation`), soft volume and speed
+Same objective, dynamics (C1's :class:`~sitl_peg.guidance.problem.Discretisation`), soft volume, wall braking and speed
 slacks as the SOCP of :mod:`sitl_peg.guidance.socp`; the differences:
 
 - Thrust: the SOCP's ``||u_k|| <= Gamma_k``, ``u_min <= Gamma_k <= u_max``, tilt cone becomes
@@ -51,6 +51,7 @@ from sitl_peg.guidance.problem import (
     VehicleLimits,
     make_discretisation,
 )
+from sitl_peg.guidance.socp import braking_coefficients_s
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -207,6 +208,16 @@ class QpMpcPlanner:
         rhs.append(np.tile(hi, N))
         blocks.append(sp.hstack([-Sel_r, Z(3 * N, 3 * nu), -ones3, Z(3 * N, N)]))
         rhs.append(np.tile(-lo, N))
+        # soft wall braking (as the SOCP): r_k,i + c v_k,i - s_k <= hi_i and -(r_k,i + c v_k,i) - s_k <= -lo_i
+        c_brake = braking_coefficients_s(lim, cfg.wall_braking_fraction)
+        Sel_v = sp.kron(sp.eye(N, N + 1, k=1), sp.hstack([sp.csc_matrix((3, 3)), sp.eye(3)]))  # (3N, nx)
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            ci = np.tile(c_brake[side], N)
+            keep = np.flatnonzero(ci > 0.0)
+            if keep.size:
+                rows_x = (sign * (Sel_r + sp.diags(ci) @ Sel_v)).tocsr()[keep]
+                blocks.append(sp.hstack([rows_x, Z(keep.size, 3 * nu), -ones3.tocsr()[keep], Z(keep.size, N)]))
+                rhs.append((np.tile(hi, N) if side == 0 else np.tile(-lo, N))[keep])
         # soft vertical speed
         blocks.append(sp.hstack([Sel_vz, Z(N, 3 * nu + N), -sp.eye(N)]))
         rhs.append(np.full(N, lim.max_descent_speed_mps))
