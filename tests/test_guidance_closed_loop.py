@@ -43,11 +43,25 @@ class _Mpc:
         self.guidance = build_guidance("levelk_mpc", role, {"time_budget_s": 2.0, **params}, None, VOL)
         self.role = role
         self.decisions: list[GuidanceDecision] = []
+        self.mates_seen: list[list[Plan]] = []
 
     def step(self, t: float, own: PointMassState, opps: list[PointMassState], mates: list[Plan]) -> tuple[np.ndarray, Plan]:
         d = self.guidance.decide(t, own, opps, mates)
         self.decisions.append(d)
+        self.mates_seen.append(list(mates))
         return d.acceleration_ned_mps2, d.plan
+
+
+def _dense_separation_m(plan: Plan, others: list[Plan], samples_per_step: int = 20) -> float:
+    """Smallest distance between a plan and other plans, all sampled as the orchestrator does (``Plan.sample``)
+    at many instants over the plan's horizon."""
+    n = plan.horizon_steps
+    times = plan.t0_s + plan.dt_s * np.linspace(0.0, n, samples_per_step * n + 1)
+    own = np.array([plan.sample(t)[0] for t in times])
+    return min(
+        (float(np.min(np.linalg.norm(own - np.array([o.sample(t)[0] for t in times]), axis=1))) for o in others),
+        default=float("inf"),
+    )
 
 
 class _ConstantVelocity:
@@ -151,6 +165,19 @@ def test_three_pursuers_keep_their_separation(seed: int) -> None:
     out = _play(pursuers + [evader], [(s, np.zeros(3)) for s in starts] + [(evader0, np.zeros(3))], 10.0)
     # teammates act on each other's previous-period plans, hence a small tolerance
     assert out["separation_m"].min() > separation - 0.15, out["separation_m"].min()
+    # what each pursuer commands keeps the separation in continuous time from the plans it was given (the
+    # keep-out bound of ``guidance.keepout``: exact here, where all plans share the grid), unless flagged.
+    # Where the thrust relaxation was not tight its repair re-propagates the plan and may move the tail a little.
+    checked = [
+        (_dense_separation_m(d.plan, mates), d.stats.relaxation_gap_mps2)
+        for p in pursuers
+        for d, mates in zip(p.decisions, p.mates_seen)
+        if mates and d.stats.status != "keepout_violated"
+    ]
+    assert len(checked) > 0.85 * sum(len(p.decisions) for p in pursuers)
+    tight = [sep for sep, gap in checked if gap < 1e-3]
+    assert len(tight) > 0.5 * len(checked) and min(tight) >= separation - 2e-3, min(tight)
+    assert min(sep for sep, _ in checked) >= separation - 0.1
     assert sum(d.stats.keepout_iterations for p in pursuers for d in p.decisions) > 0  # the constraint was active
     assert out["distance_m"].min() < np.linalg.norm(starts[0] - evader0)  # and they still close in
 
@@ -166,3 +193,47 @@ def test_keepout_off_lets_pursuers_bunch_up() -> None:
     evader = _Mpc(Role.EVADER, {"level_k": 0, "max_horizontal_speed_mps": 5.0})
     out = _play(pursuers + [evader], [(s, np.zeros(3)) for s in starts] + [(evader0, np.zeros(3))], 10.0)
     assert out["separation_m"].min() < 2.0 - 0.15
+
+
+HALL = EngagementVolume((-8.0, -8.0, -8.0), (8.0, 8.0, -2.0))  # the quick 1-vs-1 mission's hall
+
+
+def _wall_clearance_with_lag(params: dict[str, Any], own: tuple[list[float], list[float]],
+                             target: tuple[list[float], list[float]], lag_s: float, duration_s: float = 4.0) -> float:
+    """Smallest distance to the walls (negative: outside) of a point mass whose acceleration follows the
+    command with a first-order lag (the attitude and thrust loops of a real vehicle), simulated at 10 ms,
+    chasing a target that flies out of the hall (its prediction is clamped to the wall)."""
+    g = build_guidance("levelk_mpc", Role.PURSUER, {"time_budget_s": 2.0, "level_k": 0, "horizon_steps": 10, **params},
+                       None, HALL)
+    p, v, a = np.array(own[0], float), np.array(own[1], float), np.zeros(3)
+    tp, tv = np.array(target[0], float), np.array(target[1], float)
+    worst = float("inf")
+    for i in range(round(duration_s / DT_S)):
+        d = g.decide(i * DT_S, PointMassState(p.copy(), v.copy()), [PointMassState(tp.copy(), tv.copy())], [])
+        for _ in range(10):
+            a = a + (d.acceleration_ned_mps2 - a) * (0.01 / lag_s)
+            p, v = p + v * 0.01 + 0.5 * a * 1e-4, v + a * 0.01
+            worst = min(worst, float(np.min(np.minimum(p - HALL.lower, HALL.upper - p))))
+        tp = tp + DT_S * tv
+    return worst
+
+
+WALL_CASES = {
+    "head_on_at_10mps": (([-7.0, 0.0, -5.0], [10.0, 0.0, 0.0]), ([6.0, 0.0, -5.0], [3.0, 0.0, 0.0])),
+    "into_a_corner": (([-7.0, -7.0, -5.0], [7.0, 7.0, 0.0]), ([6.0, 6.0, -5.0], [3.0, 3.0, 0.0])),
+    "down_to_the_floor": (([0.0, 0.0, -7.0], [0.0, 0.0, 3.0]), ([0.0, 0.0, -3.0], [0.0, 0.0, 3.0])),
+}
+
+
+@pytest.mark.parametrize("case", sorted(WALL_CASES))
+def test_aggressive_pursuit_towards_a_wall_keeps_the_margin_despite_tracking_lag(case: str) -> None:
+    """Full speed at a target beyond the wall with a 1 s horizon (the quick mission's N = 10) and a vehicle
+    that lags the command by 0.15 s: the wall-braking condition keeps the flown path inside the 0.5 m margin."""
+    own, target = WALL_CASES[case]
+    assert _wall_clearance_with_lag({}, own, target, lag_s=0.15) >= 0.5 - 0.05
+
+
+def test_without_wall_braking_the_same_pursuit_leaves_the_hall() -> None:
+    """Control for the test above: the margin alone does not absorb the braking distance the horizon misses."""
+    own, target = WALL_CASES["head_on_at_10mps"]
+    assert _wall_clearance_with_lag({"wall_braking_fraction": 0.0}, own, target, lag_s=0.15) < 0.0

@@ -3,12 +3,16 @@ repair, soft constraints, the evader's minorize-maximize iterations and the keep
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.evader import EvaderPlanner, true_objective
-from sitl_peg.guidance.keepout import min_separation_m
+from sitl_peg.guidance.keepout import min_separation_continuous_m, min_separation_m
 from sitl_peg.guidance.problem import (
     MpcConfig,
     VehicleLimits,
@@ -189,3 +193,94 @@ def test_keepout_iterations_separate_a_pursuer_from_a_teammate_in_its_way() -> N
     assert min_separation_m(out.solution.positions_ned_m[1:], mate) >= 2.0 - 1e-3
     assert out.solution.max_keepout_slack_m < 1e-4
     assert out.solution.positions_ned_m[-1, 0] > -4.0  # still makes progress past the teammate
+
+
+def _crossing_teammate(speed_east_mps: float, n: int, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A teammate crossing the pursuer's straight path (-10 -> +10 north) at (-4, *, -8), east at constant speed."""
+    t = dt_s * np.arange(n + 1)
+    path = np.stack([np.full(n + 1, -4.0), -6.0 + speed_east_mps * t, np.full(n + 1, -8.0)], axis=1)
+    return path[0][None], path[1:][None]
+
+
+def test_keepout_holds_between_the_plan_points_of_a_fast_crossing_teammate() -> None:
+    """At 12 m/s relative speed a teammate moves 1.2 m per step: half-spaces at the points alone let the
+    interpolated segments cut the keep-out sphere; the segment constraints keep the whole path clear."""
+    planner = PursuerPlanner(CFG, LIM, VOL)
+    N, dt = CFG.horizon_steps, CFG.dt_s
+    x0 = np.array([-10.0, 0.0, -8.0, 8.0, 0.0, 0.0])
+    target = np.tile([10.0, 0.0, -8.0], (N, 1))
+    start, mate = _crossing_teammate(6.0, N, dt)
+    out = planner.plan(x0, hover_input(), target, mate, 2.0, 3.0, 8, 0.05, teammates_start_ned_m=start)
+    assert out.ok and out.keepout_iterations >= 1 and out.keepout_status in ("converged", "unconverged")
+    own = out.solution.positions_ned_m
+    others = np.concatenate([start[:, None], mate], axis=1)
+    sep = min_separation_continuous_m(own, others)
+    assert sep >= 2.0 - 1e-3 and sep == pytest.approx(out.min_separation_m)
+    # dense check through the same interpolation the orchestrator uses
+    tau = np.linspace(0.0, N, 40 * N + 1)
+    k = np.minimum(tau.astype(int), N - 1)
+    a = (tau - k)[:, None]
+    dense = lambda P: (1 - a) * P[k] + a * P[k + 1]  # noqa: E731
+    assert np.min(np.linalg.norm(dense(own) - dense(others[0]), axis=1)) >= 2.0 - 1e-3
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    mate_p=st.tuples(st.floats(-6, 6), st.floats(-6, 6), st.floats(-11, -5)),
+    mate_v=st.tuples(st.floats(-8, 8), st.floats(-8, 8), st.floats(-1, 1)),
+    own_v=st.tuples(st.floats(-6, 6), st.floats(-6, 6), st.floats(-1, 1)),
+)
+def test_property_keepout_plans_keep_clear_in_continuous_time(mate_p, mate_v, own_v) -> None:  # type: ignore[no-untyped-def]
+    """Whenever the keep-out reports success (converged or stopped early but safe) the piecewise-linear plan
+    keeps the separation from the teammate's piecewise-linear plan at every instant, not just at the points."""
+    N, dt = CFG.horizon_steps, CFG.dt_s
+    t = dt * np.arange(N + 1)[:, None]
+    path = np.asarray(mate_p) + t * np.asarray(mate_v)
+    x0 = np.array([-9.0, 0.0, -8.0, *own_v])
+    if np.linalg.norm(path[0] - x0[:3]) < 2.5:
+        return
+    planner = PursuerPlanner(CFG, LIM, VOL)
+    target = np.tile([9.0, 0.0, -8.0], (N, 1))
+    out = planner.plan(x0, hover_input(), target, path[1:][None], 2.0, 3.0, 8, 0.05, teammates_start_ned_m=path[:1])
+    assert out.ok
+    sep = min_separation_continuous_m(out.solution.positions_ned_m, path[None])
+    if out.keepout_status in ("not_needed", "converged", "unconverged"):
+        assert sep >= 2.0 - 1e-3
+    else:
+        assert out.keepout_status == "violated" and sep == pytest.approx(out.min_separation_m)
+
+
+def test_keepout_iteration_limit_is_flagged_and_returns_the_least_violating_iterate() -> None:
+    """One iteration inside a 0.1 m trust region cannot clear a teammate hovering on the path: the result says
+    so instead of "solved", and it is the iterate farthest from the teammate, not the free plan."""
+    planner = PursuerPlanner(CFG, LIM, VOL)
+    N = CFG.horizon_steps
+    x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
+    target = np.tile([10.0, 0.0, -8.0], (N, 1))
+    mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    free = planner.plan(x0, hover_input(), target)
+    sep_free = min_separation_continuous_m(free.solution.positions_ned_m[1:], mate)
+    assert sep_free < 1.7
+    out = planner.plan(x0, hover_input(), target, mate, 2.0, trust_radius_m=0.1, keepout_max_iterations=1)
+    assert out.keepout_iterations == 1 and out.keepout_status == "violated"
+    sep = min_separation_continuous_m(out.solution.positions_ned_m[1:], mate)
+    assert sep == pytest.approx(out.min_separation_m) and sep_free < sep < 2.0
+    # the same geometry with room to converge is reported as converged and keeps clear
+    ok = planner.plan(x0, hover_input(), target, mate, 2.0, trust_radius_m=3.0, keepout_max_iterations=10)
+    assert ok.keepout_status == "converged" and ok.min_separation_m >= 2.0 - 1e-3
+
+
+def test_keepout_with_its_deadline_already_passed_still_runs_one_iteration() -> None:
+    """A starved machine (deadline gone before the keep-out starts) must not hand back the colliding free plan:
+    the first keep-out iteration always runs, and stopping after it is flagged as unconverged."""
+    planner = PursuerPlanner(CFG, LIM, VOL)
+    N = CFG.horizon_steps
+    x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
+    target = np.tile([10.0, 0.0, -8.0], (N, 1))
+    mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    out = planner.plan(
+        x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=8, deadline_s=time.perf_counter() - 1.0
+    )
+    assert out.ok and out.keepout_iterations == 1
+    assert out.keepout_status == "unconverged"
+    assert min_separation_continuous_m(out.solution.positions_ned_m[1:], mate) >= 2.0 - 1e-3
