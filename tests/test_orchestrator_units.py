@@ -287,3 +287,23 @@ def test_status_line_shows_score_distances_and_solver_health():
     assert "set 1 game 2" in line and "points P3-E4" in line and "games P1-E0" in line
     assert "p1:2.5m" in line and "p1:solved/1.2ms/fb2" in line
     assert math.isfinite(12.34)
+
+
+def test_scoreboard_draws_at_its_refresh_rate_and_asks_for_solver_health_only_when_drawing():
+    import io
+
+    from sitl_peg.orchestrator.scoreboard import Scoreboard
+
+    asked: list[int] = []
+
+    def solver():
+        asked.append(1)
+        return {"pursuer": {"status": "solved", "solve_ms_p50": 4.0, "fallbacks": 0}}
+
+    out = io.StringIO()  # not a tty: a line every 5 s of wall time
+    board = Scoreboard("m", ["pursuer", "evader"], {"pursuer": Role.PURSUER, "evader": Role.EVADER}, stream=out)
+    for i in range(300):  # 30 s of sim at the 10 Hz referee rate, in well under 5 s of wall time
+        board.update(i * 0.1, {"set": 1, "game": 1, "points": {"pursuer": i, "evader": 0}}, {"pursuer": 3.0}, solver)
+    assert out.getvalue().count("\n") == 1 and len(asked) == 1  # drawn once (the first update)
+    assert "t=   29.9s" in board.last_line and "P299-E0" in board.last_line  # but the newest state is at hand
+    assert len(asked) == 2

@@ -565,7 +565,7 @@ class MatchRunner:
         for ev in up.events:
             if ev.kind.value in ("game_point", "set", "match", "game_void"):
                 self.scoreboard.message(f"{ev.kind.value}: {ev.side.value if ev.side else '-'} {ev.detail}")
-        self.scoreboard.update(up.t_s, snap, up.distances_m or self._last_distances, self._solver_health())
+        self.scoreboard.update(up.t_s, snap, up.distances_m or self._last_distances, self._solver_health)
 
     def _solver_health(self) -> dict[str, dict[str, Any]]:
         out = {}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TextIO
 
 from sitl_peg.guidance.base import Role
@@ -86,7 +86,18 @@ class Scoreboard:
         self.refresh_wall_s = refresh_wall_s if self.tty else 5.0
         self._last_draw = -math.inf
         self._line_open = False
-        self.last_line = ""
+        self._line = ""
+        self._pending: tuple[Any, ...] | None = None  # arguments of the newest update, formatted when needed
+
+    @property
+    def last_line(self) -> str:
+        """The status line of the newest :meth:`update` (formatted on demand: updates come at the referee
+        rate, lines are drawn at most every ``refresh_wall_s``)."""
+        if self._pending is not None:
+            t_s, snap, distances_m, solver = self._pending
+            self._line = format_status_line(t_s, snap, distances_m, solver() if callable(solver) else solver)
+            self._pending = None
+        return self._line
 
     def _write(self, text: str) -> None:
         try:
@@ -96,9 +107,14 @@ class Scoreboard:
             pass
 
     def update(
-        self, t_s: float, snap: Mapping[str, Any], distances_m: Mapping[str, float], solver: Mapping[str, Mapping[str, Any]]
+        self,
+        t_s: float,
+        snap: Mapping[str, Any],
+        distances_m: Mapping[str, float],
+        solver: Mapping[str, Mapping[str, Any]] | Callable[[], Mapping[str, Mapping[str, Any]]],
     ) -> None:
-        self.last_line = format_status_line(t_s, snap, distances_m, solver)
+        """New state; ``solver`` may be a function giving the solver health, called only when a line is drawn."""
+        self._pending = (t_s, snap, distances_m, solver)
         if self.quiet:
             return
         now = time.monotonic()
