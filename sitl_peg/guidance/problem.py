@@ -129,8 +129,9 @@ class MpcConfig:
     missions, and the game scores a breach at ``breach.tolerance_m`` (0.2 m) outside the box.
     ``wall_braking_fraction`` adds the condition ``lo + margin <= r_k + c v_k <= hi - margin`` per axis, with
     ``c = v_max / (2 a)`` and a that fraction of the deceleration the limits allow
-    (:func:`sitl_peg.guidance.socp.braking_coefficients_s`): every planned state can still stop inside the
-    margin, also beyond the horizon, which a short horizon (N = 10, 1 s) otherwise does not see. 0 turns it off.
+    (:func:`sitl_peg.guidance.socp.braking_coefficients_s`), at k = 1 and k = N: the next state and the last
+    planned state can still stop inside the margin, also beyond the horizon, which a short horizon (N = 10,
+    1 s) otherwise does not see; being proportional to speed it also absorbs tracking lag. 0 turns it off.
     """
 
     horizon_steps: int = 20
@@ -185,6 +186,10 @@ class MpcConfig:
         return self.horizon_steps + (0 if self.discretisation == "zoh" else 1)
 
 
+#: longer rollouts loop instead of using the dense (6 (n+1) x 6 n) convolution map (1.7 MB at n = 100)
+_ROLLOUT_MAP_MAX_STEPS = 100
+
+
 @dataclass(frozen=True)
 class Discretisation:
     """One step of the discretised model as an implicit linear equation
@@ -223,11 +228,32 @@ class Discretisation:
         else:
             n = u.shape[0]
             W = u @ B0.T + d
+        if n <= _ROLLOUT_MAP_MAX_STEPS:
+            Phi, Conv = self._rollout_maps(n)
+            return (Phi @ np.asarray(x0, dtype=float) + Conv @ W.reshape(-1)).reshape(n + 1, 6)
         X = np.empty((n + 1, 6))
         X[0] = np.asarray(x0, dtype=float)
         for k in range(n):
             X[k + 1] = M @ X[k] + W[k]
         return X
+
+    def _rollout_maps(self, n: int) -> tuple[FloatArray, FloatArray]:
+        """``X = Phi x0 + Conv w`` for n steps of ``x_{k+1} = M x_k + w_k`` (cached per n): one matrix product
+        instead of a Python loop per plan."""
+        cache: dict[int, tuple[FloatArray, FloatArray]] = self.__dict__.setdefault("_rollout_cache", {})
+        maps = cache.get(n)
+        if maps is None:
+            M = self._explicit[0]
+            powers = [np.eye(6)]
+            for _ in range(n):
+                powers.append(M @ powers[-1])
+            Phi = np.vstack(powers)  # (6 (n+1), 6)
+            Conv = np.zeros((6 * (n + 1), 6 * n))
+            for k in range(1, n + 1):
+                for j in range(k):
+                    Conv[6 * k : 6 * k + 6, 6 * j : 6 * j + 6] = powers[k - 1 - j]
+            maps = cache[n] = (Phi, Conv)
+        return maps
 
 
 def make_discretisation(kind: str, dt_s: float) -> Discretisation:

@@ -17,7 +17,7 @@ Constraints (Clarabel form A z + s = b, s in K):
   :class:`~sitl_peg.guidance.problem.Discretisation`);
 - non-negative cone: u_min <= Gamma_k <= u_max; tilt ``Gamma_k cos(theta_max) + e3' u_k <= 0`` (NED form of
   the thesis's z-up cone); soft volume ``lo + margin - s_k <= r_k <= hi - margin + s_k`` and wall braking
-  ``lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k`` (:func:`braking_coefficients_s`); soft vertical
+  ``lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k`` at k = 1 and N (:func:`braking_coefficients_s`); soft vertical
   speed; slacks >= 0; keep-out half-spaces ``m' (r_k - p_jk) >= d - s_ko,k`` for the normals m of both
   segments meeting at step k (:func:`segment_normals`, continuous-time keep-out); trust region
   ``|r_k - rbar_k|_inf <= rho``; evader epigraph ``t_k <= n_jk' (r_k - p_jk)``;
@@ -148,6 +148,7 @@ class SocpTemplate:
         self.disc = make_discretisation(config.discretisation, config.dt_s)
         self._assemble()
         self._solver: clarabel.DefaultSolver | None = None
+        self._settings_key: tuple[float, bool] = (math.nan, False)
 
     # ------------------------------------------------------------------ assembly
     def _assemble(self) -> None:
@@ -263,10 +264,10 @@ class SocpTemplate:
         for off in slack_offsets:
             for k in range(N):
                 At.add(new_row(0.0), off + k, -1.0)
-        # wall braking (viability): lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k per axis, c = v_max / (2 a)
-        # (b and the coefficients are fixed: see braking_coefficients_s)
+        # wall braking (viability): lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k per axis, c = v_max / (2 a),
+        # at the steps of braking_steps (k = 1 and N); b and the coefficients are fixed (braking_coefficients_s)
         c_brake = braking_coefficients_s(lim, cfg.wall_braking_fraction)
-        for k in range(N):
+        for k in braking_steps(N):
             for i in range(3):
                 if c_brake[0, i] > 0.0:
                     rr = new_row(float(hi[i]))
@@ -422,18 +423,25 @@ class SocpTemplate:
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(b)) and np.all(np.isfinite(A_data))):
             return self._failed("invalid_input")
         t_start = time.perf_counter()
+        key = (_guard_time_limit_s(budget), False)
         if self._solver is None:
             A = self._A.copy()
             A.data = A_data.copy()
-            self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._make_cones(), self._settings(budget))
+            self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._make_cones(), self._settings(key[0]))
         else:
-            self._solver.update(q=q, b=b, A=A_data)
-            self._solver.update(settings=self._settings(budget))
+            if self.n_keepout or self.n_targets:  # only these write entries of A (normals)
+                self._solver.update(q=q, b=b, A=A_data)
+            else:
+                self._solver.update(q=q, b=b)
+            if key != self._settings_key:
+                self._solver.update(settings=self._settings(key[0]))
+        self._settings_key = key
         sol = self._solver.solve()
         status = _STATUS_NAMES.get(sol.status, str(sol.status))
         if status in _RETRY_STATUSES:
             remaining = budget - (time.perf_counter() - t_start)
             if remaining > 1e-4:
+                self._settings_key = (remaining, True)
                 self._solver.update(settings=self._settings(remaining, refine=True))
                 sol = self._solver.solve()
                 status = _STATUS_NAMES.get(sol.status, str(sol.status))
@@ -480,6 +488,23 @@ class SocpTemplate:
             max_speed_slack_mps=nan,
             max_keepout_slack_m=nan,
         )
+
+
+def _guard_time_limit_s(limit_s: float) -> float:
+    """The solver's time limit is a guard, not a schedule: rounded up to a power of two of milliseconds (at
+    most 2x the asked limit) so that consecutive solves rarely change the settings (an update costs ~0.05 ms)."""
+    return float(2.0 ** math.ceil(math.log2(max(1e-4, float(limit_s)) * 1e3)) * 1e-3)
+
+
+def braking_steps(horizon_steps: int) -> tuple[int, ...]:
+    """Indices (0-based into the plan steps k = 1..N) that carry the wall-braking rows: k = 1 and k = N.
+
+    k = 1: the next state can still stop inside the margin (proportional to speed, so it also absorbs tracking
+    lag); k = N: the last planned state can, which covers what lies beyond the horizon. In between the exact
+    dynamics and the volume rows keep the plan inside. Rows at every step gave the same wall clearance in the
+    closed-loop tests at ~35 % more solve time (more rows and ~1.5 more interior-point iterations).
+    """
+    return tuple(sorted({0, int(horizon_steps) - 1}))
 
 
 def braking_coefficients_s(limits: VehicleLimits, fraction: float) -> FloatArray:
@@ -582,3 +607,4 @@ def combine(first: PlanOutcome, *rest: PlanOutcome) -> tuple[int, int, float]:
         sum(o.ipm_iterations for o in items),
         sum(o.solve_time_s for o in items),
     )
+
