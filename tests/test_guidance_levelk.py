@@ -276,3 +276,25 @@ def test_guidance_survives_pickling_with_its_memory() -> None:
     np.testing.assert_allclose(a.acceleration_ned_mps2, b.acceleration_ned_mps2, atol=1e-8)
     # the rebuilt solver takes its own numerical path to the same optimum: equal within solver tolerance
     np.testing.assert_allclose(a.plan.positions_ned_m, b.plan.positions_ned_m, atol=1e-5)
+
+
+def _hovering_plan(p: object, t0_s: float, n: int = 20, dt_s: float = 0.1) -> Plan:
+    P = np.tile(np.array(p, dtype=float), (n + 1, 1))
+    return Plan(t0_s, dt_s, P, np.zeros((n + 1, 3)), np.tile(-GRAVITY_NED_MPS2, (n, 1)))
+
+
+def test_decision_flags_a_keepout_it_could_not_meet_and_reports_success_when_it_did() -> None:
+    """The SolverStats a user sees: a keep-out cut short by its iteration bound is not reported as "solved"."""
+    own, evader = _state([-10, 0, -8]), _state([10, 0, -8])
+    mate = _hovering_plan([-6, 0, -8], t0_s=-0.05)  # a teammate hovering on the line, plan on a staggered phase
+    starved = _pursuer(level_k=0, keepout_separation_m=2.0, keepout_max_iterations=1, trust_region_m=0.1)
+    d = starved.decide(0.0, own, [evader], [mate])
+    assert d.stats.status == "keepout_violated" and d.stats.fallback == "keepout_least_violating"
+    assert d.stats.keepout_iterations == 1
+    _assert_sane(d, starved)
+    ok = _pursuer(level_k=1, keepout_separation_m=2.0, keepout_max_iterations=10)
+    d = ok.decide(0.0, own, [evader], [mate])
+    assert d.stats.status == "solved" and d.stats.fallback is None and d.stats.keepout_iterations >= 1
+    times = np.linspace(0.0, 2.0, 401)
+    sep = min(float(np.linalg.norm(d.plan.sample(t)[0] - mate.sample(t)[0])) for t in times)
+    assert sep >= 2.0 - 1e-3

@@ -20,7 +20,17 @@ mean distance than a level-0 one against level-0 and level-1 pursuers. Its one-s
 pursuer plans that the real pursuers revise every control period; level 0 is the better evader default.
 
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
-completed level is used and reported in ``SolverStats.level_k``. Failure is never garbage: invalid inputs
+completed level is used and reported in ``SolverStats.level_k``.
+
+Keep-out outcome in ``SolverStats`` (pursuers with teammates, see :mod:`~sitl_peg.guidance.keepout`; the keep-out
+holds in continuous time for the plans as ``Plan.sample`` interpolates them):
+  ``status = "solved"`` (or ``"solved_inaccurate"``): no keep-out needed, or the iterations converged;
+  ``status = "keepout_unconverged"``: the iteration bound (or the time guard) stopped them, the plan returned
+  is the last iterate that keeps the separation (safe, maybe suboptimal);
+  ``status = "keepout_violated"``, ``fallback = "keepout_least_violating"``: no iterate kept the separation
+  (physically infeasible against the teammates' broadcast plans, or cut short); the plan returned is the one
+  farthest from them. The first keep-out iteration always runs, however late, so a starved machine never
+  silently flies the colliding unconstrained plan. Failure is never garbage: invalid inputs
 (non-finite state, implausible speed, far outside the volume) and failed solves give a flagged fallback,
 the previous plan shifted and re-propagated from the measured state, else a braking command.
 Constant-velocity predictions are clamped to the engagement volume: the opponent cannot leave it without
