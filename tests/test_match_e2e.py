@@ -137,10 +137,11 @@ def test_two_pursuers_keep_their_separation_above_the_keep_out(tmp_path):
     t = np.linspace(states[0][0], states[-1][0], 400)  # the game window
     truth1, truth2 = _interp(_truth(log, "pursuer_1"), t), _interp(_truth(log, "pursuer_2"), t)
     sp1, sp2 = _interp(_setpoints(log, "pursuer_1"), t), _interp(_setpoints(log, "pursuer_2"), t)
-    # What the orchestrator commanded (each pursuer's own plan sampled at the same sim time). The keep-out is
-    # a discrete-time constraint: enforced at the plan knots (every dt = 0.1 s) against the teammate's last
-    # broadcast plan; between knots and across one replanning step it can dip by up to `slack`.
-    slack = 0.5
+    # What the orchestrator commanded (each pursuer's own plan sampled at the same sim time). The guidance
+    # enforces the keep-out on whole plan segments (continuous time, b3ce858) against the teammate's last
+    # broadcast plan; only across one replanning step can it dip, by up to `slack` (measured with that
+    # guidance: at most 0.10 m in 3 runs; it was 0.5 m when the keep-out held only at the knots).
+    slack = 0.25
     commanded = np.linalg.norm(sp1 - sp2, axis=1)
     assert commanded.min() >= keepout - slack, f"commanded separation {commanded.min():.2f} m (keep-out {keepout} m)"
     # what the vehicles flew: keep-out, less at most the two vehicles' own tracking error at that moment
@@ -186,7 +187,7 @@ def test_an_evader_leaving_the_volume_loses_the_game_per_the_breach_rule(tmp_pat
 
 
 def test_killing_a_vehicle_mid_match_ends_the_game_with_a_reason_and_exits_cleanly(tmp_path):
-    mission = _longer_game(**{"breach.rule": "ignore"})  # only the fault may end this game
+    mission = _longer_game()
     killed: dict[str, float] = {}
 
     def kill_evader(runner, t_s: float) -> None:
@@ -245,7 +246,7 @@ def test_the_python_mission_script_runs(tmp_path):
 
 def test_sigint_lands_everything_and_leaves_a_closed_log(tmp_path):
     mission_file = tmp_path / "long.toml"
-    mission_file.write_text(_longer_game(**{"breach.rule": "ignore"}).to_toml())
+    mission_file.write_text(_longer_game().to_toml())
     proc = subprocess.Popen(
         [sys.executable, "-m", "sitl_peg.cli", "run", str(mission_file), "--speed-factor", "3",
          "--log-dir", str(tmp_path)],
@@ -283,7 +284,7 @@ def test_sigint_lands_everything_and_leaves_a_closed_log(tmp_path):
 
 
 def test_a_stalled_event_loop_holds_the_vehicles_voids_the_game_and_the_match_recovers(tmp_path):
-    mission = load_mission(QUICK).with_overrides(values={"breach.rule": "ignore"})
+    mission = load_mission(QUICK)
     stalled: dict[str, float] = {}
 
     def stall_once(runner, t_s: float) -> None:
@@ -336,7 +337,7 @@ def test_mission_rates_choose_the_setpoint_type_and_the_telemetry_rate(tmp_path,
 
 
 def test_a_vehicle_that_stops_answering_is_detected_by_telemetry_age(tmp_path):
-    mission = _longer_game(**{"breach.rule": "ignore"})
+    mission = _longer_game()
     frozen: dict[str, int] = {}
 
     def freeze_evader(runner, t_s: float) -> None:
