@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.problem import MpcConfig, VehicleLimits, make_discretisation
-from sitl_peg.guidance.socp import braking_coefficients_s
+from sitl_peg.guidance.socp import braking_coefficients_s, braking_steps
 
 FloatArray = NDArray[np.float64]
 
@@ -90,12 +90,14 @@ class CvxpyPursuerSocp:
         ]
         # wall braking (socp): lo - s_k <= r_k + c v_k <= hi + s_k on the axes whose coefficient is > 0
         c = braking_coefficients_s(lim, cfg.wall_braking_fraction)
-        S3 = cp.reshape(s, (N, 1), order="C") @ np.ones((1, 3))
+        # only at the SOCP's braking steps (k = 1 and k = N)
+        ks = list(braking_steps(N))
+        xs = [k + 1 for k in ks]
         for i in range(3):
             if c[0, i] > 0.0:
-                cons.append(R[:, i] + c[0, i] * X[1:, 3 + i] <= hi[i] + S3[:, i])
+                cons.append(R[ks, i] + c[0, i] * X[xs, 3 + i] <= hi[i] + s[ks])
             if c[1, i] > 0.0:
-                cons.append(R[:, i] + c[1, i] * X[1:, 3 + i] >= lo[i] - S3[:, i])
+                cons.append(R[ks, i] + c[1, i] * X[xs, 3 + i] >= lo[i] - s[ks])
         dU = cp.vstack([cp.reshape(U[0] - self.u_last, (1, 3), order="C"), U[1:] - U[:-1]])
         objective = (
             cp.sum(cp.multiply(np.repeat(w[:, None], 3, axis=1), cp.square(R - self.ref)))

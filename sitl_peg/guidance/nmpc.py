@@ -48,7 +48,7 @@ from sitl_peg.guidance.problem import (
     hover_input,
     make_discretisation,
 )
-from sitl_peg.guidance.socp import braking_coefficients_s
+from sitl_peg.guidance.socp import braking_coefficients_s, braking_steps
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -192,8 +192,12 @@ class NmpcSlsqpPlanner:
                 row[:nU] = sign * (self._R_u[k, i] + ci * self._V_u[k, i])
                 row[nU + k] = 1.0
                 rows.append(row)
-        self._A_lin = np.asarray(rows)
         self._rows_per_step = 8 + len(self._brake)
+        # the SOCP carries the braking rows only at its braking steps (k = 1 and k = N): keep the same rows here
+        keep = np.ones((N, self._rows_per_step), dtype=bool)
+        keep[:, 8:] = np.isin(np.arange(N), braking_steps(N))[:, None]
+        self._row_keep = keep.reshape(-1)
+        self._A_lin = np.asarray(rows)[self._row_keep]
 
     def _linear_offsets(self, x0: FloatArray) -> FloatArray:
         N = self.N
@@ -209,7 +213,7 @@ class NmpcSlsqpPlanner:
                 b[:, 8 + j] = self._hi[i] - (r_free[:, i] + ci * v_free[:, i])
             else:
                 b[:, 8 + j] = (r_free[:, i] + ci * v_free[:, i]) - self._lo[i]
-        return b.reshape(-1)
+        return b.reshape(-1)[self._row_keep]
 
     # ------------------------------------------------------------------ solving
     def solve(
@@ -296,7 +300,8 @@ class NmpcSlsqpPlanner:
         else:
             z0[:nU] = np.tile(hover_input(), nu)
         # start the slacks at the violation of the warm start so SLSQP begins feasible in them
-        viol = -(self._A_lin[:, :nU] @ z0[:nU] + b_lin)
+        viol = np.full(self._row_keep.size, -np.inf)  # dropped braking rows never ask for slack
+        viol[self._row_keep] = -(self._A_lin[:, :nU] @ z0[:nU] + b_lin)
         viol = viol.reshape(N, self._rows_per_step)
         z0[nU : nU + N] = np.maximum(np.concatenate([viol[:, :6], viol[:, 8:]], axis=1).max(axis=1), 0.0)
         z0[nU + N :] = np.maximum(viol[:, 6:8].max(axis=1), 0.0)

@@ -51,7 +51,7 @@ from sitl_peg.guidance.problem import (
     VehicleLimits,
     make_discretisation,
 )
-from sitl_peg.guidance.socp import braking_coefficients_s
+from sitl_peg.guidance.socp import braking_coefficients_s, braking_steps
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -210,9 +210,10 @@ class QpMpcPlanner:
         rhs.append(np.tile(-lo, N))
         # soft wall braking (as the SOCP): r_k,i + c v_k,i - s_k <= hi_i and -(r_k,i + c v_k,i) - s_k <= -lo_i
         c_brake = braking_coefficients_s(lim, cfg.wall_braking_fraction)
+        brake_step_mask = np.repeat(np.isin(np.arange(N), braking_steps(N)).astype(float), 3)
         Sel_v = sp.kron(sp.eye(N, N + 1, k=1), sp.hstack([sp.csc_matrix((3, 3)), sp.eye(3)]))  # (3N, nx)
         for side, sign in ((0, 1.0), (1, -1.0)):
-            ci = np.tile(c_brake[side], N)
+            ci = np.tile(c_brake[side], N) * brake_step_mask  # only at the SOCP's braking steps
             keep = np.flatnonzero(ci > 0.0)
             if keep.size:
                 rows_x = (sign * (Sel_r + sp.diags(ci) @ Sel_v)).tocsr()[keep]
