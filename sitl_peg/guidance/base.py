@@ -61,7 +61,10 @@ class Plan:
 class SolverStats:
     """Health of one guidance decision, logged and shown on the scoreboard."""
 
-    status: str  # "solved", "solved_inaccurate", "fallback", "infeasible", ...
+    # "solved" (keep-out met or not needed), "keepout_unconverged" (stopped early, plan still keeps the
+    # separation), "keepout_violated" (no iterate kept it: the least violating one is flown), or
+    # "fallback:<reason>" when the shifted previous plan or a braking command replaced the solve
+    status: str
     iterations: int = 0
     solve_time_s: float = 0.0
     fallback: str | None = None  # None, "shifted_plan", "braking", ...
