@@ -99,8 +99,8 @@ def _vehicle_truth_datagram(mav: mavlink2.MAVLink, k: int, pos, vel, q, rates) -
     return b"".join((
         mavlink2.MAVLink_local_position_ned_message(t_ms, *pos, *vel).pack(mav),
         mavlink2.MAVLink_hil_state_quaternion_message(
-            t_ms * 1000, list(q), *rates, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            *(int(round(x * 100)) for x in vel), 0, 0, 0, 0, 0,
+            t_ms * 1000, list(q), *rates, round(lat * 1e7), round(lon * 1e7), round(alt * 1000),
+            *(round(x * 100) for x in vel), 0, 0, 0, 0, 0,
         ).pack(mav),
         mavlink2.MAVLink_actuator_output_status_message(t_ms * 1000, 4, [0.6, 0.61, 0.59, 0.6] + [0.0] * 28).pack(mav),
     ))  # fmt: skip

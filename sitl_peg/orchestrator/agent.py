@@ -38,9 +38,10 @@ from sitl_peg.guidance.base import (
     PointMassState,
     Role,
 )
-from sitl_peg.mission import SETPOINT_MODES as SETPOINT_MODES  # re-exported: the orchestrator's modes
+from sitl_peg.mission import (
+    SETPOINT_MODES,  # the offboard setpoint types (one place: the mission schema)
+)
 from sitl_peg.rotations import quat_to_euler_zyx
-
 
 
 class SimClock:

@@ -237,8 +237,11 @@ class MavsdkVehicle:
             setter = getattr(tel, f"set_rate_{stream}", None)
             if setter is None:
                 raise ValueError(f"vehicle {self.name!r}: MAVSDK telemetry has no stream {stream!r}")
+            def request(set_rate: Callable[[float], Any] = setter) -> Any:
+                return set_rate(float(rate_hz))
+
             try:
-                await self._run(f"telemetry rate {stream} {rate_hz:g} Hz", lambda s=setter: s(float(rate_hz)), policy)
+                await self._run(f"telemetry rate {stream} {rate_hz:g} Hz", request, policy)
             except VehicleError as exc:
                 problems.append(f"{stream} at {rate_hz:g} Hz not applied, default rate kept ({exc})")
         return problems
