@@ -1,9 +1,11 @@
 # Two commands do all set-up on a fresh machine:
-#   make demo   -> builds .venv, flies a real 1-vs-1 match through MAVSDK, writes logs/*.mcap and an .rrd
+#   make demo   -> builds .venv, flies the thesis 1-vs-1 match through MAVSDK (speed factor 2, about a minute),
+#                  writes logs/<UTC>_one_vs_one.mcap, .result.json and a Rerun .rrd
 #   make test   -> builds .venv, runs the test suite
 VENV ?= .venv
 PY := $(VENV)/bin/python
 MISSION ?= missions/one_vs_one.toml
+SPEED ?= 2
 
 .PHONY: demo test bench clean-venv
 
@@ -14,7 +16,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(VENV)/.installed
-	$(VENV)/bin/sitl-peg run $(MISSION) --log-dir logs/ --save-rrd
+	$(VENV)/bin/sitl-peg run $(MISSION) --speed-factor $(SPEED) --log-dir logs/ --save-rrd
 
 test: $(VENV)/.installed
 	$(VENV)/bin/python -m pytest -q
