@@ -227,7 +227,8 @@ def test_exhausted_time_budget_falls_back() -> None:
 def test_moderately_outside_is_solved_with_soft_bounds_and_heads_back() -> None:
     g = _evader()
     d = g.decide(0.0, _state([28.0, 0, -8], [2, 0, 0]), [_state([20, 0, -8])], [])
-    assert d.stats.fallback is None and d.stats.status == "solved"
+    # solved on the soft bounds, and flagged: no plan from outside the hall stays inside its margin
+    assert d.stats.fallback is None and d.stats.status == "volume_violated"
     assert d.plan.positions_ned_m[-1, 0] < 28.0
     _assert_sane(d, g)
 
@@ -247,10 +248,15 @@ def test_property_pursuer_decisions_are_always_sane(own_p, own_v, opp_p, opp_v, 
     d = _PURSUER.decide(t, _state(own_p, own_v), [_state(opp_p, opp_v)], [mate_plan])
     _assert_sane(d, _PURSUER)
     if d.stats.fallback is None:
-        assert d.stats.status in ("solved", "solved_inaccurate")
+        assert d.stats.status in ("solved", "solved_inaccurate", "keepout_unconverged", "volume_violated")
         inside = VOL.contains(np.array(own_p), margin_m=3.0) and np.linalg.norm(own_v[:2]) < 4 and abs(own_v[2]) < 1.0
-        if inside:  # a vehicle that can stop in time keeps its whole plan in the hall
+        if inside:  # a vehicle that can stop in time keeps its whole plan in the hall, unflagged
             assert max(VOL.breach_depth_m(p) for p in d.plan.positions_ned_m) < 1e-3
+            assert d.stats.status != "volume_violated"
+        if d.stats.status != "volume_violated":
+            # unflagged plans stay inside the 0.5 m margin; 5 cm allow for the thrust repair of a non-tight
+            # relaxation (tighten_thrust + re-propagation), measured up to 3 cm at the end of a braked climb
+            assert all(VOL.contains(p, margin_m=0.5 - 0.05) for p in d.plan.positions_ned_m[1:])
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.problem import MpcConfig, VehicleLimits, make_discretisation
-from sitl_peg.guidance.socp import braking_coefficients_s, braking_steps
+from sitl_peg.guidance.socp import BRAKING_SLACK_FRACTION, braking_coefficients_s, braking_steps
 
 FloatArray = NDArray[np.float64]
 
@@ -62,7 +62,7 @@ class CvxpyPursuerSocp:
         X = cp.Variable((N + 1, 6))
         U = cp.Variable((nu, 3))
         G = cp.Variable(nu)
-        s = cp.Variable(N, nonneg=True)
+        s = cp.Variable((N, 3), nonneg=True)  # volume slack per step and axis, as in the SOCP
         sig = cp.Variable(N, nonneg=True)
         self.x0, self.u_last, self.ref = cp.Parameter(6), cp.Parameter(3), cp.Parameter((N, 3))
         w = np.full(N, cfg.q_weight)
@@ -82,8 +82,8 @@ class CvxpyPursuerSocp:
             G >= lim.u_min_mps2,
             G <= lim.u_max_mps2,
             G * lim.cos_tilt + U[:, 2] <= 0,
-            R <= np.tile(hi, (N, 1)) + cp.reshape(s, (N, 1), order="C") @ np.ones((1, 3)),
-            R >= np.tile(lo, (N, 1)) - cp.reshape(s, (N, 1), order="C") @ np.ones((1, 3)),
+            R <= np.tile(hi, (N, 1)) + s,
+            R >= np.tile(lo, (N, 1)) - s,
             X[1:, 5] <= lim.max_descent_speed_mps + sig,
             -X[1:, 5] <= lim.max_climb_speed_mps + sig,
             cp.norm(X[1:, 3:5], 2, axis=1) <= lim.max_horizontal_speed_mps + sig,
@@ -93,19 +93,21 @@ class CvxpyPursuerSocp:
         # only at the SOCP's braking steps (k = 1 and k = N)
         ks = list(braking_steps(N))
         xs = [k + 1 for k in ks]
+        sb = cp.Variable((len(ks), 3), nonneg=True)  # braking-row slacks, cheaper than position slacks (socp)
         for i in range(3):
             if c[0, i] > 0.0:
-                cons.append(R[ks, i] + c[0, i] * X[xs, 3 + i] <= hi[i] + s[ks])
+                cons.append(R[ks, i] + c[0, i] * X[xs, 3 + i] <= hi[i] + sb[:, i])
             if c[1, i] > 0.0:
-                cons.append(R[ks, i] + c[1, i] * X[xs, 3 + i] >= lo[i] - s[ks])
+                cons.append(R[ks, i] + c[1, i] * X[xs, 3 + i] >= lo[i] - sb[:, i])
         dU = cp.vstack([cp.reshape(U[0] - self.u_last, (1, 3), order="C"), U[1:] - U[:-1]])
         objective = (
             cp.sum(cp.multiply(np.repeat(w[:, None], 3, axis=1), cp.square(R - self.ref)))
             + cfg.r_weight * cp.sum_squares(dU)
             + cfg.gamma_weight * cp.sum(G)
             + cfg.volume_slack_weight * cp.sum(s)
+            + BRAKING_SLACK_FRACTION * cfg.volume_slack_weight * cp.sum(sb)
             + cfg.speed_slack_weight * cp.sum(sig)
-            + cfg.slack_quadratic_weight * (cp.sum_squares(s) + cp.sum_squares(sig))
+            + cfg.slack_quadratic_weight * (cp.sum_squares(s) + cp.sum_squares(sb) + cp.sum_squares(sig))
         )
         self.problem = cp.Problem(cp.Minimize(objective), cons)
         self._X, self._U, self._G = X, U, G

@@ -65,6 +65,13 @@ def min_separation_continuous_m(positions_ned_m: FloatArray, others_ned_m: Float
     return float(np.min(np.linalg.norm(a + t[..., None] * e, axis=2)))
 
 
+def _least_violating_key(solution: SocpSolution, separation_m: float) -> tuple[float, float]:
+    """Order of the least-violating choice: first the volume (leaving the hall is a lost point as surely as
+    a collision, and the volume is the one constraint the plan alone controls), then the separation. Volume
+    slacks within 1 cm count as equal so that solver noise does not override the separation."""
+    return (-round(solution.max_volume_slack_m / 0.01), separation_m)
+
+
 def plan_with_keepout(
     free: SocpTemplate,
     constrained: SocpTemplate,
@@ -138,7 +145,7 @@ def plan_with_keepout(
         sep = separation(nxt)
         if sep >= separation_m - SEPARATION_TOLERANCE_M:
             last_safe = (nxt, sep)
-        if sep > best_sep:
+        if _least_violating_key(nxt, sep) > _least_violating_key(best, best_sep):
             best, best_sep = nxt, sep
         step = float(np.max(np.abs(nxt.positions_ned_m[1:] - rbar)))
         rbar = nxt.positions_ned_m[1:]

@@ -29,7 +29,10 @@ holds in continuous time for the plans as ``Plan.sample`` interpolates them):
   is the last iterate that keeps the separation (safe, maybe suboptimal);
   ``status = "keepout_violated"``, ``fallback = "keepout_least_violating"``: no iterate kept the separation
   (physically infeasible against the teammates' broadcast plans, or cut short); the plan returned is the one
-  farthest from them. The first keep-out iteration always runs, however late, so a starved machine never
+  farthest from them (among the iterates that leave the volume margin least);
+  ``status = "volume_violated"``: the plan leaves the volume margin (soft-volume slack above
+  ``VOLUME_SLACK_TOLERANCE_M``) because no plan from this state can stay inside it; it is the least violating
+  one (per axis: a side-wall violation never excuses a vertical one). The first keep-out iteration always runs, however late, so a starved machine never
   silently flies the colliding unconstrained plan. Failure is never garbage: invalid inputs
 (non-finite state, implausible speed, far outside the volume) and failed solves give a flagged fallback,
 the previous plan shifted and re-propagated from the measured state, else a braking command.
@@ -71,6 +74,10 @@ from sitl_peg.guidance.setpoint import braking_plan, choose_yaw_rad, make_decisi
 from sitl_peg.guidance.socp import PlanOutcome, SocpSolution
 
 FloatArray = NDArray[np.float64]
+
+#: a plan whose positions leave the volume margin by more than this (soft-volume slack, metres) is flagged
+#: ``status = "volume_violated"``: the exact-penalty slack is non-zero only when no plan can stay inside
+VOLUME_SLACK_TOLERANCE_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -307,10 +314,12 @@ class LevelKGuidance:
             return self._fallback(t_s, own, final.solution.status if final is not None else "no_solution", t_start, valid_opps)
         plan, gap = self._plan_from(t_s, x0, final.solution)
         status, fallback = final.solution.status, None
-        if final.keepout_status == "unconverged":
-            status = "keepout_unconverged"  # safe (separation kept) but the iterations stopped early
-        elif final.keepout_status == "violated":
+        if final.keepout_status == "violated":
             status, fallback = "keepout_violated", "keepout_least_violating"
+        elif final.solution.max_volume_slack_m > VOLUME_SLACK_TOLERANCE_M:
+            status = "volume_violated"  # no plan stays inside the margin from this state: the least violating one
+        elif final.keepout_status == "unconverged":
+            status = "keepout_unconverged"  # safe (separation kept) but the iterations stopped early
         stats = SolverStats(
             status=status,
             iterations=totals[1],

@@ -8,8 +8,10 @@ varying entries of A (linearisation normals) with vectorised numpy and calls ``D
 layer or re-factorisation of the structure runs in the loop.
 
 Decision vector z (in this order): states x_k = (r_k, v_k) for k = 0..N, input nodes u_k, thrust slacks
-Gamma_k, volume slacks s_k and speed slacks sigma_k (k = 1..N, one per step shared by the axes), then the
-optional keep-out slacks and the evader's distance epigraph variables t_k.
+Gamma_k, volume slacks s_k,i (k = 1..N, one per step and axis i: a slack shared by the axes would let every
+other axis violate its walls for free up to the worst one, e.g. climb through the ceiling while braking hard
+at a side wall), speed slacks sigma_k (one per step), then the optional keep-out slacks and the evader's
+distance epigraph variables t_k.
 
 Constraints (Clarabel form A z + s = b, s in K):
 
@@ -17,7 +19,7 @@ Constraints (Clarabel form A z + s = b, s in K):
   :class:`~sitl_peg.guidance.problem.Discretisation`);
 - non-negative cone: u_min <= Gamma_k <= u_max; tilt ``Gamma_k cos(theta_max) + e3' u_k <= 0`` (NED form of
   the thesis's z-up cone); soft volume ``lo + margin - s_k <= r_k <= hi - margin + s_k`` and wall braking
-  ``lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k`` at k = 1 and N (:func:`braking_coefficients_s`); soft vertical
+  ``lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k`` (per axis) at k = 1 and N (:func:`braking_coefficients_s`); soft vertical
   speed; slacks >= 0; keep-out half-spaces ``m' (r_k - p_jk) >= d - s_ko,k`` for the normals m of both
   segments meeting at step k (:func:`segment_normals`, continuous-time keep-out); trust region
   ``|r_k - rbar_k|_inf <= rho``; evader epigraph ``t_k <= n_jk' (r_k - p_jk)``;
@@ -59,6 +61,8 @@ _STATUS_NAMES = {
     clarabel.SolverStatus.InsufficientProgress: "insufficient_progress",
 }
 ACCEPTED_STATUSES = ("solved", "solved_inaccurate")
+#: weight of a wall-braking-row slack relative to a position (volume) slack, per metre
+BRAKING_SLACK_FRACTION = 0.05
 _RETRY_STATUSES = ("numerical_error", "insufficient_progress", "max_iterations")
 
 
@@ -79,6 +83,8 @@ class SocpSolution:
     max_speed_slack_mps: float
     max_keepout_slack_m: float
     epigraph: FloatArray = field(default_factory=lambda: np.zeros(0))  # evader: t_k, k = 1..N
+    #: violation of the conservative wall-braking rows (not a position outside the margin; see BRAKING_SLACK_FRACTION)
+    max_braking_slack_m: float = 0.0
 
     @property
     def positions_ned_m(self) -> FloatArray:
@@ -159,12 +165,15 @@ class SocpTemplate:
         o_u = nx
         o_g = o_u + 3 * nu
         o_sv = o_g + nu
-        o_ss = o_sv + N
+        n_brake = 3 * len(braking_steps(N))
+        o_sb = o_sv + 3 * N  # volume slacks: s_{k,i} at o_sv + 3 k + i; then the wall-braking slacks
+        o_ss = o_sb + n_brake
         o_sk = o_ss + N
         o_t = o_sk + (N if self.n_keepout else 0)
         n = o_t + (N if self.mode == "evade" else 0)
         self.n_var = n
-        self._o = {"u": o_u, "g": o_g, "sv": o_sv, "ss": o_ss, "sk": o_sk, "t": o_t}
+        self._o = {"u": o_u, "g": o_g, "sv": o_sv, "sb": o_sb, "ss": o_ss, "sk": o_sk, "t": o_t}
+        self._n_brake = n_brake
         ks = np.arange(1, N + 1)  # steps with a free state
         self._r_idx = (6 * ks[:, None] + np.arange(3)[None, :])  # (N, 3) indices of r_1..r_N
 
@@ -192,12 +201,19 @@ class SocpTemplate:
                 if k + 1 < nu:
                     Pt.add(j, j + 3, -2.0 * rw)
         q0[o_g : o_g + nu] = cfg.gamma_weight
-        slack_weights = [(o_sv, cfg.volume_slack_weight), (o_ss, cfg.speed_slack_weight)]
+        # the braking rows are a conservative linear proxy (c v >= the true stopping distance v^2 / 2a): their
+        # slack is cheaper than a position slack, so the optimum never buys proxy margin with a real breach
+        # (measured: full-weight braking slack made a pursuer braking hard at a side wall climb through the ceiling)
+        slack_weights = [
+            (o_sv, 3 * N, cfg.volume_slack_weight),
+            (o_sb, n_brake, BRAKING_SLACK_FRACTION * cfg.volume_slack_weight),
+            (o_ss, N, cfg.speed_slack_weight),
+        ]
         if self.n_keepout:
-            slack_weights.append((o_sk, cfg.keepout_slack_weight))
-        for off, lin in slack_weights:
-            q0[off : off + N] = lin
-            for k in range(N):
+            slack_weights.append((o_sk, N, cfg.keepout_slack_weight))
+        for off, count, lin in slack_weights:
+            q0[off : off + count] = lin
+            for k in range(count):
                 Pt.add(off + k, off + k, 2.0 * cfg.slack_quadratic_weight)
         self._P, _ = Pt.to_csc((n, n))
         self._q0 = q0
@@ -249,10 +265,10 @@ class SocpTemplate:
             for i in range(3):
                 rr = new_row(float(hi[i]))
                 At.add(rr, self._r_idx[k, i], 1.0)
-                At.add(rr, o_sv + k, -1.0)
+                At.add(rr, o_sv + 3 * k + i, -1.0)
                 rr = new_row(float(-lo[i]))
                 At.add(rr, self._r_idx[k, i], -1.0)
-                At.add(rr, o_sv + k, -1.0)
+                At.add(rr, o_sv + 3 * k + i, -1.0)
             vz = 6 * (k + 1) + 5
             rr = new_row(lim.max_descent_speed_mps)
             At.add(rr, vz, 1.0)
@@ -260,25 +276,25 @@ class SocpTemplate:
             rr = new_row(lim.max_climb_speed_mps)
             At.add(rr, vz, -1.0)
             At.add(rr, o_ss + k, -1.0)
-        slack_offsets = [o_sv, o_ss] + ([o_sk] if self.n_keepout else [])
-        for off in slack_offsets:
-            for k in range(N):
+        slack_ranges = [(o_sv, 3 * N), (o_sb, n_brake), (o_ss, N)] + ([(o_sk, N)] if self.n_keepout else [])
+        for off, count in slack_ranges:
+            for k in range(count):
                 At.add(new_row(0.0), off + k, -1.0)
         # wall braking (viability): lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k per axis, c = v_max / (2 a),
         # at the steps of braking_steps (k = 1 and N); b and the coefficients are fixed (braking_coefficients_s)
         c_brake = braking_coefficients_s(lim, cfg.wall_braking_fraction)
-        for k in braking_steps(N):
+        for kb, k in enumerate(braking_steps(N)):
             for i in range(3):
                 if c_brake[0, i] > 0.0:
                     rr = new_row(float(hi[i]))
                     At.add(rr, self._r_idx[k, i], 1.0)
                     At.add(rr, 6 * (k + 1) + 3 + i, float(c_brake[0, i]))
-                    At.add(rr, o_sv + k, -1.0)
+                    At.add(rr, o_sb + 3 * kb + i, -1.0)
                 if c_brake[1, i] > 0.0:
                     rr = new_row(float(-lo[i]))
                     At.add(rr, self._r_idx[k, i], -1.0)
                     At.add(rr, 6 * (k + 1) + 3 + i, -float(c_brake[1, i]))
-                    At.add(rr, o_sv + k, -1.0)
+                    At.add(rr, o_sb + 3 * kb + i, -1.0)
         # keep-out on the segments of the linearly interpolated plan (see keepout.py): two rows per teammate j and
         # step k, -m' r_k - s_ko,k <= -(d + m' p_jk), with m the normal of segment k-1 -> k (row 0) and of
         # segment k -> k+1 (row 1). Normals and b per solve; inactive rows: m = 0, b = 0.
@@ -465,10 +481,11 @@ class SocpTemplate:
             solve_time_s=wall,
             objective=float(sol.obj_val),
             relaxation_gap_mps2=max(0.0, gap),
-            max_volume_slack_m=float(np.max(z[o["sv"] : o["sv"] + N])),
+            max_volume_slack_m=float(np.max(z[o["sv"] : o["sv"] + 3 * N])),
             max_speed_slack_mps=float(np.max(z[o["ss"] : o["ss"] + N])),
             max_keepout_slack_m=float(np.max(z[o["sk"] : o["sk"] + N])) if self.n_keepout else 0.0,
             epigraph=z[o["t"] : o["t"] + N].copy() if self.mode == "evade" else np.zeros(0),
+            max_braking_slack_m=float(np.max(z[o["sb"] : o["sb"] + self._n_brake])) if self._n_brake else 0.0,
         )
 
     def _failed(self, status: str, iterations: int = 0, wall: float = 0.0) -> SocpSolution:

@@ -1,0 +1,67 @@
+"""Plans at the ceiling while braking at a side wall (the 3-vs-1 match breaches of pursuer_2, t = 74.9-75.9 s).
+
+The states are the logged truth of /work/evidence/three_vs_one_breaches.mcap. The pursuer rushes west at ~7.6 m/s
+towards the west wall with its altitude at the 0.5 m ceiling margin (z = -11.5). Braking hardest horizontally
+needs full tilt at full thrust, which also accelerates it upwards; with one volume slack per step shared by the
+axes (and the conservative braking rows at full weight) the plan bought horizontal margin with a climb through
+the ceiling and was still reported "solved".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sitl_peg.guidance import PointMassState, Role, build_guidance
+from sitl_peg.mission import load_mission
+from sitl_peg.rotations import GRAVITY_MPS2
+
+MISSION = load_mission("missions/three_vs_one.toml")
+CEILING_MARGIN_Z_M = MISSION.volume.lower[2] + 0.5  # -11.5
+
+# (t_s, own position, own velocity, evader position, evader velocity) from the match log
+LOGGED = [
+    (74.88, [-5.439, -4.568, -11.562], [1.06, -7.64, -0.52], [-1.0, -9.433, -11.574], [8.32, -0.32, 1.22]),
+    (75.17, [-4.835, -6.671, -11.721], [2.96, -7.04, -0.48], [1.349, -9.25, -11.114], [8.59, 2.05, 1.71]),
+]
+
+
+def _pursuer_2():  # type: ignore[no-untyped-def]
+    v = MISSION.vehicle("pursuer_2")
+    return build_guidance(v.guidance.kind, v.role, v.guidance.params_dict(), v.airframe, MISSION.volume, name=v.name)
+
+
+@pytest.mark.parametrize("t_s, p, v, pe, ve", LOGGED)
+def test_plan_does_not_climb_through_the_ceiling_while_braking_at_a_side_wall(t_s, p, v, pe, ve) -> None:  # type: ignore[no-untyped-def]
+    g = _pursuer_2()
+    assert g.role is Role.PURSUER
+    d = g.decide(t_s, PointMassState(np.array(p), np.array(v)), [PointMassState(np.array(pe), np.array(ve))])
+    z = d.plan.positions_ned_m[:, 2]
+    # the climb it is already in can be stopped with the downward acceleration g - u_min: the plan may overshoot
+    # by at most that stopping distance (plus one step of lag), never keep climbing
+    vz_up = max(0.0, -v[2])
+    a_down = GRAVITY_MPS2 - g.limits.u_min_mps2
+    allowed_m = vz_up**2 / (2.0 * a_down) + vz_up * g.mpc.dt_s
+    assert z.min() >= min(p[2], CEILING_MARGIN_Z_M) - allowed_m - 0.01, (z.min(), p[2], allowed_m)
+    # it never leaves the hall while it can stay in, and heads back inside the margin by the end of the horizon
+    assert z.min() >= MISSION.volume.lower[2]
+    assert z[-1] >= CEILING_MARGIN_Z_M - 0.01
+    # already above the margin: flagged, not reported as a clean "solved"
+    assert d.stats.status == "volume_violated"
+
+
+def test_a_plan_that_must_leave_the_margin_is_flagged() -> None:
+    """Already climbing fast above the ceiling margin: no plan can stay inside it, so the decision says so."""
+    g = _pursuer_2()
+    own = PointMassState(np.array([0.0, 0.0, -11.9]), np.array([0.0, 0.0, -2.5]))
+    ev = PointMassState(np.array([0.0, 3.0, -11.0]), np.zeros(3))
+    d = g.decide(10.0, own, [ev])
+    assert d.stats.status == "volume_violated", d.stats
+    assert d.plan.positions_ned_m[-1, 2] >= CEILING_MARGIN_Z_M - 0.05  # and it comes back
+
+
+def test_a_plan_inside_the_margin_is_not_flagged() -> None:
+    g = _pursuer_2()
+    own = PointMassState(np.array([0.0, 0.0, -7.0]), np.zeros(3))
+    ev = PointMassState(np.array([3.0, 3.0, -6.0]), np.zeros(3))
+    assert g.decide(10.0, own, [ev]).stats.status == "solved"
