@@ -65,3 +65,40 @@ def test_a_plan_inside_the_margin_is_not_flagged() -> None:
     own = PointMassState(np.array([0.0, 0.0, -7.0]), np.zeros(3))
     ev = PointMassState(np.array([3.0, 3.0, -6.0]), np.zeros(3))
     assert g.decide(10.0, own, [ev]).stats.status == "solved"
+
+
+def _flown_clearances_m(own: tuple[list[float], list[float]], target: tuple[list[float], list[float]],
+                        lag_s: float = 0.15, duration_s: float = 4.0) -> tuple[float, float]:
+    """Smallest (ceiling, side-wall) clearance of a point mass flying pursuer_2's guidance with a first-order
+    acceleration lag (the attitude and thrust loops), at 10 ms, against a target hugging the ceiling."""
+    g = _pursuer_2()
+    hall = MISSION.volume
+    p, v, a = np.array(own[0], float), np.array(own[1], float), np.zeros(3)
+    tp, tv = np.array(target[0], float), np.array(target[1], float)
+    ceiling_m = side_m = float("inf")
+    for i in range(round(duration_s / 0.1)):
+        d = g.decide(i * 0.1, PointMassState(p.copy(), v.copy()), [PointMassState(tp.copy(), tv.copy())])
+        for _ in range(10):
+            a = a + (d.acceleration_ned_mps2 - a) * (0.01 / lag_s)
+            p, v = p + v * 0.01 + 0.5 * a * 1e-4, v + a * 0.01
+            ceiling_m = min(ceiling_m, float(p[2] - hall.lower[2]))
+            side_m = min(side_m, float(np.min(np.minimum(p[:2] - hall.lower[:2], hall.upper[:2] - p[:2]))))
+        tp = np.clip(tp + 0.1 * tv, hall.lower, hall.upper)
+    return ceiling_m, side_m
+
+
+CEILING_CASES = {
+    # the match: at the ceiling margin, rushing west at 7.6 m/s, the evader along the ceiling ahead of it
+    "logged_approach": (([-5.4, -4.6, -11.5], [1.0, -7.6, 0.0]), ([-1.0, -9.4, -11.6], [8.3, -0.3, 0.0])),
+    # climbing towards the ceiling while rushing at the west wall, the target in the west-top edge
+    "climbing_at_the_west_wall": (([0.0, -2.0, -11.0], [0.0, -9.0, -1.0]), ([0.0, -9.8, -11.9], [0.0, -1.0, -1.0])),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CEILING_CASES))
+def test_closed_loop_pursuit_along_the_ceiling_keeps_off_it_while_braking_at_a_wall(case: str) -> None:
+    """Flown (not just planned) path with tracking lag: braking at the side wall no longer costs the ceiling
+    (before the fix the same pursuits came within 0.18 and 0.04 m of it)."""
+    ceiling_m, side_m = _flown_clearances_m(*CEILING_CASES[case])
+    assert ceiling_m >= 0.3, ceiling_m
+    assert side_m >= 0.5 - 0.1, side_m
