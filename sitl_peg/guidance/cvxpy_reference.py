@@ -32,7 +32,11 @@ from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.problem import MpcConfig, VehicleLimits, make_discretisation
-from sitl_peg.guidance.socp import BRAKING_SLACK_FRACTION, braking_coefficients_s, braking_steps
+from sitl_peg.guidance.socp import (
+    BRAKING_SLACK_FRACTION,
+    braking_coefficients_s,
+    braking_steps,
+)
 
 FloatArray = NDArray[np.float64]
 
