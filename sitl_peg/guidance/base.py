@@ -62,7 +62,8 @@ class SolverStats:
     """Health of one guidance decision, logged and shown on the scoreboard."""
 
     # "solved" (keep-out met or not needed), "keepout_unconverged" (stopped early, plan still keeps the
-    # separation), "keepout_violated" (no iterate kept it: the least violating one is flown), or
+    # separation), "keepout_violated" (no iterate kept it: the least violating one is flown),
+    # "volume_violated" (no plan from this state stays inside the volume margin: the least violating is flown), or
     # "fallback:<reason>" when the shifted previous plan or a braking command replaced the solve
     status: str
     iterations: int = 0
