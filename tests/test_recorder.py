@@ -246,6 +246,29 @@ def test_status_changes_become_events(tmp_path: Path) -> None:
     assert (5.0, 3, "uav0: connection lost") in events
 
 
+def test_guidance_fallbacks_and_violated_plans_become_events_on_change(tmp_path: Path) -> None:
+    from sitl_peg.guidance.base import GuidanceDecision, Plan, SolverStats
+
+    plan = Plan(0.0, 0.1, np.zeros((3, 3)), np.zeros((3, 3)), np.tile([0.0, 0.0, -9.8], (2, 1)))
+
+    def decision(status: str, fallback: str | None = None) -> GuidanceDecision:
+        return GuidanceDecision(
+            np.zeros(3), np.array([1.0, 0, 0, 0]), 0.5, plan, SolverStats(status=status, fallback=fallback)
+        )
+
+    path = tmp_path / "g.mcap"
+    with RunRecorder(path) as rec:
+        rec.guidance(0.0, "uav0", decision("solved"))
+        rec.guidance(0.1, "uav0", decision("volume_violated"))
+        rec.guidance(0.2, "uav0", decision("volume_violated"))  # unchanged: no second event
+        rec.guidance(0.3, "uav0", decision("fallback:solver_failed", "braking"))
+        rec.guidance(0.4, "uav0", decision("solved"))
+    texts = [(round(t, 3), m.message) for t, m in FlightLog(path).messages("/events")]
+    guidance = [x for x in texts if "guidance" in x[1]]
+    assert [t for t, _ in guidance] == [0.1, 0.3, 0.4]
+    assert "volume_violated" in guidance[0][1] and "braking" in guidance[1][1] and "back to solved" in guidance[2][1]
+
+
 def test_run_info_reproduces_the_run(tmp_path: Path) -> None:
     path = tmp_path / "ri.mcap"
     rules = ScoringRules(time_points_per_game=7)

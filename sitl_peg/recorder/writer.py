@@ -685,12 +685,14 @@ class RunRecorder:
             ns,
         )
         self._forward("guidance", t_s, v, decision)
-        if fallback != self._last_fallback.get(v, ""):
-            self._last_fallback[v] = fallback
-            if fallback:
+        # a fallback, or a flown plan that breaks a safety constraint (keepout_/volume_violated), is an event on change
+        concern = fallback or (st.status if st.status.endswith("_violated") else "")
+        if concern != self._last_fallback.get(v, ""):
+            self._last_fallback[v] = concern
+            if concern:
                 self.event(
                     t_s,
-                    f"{v}: guidance fallback '{fallback}' (status {st.status})",
+                    f"{v}: guidance {'fallback' if fallback else 'plan'} '{concern}' (status {st.status})",
                     "warning",
                     v,
                 )
