@@ -98,24 +98,14 @@ def send_log(log: FlightLog, rec: rr.RecordingStream) -> int:
                 np.array([m.speed_mps for _, m in states]),
             )
             used += len(states)
-        preds = log.messages(f"/{v}/mpc/prediction")
-        if preds:
-            L.send_strips(
-                rec,
-                f"world/predictions/{v}",
-                np.array([p[0] for p in preds]),
-                [_strips(m) for _, m in preds],
-            )
-            used += len(preds)
-        opps = log.messages(f"/{v}/mpc/opponent_prediction")
-        if opps:
-            L.send_strips(
-                rec,
-                f"world/predictions/{v}/opponents",
-                np.array([p[0] for p in opps]),
-                [_strips(m) for _, m in opps],
-            )
-            used += len(opps)
+        for topic, entity in (
+            (f"/{v}/mpc/prediction", f"world/predictions/{v}"),
+            (f"/{v}/mpc/opponent_prediction", f"world/predictions/{v}/opponents"),
+        ):
+            preds = log.messages(topic)
+            if preds:
+                L.send_strips(rec, entity, np.array([p[0] for p in preds]), [_strips(m) for _, m in preds])
+                used += len(preds)
         solver = log.messages(f"/{v}/solver")
         if solver:
             L.send_scalars(
