@@ -80,6 +80,22 @@ FloatArray = NDArray[np.float64]
 VOLUME_SLACK_TOLERANCE_M = 0.01
 
 
+class _SolveTally:
+    """Adds up the cone programs of one decision (solves, interior-point iterations, solve time)."""
+
+    def __init__(self) -> None:
+        self.solves, self.iterations, self.solve_time_s = 0, 0, 0.0
+
+    def count(self, out: PlanOutcome) -> PlanOutcome:
+        self.solves += out.solves
+        self.iterations += out.ipm_iterations
+        self.solve_time_s += out.solve_time_s
+        return out
+
+    def totals(self) -> tuple[int, int, float]:
+        return self.solves, self.iterations, self.solve_time_s
+
+
 @dataclass(frozen=True)
 class LevelKConfig:
     """Game-level tuning of the level-k law (the MPC itself is :class:`MpcConfig`)."""
@@ -348,13 +364,8 @@ class LevelKGuidance:
         # hover rollouts (constant velocity, unclamped) are dynamically feasible: MM starts and level-0 guesses
         hover = np.tile(hover_input(), (self.mpc.n_input_nodes, 1))
         e_rollout = self.disc.propagate(e_x0, hover)[1:, :3]
-        totals = [0, 0, 0.0]
-
-        def count(out: PlanOutcome) -> PlanOutcome:
-            totals[0] += out.solves
-            totals[1] += out.ipm_iterations
-            totals[2] += out.solve_time_s
-            return out
+        tally = _SolveTally()
+        count = tally.count
 
         def own_plan(reference: FloatArray, until: float = deadline) -> PlanOutcome:
             return count(
@@ -391,7 +402,7 @@ class LevelKGuidance:
         if best is None:  # level 0 asked for, or no higher level completed in the budget
             best, best_pred, level = own_plan(e_cv, self._rescue_deadline(deadline)), e_cv, 0
         pred_plan = self._prediction_plan(t_s, np.asarray(evader.position_ned_m, float), best_pred)
-        return best, [pred_plan], level, (totals[0], totals[1], totals[2])  # type: ignore[return-value]
+        return best, [pred_plan], level, tally.totals()
 
     def _decide_evader(
         self, t_s: float, x0: FloatArray, pursuers: Sequence[PointMassState], deadline: float
@@ -400,13 +411,8 @@ class LevelKGuidance:
         assert own_planner is not None and opp_planner is not None
         N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
         guess = self._initial_guess(t_s, x0)
-        totals = [0, 0, 0.0]
-
-        def count(out: PlanOutcome) -> PlanOutcome:
-            totals[0] += out.solves
-            totals[1] += out.ipm_iterations
-            totals[2] += out.solve_time_s
-            return out
+        tally = _SolveTally()
+        count = tally.count
 
         best: PlanOutcome | None = None
         level = 0
@@ -447,7 +453,7 @@ class LevelKGuidance:
         pred_plans = [
             self._prediction_plan(t_s, np.asarray(p.position_ned_m, float), preds_used[j]) for j, p in enumerate(pursuers)
         ]
-        return best, pred_plans, level, (totals[0], totals[1], totals[2])  # type: ignore[return-value]
+        return best, pred_plans, level, tally.totals()
 
     def _rescue_deadline(self, deadline: float) -> float:
         """The level-0 plan is the last resort before a fallback: if higher levels used up the budget it still
