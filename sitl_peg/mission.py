@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 from sitl_peg.game.match import Referee
 from sitl_peg.game.scoring import ScoringRules, ScoringRulesError
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.guidance.base import Role
+from sitl_peg.vocabulary import Role
 
 FloatArray = NDArray[np.float64]
 

@@ -1,10 +1,17 @@
 """The game layer, pure logic: engagement volume, scoring (thesis sec. 4.1) and the match referee.
 
-No I/O, no asyncio, no MAVLink: the orchestrator, the tests and in-process Monte Carlo runs share it.
-``volume`` is imported first on purpose: guidance modules import it while this package initialises.
+No I/O, no asyncio, no MAVLink: the orchestrator, the tests and in-process Monte Carlo runs share it. It imports
+nothing from guidance (the shared vocabulary, such as ``Role``, lives in :mod:`sitl_peg.vocabulary`).
 """
 
-from sitl_peg.game.volume import EngagementVolume  # noqa: I001  (import order matters, see above)
+from sitl_peg.game.match import (
+    BreachReport,
+    Referee,
+    RefereePhase,
+    RefereeUpdate,
+    Reposition,
+    RepositionKind,
+)
 from sitl_peg.game.scoring import (
     AfterMatchDecided,
     BreachAppliesTo,
@@ -19,6 +26,7 @@ from sitl_peg.game.scoring import (
     opponent,
     scoreboard_from_events,
 )
+from sitl_peg.game.volume import EngagementVolume
 
 __all__ = [
     "AfterMatchDecided",
@@ -36,13 +44,5 @@ __all__ = [
     "scoreboard_from_events",
 ]
 
-from sitl_peg.game.match import (  # noqa: E402
-    BreachReport,
-    Referee,
-    RefereePhase,
-    RefereeUpdate,
-    Reposition,
-    RepositionKind,
-)
 
 __all__ += ["BreachReport", "Referee", "RefereePhase", "RefereeUpdate", "Reposition", "RepositionKind"]

@@ -24,16 +24,23 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
-from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from sitl_peg.game.scoring import MatchScore, ScoreEvent, ScoringError, ScoringRules, _as_role, _check_time
+from sitl_peg.game.scoring import (
+    MatchScore,
+    ScoreEvent,
+    ScoringError,
+    ScoringRules,
+    _as_role,
+    _check_time,
+)
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.guidance.base import Role
+from sitl_peg.vocabulary import Role
 
 FloatArray = NDArray[np.float64]
 

@@ -40,11 +40,11 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
-from collections.abc import Iterable, Mapping
 
-from sitl_peg.guidance.base import Role
+from sitl_peg.vocabulary import Role
 
 _TIME_EPS_S = 1e-9
 

@@ -8,19 +8,16 @@ translational model is ``v_dot = u + g e3`` (gravity down, so hover is u = -g e3
 
 from __future__ import annotations
 
-import enum
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
+from sitl_peg.vocabulary import Role
+
 FloatArray = NDArray[np.float64]
-
-
-class Role(enum.Enum):
-    PURSUER = "pursuer"
-    EVADER = "evader"
 
 
 @dataclass(frozen=True)

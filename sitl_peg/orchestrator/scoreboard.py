@@ -9,7 +9,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TextIO
 
-from sitl_peg.guidance.base import Role
+from sitl_peg.vocabulary import Role
 
 
 def _f(x: Any, fmt: str = ".1f") -> str:
