@@ -16,7 +16,8 @@ Schema (``*`` = required; the rest defaults as shown)::
                           after_match_decided = "stop" | "play_out"
     [rates]               control_hz = 10, setpoint_hz = 50 (>= control_hz), telemetry_hz = 50 (requested from
                           the autopilot per stream, like PX4's SET_MESSAGE_INTERVAL),
-                          setpoint_mode = "position_velocity_acceleration" | "acceleration" | "attitude"
+                          setpoint_mode = "position_velocity_acceleration" | "acceleration" | "attitude",
+                          compute_latency_s = "measured" | seconds (when a plan takes effect after its observation)
     [limits]              game_time_limit_s, match_time_limit_s (absent = no limit), takeoff_timeout_s = 30,
                           reposition_timeout_s = 30
     [initial_conditions]  margin_m = 1.0, min_separation_m = 1.0, min_pursuer_evader_distance_m = 0,
@@ -98,6 +99,9 @@ class Rates:
     setpoint_hz: float = 50.0  # offboard setpoint stream
     telemetry_hz: float = 50.0  # position/velocity and attitude telemetry requested from each autopilot
     setpoint_mode: str = SETPOINT_MODES[0]  # which offboard setpoint type the guidance is flown with
+    #: sim seconds from a decision's observation until its plan may take effect (a target onboard computer);
+    #: None ("measured" in the file): the solve time measured on this machine
+    compute_latency_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -229,6 +233,7 @@ class Mission:
                 "setpoint_hz": self.rates.setpoint_hz,
                 "telemetry_hz": self.rates.telemetry_hz,
                 "setpoint_mode": self.rates.setpoint_mode,
+                "compute_latency_s": "measured" if self.rates.compute_latency_s is None else self.rates.compute_latency_s,
             },
             "limits": {
                 k: v
@@ -474,6 +479,7 @@ def parse_mission(
         setpoint_hz=rt.number("setpoint_hz", 50.0, lo=0.0, hi=1000.0, lo_open=True),
         telemetry_hz=rt.number("telemetry_hz", 50.0, lo=0.0, hi=1000.0, lo_open=True),
         setpoint_mode=rt.string("setpoint_mode", SETPOINT_MODES[0], choices=SETPOINT_MODES),
+        compute_latency_s=_compute_latency(rt),
     )
     rt.done()
     if rates.setpoint_hz < rates.control_hz:
@@ -563,6 +569,14 @@ def parse_mission(
     if check_guidance:
         _check_guidance(mission)
     return mission
+
+
+def _compute_latency(rt: _Table) -> float | None:
+    """``compute_latency_s``: seconds >= 0 (at most 10), or "measured" (the default)."""
+    if rt.data.get("compute_latency_s", "measured") == "measured":
+        rt.seen.add("compute_latency_s")
+        return None
+    return rt.number("compute_latency_s", lo=0.0, hi=10.0)
 
 
 def _parse_vehicle(raw: Any, i: int, source: str, base: Path) -> VehicleSpec:

@@ -20,7 +20,7 @@ import pytest
 
 from sitl_peg.mission import MISSIONS_DIR, load_mission
 from sitl_peg.orchestrator import run_match
-from sitl_peg.orchestrator.fleet import Fleet, VehicleLaunch
+from sitl_peg.orchestrator.processes import VehicleLaunch, VehicleProcesses
 from sitl_peg.recorder.reader import FlightLog, scan
 from sitl_peg.recorder.summary import reconstruct_scoreboard
 
@@ -217,7 +217,7 @@ def test_connect_flies_against_vehicles_started_outside_the_orchestrator(tmp_pat
                       K, start_ned_m=(3.0 * i, -2.0, 0.0), truth_port=None)
         for i, v in enumerate(mission.vehicles)
     ]  # fmt: skip
-    with Fleet(output_dir=tmp_path / "vehicles") as fleet:
+    with VehicleProcesses(output_dir=tmp_path / "vehicles") as fleet:
         fleet.start(launches)
         urls = [fleet.processes[v.name].launch.mavsdk_url for v in mission.vehicles]
         result = run_match(mission, connect=urls, speed_factor=K, log_dir=tmp_path, quiet=True, save_rrd=True)
@@ -391,7 +391,7 @@ def test_a_telemetry_stream_the_autopilot_refuses_is_reported_and_the_others_are
         finally:
             v.close()
 
-    with Fleet(output_dir=tmp_path / "vehicles") as fleet:
+    with VehicleProcesses(output_dir=tmp_path / "vehicles") as fleet:
         fleet.start([launch])
         problems, rate_hz = asyncio.run(fly(fleet.processes[v0.name].launch.mavsdk_url))
     assert len(problems) == 1 and problems[0].startswith("scaled_imu at 10 Hz not applied"), problems

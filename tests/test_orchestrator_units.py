@@ -26,7 +26,7 @@ from sitl_peg.guidance.base import (
 )
 from sitl_peg.link.geo import GeoPoint, ned_to_global
 from sitl_peg.orchestrator.agent import GuidanceWorker, SimClock, Ticker
-from sitl_peg.orchestrator.fleet import VehicleLaunch, free_udp_ports
+from sitl_peg.orchestrator.processes import VehicleLaunch, free_udp_ports
 from sitl_peg.orchestrator.scoreboard import format_status_line
 from sitl_peg.orchestrator.truth import TruthParser
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sitl_peg.orchestrator.fleet import free_udp_ports
+from sitl_peg.orchestrator.processes import free_udp_ports
 
 REPO = Path(__file__).resolve().parent.parent
 X500 = REPO / "vehicle_models" / "x500.toml"

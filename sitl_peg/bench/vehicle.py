@@ -35,7 +35,7 @@ import numpy as np
 import psutil
 
 from sitl_peg.bench import BenchResult
-from sitl_peg.orchestrator.fleet import free_udp_ports
+from sitl_peg.orchestrator.processes import free_udp_ports
 
 REPO = Path(__file__).resolve().parents[2]
 MODEL = REPO / "vehicle_models" / "x500.toml"

@@ -21,12 +21,7 @@ from typing import Any
 
 from sitl_peg.guidance.base import Guidance
 from sitl_peg.mission import Mission, MissionError, load_mission
-from sitl_peg.orchestrator.match_runner import (
-    MatchError,
-    MatchResult,
-    MatchRunner,
-    RunOptions,
-)
+from sitl_peg.orchestrator.run import MatchError, MatchResult, Run, RunOptions
 
 
 class MissionLoadError(ValueError):
@@ -87,6 +82,8 @@ async def run_match_async(
     seed: int | None = None,
     log_dir: str | Path = "logs",
     connect: Sequence[str] | None = None,
+    fleet: str = "sitl",
+    clock: str | None = None,
     view: bool = False,
     save_rrd: bool = False,
     quiet: bool = False,
@@ -94,16 +91,18 @@ async def run_match_async(
     handle_signals: bool = True,
     **options: Any,
 ) -> MatchResult:
-    """Fly one match and return its result. With ``handle_signals`` (main thread only), SIGINT/SIGTERM end
-    the match with a clean landing; a second signal skips the landing. Extra ``options`` are
-    :class:`RunOptions` fields (e.g. ``setpoint_mode``, ``worker_mode``, ``telemetry_timeout_s``)."""
+    """Fly one match and return its result. ``fleet``: ``"sitl"`` (vehicle processes through MAVSDK, the default)
+    or ``"direct"`` (in-process); ``clock``: ``"lockstep"`` (default) or ``"wall"`` (default with ``connect``);
+    ``speed_factor``: a number or ``math.inf`` for as fast as possible (lockstep). With ``handle_signals`` (main
+    thread only), SIGINT/SIGTERM end the match with a clean landing; a second signal skips the landing. Extra
+    ``options`` are :class:`RunOptions` fields (e.g. ``setpoint_mode``, ``worker_mode``, ``telemetry_timeout_s``)."""
     m, guidances = prepare(mission, seed=seed, guidance_overrides=guidance_overrides)
     try:
         opts = RunOptions(
-            speed_factor=float(speed_factor), seed=seed, log_dir=Path(log_dir), connect=list(connect) if connect else None,
-            view=view, save_rrd=save_rrd, quiet=quiet, **options,
+            fleet=fleet, clock=clock, speed_factor=float(speed_factor), seed=seed, log_dir=Path(log_dir),
+            connect=list(connect) if connect else None, view=view, save_rrd=save_rrd, quiet=quiet, **options,
         )  # fmt: skip
-        runner = MatchRunner(m, guidances, opts, command_line=command_line)
+        runner = Run(m, guidances, opts, command_line=command_line)
     except TypeError as exc:
         raise MissionLoadError(f"run options: {exc}") from None
     except (MatchError, ValueError) as exc:

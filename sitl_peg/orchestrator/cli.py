@@ -1,4 +1,5 @@
-"""``sitl-peg run MISSION.toml``: fly a scored pursuit-evasion match through MAVSDK."""
+"""``sitl-peg run MISSION.toml``: fly a scored pursuit-evasion match (vehicle processes through MAVSDK, or in
+process with ``--fleet direct``)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,20 @@ def _parser() -> argparse.ArgumentParser:
         "match through MAVSDK offboard control, score it, log it to MCAP.",
     )
     p.add_argument("mission", type=Path, help="mission TOML file, e.g. missions/one_vs_one.toml")
-    p.add_argument("--speed-factor", type=float, default=1.0, help="sim seconds per wall second for every vehicle (default 1)")
+    p.add_argument(
+        "--speed-factor", default="1", metavar="K|max",
+        help="sim seconds per wall second (default 1); 'max' runs as fast as the slowest part allows (lockstep)",
+    )  # fmt: skip
+    p.add_argument(
+        "--fleet", default="sitl", choices=("sitl", "direct"),
+        help="sitl: one vehicle process per vehicle, flown through MAVSDK (default); direct: the same physics and "
+        "autopilot stepped in this process, no MAVLink",
+    )  # fmt: skip
+    p.add_argument(
+        "--clock", default=None, choices=("lockstep", "wall"),
+        help="lockstep: the orchestrator grants sim time, results do not depend on machine load (default); "
+        "wall: sim time follows wall time x speed factor (default with --connect)",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=None, help="override the mission's seed (start positions)")
     p.add_argument("--log-dir", type=Path, default=Path("logs"), help="where the MCAP log and result JSON go")
     p.add_argument(
@@ -32,7 +46,7 @@ def _parser() -> argparse.ArgumentParser:
         choices=SETPOINT_MODES,
         help="override the mission's [rates] setpoint_mode (offboard setpoint type)",
     )  # fmt: skip
-    p.add_argument("--worker", default="process", choices=("process", "thread"), help="where guidance solves run")
+    p.add_argument("--worker", default="process", choices=("process", "thread", "inline"), help="where guidance solves run")
     return p
 
 
@@ -40,13 +54,19 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from sitl_peg.orchestrator.api import MissionLoadError, run_match
 
-    if not (args.speed_factor > 0):
-        print(f"sitl-peg run: --speed-factor must be > 0, got {args.speed_factor}", file=sys.stderr)
+    from sitl_peg.orchestrator.fleet import parse_speed_factor
+
+    try:
+        speed_factor = parse_speed_factor(args.speed_factor)
+    except ValueError as exc:
+        print(f"sitl-peg run: --speed-factor: {exc}", file=sys.stderr)
         return 2
     try:
         result = run_match(
             args.mission,
-            speed_factor=args.speed_factor,
+            speed_factor=speed_factor,
+            fleet=args.fleet,
+            clock=args.clock,
             seed=args.seed,
             log_dir=args.log_dir,
             connect=args.connect,

@@ -1,234 +1,243 @@
-"""Vehicle processes: start one ``sitl-peg vehicle`` per mission vehicle on free UDP ports, watch them,
-and stop them cleanly (SIGTERM, then SIGKILL for stragglers) on every exit path.
+"""The fleet interface: what the match loop needs from a set of vehicles, whatever carries them.
 
-Why processes are started the way they are:
+A :class:`Fleet` gives, per vehicle, the state guidance may know (autopilot telemetry), the simulator truth where
+one exists, link and flight-mode health, and takes offboard setpoints; it owns simulated time and advances it.
+Two implementations: :class:`~sitl_peg.orchestrator.sitl_fleet.SitlFleet` (vehicle processes or external
+autopilots through MAVSDK) and :class:`~sitl_peg.orchestrator.direct_fleet.DirectFleet` (the same physics,
+autopilot cascade and commander stepped in-process). Bringing a fleet up (processes, MAVSDK, parameters,
+geofence, arming, takeoff, offboard) and down again (landing, stopping) is each fleet's ``session`` context
+manager, apart from the loop.
 
-- ``start_new_session=True``: a terminal Ctrl-C goes to the foreground process group; the vehicles must
-  not die with it, because the orchestrator still has to land them.
-- ``PR_SET_PDEATHSIG`` (Linux): if the orchestrator itself is SIGKILLed, the kernel sends SIGTERM to
-  each vehicle, so no simulator is left running in the background.
-- Every port (MAVSDK API link, the vehicle's own bind port, the GCS link and the truth stream) is
-  chosen free at start, so several runs and test suites can share one machine.
+Frames and units everywhere: NED metres, m/s, m/s^2; quaternions (w, x, y, z) rotate body (FRD) to NED;
+body rates FRD rad/s; times are sim seconds since the run started.
+
+The offboard setpoints (:data:`OffboardCommand`) are the MAVSDK offboard calls the orchestrator uses; a fleet
+puts each on the wire exactly as MAVSDK does (SET_POSITION_TARGET_LOCAL_NED / SET_ATTITUDE_TARGET), so the
+vehicle decodes the same message in both fleets.
 """
 
 from __future__ import annotations
 
-import ctypes
-import os
-import signal
-import socket
-import subprocess
-import sys
+import asyncio
+import enum
+import math
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import IO
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: ``--speed-factor max``: as fast as the slowest part allows (lockstep only).
+SPEED_MAX = math.inf
 
 
-class FleetError(RuntimeError):
-    """A vehicle process could not be started or died; the message names the vehicle."""
+class ClockMode(str, enum.Enum):
+    """Who owns sim time. ``lockstep``: the orchestrator grants it (never late in sim time, results independent of
+    machine load); ``wall``: every vehicle runs sim time = wall time x speed factor by itself (rehearsals at 1x,
+    external autopilots)."""
+
+    LOCKSTEP = "lockstep"
+    WALL = "wall"
 
 
-def free_udp_ports(count: int, host: str = "127.0.0.1") -> list[int]:
-    """``count`` distinct UDP ports that were free a moment ago (all held open together, then released)."""
-    if count < 0:
-        raise ValueError(f"count must be >= 0, got {count}")
-    socks: list[socket.socket] = []
+class JudgeSource(str, enum.Enum):
+    """What the referee scores from: the simulator's truth (vehicles the orchestrator runs) or, without one
+    (external autopilots), the autopilots' telemetry."""
+
+    TRUTH = "truth"
+    TELEMETRY = "telemetry"
+
+
+# ----------------------------------------------------------------------------------------------- setpoints
+@dataclass(frozen=True, slots=True)
+class PositionSetpoint:
+    """MAVSDK ``offboard.set_position_ned``: hold a position with a yaw (rad, NED heading)."""
+
+    position_ned_m: tuple[float, float, float]
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class PositionVelocityAccelerationSetpoint:
+    """MAVSDK ``offboard.set_position_velocity_acceleration_ned``: a trajectory point with feed-forwards."""
+
+    position_ned_m: tuple[float, float, float]
+    velocity_ned_mps: tuple[float, float, float]
+    acceleration_ned_mps2: tuple[float, float, float]
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class AccelerationSetpoint:
+    """MAVSDK ``offboard.set_acceleration_ned``: a kinematic acceleration (gravity not included), yaw free."""
+
+    acceleration_ned_mps2: tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeSetpoint:
+    """MAVSDK ``offboard.set_attitude``: Euler ZYX roll/pitch/yaw (rad) and collective thrust in [0, 1]."""
+
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    thrust_normalised: float
+
+
+OffboardCommand = PositionSetpoint | PositionVelocityAccelerationSetpoint | AccelerationSetpoint | AttitudeSetpoint
+
+
+# ----------------------------------------------------------------------------------------------- states
+@dataclass(frozen=True, slots=True)
+class ObservedState:
+    """A vehicle as its autopilot reports it (what guidance may know). ``t_s`` is the sample's sim time where
+    the fleet knows it, else the time it was read."""
+
+    t_s: float
+    position_ned_m: FloatArray
+    velocity_ned_mps: FloatArray
+    attitude_q_wxyz: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class TruthState:
+    """The simulator's exact state of a vehicle at sim time ``t_s``."""
+
+    t_s: float
+    position_ned_m: FloatArray
+    velocity_ned_mps: FloatArray
+    attitude_q_wxyz: FloatArray
+    body_rates_frd_radps: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleHealth:
+    """Link and flight state of one vehicle. ``flight_mode`` uses MAVSDK's names ("OFFBOARD", "HOLD", ...);
+    ``telemetry_age_s`` is sim seconds since the newest position telemetry; ``problem`` says why the vehicle
+    is not alive or not connected ("" when it is)."""
+
+    alive: bool
+    connected: bool
+    flight_mode: str
+    armed: bool
+    in_air: bool
+    telemetry_age_s: float
+    problem: str = ""
+
+
+# ----------------------------------------------------------------------------------------------- the interface
+@runtime_checkable
+class Fleet(Protocol):
+    """The vehicles of one run, as the match loop uses them (see the module docstring)."""
+
+    kind: str  # "sitl" | "direct"
+    clock_mode: ClockMode
+    judge: JudgeSource
+    names: tuple[str, ...]
+    #: sim seconds between two ticks the loop may ask for (setpoints are sent once per tick)
+    tick_s: float
+
+    def now_s(self) -> float:
+        """Current sim time."""
+        ...
+
+    def observe(self, name: str) -> ObservedState:
+        """The newest telemetry of ``name`` (NaN before the first sample)."""
+        ...
+
+    def truth(self, name: str) -> TruthState | None:
+        """The simulator truth of ``name`` at :meth:`now_s` (lockstep, in-process) or its newest sample (wall
+        clock); None where no simulator truth exists (external autopilots)."""
+        ...
+
+    def health(self, name: str) -> VehicleHealth:
+        ...
+
+    def send(self, name: str, command: OffboardCommand) -> None:
+        """Send one offboard setpoint now (never blocks)."""
+        ...
+
+    async def advance_to(self, t_s: float) -> None:
+        """Let sim time reach ``t_s`` (lockstep: grant it and wait until every vehicle is there; wall clock:
+        wait until it has passed). Never returns before ``now_s() >= t_s`` in lockstep."""
+        ...
+
+    async def restart_offboard(self, name: str, position_ned_m: FloatArray, yaw_rad: float) -> None:
+        """Stream a position hold and switch ``name`` back into OFFBOARD (after an offboard loss); raises
+        :class:`FleetCommandError` if the vehicle does not get there."""
+        ...
+
+
+class FleetCommandError(RuntimeError):
+    """A vehicle did not do what the fleet asked in time; the message names the vehicle and the step."""
+
+
+# ----------------------------------------------------------------------------------------------- pacing
+class Pacer:
+    """Keeps sim time from running ahead of ``speed_factor`` x wall time (lockstep and in-process fleets); with
+    :data:`SPEED_MAX` it never waits. Also measures the achieved pace."""
+
+    def __init__(self, speed_factor: float) -> None:
+        if not (speed_factor > 0):
+            raise ValueError(f"speed_factor must be > 0 (or max), got {speed_factor!r}")
+        self.speed_factor = float(speed_factor)
+        self._wall0: float | None = None
+        self._sim0 = 0.0
+
+    def start(self, sim_t_s: float = 0.0) -> None:
+        self._wall0 = time.monotonic()
+        self._sim0 = sim_t_s
+
+    async def wait_for(self, sim_t_s: float) -> None:
+        """Sleep until wall time allows sim time ``sim_t_s`` at the speed factor."""
+        if self._wall0 is None:
+            self.start(sim_t_s)
+            return
+        if math.isinf(self.speed_factor):
+            return
+        due = self._wall0 + (sim_t_s - self._sim0) / self.speed_factor
+        delay = due - time.monotonic()
+        if delay > 0:
+            await asyncio.sleep(delay)
+
+    def achieved(self, sim_t_s: float) -> float:
+        """Sim seconds per wall second since :meth:`start` (nan before)."""
+        if self._wall0 is None:
+            return math.nan
+        wall = time.monotonic() - self._wall0
+        return (sim_t_s - self._sim0) / wall if wall > 0 else math.nan
+
+
+def parse_speed_factor(text: str | float) -> float:
+    """``"max"`` -> :data:`SPEED_MAX`; a positive finite number otherwise (ValueError naming the problem)."""
+    if isinstance(text, str) and text.strip().lower() == "max":
+        return SPEED_MAX
     try:
-        for _ in range(count):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind((host, 0))
-            socks.append(s)
-        return [int(s.getsockname()[1]) for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+        k = float(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"speed factor must be a positive number or 'max', got {text!r}") from None
+    if not (math.isfinite(k) and k > 0):
+        raise ValueError(f"speed factor must be a positive finite number or 'max', got {text!r}")
+    return k
 
 
-@dataclass(frozen=True)
-class VehicleLaunch:
-    """Everything needed to start one vehicle process (PX4 multi-instance SITL conventions)."""
-
-    name: str
-    airframe_path: Path
-    instance: int  # sysid = instance + 1
-    home_lat_deg: float
-    home_lon_deg: float
-    home_alt_m_amsl: float
-    speed_factor: float
-    start_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    params: tuple[tuple[str, float], ...] = ()
-    api_port: int = 0  # where MAVSDK listens (udpin) and the vehicle sends to; 0 = pick a free one
-    local_port: int = 0
-    gcs_port: int = 0
-    gcs_local_port: int = 0
-    truth_port: int | None = 0  # None = no truth stream; 0 = pick a free one
-    extra_args: tuple[str, ...] = ()
-
-    def __post_init__(self) -> None:
-        if self.instance < 0 or self.instance > 253:
-            raise ValueError(f"vehicle {self.name!r}: instance must be in 0..253, got {self.instance}")
-        if not (self.speed_factor > 0):
-            raise ValueError(f"vehicle {self.name!r}: speed_factor must be > 0, got {self.speed_factor}")
-
-    def with_free_ports(self) -> VehicleLaunch:
-        want = [self.api_port, self.local_port, self.gcs_port, self.gcs_local_port]
-        if self.truth_port is not None:
-            want.append(self.truth_port)
-        fresh = iter(free_udp_ports(sum(1 for p in want if p == 0)))
-        chosen = [p if p != 0 else next(fresh) for p in want]
-        return VehicleLaunch(
-            **{
-                **self.__dict__,
-                "api_port": chosen[0],
-                "local_port": chosen[1],
-                "gcs_port": chosen[2],
-                "gcs_local_port": chosen[3],
-                "truth_port": chosen[4] if self.truth_port is not None else None,
-            }
-        )
-
-    def command(self, python: str = sys.executable) -> list[str]:
-        """The ``sitl-peg vehicle`` command line for this launch (ports must be chosen already)."""
-        if 0 in (self.api_port, self.local_port, self.gcs_port, self.gcs_local_port) or self.truth_port == 0:
-            raise ValueError(f"vehicle {self.name!r}: choose ports first (with_free_ports)")
-        x, y, z = self.start_ned_m
-        cmd = [
-            python, "-m", "sitl_peg.cli", "vehicle",
-            "--model", str(self.airframe_path),
-            "--instance", str(self.instance),
-            "--speed-factor", repr(float(self.speed_factor)),
-            "--home-lat", repr(float(self.home_lat_deg)),
-            "--home-lon", repr(float(self.home_lon_deg)),
-            "--home-alt", repr(float(self.home_alt_m_amsl)),
-            "--bind", "127.0.0.1",
-            "--api-port", str(self.api_port),
-            "--local-port", str(self.local_port),
-            "--gcs-port", str(self.gcs_port),
-            "--gcs-local-port", str(self.gcs_local_port),
-            f"--start-ned={x!r},{y!r},{z!r}",
-        ]  # fmt: skip
-        if self.truth_port is not None:
-            cmd += ["--truth-port", str(self.truth_port)]
-        for name, value in self.params:
-            cmd += ["--param", f"{name}={value!r}"]
-        cmd += list(self.extra_args)
-        return cmd
-
-    @property
-    def mavsdk_url(self) -> str:
-        return f"udpin://127.0.0.1:{self.api_port}"
-
-
-def _set_parent_death_signal() -> None:
-    """Runs in the child between fork and exec: die with the orchestrator (Linux only, else no-op)."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-@dataclass
-class VehicleProcess:
-    """A started vehicle process and where its output goes."""
-
-    launch: VehicleLaunch
-    popen: subprocess.Popen[bytes]
-    output_path: Path | None
-    _output: IO[bytes] | None = field(default=None, repr=False)
-
-    @property
-    def pid(self) -> int:
-        return int(self.popen.pid)
-
-    def alive(self) -> bool:
-        return self.popen.poll() is None
-
-    def output_tail(self, max_chars: int = 2000) -> str:
-        if self.output_path is None or not self.output_path.exists():
-            return ""
-        data = self.output_path.read_bytes()[-max_chars:]
-        return data.decode("utf-8", "replace")
-
-    def failure_message(self) -> str:
-        code = self.popen.poll()
-        tail = self.output_tail()
-        return (
-            f"vehicle {self.launch.name!r} (pid {self.pid}) exited with code {code}"
-            + (f"; last output:\n{tail}" if tail else "")
-        )
-
-
-class Fleet:
-    """The vehicle processes of one run. Use as a context manager; ``stop()`` is idempotent."""
-
-    def __init__(self, output_dir: Path | None = None, python: str = sys.executable) -> None:
-        self.output_dir = output_dir
-        self.python = python
-        self.processes: dict[str, VehicleProcess] = {}
-
-    def start(self, launches: Sequence[VehicleLaunch], output_stem: str = "vehicle") -> dict[str, VehicleProcess]:
-        """Start every vehicle (ports picked now). Raises FleetError naming a vehicle that exits at once."""
-        for launch in launches:
-            if launch.name in self.processes:
-                raise FleetError(f"vehicle {launch.name!r} started twice")
-            chosen = launch.with_free_ports()
-            out_path: Path | None = None
-            out: IO[bytes] | None = None
-            if self.output_dir is not None:
-                self.output_dir.mkdir(parents=True, exist_ok=True)
-                out_path = self.output_dir / f"{output_stem}_{launch.name}.vehicle.log"
-                out = open(out_path, "wb")
-            popen = subprocess.Popen(
-                chosen.command(self.python),
-                stdin=subprocess.DEVNULL,
-                stdout=out if out is not None else subprocess.DEVNULL,
-                stderr=subprocess.STDOUT if out is not None else subprocess.DEVNULL,
-                start_new_session=True,
-                preexec_fn=_set_parent_death_signal if sys.platform.startswith("linux") else None,
-                env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            )
-            self.processes[launch.name] = VehicleProcess(chosen, popen, out_path, out)
-        return dict(self.processes)
-
-    def check_alive(self) -> None:
-        """Raise FleetError for the first vehicle process that has exited."""
-        for proc in self.processes.values():
-            if not proc.alive():
-                raise FleetError(proc.failure_message())
-
-    def dead(self) -> list[str]:
-        return [name for name, p in self.processes.items() if not p.alive()]
-
-    def kill(self, name: str) -> None:
-        """SIGKILL one vehicle (fault injection in tests; the orchestrator must cope)."""
-        self.processes[name].popen.kill()
-
-    def stop(self, timeout_s: float = 3.0) -> dict[str, int | None]:
-        """SIGTERM all, wait up to ``timeout_s`` wall seconds, SIGKILL stragglers. Returns exit codes."""
-        for proc in self.processes.values():
-            if proc.alive():
-                try:
-                    proc.popen.send_signal(signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-        deadline = time.monotonic() + timeout_s
-        for proc in self.processes.values():
-            remaining = max(0.0, deadline - time.monotonic())
-            try:
-                proc.popen.wait(timeout=remaining)
-            except subprocess.TimeoutExpired:
-                proc.popen.kill()
-                proc.popen.wait(timeout=5.0)
-        for proc in self.processes.values():
-            if proc._output is not None and not proc._output.closed:
-                proc._output.close()
-        return {name: p.popen.returncode for name, p in self.processes.items()}
-
-    def __enter__(self) -> Fleet:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+__all__ = [
+    "SPEED_MAX",
+    "AccelerationSetpoint",
+    "AttitudeSetpoint",
+    "ClockMode",
+    "Fleet",
+    "FleetCommandError",
+    "JudgeSource",
+    "ObservedState",
+    "OffboardCommand",
+    "Pacer",
+    "PositionSetpoint",
+    "PositionVelocityAccelerationSetpoint",
+    "TruthState",
+    "VehicleHealth",
+    "parse_speed_factor",
+]

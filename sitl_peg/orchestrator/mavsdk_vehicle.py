@@ -1,6 +1,6 @@
 """Thin MAVSDK 4 adapter: one ``Mavsdk`` instance per vehicle, one ``udpin`` connection each.
 
-Design (measured facts in /work/shared/notes/mavsdk-px4.md):
+Design:
 
 - Telemetry: the native binding's callbacks run on MAVSDK's callback thread. They only store the newest
   value as a plain tuple (atomic under the GIL; numpy arrays are built on the loop when read) and append
@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.link.geo import GeoPoint, ned_to_global
+from sitl_peg.orchestrator.fleet import FleetCommandError
 
 FloatArray = NDArray[np.float64]
 
@@ -59,7 +60,7 @@ _NO_POSITION: PositionVelocitySample = (-math.inf, math.nan, math.nan, math.nan,
 _RETRYABLE = {"TIMEOUT", "BUSY", "COMMAND_DENIED", "CONNECTION_ERROR", "NO_SYSTEM", "UNKNOWN", "FAILED"}
 
 
-class VehicleError(RuntimeError):
+class VehicleError(FleetCommandError):
     """A vehicle did not do what was asked in time; the message names the vehicle and the step."""
 
 
@@ -302,6 +303,11 @@ class MavsdkVehicle:
     @property
     def attitude_q_wxyz_tuple(self) -> tuple[float, float, float, float]:
         return self._q_raw
+
+    @property
+    def vehicle_time_s(self) -> float:
+        """The vehicle's own clock at its newest attitude sample (sim seconds since its boot; NaN before one)."""
+        return self._vehicle_time_s
 
     def telemetry_age_wall_s(self) -> float:
         return time.monotonic() - self._pos_wall_s

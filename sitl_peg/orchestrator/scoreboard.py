@@ -6,9 +6,11 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TextIO
 
+from sitl_peg.orchestrator.sinks import NullSink
 from sitl_peg.vocabulary import Role
 
 
@@ -50,13 +52,21 @@ def format_final_table(result: Any) -> str:
     ]
     for i, s in enumerate(snap.get("set_history", []), 1):
         lines.append(f"set {i}: {s}")
-    header = f"{'vehicle':<14}{'role':<9}{'decisions':>10}{'fallbk':>7}{'fail':>5}{'solve p50':>10}{'p99 ms':>8}{'sp p99 ms':>10}"
+    header = (
+        f"{'vehicle':<14}{'role':<9}{'decisions':>10}{'fallbk':>7}{'fail':>5}{'late':>5}"
+        f"{'solve p50':>10}{'p99 ms':>8}{'latency p50 ms':>15}"
+    )
     lines.append(header)
     for name, v in result.vehicles.items():
         lines.append(
-            f"{name:<14}{v['role']:<9}{v['decisions']:>10}{v['fallbacks']:>7}{v['failures']:>5}"
-            f"{_f(v['solve_ms_p50'], '.2f'):>10}{_f(v['solve_ms_p99'], '.2f'):>8}{_f(v['setpoint_period_ms_p99'], '.1f'):>10}"
+            f"{name:<14}{v['role']:<9}{v['decisions']:>10}{v['fallbacks']:>7}{v['failures']:>5}{v['late_plans']:>5}"
+            f"{_f(v['solve_ms_p50'], '.2f'):>10}{_f(v['solve_ms_p99'], '.2f'):>8}{_f(v['latency_ms_p50'], '.1f'):>15}"
         )
+    k = result.speed_factor
+    lines.append(f"fleet {result.fleet}, clock {result.clock}, judged from {result.judge}, speed factor "
+                 f"{'max' if k == math.inf else format(k, 'g')}")  # fmt: skip
+    if result.off_schedule:
+        lines.append("OFF SCHEDULE: " + "; ".join(result.schedule.get("reasons", [])))
     if result.faults:
         lines.append("faults: " + "; ".join(f"{f['t_s']:.1f}s {f['reason']}" for f in result.faults))
     lines.append(f"sim {result.sim_duration_s:.1f} s in {result.wall_duration_s:.1f} s wall")
@@ -88,6 +98,7 @@ class Scoreboard:
         self._line_open = False
         self._line = ""
         self._pending: tuple[Any, ...] | None = None  # arguments of the newest update, formatted when needed
+        self.mark = ""  # shown at the start of every status line once set (e.g. "OFF SCHEDULE")
 
     @property
     def last_line(self) -> str:
@@ -95,7 +106,8 @@ class Scoreboard:
         rate, lines are drawn at most every ``refresh_wall_s``)."""
         if self._pending is not None:
             t_s, snap, distances_m, solver = self._pending
-            self._line = format_status_line(t_s, snap, distances_m, solver() if callable(solver) else solver)
+            line = format_status_line(t_s, snap, distances_m, solver() if callable(solver) else solver)
+            self._line = f"[{self.mark}] {line}" if self.mark else line
             self._pending = None
         return self._line
 
@@ -139,3 +151,52 @@ class Scoreboard:
             self._write("\n")
             self._line_open = False
         self._write(format_final_table(result) + "\n")
+
+
+class ScoreboardSink(NullSink):
+    """The terminal scoreboard as a run sink (see :mod:`sitl_peg.orchestrator.sinks`): the live status line with
+    each vehicle's solver health, game/set/match and breach lines, the run's text lines, off-schedule warnings
+    (also marked on the status line), and the final table."""
+
+    def __init__(self, scoreboard: Scoreboard) -> None:
+        self.board = scoreboard
+        self._solve_ms: dict[str, deque[float]] = {}
+        self._health: dict[str, dict[str, Any]] = {}
+        self._distances: dict[str, float] = {}
+        self.off_schedule: list[str] = []
+
+    def on_decision(self, e: Any) -> None:
+        times = self._solve_ms.setdefault(e.vehicle, deque(maxlen=100))
+        times.append(e.solve_s * 1e3)
+        h = self._health.setdefault(e.vehicle, {"fallbacks": 0, "late": 0})
+        h["status"] = e.decision.stats.status
+        h["fallbacks"] += 1 if e.decision.stats.fallback else 0
+        h["late"] += 1 if e.late else 0
+
+    def _solver(self) -> dict[str, dict[str, Any]]:
+        out = {}
+        for name, h in self._health.items():
+            times = sorted(self._solve_ms.get(name, ()))
+            out[name] = {**h, "solve_ms_p50": times[len(times) // 2] if times else math.nan}
+        return out
+
+    def on_referee(self, e: Any) -> None:
+        up = e.update
+        for b in up.breaches:
+            self.board.message(f"breach: {b.vehicle} {b.depth_m:.2f} m outside ({b.action})", "warning")
+        for ev in up.events:
+            kind = getattr(ev.kind, "value", ev.kind)
+            if kind in ("game_point", "set", "match", "game_void"):
+                side = getattr(ev.side, "value", ev.side)
+                self.board.message(f"{kind}: {side or '-'} {ev.detail}")
+        if up.distances_m:
+            self._distances = dict(up.distances_m)
+        self.board.update(up.t_s, e.snapshot, self._distances, self._solver)
+
+    def on_text(self, e: Any) -> None:
+        self.board.message(e.text, e.level)
+
+    def on_schedule_warning(self, e: Any) -> None:
+        self.off_schedule.append(f"{e.vehicle}: {e.what}")
+        self.board.mark = "OFF SCHEDULE"
+        self.board.message(f"OFF SCHEDULE at t={e.t_s:.1f} s: {e.vehicle}: {e.what}", "warning")

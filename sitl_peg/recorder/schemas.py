@@ -76,6 +76,8 @@ MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("horizon_steps", "uint32", False),
         ("plan_dt_s", "double", False),
         ("thrust_normalised", "double", False),
+        ("latency_ms", "double", False),  # compute latency applied before the plan took effect (sim)
+        ("active_from_s", "double", False),  # sim time the plan took effect
     ],
     "Distance": [
         ("pursuer", "string", False),

@@ -55,6 +55,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import GuidanceDecision, Plan
+from sitl_peg.recorder import narration
 from sitl_peg.recorder import schemas as S
 from sitl_peg.rotations import quat_to_euler_zyx
 
@@ -162,9 +163,8 @@ class RunRecorder:
     Vectors are NED metres / m/s / rad/s; quaternions (w, x, y, z) body->NED; ``t_s`` is sim time in seconds.
     Every method raises :class:`RecorderError` (a ``ValueError``) naming the bad parameter.
 
-    ``live``: an optional :class:`~sitl_peg.replay.live.RerunLiveView` (or anything with the same methods) that
-    every recorded sample is forwarded to; if it fails, the failure is logged once and the live view dropped,
-    the recording goes on.
+    Text lines for ``/events`` derived from status changes, score events, breaches and guidance concerns come from
+    :mod:`sitl_peg.recorder.narration` (the live view says the same).
     """
 
     def __init__(
@@ -174,7 +174,6 @@ class RunRecorder:
         wall_epoch_ns: int | None = None,
         chunk_size_bytes: int = 256 * 1024,
         max_chunk_age_s: float = 1.0,
-        live: Any = None,
     ) -> None:
         if chunk_size_bytes < 1024:
             raise RecorderError(
@@ -205,7 +204,6 @@ class RunRecorder:
         self._last_t_s = 0.0
         self.closed = False
         self.message_count = 0
-        self._live = live
         _LIVE.add(self)
         # Static frames: world (Foxglove z-up) -> ned.
         self._write(
@@ -329,21 +327,6 @@ class RunRecorder:
                 self._mcap.flush()  # closes the open chunk: bounds what a SIGKILL can lose
                 self._chunk_opened_at = now
 
-    def _forward(self, method: str, *args: Any) -> None:
-        live = self._live
-        if live is None:
-            return
-        try:
-            getattr(live, method)(*args)
-        except Exception as e:  # noqa: BLE001  (a viewer problem must never stop the recording)
-            self._live = None
-            self.event(
-                self._last_t_s,
-                f"live view stopped: {type(e).__name__}: {e}",
-                "error",
-                "recorder",
-            )
-
     # ------------------------------------------------------------------ run info
     def write_run_info(
         self,
@@ -356,13 +339,14 @@ class RunRecorder:
         software_versions: Mapping[str, str],
         command_line: Sequence[str],
         scoring_rules: Any = None,
+        extra_info: Mapping[str, str] | None = None,
     ) -> None:
         """Everything needed to reproduce the run from the log alone: metadata ``run_info`` plus attachments
         ``mission.toml`` and ``airframes/<vehicle>.toml`` (``airframes`` maps vehicle name -> airframe TOML text).
 
         ``scoring_rules`` (a :class:`~sitl_peg.game.ScoringRules` or its ``to_dict()``) lets
         :func:`~sitl_peg.recorder.summary.reconstruct_scoreboard` fold the score events without re-parsing the
-        mission."""
+        mission. ``extra_info`` adds string entries (how the run was flown: fleet, clock, judge, ...)."""
         if not isinstance(mission_toml, str):
             raise RecorderError("mission_toml must be the mission file's text")
         for k, v in airframes.items():
@@ -381,6 +365,10 @@ class RunRecorder:
             "command_line": json.dumps(list(command_line)),
             "mission_toml": mission_toml,
         }
+        for key, value in (extra_info or {}).items():
+            if key in info or not isinstance(value, str):
+                raise RecorderError(f"extra_info[{key!r}] must be a new key with a string value, got {value!r}")
+            info[key] = value
         if scoring_rules is not None:
             rules = (
                 scoring_rules.to_dict()
@@ -428,7 +416,6 @@ class RunRecorder:
             metadata=[],
         )
         self._write("/game/arena", SceneUpdate(entities=[entity]), t_s)
-        self._forward("volume", t_s, volume)
 
     def vehicle_truth(
         self,
@@ -462,7 +449,6 @@ class RunRecorder:
             ns,
         )
         self._write(f"/{v}/state", self._state(v, p, vel, q, w, "truth"), t_s, ns)
-        self._forward("vehicle_truth", t_s, v, p, vel, q, w)
 
     def vehicle_telemetry(
         self,
@@ -492,7 +478,6 @@ class RunRecorder:
             t_s,
             ns,
         )
-        self._forward("vehicle_telemetry", t_s, v, p, vel, q)
 
     @staticmethod
     def _state(v: str, p: tuple, vel: tuple, q: tuple, w: tuple, source: str) -> Any:
@@ -546,17 +531,9 @@ class RunRecorder:
             ),
             t_s,
         )
-        changes = []
-        if old is None or old[0] != new[0]:
-            changes.append(f"mode {old[0] if old else '-'} -> {new[0]}")
-        if old is None or old[1] != new[1]:
-            changes.append("armed" if new[1] else "disarmed")
-        if old is None or old[2] != new[2]:
-            changes.append("in air" if new[2] else "on ground")
-        if old is None or old[3] != new[3]:
-            changes.append("connected" if new[3] else "connection lost")
-        level = "warning" if (old is not None and old[3] and not new[3]) else "info"
-        self.event(t_s, f"{v}: " + ", ".join(changes), level=level, source=v)
+        line = narration.status_change(v, old, new)
+        if line is not None:
+            self.event(t_s, line.text, level=line.level, source=line.source)
 
     def setpoint(
         self,
@@ -636,9 +613,17 @@ class RunRecorder:
             color=_rgba(rgba),
         )
 
-    def guidance(self, t_s: float, vehicle: str, decision: GuidanceDecision) -> None:
-        """One replanning step: ``/<v>/mpc/prediction`` (own plan, LINE_STRIP), ``/<v>/mpc/opponent_prediction``
-        (one line per predicted opponent) and ``/<v>/solver`` (SolverStats)."""
+    def guidance(
+        self,
+        t_s: float,
+        vehicle: str,
+        decision: GuidanceDecision,
+        latency_s: float = math.nan,
+        active_from_s: float = math.nan,
+    ) -> None:
+        """One replanning step observed at ``t_s``: ``/<v>/mpc/prediction`` (own plan, LINE_STRIP),
+        ``/<v>/mpc/opponent_prediction`` (one line per predicted opponent) and ``/<v>/solver`` (SolverStats, with
+        the compute latency applied and the sim time the plan took effect, NaN when not known)."""
         v = self._vehicle(vehicle)
         if not isinstance(decision, GuidanceDecision):
             raise RecorderError(
@@ -680,29 +665,16 @@ class RunRecorder:
                 horizon_steps=decision.plan.horizon_steps,
                 plan_dt_s=float(decision.plan.dt_s),
                 thrust_normalised=float(decision.thrust_normalised),
+                latency_ms=float(latency_s) * 1e3,
+                active_from_s=float(active_from_s),
             ),
             t_s,
             ns,
         )
-        self._forward("guidance", t_s, v, decision)
-        # a fallback, or a flown plan that breaks a safety constraint (keepout_/volume_violated), is an event on change
-        concern = fallback or (st.status if st.status.endswith("_violated") else "")
-        if concern != self._last_fallback.get(v, ""):
-            self._last_fallback[v] = concern
-            if concern:
-                self.event(
-                    t_s,
-                    f"{v}: guidance {'fallback' if fallback else 'plan'} '{concern}' (status {st.status})",
-                    "warning",
-                    v,
-                )
-            else:
-                self.event(
-                    t_s,
-                    f"{v}: guidance back to solved plans (status {st.status})",
-                    "info",
-                    v,
-                )
+        concern, line = narration.guidance_concern_change(v, self._last_fallback.get(v, ""), st.status, st.fallback)
+        self._last_fallback[v] = concern
+        if line is not None:
+            self.event(t_s, line.text, line.level, line.source)
 
     # ------------------------------------------------------------------ game
     def game_state(
@@ -737,7 +709,6 @@ class RunRecorder:
             **fields,
         )
         self._write("/game/state", msg, t_s)
-        self._forward("game_state", t_s, snapshot, distances_m)
 
     def score_event(
         self, t_s: float, kind: Any, side: Any, detail: str, vehicle: str | None = None
@@ -764,12 +735,9 @@ class RunRecorder:
             ),
             t_s,
         )
-        self._forward("score_event", t_s, kind_s, side_s, str(detail), vehicle)
-        if kind_s != "time_point":
-            who = f" ({side_s})" if side_s else ""
-            self.event(
-                t_s, f"score: {kind_s}{who} {detail}".rstrip(), "info", "referee"
-            )
+        line = narration.score_event(kind_s, side_s, str(detail))
+        if line is not None:
+            self.event(t_s, line.text, line.level, line.source)
 
     def score_events(self, events: Iterable[Any]) -> None:
         """Record a batch of the game layer's ``ScoreEvent`` objects (as returned by ``MatchScore``/``Referee``)."""
@@ -790,10 +758,8 @@ class RunRecorder:
             S.Breach(vehicle=v, depth_m=depth, action=str(action)),
             t_s,
         )
-        self._forward("breach", t_s, v, depth, str(action))
-        self.event(
-            t_s, f"{v}: volume breach {depth:.2f} m -> {action}", "warning", "referee"
-        )
+        line = narration.breach(v, depth, str(action))
+        self.event(t_s, line.text, line.level, line.source)
 
     def event(
         self, t_s: float, text: str, level: str = "info", source: str = "orchestrator"
@@ -814,7 +780,6 @@ class RunRecorder:
             ),
             t_s,
         )
-        self._forward("event", t_s, str(text), level, str(source))
 
     # ------------------------------------------------------------------ lifecycle
     def flush(self) -> None:
@@ -830,7 +795,6 @@ class RunRecorder:
         with self._lock:
             if self.closed:
                 return
-            self._forward("close", result)
             self.closed = True
             try:
                 if result is not None:

@@ -1,12 +1,12 @@
 """``RerunLiveView``: the match streamed live to a Rerun viewer, in the replay's layout, batched.
 
-Row-by-row ``rr.log`` costs ~0.8 ms per vehicle-step (notes §3), too much for a 50 Hz loop; here calls only append
+Row-by-row ``rr.log`` costs ~0.8 ms per vehicle-step, too much for a 50 Hz loop; here calls only append
 to Python lists (a few µs) and every ``batch_period_s`` of wall time the buffers go out as one ``send_columns``
 per entity. The MCAP log stays the durable record: a batch not yet sent is lost on a crash.
 
-Hand it to the recorder (``RunRecorder(path, live=view)``) so every recorded sample is also shown, including the
-text events the recorder derives (mode/arming changes, score and breach lines). Method names and arguments are
-the recorder's; used on its own, ``score_event``/``breach`` only place markers, text goes through ``event``.
+Wrapped in :class:`RerunLiveSink` it receives a run's events beside the MCAP log and shows the same text lines
+(mode/arming changes, score and breach lines). Method names and arguments are the recorder's; used on its own,
+``score_event``/``breach`` only place markers, text goes through ``event``.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import rerun as rr
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import GuidanceDecision
+from sitl_peg.orchestrator.sinks import NullSink
 from sitl_peg.recorder.writer import LOG_LEVELS, scoreboard_fields
 from sitl_peg.replay import layout as L
 from sitl_peg.replay.convert import APPLICATION_ID
@@ -320,3 +321,77 @@ class RerunLiveView:
         self.closed = True
         self.rec.flush()
         self.rec.disconnect()
+
+
+class RerunLiveSink(NullSink):
+    """A run's events shown live in a :class:`RerunLiveView` (a run sink; see
+    :mod:`sitl_peg.orchestrator.sinks`). Text lines are the log's (:mod:`sitl_peg.recorder.narration`); poses come
+    from the simulator truth where there is one, else from telemetry. Closing it (at most ``close_timeout_s``
+    of wall time: a final network flush to a viewer that went away must not hold the run) detaches the view."""
+
+    def __init__(self, view: RerunLiveView, close_timeout_s: float = 5.0) -> None:
+        from sitl_peg.recorder import narration
+
+        self.view = view
+        self._narration = narration
+        self._status: dict[str, tuple[str, bool, bool, bool]] = {}
+        self._concern: dict[str, str] = {}
+        self._close_timeout_s = close_timeout_s
+        self._result: Mapping[str, Any] | None = None
+
+    def _line(self, t_s: float, line: Any) -> None:
+        if line is not None:
+            self.view.event(t_s, line.text, line.level, line.source)
+
+    def on_run_started(self, e: Any) -> None:
+        self.view.volume(0.0, e.volume)
+
+    def on_truth(self, e: Any) -> None:
+        s = e.state
+        self.view.vehicle_truth(s.t_s, e.vehicle, s.position_ned_m, s.velocity_ned_mps, s.attitude_q_wxyz, s.body_rates_frd_radps)
+
+    def on_telemetry(self, e: Any) -> None:
+        s = e.state
+        self.view.vehicle_telemetry(s.t_s, e.vehicle, s.position_ned_m, s.velocity_ned_mps, s.attitude_q_wxyz)
+
+    def on_status(self, e: Any) -> None:
+        h = e.health
+        new = (h.flight_mode, bool(h.armed), bool(h.in_air), bool(h.connected))
+        self._line(e.t_s, self._narration.status_change(e.vehicle, self._status.get(e.vehicle), new))
+        self._status[e.vehicle] = new
+
+    def on_decision(self, e: Any) -> None:
+        self.view.guidance(e.t_s, e.vehicle, e.decision)
+        st = e.decision.stats
+        concern, line = self._narration.guidance_concern_change(e.vehicle, self._concern.get(e.vehicle, ""), st.status, st.fallback)
+        self._concern[e.vehicle] = concern
+        self._line(e.t_s, line)
+
+    def on_referee(self, e: Any) -> None:
+        up = e.update
+        if up.distances_m:
+            self.view.game_state(up.t_s, e.snapshot, up.distances_m)
+        for ev in up.events:
+            kind, side = getattr(ev.kind, "value", ev.kind), getattr(ev.side, "value", ev.side)
+            self.view.score_event(ev.t_s, kind, side, ev.detail, getattr(ev, "vehicle", None))
+            self._line(ev.t_s, self._narration.score_event(kind, side, ev.detail))
+        for b in up.breaches:
+            self.view.breach(b.t_s, b.vehicle, b.depth_m, b.action)
+            self._line(b.t_s, self._narration.breach(b.vehicle, b.depth_m, b.action))
+
+    def on_text(self, e: Any) -> None:
+        self.view.event(e.t_s, e.text, e.level, e.source)
+
+    def on_schedule_warning(self, e: Any) -> None:
+        self.view.event(e.t_s, f"OFF SCHEDULE: {e.vehicle}: {e.what}", "warning", "schedule")
+
+    def on_run_finished(self, e: Any) -> None:
+        self._result = e.result
+        self.close()
+
+    def close(self) -> None:
+        import threading
+
+        t = threading.Thread(target=self.view.close, args=(self._result,), name="live-view-close", daemon=True)
+        t.start()
+        t.join(self._close_timeout_s)

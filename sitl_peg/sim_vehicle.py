@@ -1,0 +1,113 @@
+"""One simulated vehicle without any I/O: physics, the PX4-like cascade, the commander and the battery, stepped
+at the physics rate. The vehicle process (:mod:`sitl_peg.vehicle`) puts a MAVLink link around the same parts;
+the in-process fleet (:mod:`sitl_peg.orchestrator.direct_fleet`) drives one of these per vehicle directly.
+
+Sim time is an integer count of physics steps (``t_s = steps * dt_s``), so two vehicles advanced to the same
+time are exactly there.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_peg.airframe import Airframe
+from sitl_peg.autopilot.commander import BatteryModel, Commander, add_commander_params
+from sitl_peg.autopilot.control import ControlCascade
+from sitl_peg.autopilot.params import ParamTable
+from sitl_peg.physics import QuadrotorPhysics
+
+FloatArray = NDArray[np.float64]
+
+PHYSICS_RATE_HZ = 250.0
+PHYSICS_STEP_US = 4000  # 1 / PHYSICS_RATE_HZ in microseconds
+
+
+class SimVehicle:
+    """Physics + autopilot of one vehicle. ``params`` are set at boot (PX4 names); a wrong name or value raises
+    ValueError naming it."""
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        *,
+        system_id: int = 1,
+        start_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        start_yaw_rad: float = 0.0,
+        params: Mapping[str, float] | None = None,
+    ) -> None:
+        self.airframe = airframe
+        self.dt_s = 1.0 / PHYSICS_RATE_HZ
+        self.params = ParamTable.for_airframe(airframe)
+        add_commander_params(self.params)
+        self.params.set("MAV_SYS_ID", system_id)
+        for name, value in (params or {}).items():
+            if name not in self.params:
+                raise ValueError(f"parameter {name}: unknown parameter")
+            try:
+                self.params.set(name, value)
+            except ValueError as exc:
+                raise ValueError(f"parameter {name}={value}: {exc}") from exc
+        start = np.array(start_ned_m, dtype=float)
+        if start.shape != (3,) or not np.all(np.isfinite(start)):
+            raise ValueError(f"start_ned_m must be three finite numbers, got {start_ned_m!r}")
+        self.physics = QuadrotorPhysics(airframe, initial_position_ned_m=start, ground_z_ned_m=float(start[2]))
+        if start_yaw_rad:
+            self.physics.reset(start, start_yaw_rad)
+        self.cascade = ControlCascade(airframe, self.params)
+        battery = BatteryModel(
+            cells=airframe.battery_cells,
+            capacity_mah=airframe.battery_capacity_mah,
+            cell_full_v=airframe.battery_cell_full_v,
+            cell_empty_v=airframe.battery_cell_empty_v,
+            idle_current_a=airframe.battery_idle_current_a,
+            hover_current_a=airframe.battery_hover_current_a,
+            hover_thrust_sum=4.0 * airframe.hover_thrust_normalised,
+        )
+        self.commander = Commander(self.params, battery, start)
+        self.commander.last_yaw_rad = start_yaw_rad
+        self.motors = np.zeros(4)
+        self._cascade_active = False
+        self.steps = 0
+
+    @property
+    def t_s(self) -> float:
+        return self.steps * self.dt_s
+
+    @property
+    def t_us(self) -> int:
+        return self.steps * PHYSICS_STEP_US
+
+    def step(self) -> None:
+        """One physics period: commander -> cascade -> physics -> battery."""
+        dt = self.dt_s
+        phys = self.physics
+        st = phys.state
+        c = self.commander
+        t = self.t_s
+        sp = c.update(t, st.position_ned_m, st.velocity_ned_mps, st.attitude_q_wxyz, phys.landed, dt)
+        if sp is None:
+            self.motors = np.zeros(4)
+            self._cascade_active = False
+        else:
+            if not self._cascade_active:
+                self.cascade.reset()
+                self._cascade_active = True
+            self.motors = self.cascade.update(st, sp, dt, landed=not c.in_air)
+        phys.step(self.motors, dt)
+        c.battery.update(self.motors if sp is not None else None, c.armed, dt)
+        self.steps += 1
+
+    def run_until_us(self, t_us: int) -> None:
+        """Step until sim time reaches ``t_us`` (rounded down to a whole step)."""
+        target = t_us // PHYSICS_STEP_US
+        while self.steps < target:
+            self.step()
+
+
+def steps_for(t_s: float) -> int:
+    """The number of whole physics steps in ``t_s`` sim seconds (to the nearest step)."""
+    return int(math.floor(t_s * PHYSICS_RATE_HZ + 0.5))
