@@ -190,14 +190,14 @@ def test_killing_a_vehicle_mid_match_ends_the_game_with_a_reason_and_exits_clean
     mission = _longer_game()
     killed: dict[str, float] = {}
 
-    def kill_evader(runner, t_s: float) -> None:
-        start = runner.referee.game_start_s
+    def kill_evader(loop, t_s: float) -> None:
+        start = loop.referee.game_start_s
         if start is not None and t_s - start > 1.0 and not killed:
             killed["t"] = t_s
-            runner.fleet.kill("evader")
+            loop.fleet.processes.kill("evader")
 
     before = _children()
-    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, fault_hook=kill_evader)
+    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, tick_hook=kill_evader)
     assert killed
     assert result.aborted
     assert result.faults and result.faults[0]["kind"] == "vehicle_lost" and result.faults[0]["vehicle"] == "evader"
@@ -287,13 +287,13 @@ def test_a_stalled_event_loop_holds_the_vehicles_voids_the_game_and_the_match_re
     mission = load_mission(QUICK)
     stalled: dict[str, float] = {}
 
-    def stall_once(runner, t_s: float) -> None:
-        start = runner.referee.game_start_s
+    def stall_once(loop, t_s: float) -> None:
+        start = loop.referee.game_start_s
         if start is not None and t_s - start > 0.4 and not stalled:
             stalled["t"] = t_s
             time.sleep(2.5)  # blocks the event loop: MAVSDK keeps re-sending the last setpoint meanwhile
 
-    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, fault_hook=stall_once)
+    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, tick_hook=stall_once)
     assert stalled
     assert not result.aborted, result.end_reason
     assert result.faults and result.faults[0]["kind"] == "offboard_lost"
@@ -340,16 +340,16 @@ def test_a_vehicle_that_stops_answering_is_detected_by_telemetry_age(tmp_path):
     mission = _longer_game()
     frozen: dict[str, int] = {}
 
-    def freeze_evader(runner, t_s: float) -> None:
-        start = runner.referee.game_start_s
+    def freeze_evader(loop, t_s: float) -> None:
+        start = loop.referee.game_start_s
         if start is not None and t_s - start > 1.0 and not frozen:
-            proc = runner.fleet.processes["evader"]
+            proc = loop.fleet.processes.processes["evader"]
             frozen["pid"] = proc.pid
             proc.popen.send_signal(signal.SIGSTOP)  # alive, but silent: no heartbeat, no telemetry
 
     before = _children()
     t0 = time.monotonic()
-    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, fault_hook=freeze_evader)
+    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, tick_hook=freeze_evader)
     assert frozen and result.aborted
     fault = result.faults[0]
     assert fault["kind"] == "vehicle_lost" and fault["vehicle"] == "evader" and "no telemetry" in fault["reason"]

@@ -25,9 +25,10 @@ from sitl_peg.guidance.base import (
     SolverStats,
 )
 from sitl_peg.link.geo import GeoPoint, ned_to_global
-from sitl_peg.orchestrator.agent import GuidanceWorker, SimClock, Ticker
+from sitl_peg.orchestrator.agent import GuidanceWorker
 from sitl_peg.orchestrator.processes import VehicleLaunch, free_udp_ports
 from sitl_peg.orchestrator.scoreboard import format_status_line
+from sitl_peg.orchestrator.sitl_fleet import SimClock
 from sitl_peg.orchestrator.truth import TruthParser
 
 REPO = Path(__file__).resolve().parent.parent
@@ -179,22 +180,6 @@ def test_sim_clock_scales_wall_time():
         SimClock(0.0)
 
 
-def test_ticker_keeps_its_average_rate_and_reanchors_after_a_stall():
-    async def go() -> Ticker:
-        t = Ticker(0.01)
-        for i in range(40):
-            await t.wait()
-            if i == 20:
-                time.sleep(0.1)  # a stall of 10 periods
-        return t
-
-    t = asyncio.run(go())
-    assert t.ticks == 40
-    assert t.missed >= 5  # the stall is counted, not replayed as a burst of ticks
-    periods = sorted(t.periods_wall_s)
-    assert periods[len(periods) // 2] == pytest.approx(0.01, abs=0.008)
-
-
 class _BusyPursuer:
     """A real (if simple) guidance that burns CPU in Python like a level-k loop and counts its calls."""
 
@@ -233,9 +218,8 @@ def test_process_worker_keeps_guidance_memory_and_does_not_stall_the_loop():
 
         async def stream() -> None:
             nonlocal ticks
-            t = Ticker(0.02)
             while True:
-                await t.wait()
+                await asyncio.sleep(0.02)
                 ticks += 1
 
         task = asyncio.create_task(stream())

@@ -2,7 +2,7 @@
 
 Workload: :func:`sitl_peg.recorder.synthetic.run_synthetic_match` (50 Hz truth + telemetry + setpoints, 10 Hz
 plans of 20 steps with predicted opponents, 10 Hz game state), 1-vs-1 and 3-vs-1. The logging cost is the time
-spent inside ``RunRecorder`` calls (serialisation, chunking, zstd, writes) divided by vehicle-steps (setpoint
+spent inside the run sinks (MCAP: serialisation, chunking, zstd, writes) divided by vehicle-steps (setpoint
 ticks x vehicles), in CPU time of the calling thread; "% of period" is that cost for all vehicles of one tick against the 20 ms setpoint period.
 """
 
@@ -14,10 +14,9 @@ from pathlib import Path
 import rerun as rr
 
 from sitl_peg.bench import BenchResult
-from sitl_peg.recorder import RunRecorder
 from sitl_peg.recorder.synthetic import run_synthetic_match
 from sitl_peg.replay.convert import convert_log
-from sitl_peg.replay.live import RerunLiveView
+from sitl_peg.replay.live import RerunLiveSink, RerunLiveView
 
 CONTROL_PERIOD_S = 0.02
 
@@ -50,7 +49,7 @@ def _one(
         pursuers=pursuers,
         duration_s=duration_s,
         seed=7,
-        recorder=RunRecorder(live_mcap, live=view),
+        sinks=(RerunLiveSink(view),),
     )
     live_us = live.write_cpu_s / live.vehicle_steps * 1e6
     return {

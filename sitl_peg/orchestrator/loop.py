@@ -2,8 +2,9 @@
 
 One tick per setpoint period (sim time ``k * tick_s``)::
 
-    plans due take effect -> the referee scores the judged positions -> (control ticks) fault rules, then the
-    agents due replan -> every agent's setpoint goes out -> sim time advances one tick
+    plans due take effect -> (every control period from the game's start) the referee scores the judged
+    positions -> (control ticks) fault rules, then the agents due replan -> every agent's setpoint goes out ->
+    sim time advances one tick
 
 Lockstep: an agent's decision is awaited while sim time waits, and takes effect after a compute latency in sim
 time (the mission's fixed ``compute_latency_s`` for a target onboard computer, or the measured solve time), at
@@ -231,14 +232,16 @@ class MatchLoop:
                 break
 
     async def _play_game(self) -> GameExit:
+        k0 = self._k  # the referee scores on the control ticks counted from the game's start
         while True:
             t = self._t()
             self._activate(t)
-            up = self.referee.update(t, self._judged_positions())
-            self._referee(up)
-            exit_ = _game_exit(up)
-            if exit_ is not None:
-                return exit_
+            if (self._k - k0) % self.ticks_per_control == 0:
+                up = self.referee.update(t, self._judged_positions())
+                self._referee(up)
+                exit_ = _game_exit(up)
+                if exit_ is not None:
+                    return exit_
             if self._k % self.ticks_per_control == 0:
                 if self.tick_hook is not None:
                     self.tick_hook(self, t)

@@ -1,7 +1,7 @@
 """``McapSink``: a run's events written to its MCAP log through :class:`~sitl_peg.recorder.writer.RunRecorder`.
 
 Truth and telemetry samples, setpoints, decisions (plans, opponent predictions, solver statistics, applied
-compute latency), referee state (every control tick and every update that scored something), score events,
+compute latency), referee state (every update), score events,
 breaches and text lines. The result goes in when the run finishes; :meth:`McapSink.close` closes the file
 (idempotent), so a run that fails half-way still leaves a readable log.
 """
@@ -9,7 +9,6 @@ breaches and text lines. The result goes in when the run finishes; :meth:`McapSi
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -58,14 +57,12 @@ def setpoint_fields(command: OffboardCommand) -> tuple[str, dict[str, Any]]:
 
 
 class McapSink(NullSink):
-    """Writes every event to ``path`` (see the module docstring). ``game_state_every_s``: how often the referee
-    state goes to ``/game/state`` between updates that scored (sim seconds)."""
+    """Writes every event to ``path`` (see the module docstring); every referee update with distances goes to
+    ``/game/state``."""
 
-    def __init__(self, path: Path, game_state_every_s: float = 0.1) -> None:
+    def __init__(self, path: Path) -> None:
         self.recorder = RunRecorder(Path(path))
         self.path = self.recorder.path
-        self._game_every = game_state_every_s
-        self._next_game_t = -math.inf
 
     @property
     def closed(self) -> bool:
@@ -107,10 +104,8 @@ class McapSink(NullSink):
     def on_referee(self, e: RefereeUpdated) -> None:
         up = e.update
         rec = self.recorder
-        scored = bool(up.events or up.breaches)
-        if up.distances_m and (scored or up.t_s >= self._next_game_t - 1e-9):
+        if up.distances_m:
             rec.game_state(up.t_s, e.snapshot, up.distances_m)
-            self._next_game_t = up.t_s + self._game_every
         rec.score_events(up.events)
         for b in up.breaches:
             rec.breach(b.t_s, b.vehicle, b.depth_m, b.action)

@@ -1,4 +1,5 @@
-"""A driven point-mass match that writes a realistic log through :class:`RunRecorder`, without MAVLink.
+"""A driven point-mass match that emits a realistic run's events to the run sinks (the MCAP log, and any others
+such as the live view), without MAVLink.
 
 Used by the recorder/replay tests and ``sitl-peg bench log`` as a workload with the orchestrator's rates and
 shapes: truth, telemetry (one step late) and setpoints at ``setpoint_hz``, guidance decisions with an
@@ -19,10 +20,25 @@ from typing import Any
 
 import numpy as np
 
+from sitl_peg.game.match import BreachReport, RefereePhase, RefereeUpdate
 from sitl_peg.game.scoring import MatchScore, ScoringRules
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import GuidanceDecision, Plan, Role, SolverStats
-from sitl_peg.recorder.writer import RunRecorder
+from sitl_peg.orchestrator.fleet import ObservedState, PositionVelocityAccelerationSetpoint, TruthState, VehicleHealth
+from sitl_peg.orchestrator.sinks import (
+    DecisionMade,
+    FanoutSink,
+    RefereeUpdated,
+    RunFinished,
+    RunSink,
+    RunStarted,
+    SetpointSent,
+    StatusChanged,
+    TelemetrySampled,
+    TextLogged,
+    TruthSampled,
+)
+from sitl_peg.recorder.sink import McapSink
 from sitl_peg.rotations import GRAVITY_MPS2, attitude_from_thrust_direction
 
 DEFAULT_VOLUME = EngagementVolume((-10.0, -10.0, -12.0), (10.0, 10.0, -2.0))
@@ -46,8 +62,8 @@ class SyntheticResult:
     path: Path
     duration_s: float
     vehicle_steps: int  # setpoint ticks x vehicles
-    write_time_s: float  # wall time spent inside RunRecorder calls
-    write_cpu_s: float  # CPU time of this thread inside RunRecorder calls (insensitive to other processes)
+    write_time_s: float  # wall time spent inside the sinks
+    write_cpu_s: float  # CPU time of this thread inside the sinks (insensitive to other processes)
     snapshot: dict[str, Any]  # the scoreboard the "run" would print
     score_events: int
 
@@ -72,10 +88,10 @@ def run_synthetic_match(
     volume: EngagementVolume = DEFAULT_VOLUME,
     breach_at_s: float | None = None,
     close: bool = True,
-    recorder: RunRecorder | None = None,
+    sinks: tuple[RunSink, ...] = (),
 ) -> SyntheticResult:
-    """Simulate and log a match; ``breach_at_s`` pushes the evader out of the volume once at that time.
-    With ``close=False`` the recorder is left open (for crash tests); the caller owns it."""
+    """Simulate a match and emit its events to an MCAP log at ``path`` and to ``sinks``; ``breach_at_s`` pushes
+    the evader out of the volume once at that time. With ``close=False`` the sinks are left open (crash tests)."""
     if pursuers < 1:
         raise ValueError(f"pursuers must be >= 1, got {pursuers}")
     rng = np.random.default_rng(seed)
@@ -83,7 +99,7 @@ def run_synthetic_match(
     roles = {n: (Role.EVADER if n == "evader" else Role.PURSUER) for n in names}
     a_max = {n: (8.0 if roles[n] is Role.PURSUER else 5.0) for n in names}
     v_max = {n: (7.0 if roles[n] is Role.PURSUER else 5.0) for n in names}
-    rec = recorder or RunRecorder(path)
+    out = FanoutSink([McapSink(Path(path)), *sinks])
     acc = [0.0, 0.0]
     score = MatchScore(rules)
 
@@ -103,23 +119,22 @@ def run_synthetic_match(
 
     _timed(
         acc,
-        rec.write_run_info,
-        mission_name="synthetic",
-        mission_toml=MISSION_TOML,
-        airframes={
-            n: f'name = "{"x500" if roles[n] is Role.PURSUER else "agile"}"\n'
-            for n in names
-        },
-        seed=seed,
-        speed_factor=1.0,
-        software_versions={"sitl_peg": "synthetic"},
-        command_line=["synthetic", str(path)],
-        scoring_rules=rules,
-    )
-    _timed(acc, rec.volume, 0.0, volume)
+        out.on_run_started,
+        RunStarted(
+            mission_name="synthetic", mission_toml=MISSION_TOML,
+            airframes_toml={n: f'name = "{"x500" if roles[n] is Role.PURSUER else "agile"}"\n' for n in names},
+            seed=seed, speed_factor=1.0, fleet="synthetic", clock="lockstep", judge="truth",
+            software_versions={"sitl_peg": "synthetic"}, command_line=["synthetic", str(path)], scoring_rules=rules,
+            volume=volume, roles={n: r.value for n, r in roles.items()},
+        ),
+    )  # fmt: skip
     for n in names:
-        _timed(acc, rec.vehicle_status, 0.0, n, "OFFBOARD", True, True, True)
-    _timed(acc, rec.event, 0.0, "match started", "info", "synthetic")
+        _timed(acc, out.on_status, StatusChanged(0.0, n, VehicleHealth(True, True, "OFFBOARD", True, True, 0.0)))
+    _timed(acc, out.on_text, TextLogged(0.0, "match started", "info", "synthetic"))
+
+    def referee(t: float, events: Any, breaches: Any = (), distances: Any = None) -> None:
+        up = RefereeUpdate(t, RefereePhase.PLAYING, tuple(events), tuple(breaches), distances or {})
+        _timed(acc, out.on_referee, RefereeUpdated(up, score.snapshot()))
 
     def command(n: str) -> np.ndarray:
         """Kinematic acceleration command (NED)."""
@@ -187,7 +202,7 @@ def run_synthetic_match(
                     stats=stats,
                     predicted_opponents=opp,
                 )
-                _timed(acc, rec.guidance, t, n, dec)
+                _timed(acc, out.on_decision, DecisionMade(t, n, dec, stats.solve_time_s, dt, t + dt, False))
         for n in names:  # integrate and log at the setpoint rate
             u = cmd[n] - np.array([0.0, 0.0, GRAVITY_MPS2])
             q = attitude_from_thrust_direction(-u, 0.0)
@@ -198,29 +213,18 @@ def run_synthetic_match(
                 vel[n] *= v_max[n] / sp
             pos[n] = pos[n] + vel[n] * dt
             rates[n] = 0.9 * rates[n] + 0.1 * rng.normal(0.0, 0.2, 3)
-            _timed(acc, rec.vehicle_truth, t, n, pos[n], vel[n], q, rates[n])
-            _timed(acc, rec.vehicle_telemetry, t, n, prev[n][0], prev[n][1], q)
+            _timed(acc, out.on_truth, TruthSampled(n, TruthState(t, pos[n], vel[n], q, rates[n])))
+            _timed(acc, out.on_telemetry, TelemetrySampled(n, ObservedState(t, prev[n][0], prev[n][1], q)))
             p_sp, v_sp, a_sp = plans[n].sample(t + dt)
-            _timed(
-                acc,
-                rec.setpoint,
-                t,
-                n,
-                "position_velocity_acceleration",
-                p_sp,
-                v_sp,
-                a_sp,
-                0.0,
-            )
+            cmd_sp = PositionVelocityAccelerationSetpoint(tuple(p_sp), tuple(v_sp), tuple(a_sp), 0.0)  # type: ignore[arg-type]
+            _timed(acc, out.on_setpoint, SetpointSent(t, n, cmd_sp))
         if breach_at_s is not None and not breached and t >= breach_at_s:
             breached = True
             pos["evader"] = volume.upper + np.array([0.0, 0.0, 0.8])
             depth = volume.breach_depth_m(pos["evader"])
+            action = score.breach_action(Role.EVADER)
             evs = score.apply_breach(t, "evader", Role.EVADER, depth)
-            _timed(
-                acc, rec.breach, t, "evader", depth, score.breach_action(Role.EVADER)
-            )
-            _timed(acc, rec.score_events, evs)
+            referee(t, evs, (BreachReport(t, "evader", Role.EVADER, depth, action),))
             pos = starts()
             vel = {n: np.zeros(3) for n in names}
         if k % steps_per_point == 0 and k > 0 and not score.is_over:
@@ -230,30 +234,15 @@ def run_synthetic_match(
                 if roles[p] is Role.PURSUER
             }
             evs = score.award_time_point(t, min(dists.values()))
-            _timed(acc, rec.score_events, evs)
-            _timed(
-                acc,
-                rec.game_state,
-                t,
-                score.snapshot(),
-                {f"{p}->evader": d for p, d in dists.items()},
-            )
-            if any(
-                e.kind.value in ("game_point", "set") for e in evs
-            ):  # new game: reposition
+            referee(t, evs, (), dists)
+            if any(e.kind.value in ("game_point", "set") for e in evs):  # new game: reposition
                 pos = starts()
                 vel = {n: np.zeros(3) for n in names}
-                _timed(
-                    acc,
-                    rec.event,
-                    t,
-                    "repositioning for the next game",
-                    "info",
-                    "synthetic",
-                )
+                _timed(acc, out.on_text, TextLogged(t, "repositioning for the next game", "info", "synthetic"))
     snap = score.snapshot()
     if close:
-        _timed(acc, rec.close, {"scoreboard": snap, "reason": "synthetic run finished"})
+        _timed(acc, out.on_run_finished, RunFinished({"scoreboard": snap, "reason": "synthetic run finished"}))
+        _timed(acc, out.close)
     return SyntheticResult(
         path=Path(path),
         duration_s=n_steps * dt,
