@@ -9,8 +9,8 @@ they are sent, as a setpoint sent before a lockstep grant does in the SITL fleet
 arm, takeoff, offboard, land) call the commander directly, the way the vehicle's MAVLink link would. The
 referee judges from the exact state.
 
-Sim time only moves in :meth:`DirectFleet.advance_to` (or while free-running during set-up and teardown), so a
-run depends only on the mission, the seed and the guidance: the same at any speed factor.
+Sim time only moves in :meth:`DirectFleet.advance_to` (and, during set-up and teardown, while a step waits for
+the vehicles), so a run depends only on the mission, the seed and the guidance: the same at any speed factor.
 """
 
 from __future__ import annotations
@@ -110,6 +110,7 @@ class _DirectControl:
     async def takeoff(self, altitude_m: float, timeout_s: float) -> None:
         await self.set_param("MIS_TAKEOFF_ALT", float(altitude_m))
         self._check("takeoff", self.vehicle.commander.takeoff(self.vehicle.t_s, None))
+        await asyncio.sleep(0)  # every vehicle's command goes out before the first one waits
         ground_z = float(self.vehicle.commander.home_position_ned_m[2])
         await self.fleet.wait_sim(
             f"vehicle {self.name!r}: takeoff to {altitude_m:.1f} m",
@@ -125,6 +126,7 @@ class _DirectControl:
     async def land(self, timeout_s: float) -> None:
         c = self.vehicle.commander
         self._check("land", c.land(self.vehicle.t_s))
+        await asyncio.sleep(0)
         await self.fleet.wait_sim(f"vehicle {self.name!r}: landing and auto-disarm", lambda: not c.in_air and not c.armed, timeout_s)
 
     def answering(self) -> bool:
@@ -164,7 +166,6 @@ class DirectFleet:
         self.setpoints_sent = dict.fromkeys(self.names, 0)
         self.sink: RunSink = sink if sink is not None else NullSink()
         self._last_status: dict[str, tuple[str, bool, bool]] = {}
-        self._free_task: asyncio.Task[None] | None = None
 
     # ------------------------------------------------------------------ Fleet
     def now_s(self) -> float:
@@ -210,7 +211,10 @@ class DirectFleet:
 
     async def advance_to(self, t_s: float) -> None:
         await self.pacer.wait_for(t_s)
-        self._run_until(int(math.floor(t_s * PHYSICS_RATE_HZ + 1e-6)))
+        self._step_to(int(math.floor(t_s * PHYSICS_RATE_HZ + 1e-6)))
+
+    def _step_to(self, target_steps: int) -> None:
+        self._run_until(target_steps)
         sink = self.sink
         for name, v in self.vehicles.items():
             sink.on_truth(TruthSampled(name, _truth(v)))
@@ -241,30 +245,21 @@ class DirectFleet:
         self._holds[name] = setpoint
 
     def free_run(self, on: bool) -> None:
-        if on and self._free_task is None:
-            self._free_task = asyncio.get_running_loop().create_task(self._free_running(), name="direct-free-run")
-        elif not on and self._free_task is not None:
-            self._free_task.cancel()  # it steps only between awaits, so it never steps after this
-            self._free_task = None
-
-    async def _free_running(self) -> None:
-        while True:
-            t = self.now_s()
-            for name, hold in self._holds.items():
-                if hold is not None:
-                    self.send(name, hold)
-            await self.advance_to(t + self.tick_s)
-            await asyncio.sleep(0)
+        """Nothing to start: in-process, set-up and teardown waits step sim time themselves (:meth:`wait_sim`)."""
 
     async def wait_sim(self, what: str, predicate: Any, timeout_s: float) -> None:
-        """Wait (while free-running) until ``predicate()``; FleetCommandError after ``timeout_s`` sim seconds."""
+        """Step sim time tick by tick (streaming the holds) until ``predicate()``; FleetCommandError after
+        ``timeout_s`` sim seconds. Synchronous between its awaits, so set-up is the same at any speed factor."""
         deadline = self.now_s() + timeout_s
+        tick_steps = round(self.tick_s * PHYSICS_RATE_HZ)
         while not predicate():
             if self.now_s() > deadline:
                 raise FleetCommandError(f"{what}: not done after {timeout_s:.0f} s of sim time")
-            if self._free_task is None:
-                await self.advance_to(self.now_s() + self.tick_s)
-            await asyncio.sleep(0)
+            for name, hold in self._holds.items():
+                if hold is not None:
+                    self.send(name, hold)
+            self._step_to(self._steps + tick_steps)
+        await asyncio.sleep(0)
 
     @classmethod
     @asynccontextmanager
@@ -287,17 +282,12 @@ class DirectFleet:
         from sitl_peg.orchestrator.session import bring_down, bring_up
 
         fleet = cls(specs, telemetry_hz=telemetry_hz, setpoint_hz=setpoint_hz, speed_factor=speed_factor, sink=sink)
-        fleet.pacer.start()
+        await bring_up(fleet, volume, home, starts_ned_m, takeoff_timeout_s, log)
+        fleet.pacer.start(fleet.now_s())
         try:
-            await bring_up(fleet, volume, home, starts_ned_m, takeoff_timeout_s, log)
-            fleet.free_run(False)
             yield fleet
         finally:
-            fleet.free_run(False)
-            try:
-                await bring_down(fleet, land_timeout_s, set(), log)
-            finally:
-                fleet.free_run(False)
+            await bring_down(fleet, land_timeout_s, set(), log)
 
 
 def _tick_s(setpoint_hz: float) -> float:
