@@ -263,3 +263,64 @@ def test_the_pacer_keeps_sim_time_at_the_speed_factor_and_max_never_waits():
 
     assert asyncio.run(run(2.0)) >= 0.25 * 0.98  # 0.5 s of sim at 2x: at least 0.25 s of wall time
     assert asyncio.run(run(SPEED_MAX)) < 0.25
+
+
+class WallScriptedFleet(ScriptedFleet):
+    """The scripted fleet on the wall clock: sim time is wall time since the start."""
+
+    clock_mode = ClockMode.WALL
+
+    def __init__(self, positions: dict[str, np.ndarray]) -> None:
+        super().__init__(positions)
+        self.t0 = time.monotonic()
+
+    def now_s(self) -> float:
+        return time.monotonic() - self.t0
+
+    async def advance_to(self, t_s: float) -> None:
+        delay = t_s - self.now_s()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        for v in self.v.values():
+            if not v.frozen:
+                v.telemetry_t = self.now_s()
+
+    def health(self, name: str) -> VehicleHealth:
+        v = self.v[name]
+        return VehicleHealth(v.alive, v.connected, v.mode, True, True, 0.0)
+
+
+class _SlowChase(_Chase):
+    """Thinks for longer than the control period (0.1 s), like a heavy solver on a slow onboard computer."""
+
+    def decide(self, *a):
+        time.sleep(0.15)
+        return super().decide(*a)
+
+
+def test_on_the_wall_clock_late_plans_are_counted_and_the_run_says_it_was_off_schedule():
+    from sitl_peg.orchestrator.sinks import ScheduleWarning
+
+    mission = load_mission(QUICK).with_overrides(values={"scoring.time_points_per_game": 5})
+    starts = sample_initial_positions(mission, 0, 0)
+    fleet = WallScriptedFleet(dict(starts))
+    workers = {v.name: GuidanceWorker(_SlowChase(v.role), mode="thread") for v in mission.vehicles}
+    for w in workers.values():
+        w.start()
+    agents = make_agents(mission, workers, "position_velocity_acceleration", 5)
+    sink = CollectingSink()
+    loop = MatchLoop(fleet, agents, mission.make_referee(), lambda r: starts, LoopSettings(control_hz=10.0), sink)
+    try:
+        asyncio.run(loop.run())
+    finally:
+        for w in workers.values():
+            w.close()
+    summary = loop.schedule_summary()
+    assert summary["off_schedule"] is True
+    pursuer = summary["vehicles"]["pursuer"]
+    assert pursuer["late_plans"] >= 1 and pursuer["late_share"] > 0.05
+    assert pursuer["skipped_decisions"] >= 1  # the next decision came due while the last one was still thinking
+    warnings = sink.of(ScheduleWarning)
+    assert {w.vehicle for w in warnings} >= {"pursuer", "evader"}
+    late = [d for d in sink.of(DecisionMade) if d.late]
+    assert late and all(d.active_from_s - d.t_s > 0.1 for d in late)

@@ -73,8 +73,15 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
         "speed_factor": float(info["speed_factor"]) if "speed_factor" in info else None,
         "software_versions": json.loads(info.get("software_versions", "{}")),
         "sim_time_s": span,
+        "fleet": info.get("fleet"),
+        "clock": info.get("clock"),
+        "judge": info.get("judge"),
         "result": log.result,
     }
+    result = log.result if isinstance(log.result, dict) else {}
+    # whether the run kept its schedule: only the run's own result knows (a killed run has none)
+    out["off_schedule"] = result.get("off_schedule")
+    out["schedule"] = result.get("schedule")
     try:
         out["scoreboard"] = reconstruct_scoreboard(log)
         out["scoreboard_source"] = "score events"
@@ -103,6 +110,7 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
             "solve_ms_p50": _percentile(times, 50),
             "solve_ms_p99": _percentile(times, 99),
             "solve_ms_max": max(times) if times else math.nan,
+            "latency_ms_p50": _percentile([m.latency_ms for m in solver if m.latency_ms == m.latency_ms], 50),
             "fallbacks": sum(1 for m in solver if m.fallback_used),
             "statuses": dict(Counter(m.status for m in solver)),
             "setpoints": counts.get(f"/{v}/setpoint", 0),
@@ -136,8 +144,15 @@ def format_summary(s: dict[str, Any]) -> str:
     ]
     a, b = s["sim_time_s"]
     lines.append(
-        f"mission {s['mission'] or '?'}  seed {s['seed']}  speed x{s['speed_factor']}  sim time {a:.1f}..{b:.1f} s"
+        f"mission {s['mission'] or '?'}  seed {s['seed']}  speed "
+        f"{'max' if s['speed_factor'] == math.inf else 'x' + format(s['speed_factor'], 'g')}  sim time {a:.1f}..{b:.1f} s"
+        + (f"  fleet {s['fleet']}, clock {s['clock']}, judged from {s['judge']}" if s.get("fleet") else "")
     )
+    if s.get("off_schedule"):
+        reasons = (s.get("schedule") or {}).get("reasons", [])
+        lines.append("OFF SCHEDULE: " + ("; ".join(reasons) if reasons else "see the result's schedule"))
+    elif s.get("off_schedule") is None and s.get("fleet"):
+        lines.append("schedule: unknown (the log has no result: the run did not finish)")
     sb = s.get("scoreboard")
     if sb:
         winner = sb.get("winner") or ("draw" if sb.get("is_over") else "undecided")
