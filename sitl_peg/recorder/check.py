@@ -184,6 +184,7 @@ def recover_log(path: str | Path, out: str | Path) -> int:
                 log_time=m.log_time_ns,
                 data=m.data,
                 publish_time=m.log_time_ns,
+                sequence=m.sequence,
             )
             n += 1
         for name, data in s.metadata.items():

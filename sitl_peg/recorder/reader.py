@@ -40,6 +40,7 @@ class RawMessage:
     channel_id: int
     log_time_ns: int
     data: bytes
+    sequence: int = 0  # per-channel counter from 1 (logs written before sequences were set have 0)
 
 
 @dataclass
@@ -139,7 +140,7 @@ def _take(result: LogScan, record: Any) -> None:
             _take(result, r)
     elif isinstance(record, Message):
         result.messages.append(
-            RawMessage(record.channel_id, record.log_time, record.data)
+            RawMessage(record.channel_id, record.log_time, record.data, record.sequence)
         )
     elif isinstance(record, Schema):
         result.schemas.setdefault(

@@ -197,6 +197,7 @@ class RunRecorder:
         self._mcap.start(profile=PROFILE, library="sitl-peg recorder")
         self._lock = threading.RLock()
         self._channels: dict[str, int] = {}
+        self._sequences: dict[int, int] = {}  # channel id -> sequence of its last message (first is 1)
         self._schemas: dict[str, int] = {}
         self._names: set[str] = set()
         self._last_status: dict[str, tuple[str, bool, bool, bool]] = {}
@@ -319,8 +320,10 @@ class RunRecorder:
                     f"recorder for {self.path} is closed; cannot write {topic}"
                 )
             cid = self._channel(topic, message)
+            seq = self._sequences.get(cid, 0) + 1
+            self._sequences[cid] = seq
             self._mcap.add_message(
-                channel_id=cid, log_time=ns, data=data, publish_time=ns
+                channel_id=cid, log_time=ns, data=data, publish_time=ns, sequence=seq
             )
             self.message_count += 1
             self._last_t_s = float(t_s)
