@@ -252,14 +252,21 @@ def load_airframe(path: str | Path) -> Airframe:
     p = Path(path)
     source = str(p)
     try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
+        raw = p.read_bytes()
     except FileNotFoundError:
         raise AirframeError(f"{source}: airframe file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise AirframeError(f"{source}: not valid TOML ({exc})") from None
     except OSError as exc:
         raise AirframeError(f"{source}: cannot read airframe file ({exc})") from None
+    return parse_airframe(raw, source)
+
+
+def parse_airframe(toml_bytes: bytes, source: str) -> Airframe:
+    """Validate airframe TOML given as bytes (e.g. the copy attached to a flight log); ``source`` names it in
+    every AirframeError."""
+    try:
+        data = tomllib.loads(toml_bytes.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise AirframeError(f"{source}: not valid TOML ({exc})") from None
 
     known_tables: dict[str, set[str]] = {}
     for table, key, *_ in _SCHEMA:

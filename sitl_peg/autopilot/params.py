@@ -168,6 +168,22 @@ DEFAULT_PARAMS: tuple[ParamSpec, ...] = (
 # fmt: on
 
 
+def airframe_seeds(airframe: Airframe) -> dict[str, float]:
+    """The parameters an airframe determines (PX4 names and units), before clipping into their ranges."""
+    return {
+        "MPC_XY_VEL_MAX": airframe.max_horizontal_speed_mps,
+        "MPC_Z_VEL_MAX_UP": airframe.max_climb_speed_mps,
+        "MPC_Z_VEL_MAX_DN": airframe.max_descent_speed_mps,
+        "MPC_TILTMAX_AIR": math.degrees(airframe.max_tilt_rad),
+        "MPC_ACC_HOR": airframe.max_horizontal_accel_mps2,
+        "MPC_THR_HOVER": airframe.hover_thrust_normalised,
+        "MC_YAWRATE_MAX": math.degrees(airframe.max_yaw_rate_radps),
+        "MPC_THR_MIN": airframe.min_specific_thrust_mps2 / airframe.max_specific_thrust_mps2,
+        "BAT_N_CELLS": airframe.battery_cells,
+        "BAT_CAPACITY": airframe.battery_capacity_mah,
+    }
+
+
 class ParamTable:
     """Named parameters with PX4 types and ranges, stable indices (MAVLink param_index) and listeners."""
 
@@ -185,19 +201,7 @@ class ParamTable:
     def for_airframe(cls, airframe: Airframe, specs: Iterable[ParamSpec] = DEFAULT_PARAMS) -> ParamTable:
         """A table whose envelope defaults come from the airframe (clipped into each param's range)."""
         table = cls(specs)
-        seeds: dict[str, float] = {
-            "MPC_XY_VEL_MAX": airframe.max_horizontal_speed_mps,
-            "MPC_Z_VEL_MAX_UP": airframe.max_climb_speed_mps,
-            "MPC_Z_VEL_MAX_DN": airframe.max_descent_speed_mps,
-            "MPC_TILTMAX_AIR": math.degrees(airframe.max_tilt_rad),
-            "MPC_ACC_HOR": airframe.max_horizontal_accel_mps2,
-            "MPC_THR_HOVER": airframe.hover_thrust_normalised,
-            "MC_YAWRATE_MAX": math.degrees(airframe.max_yaw_rate_radps),
-            "MPC_THR_MIN": airframe.min_specific_thrust_mps2 / airframe.max_specific_thrust_mps2,
-            "BAT_N_CELLS": airframe.battery_cells,
-            "BAT_CAPACITY": airframe.battery_capacity_mah,
-        }
-        for name, value in seeds.items():
+        for name, value in airframe_seeds(airframe).items():
             if name not in table._specs:
                 continue
             spec = table._specs[name]
