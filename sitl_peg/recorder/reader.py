@@ -98,9 +98,13 @@ def scan(path: str | Path) -> LogScan:
     """Read every record that can be read; never raises for damage (see ``LogScan.error``), only for a file
     that is missing or not MCAP at all."""
     p = Path(path)
+    if p.is_dir():
+        raise LogReadError(f"{p}: is a directory, not a log file")
     if not p.is_file():
         raise LogReadError(f"{p}: no such log file")
     result = LogScan(path=p, file_size=p.stat().st_size)
+    if result.file_size == 0:
+        raise LogReadError(f"{p}: empty file (0 bytes), not an MCAP log")
     with open(p, "rb") as f:
         magic = f.read(8)
         if magic != b"\x89MCAP0\r\n":
@@ -226,6 +230,7 @@ class FlightLog:
             if ch is not None:
                 self._by_topic[ch.topic].append(m)
         self._cache: dict[str, list[tuple[float, Any]]] = {}
+        self._records: dict[str, list[tuple[RawMessage, Any]]] = {}
         self.undecodable: dict[
             str, int
         ] = {}  # topic -> messages skipped because they could not be decoded
@@ -262,26 +267,29 @@ class FlightLog:
     def t_s(self, log_time_ns: int) -> float:
         return (log_time_ns - self.wall_epoch_ns) * 1e-9
 
-    def messages(self, topic: str) -> list[tuple[float, Any]]:
-        """Decoded messages of ``topic`` in time order; damaged ones are skipped and counted in
-        :attr:`undecodable`."""
-        cached = self._cache.get(topic)
+    def records(self, topic: str) -> list[tuple[RawMessage, Any]]:
+        """Decoded messages of ``topic`` with their raw records (log time, sequence), in time order; damaged
+        ones are skipped and counted in :attr:`undecodable`."""
+        cached = self._records.get(topic)
         if cached is not None:
             return cached
         out = []
         for m in self._by_topic.get(topic, []):
             ch = self.scan.channels[m.channel_id]
             try:
-                out.append(
-                    (
-                        self.t_s(m.log_time_ns),
-                        self._decoders.decode(ch.schema_id, m.data),
-                    )
-                )
+                out.append((m, self._decoders.decode(ch.schema_id, m.data)))
             except LogReadError:
                 self.undecodable[topic] = self.undecodable.get(topic, 0) + 1
-        self._cache[topic] = out
+        self._records[topic] = out
         return out
+
+    def messages(self, topic: str) -> list[tuple[float, Any]]:
+        """Decoded messages of ``topic`` as ``(t_s, message)`` in time order (see :meth:`records`)."""
+        cached = self._cache.get(topic)
+        if cached is None:
+            cached = [(self.t_s(m.log_time_ns), msg) for m, msg in self.records(topic)]
+            self._cache[topic] = cached
+        return cached
 
     def iter_all(self) -> Iterator[tuple[str, float, Any]]:
         """Every decodable message as (topic, t_s, message), in time order."""
