@@ -1,0 +1,276 @@
+"""Flight-log tables for pandas: one DataFrame per topic, plus one per repeated field, with units in the names.
+
+Rules (the same for every schema, so a table's columns follow from its schema alone):
+
+* Every topic table starts with ``t_s`` (sim time in seconds, :meth:`FlightLog.t_s`), ``log_time_ns`` (the MCAP
+  log time, ns since the Unix epoch), ``sequence`` (the MCAP per-channel counter; 0 in logs written before the
+  recorder set it) and ``message_index`` (0-based position of the message on its topic, in time order).
+* Scalar fields keep their names: the project's own messages already carry their units (``north_m``,
+  ``solve_time_ms``). Nested messages are flattened with ``_`` (``pose_orientation_w``).
+* Foxglove fields carry no unit in their names; :data:`FOXGLOVE_UNITS` supplies it, and it follows the name of
+  the field it belongs to: ``pose_position_m_x``, ``translation_m_x``, ``size_m_x``. The elements of a repeated
+  field that has a unit carry it after each component: a line's ``points`` become ``x_m``, ``y_m``, ``z_m``.
+* A field named like a key column gets the prefix ``msg_`` (a score event's own ``t_s`` is ``msg_t_s``).
+* ``google.protobuf.Timestamp`` and ``Duration`` fields become one integer column ``<name>_ns``; enums their value
+  names (``"INFO"``, ``"LINE_STRIP"``); bytes a hex string.
+* A repeated field becomes its own table named ``<topic>.<field path>`` (``/game/state.distances``,
+  ``/tf.transforms``, ``/evader/mpc/prediction.entities.lines.points``), one row per element, keyed by the
+  parent's ``t_s``, ``log_time_ns`` and ``message_index`` plus a ``<field>_index`` column per repeated level.
+  Such a table exists only if some message has an element in that field.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from google.protobuf.descriptor import Descriptor, FieldDescriptor
+
+from sitl_peg.recorder.reader import FlightLog, LogReadError
+
+# Units of the Foxglove fields the recorder writes (from the Foxglove schema reference): (message, field) -> unit.
+FOXGLOVE_UNITS: dict[tuple[str, str], str] = {
+    ("foxglove.Pose", "position"): "m",
+    ("foxglove.FrameTransform", "translation"): "m",
+    ("foxglove.CubePrimitive", "size"): "m",
+    ("foxglove.SpherePrimitive", "size"): "m",
+    ("foxglove.CylinderPrimitive", "size"): "m",
+    ("foxglove.LinePrimitive", "points"): "m",
+    ("foxglove.TriangleListPrimitive", "points"): "m",
+    ("foxglove.ArrowPrimitive", "shaft_length"): "m",
+    ("foxglove.ArrowPrimitive", "shaft_diameter"): "m",
+    ("foxglove.ArrowPrimitive", "head_length"): "m",
+    ("foxglove.ArrowPrimitive", "head_diameter"): "m",
+}
+_TIME_TYPES = frozenset({"google.protobuf.Timestamp", "google.protobuf.Duration"})
+TOPIC_KEY_COLUMNS = ("t_s", "log_time_ns", "sequence", "message_index")
+
+
+class ExportError(ValueError):
+    """A log, or a selection of it, that cannot be exported; the message names the file and the problem."""
+
+
+def _is_repeated(f: FieldDescriptor) -> bool:
+    flag = getattr(f, "is_repeated", None)  # protobuf >= 6 ; older versions only have the label
+    return bool(flag) if flag is not None else f.label == FieldDescriptor.LABEL_REPEATED
+
+
+def _scalar_converter(f: FieldDescriptor) -> Callable[[Any], Any] | None:
+    if f.type == FieldDescriptor.TYPE_ENUM:
+        names = {v.number: v.name for v in f.enum_type.values}
+        return lambda v: names.get(v, str(v))
+    if f.type == FieldDescriptor.TYPE_BYTES:
+        return lambda v: bytes(v).hex()
+    return None
+
+
+def _time_ns(v: Any) -> int:
+    return int(v.seconds) * 1_000_000_000 + int(v.nanos)
+
+
+@dataclass
+class _Plan:
+    """How one message type becomes one table's columns: scalar leaves and the repeated fields below it."""
+
+    columns: list[tuple[str, tuple[str, ...], Callable[[Any], Any] | None]] = field(default_factory=list)
+    children: list[tuple[str, tuple[str, ...], FieldDescriptor, str | None]] = field(default_factory=list)
+
+
+def _compile(desc: Descriptor, leaf_unit: str | None = None) -> _Plan:
+    plan = _Plan()
+
+    def walk(d: Descriptor, prefix: str, path: tuple[str, ...]) -> None:
+        for f in d.fields:
+            unit = FOXGLOVE_UNITS.get((d.full_name, f.name))
+            p = (*path, f.name)
+            if _is_repeated(f):
+                plan.children.append((".".join(p), p, f, unit))
+            elif f.type == FieldDescriptor.TYPE_MESSAGE and f.message_type.full_name in _TIME_TYPES:
+                plan.columns.append((f"{prefix}{f.name}_ns", p, _time_ns))
+            elif f.type == FieldDescriptor.TYPE_MESSAGE:
+                walk(f.message_type, f"{prefix}{f.name}_{unit}_" if unit else f"{prefix}{f.name}_", p)
+            else:
+                name = f"{prefix}{f.name}" + (f"_{unit}" if unit else "") + (f"_{leaf_unit}" if leaf_unit else "")
+                plan.columns.append((name, p, _scalar_converter(f)))
+
+    walk(desc, "", ())
+    return plan
+
+
+def _get(msg: Any, path: tuple[str, ...]) -> Any:
+    for name in path:
+        msg = getattr(msg, name)
+    return msg
+
+
+class _TableBuilder:
+    """Columns of one table, filled row by row."""
+
+    def __init__(self, key_columns: Sequence[str], plan: _Plan | None, scalar_name: str | None = None) -> None:
+        self.plan = plan
+        names = list(key_columns)
+        for name in [c[0] for c in plan.columns] if plan else [scalar_name or "value"]:
+            if name in key_columns:
+                name = f"msg_{name}"  # a field named like a key column (ScoreEvent.t_s -> msg_t_s)
+            unique, n = name, 2
+            while unique in names:
+                unique, n = f"{name}_{n}", n + 1
+            names.append(unique)
+        self.data: dict[str, list[Any]] = {n: [] for n in names}
+        self.rows = 0
+
+    def add(self, keys: Sequence[Any], value: Any) -> None:
+        cols = iter(self.data.values())
+        for k in keys:
+            next(cols).append(k)
+        if self.plan is None:
+            next(cols).append(value)
+        else:
+            for (_, path, conv), col in zip(self.plan.columns, cols, strict=False):
+                v = _get(value, path)
+                col.append(conv(v) if conv else v)
+        self.rows += 1
+
+    def frame(self) -> pd.DataFrame:
+        return pd.DataFrame(self.data)
+
+
+class _TopicTables:
+    """The topic's table and, lazily, one table per repeated field reached from it."""
+
+    def __init__(self, topic: str, desc: Descriptor) -> None:
+        self.topic = topic
+        self.tables: dict[str, _TableBuilder] = {}
+        self._plans: dict[str, tuple[_Plan, tuple[str, ...]]] = {}
+        self._top = _compile(desc)
+        self.tables[topic] = _TableBuilder(TOPIC_KEY_COLUMNS, self._top)
+
+    def add(self, t_s: float, log_time_ns: int, sequence: int, index: int, msg: Any) -> None:
+        self.tables[self.topic].add((t_s, log_time_ns, sequence, index), msg)
+        self._children(self.topic, self._top, (t_s, log_time_ns, index), (), msg)
+
+    def _children(
+        self, name: str, plan: _Plan, keys: tuple[Any, ...], index_cols: tuple[str, ...], msg: Any
+    ) -> None:
+        for child, path, f, unit in plan.children:
+            items = _get(msg, path)
+            if not items:
+                continue
+            cname = f"{name}.{child}"
+            ccols = (*index_cols, f"{path[-1]}_index")
+            builder = self.tables.get(cname)
+            if builder is None:
+                key_cols = ("t_s", "log_time_ns", "message_index", *ccols)
+                if f.type == FieldDescriptor.TYPE_MESSAGE:
+                    cplan = _compile(f.message_type, leaf_unit=unit)
+                    builder = _TableBuilder(key_cols, cplan)
+                else:
+                    builder = _TableBuilder(key_cols, None, f.name + (f"_{unit}" if unit else ""))
+                self.tables[cname] = builder
+            conv = _scalar_converter(f) if f.type != FieldDescriptor.TYPE_MESSAGE else None
+            for i, item in enumerate(items):
+                ckeys = (*keys, i)
+                builder.add(ckeys, conv(item) if conv else item)
+                if builder.plan is not None and builder.plan.children:
+                    self._children(cname, builder.plan, ckeys, ccols, item)
+
+
+@dataclass(frozen=True)
+class TableInfo:
+    """One exported table: where it came from."""
+
+    table: str
+    topic: str
+    schema: str
+    rows: int
+    columns: int
+
+
+def select_topics(log: FlightLog, vehicle: str | None = None, topics: str | None = None) -> list[str]:
+    """The log's topics kept by ``vehicle`` (its own ``/<vehicle>/...`` topics and the shared ones; other
+    vehicles' topics are dropped) and ``topics`` (comma-separated shell globs over topic names)."""
+    names = list(log.topics())
+    if vehicle is not None:
+        vehicles = log.vehicles()
+        if vehicle not in vehicles:
+            raise ExportError(f"{log.path}: no vehicle {vehicle!r} in this log (vehicles: {', '.join(vehicles) or 'none'})")
+        others = set(vehicles) - {vehicle}
+        names = [t for t in names if t.lstrip("/").split("/")[0] not in others]
+    if topics:
+        globs = [g.strip() for g in topics.split(",") if g.strip()]
+        names = [t for t in names if any(fnmatch.fnmatchcase(t, g) for g in globs)]
+        if not names:
+            raise ExportError(
+                f"{log.path}: no topic matches {topics!r} (topics: {', '.join(log.topics())})"
+            )
+    return names
+
+
+def _open(log: str | Path | FlightLog) -> FlightLog:
+    return log if isinstance(log, FlightLog) else FlightLog(log)
+
+
+def _topic_tables(log: FlightLog, topic: str) -> _TopicTables | None:
+    records = log.records(topic)
+    if not records:
+        return None
+    tt = _TopicTables(topic, records[0][1].DESCRIPTOR)
+    for i, (raw, msg) in enumerate(records):
+        tt.add(log.t_s(raw.log_time_ns), raw.log_time_ns, raw.sequence, i, msg)
+    return tt
+
+
+def read_tables_with_info(
+    log: str | Path | FlightLog, *, vehicle: str | None = None, topics: str | None = None
+) -> tuple[dict[str, pd.DataFrame], list[TableInfo]]:
+    """:func:`read_tables` plus one :class:`TableInfo` per table (what ``log export`` writes as its index)."""
+    fl = _open(log)
+    out: dict[str, pd.DataFrame] = {}
+    info: list[TableInfo] = []
+    for topic in select_topics(fl, vehicle, topics):
+        tt = _topic_tables(fl, topic)
+        if tt is None:
+            continue
+        schema = fl.schema_name(topic)
+        for name, builder in tt.tables.items():
+            df = builder.frame()
+            out[name] = df
+            info.append(TableInfo(name, topic, schema, len(df), len(df.columns)))
+    return out, info
+
+
+def read_tables(
+    log: str | Path | FlightLog, *, vehicle: str | None = None, topics: str | None = None
+) -> dict[str, pd.DataFrame]:
+    """Every table of the log (see the module docstring for names and columns): ``{table name: DataFrame}``,
+    topic tables under their topic (``"/evader/state"``), repeated fields under ``"<topic>.<field path>"``.
+    ``vehicle`` and ``topics`` select as :func:`select_topics` does. A damaged log gives what can be read."""
+    return read_tables_with_info(log, vehicle=vehicle, topics=topics)[0]
+
+
+def read_table(log: str | Path | FlightLog, table: str) -> pd.DataFrame:
+    """One table by name: a topic (``"/evader/telemetry/state"``) or a repeated field of one
+    (``"/game/state.distances"``). Raises :class:`ExportError` naming the tables there are."""
+    fl = _open(log)
+    owners = [t for t in fl.topics() if table == t or table.startswith(f"{t}.")]
+    tt = _topic_tables(fl, max(owners, key=len)) if owners else None
+    if tt is None or table not in tt.tables:
+        known = sorted(fl.topics())
+        raise ExportError(f"{fl.path}: no table {table!r} (topics: {', '.join(known)})")
+    return tt.tables[table].frame()
+
+
+__all__ = [
+    "ExportError",
+    "FOXGLOVE_UNITS",
+    "LogReadError",
+    "TableInfo",
+    "read_table",
+    "read_tables",
+    "read_tables_with_info",
+    "select_topics",
+]
