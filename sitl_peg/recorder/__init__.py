@@ -8,8 +8,22 @@ sitl_peg.Setpoint, ``/<v>/status`` sitl_peg.VehicleStatus, ``/<v>/mpc/prediction
 ``/game/arena`` foxglove.SceneUpdate cube, ``/game/state`` sitl_peg.GameState, ``/game/score_events``
 sitl_peg.ScoreEvent, ``/game/breaches`` sitl_peg.Breach, ``/events`` foxglove.Log. Metadata ``run_info`` and
 ``result``; attachments ``mission.toml``, ``airframes/<v>.toml``, ``result.json``.
+
+Export (:mod:`sitl_peg.recorder.export`): :func:`read_tables` gives a log as pandas DataFrames; ``sitl-peg log
+export`` writes CSV/Parquet tables or one ULog per vehicle for PX4 tools.
 """
+
+from typing import Any
 
 from sitl_peg.recorder.writer import RecorderError, RunRecorder
 
-__all__ = ["RecorderError", "RunRecorder"]
+__all__ = ["RecorderError", "RunRecorder", "read_table", "read_tables"]
+
+
+def __getattr__(name: str) -> Any:
+    """``read_tables``/``read_table`` (pandas DataFrames of a log) import pandas only when first used."""
+    if name in ("read_tables", "read_table"):
+        from sitl_peg.recorder.export import tables
+
+        return getattr(tables, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

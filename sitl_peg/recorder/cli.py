@@ -1,8 +1,10 @@
-"""``sitl-peg log check FILE [--recover OUT] [--json]``, ``sitl-peg log summary FILE [--json]`` and
-``sitl-peg log extract FILE DIR`` (the mission, airframes, result and run info stored in the log).
+"""``sitl-peg log check FILE [--recover OUT] [--json]``, ``sitl-peg log summary FILE [--json]``,
+``sitl-peg log extract FILE DIR`` (the mission, airframes, result and run info stored in the log) and
+``sitl-peg log export FILE --format csv|parquet|ulog [--out DIR_OR_FILE] [--vehicle NAME] [--topics GLOB]``.
 
-Exit codes: 0 log intact (check) / summary printed; 1 log damaged (check; with ``--recover`` the salvage was
-written); 2 usage error or not a readable MCAP file.
+Exit codes: 0 log intact (check) / summary printed / export written; 1 log damaged (check; with ``--recover``
+the salvage was written; export: what could be read was exported); 2 usage error, not a readable MCAP file,
+not a sitl-peg log, or nothing to export.
 """
 
 from __future__ import annotations
@@ -42,6 +44,23 @@ def main(argv: list[str]) -> int:
     )
     p_ext.add_argument("file")
     p_ext.add_argument("dir")
+    p_exp = sub.add_parser(
+        "export",
+        help="tables for pandas (csv, parquet: one per topic, with an index) or one ULog per vehicle (ulog)",
+    )
+    p_exp.add_argument("file")
+    p_exp.add_argument("--format", required=True, choices=["csv", "parquet", "ulog"])
+    p_exp.add_argument(
+        "--out",
+        metavar="DIR_OR_FILE",
+        help="folder (default: <log>_<format>/ for tables, the log's folder for ULog); a .ulg file for one vehicle",
+    )
+    p_exp.add_argument("--vehicle", metavar="NAME", help="only this vehicle (and, for tables, the shared topics)")
+    p_exp.add_argument(
+        "--topics",
+        metavar="GLOB",
+        help="comma-separated globs: MCAP topics for tables ('/evader/*'), uORB topics for ULog ('vehicle_*')",
+    )
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:
@@ -61,6 +80,8 @@ def main(argv: list[str]) -> int:
                     file=sys.stderr if args.json else sys.stdout,
                 )
             return 0 if report.intact else 1
+        if args.cmd == "export":
+            return _export(args)
         if args.cmd == "extract":
             for p in extract_run_files(args.file, args.dir):
                 print(p)
@@ -75,3 +96,24 @@ def main(argv: list[str]) -> int:
     except (LogReadError, ValueError, OSError) as e:
         print(f"sitl-peg log {args.cmd}: {e}", file=sys.stderr)
         return 2
+
+
+def _export(args: argparse.Namespace) -> int:
+    from sitl_peg.recorder.export import export_log  # pandas is imported only for this command
+
+    res = export_log(args.file, args.format, args.out, vehicle=args.vehicle, topics=args.topics)
+    if res.ulogs:
+        for u in res.ulogs:
+            samples = sum(n for t, n in u.counts.items() if t != "logging")
+            print(
+                f"{u.path}: {u.vehicle}, {len(u.counts) - 1} uORB topics, {samples} samples, "
+                f"{u.counts.get('logging', 0)} logging messages"
+            )
+    else:
+        index = res.files[-1]
+        rows = sum(t.rows for t in res.tables)
+        print(f"{index.parent}: {len(res.tables)} tables, {rows} rows ({args.format}; list in {index.name})")
+    if res.damage:
+        print(f"sitl-peg log export: {args.file}: {res.damage}", file=sys.stderr)
+        return 1
+    return 0

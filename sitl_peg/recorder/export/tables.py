@@ -22,6 +22,7 @@ Rules (the same for every schema, so a table's columns follow from its schema al
 from __future__ import annotations
 
 import fnmatch
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +31,7 @@ from typing import Any
 import pandas as pd
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
 
-from sitl_peg.recorder.reader import FlightLog, LogReadError
+from sitl_peg.recorder.reader import FlightLog
 
 # Units of the Foxglove fields the recorder writes (from the Foxglove schema reference): (message, field) -> unit.
 FOXGLOVE_UNITS: dict[tuple[str, str], str] = {
@@ -264,13 +265,45 @@ def read_table(log: str | Path | FlightLog, table: str) -> pd.DataFrame:
     return tt.tables[table].frame()
 
 
-__all__ = [
-    "ExportError",
-    "FOXGLOVE_UNITS",
-    "LogReadError",
-    "TableInfo",
-    "read_table",
-    "read_tables",
-    "read_tables_with_info",
-    "select_topics",
-]
+
+
+def table_file(table: str, suffix: str) -> Path:
+    """Relative file of a table: the topic's segments as folders (``/game/state.distances`` ->
+    ``game/state.distances.csv``); characters other than letters, digits, ``_.-`` become ``_``."""
+    parts = [re.sub(r"[^A-Za-z0-9_.\-]", "_", p) for p in table.split("/") if p]
+    parts = [p if p.strip(".") else "_" for p in parts] or ["_"]
+    return Path(*parts[:-1], parts[-1] + suffix)
+
+
+def write_tables(
+    tables: dict[str, pd.DataFrame], info: Sequence[TableInfo], out_dir: Path, fmt: str
+) -> list[Path]:
+    """Write each table as ``fmt`` (``csv`` or ``parquet``) under ``out_dir`` (see :func:`table_file`) and an
+    ``index.csv`` (table, topic, schema, file, rows, columns); returns the files written, the index last."""
+    if fmt not in ("csv", "parquet"):
+        raise ExportError(f"table format must be csv or parquet, got {fmt!r}")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ExportError(f"{out_dir}: exists and is not a directory (--out for {fmt} is a folder)")
+    written: list[Path] = []
+    used: set[Path] = set()
+    rows = []
+    for ti in info:
+        rel = table_file(ti.table, f".{fmt}")
+        n = 2
+        while rel in used:  # two tables whose names differ only in replaced characters
+            rel = rel.with_name(f"{rel.stem}_{n}{rel.suffix}")
+            n += 1
+        used.add(rel)
+        path = out_dir / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        df = tables[ti.table]
+        if fmt == "csv":
+            df.to_csv(path, index=False)
+        else:
+            df.to_parquet(path, index=False)
+        written.append(path)
+        rows.append((ti.table, ti.topic, ti.schema, rel.as_posix(), ti.rows, ti.columns))
+    index = out_dir / "index.csv"
+    pd.DataFrame(rows, columns=["table", "topic", "schema", "file", "rows", "columns"]).to_csv(index, index=False)
+    written.append(index)
+    return written
