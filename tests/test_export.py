@@ -258,7 +258,8 @@ def test_table_export_round_trips_through_pandas(
             if pd.api.types.is_numeric_dtype(want[col]) or pd.api.types.is_bool_dtype(want[col]):
                 np.testing.assert_array_equal(df[col].to_numpy(), want[col].to_numpy(), err_msg=f"{row.table} {col}")
             else:  # CSV cannot tell an empty string from a missing value
-                assert ["" if pd.isna(v) else str(v) for v in df[col]] == want[col].astype(str).tolist(), (row.table, col)
+                got = ["" if pd.isna(v) else str(v) for v in df[col]]
+                assert got == want[col].astype(str).tolist(), (row.table, col)
     # values straight from the MCAP: the file holds exactly what was logged
     fl = FlightLog(log_2v1)
     state = read(out / "evader" / f"telemetry/state.{fmt}")
@@ -273,7 +274,8 @@ def test_table_export_default_folder_and_selection(
 ) -> None:
     log = tmp_path / "run.mcap"
     log.write_bytes(log_2v1.read_bytes())
-    code, _, _ = _cli(["export", str(log), "--format", "csv", "--vehicle", "pursuer_0", "--topics", "/pursuer_0/*"], capsys)
+    argv = ["export", str(log), "--format", "csv", "--vehicle", "pursuer_0", "--topics", "/pursuer_0/*"]
+    code, _, _ = _cli(argv, capsys)
     assert code == 0
     index = pd.read_csv(tmp_path / "run_csv" / "index.csv")
     assert index["topic"].str.startswith("/pursuer_0/").all() and len(index) > 5
@@ -500,7 +502,10 @@ def _empty_sitl_peg_mcap(path: Path) -> Path:
         (lambda p: _written(p, b"not a log\n"), "not an MCAP file"),
         (lambda p: _written(p, b""), "empty file (0 bytes)"),
         (lambda p: p, "no such log file"),
-        (_foreign_mcap, "not a sitl-peg flight log: no sitl_peg.* channels and profile 'ros2' (1 channels: /sensor/temp)"),
+        (
+            _foreign_mcap,
+            "not a sitl-peg flight log: no sitl_peg.* channels and profile 'ros2' (1 channels: /sensor/temp)",
+        ),
         (_empty_sitl_peg_mcap, "the log holds no messages to export"),
     ],
     ids=["text", "empty", "missing", "foreign", "no-messages"],

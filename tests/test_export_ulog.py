@@ -113,7 +113,9 @@ _TEXT = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters
 @settings(max_examples=60, deadline=None)
 @given(
     info=st.dictionaries(_KEY, _TEXT, max_size=5),
-    params=st.dictionaries(_PARAM, st.one_of(st.integers(-(2**31), 2**31 - 1), st.floats(width=32, allow_nan=False)), max_size=5),
+    params=st.dictionaries(
+        _PARAM, st.one_of(st.integers(-(2**31), 2**31 - 1), st.floats(width=32, allow_nan=False)), max_size=5
+    ),
     logs=st.lists(st.tuples(st.integers(EMERG, DEBUG), st.integers(0, 2**40), _TEXT), max_size=5),
     multi=_TEXT,
 )

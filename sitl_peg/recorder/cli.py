@@ -99,7 +99,8 @@ def main(argv: list[str]) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from sitl_peg.recorder.export import export_log  # pandas is imported only for this command
+    # imported here: pandas is loaded only for this command
+    from sitl_peg.recorder.export import export_log
 
     res = export_log(args.file, args.format, args.out, vehicle=args.vehicle, topics=args.topics)
     if res.ulogs:

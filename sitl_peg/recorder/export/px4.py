@@ -56,7 +56,7 @@ from google.protobuf.descriptor import Descriptor, FieldDescriptor
 from sitl_peg.airframe import AirframeError, parse_airframe
 from sitl_peg.autopilot.params import ParamTable, ParamType, airframe_seeds
 from sitl_peg.link.geo import GeoPoint, ned_to_global
-from sitl_peg.recorder.export.tables import ExportError
+from sitl_peg.recorder.export.tables import ExportError, require_vehicle
 from sitl_peg.recorder.export.ulog import (
     DEBUG,
     EMERG,
@@ -564,10 +564,7 @@ def write_ulogs(
     written beside its target and renamed into place, so a failure leaves no partial ULog."""
     vehicles = log.vehicles()
     if vehicle is not None:
-        if vehicle not in vehicles:
-            raise ExportError(
-                f"{log.path}: no vehicle {vehicle!r} in this log (vehicles: {', '.join(vehicles) or 'none'})"
-            )
+        require_vehicle(log, vehicle)
         vehicles = [vehicle]
     if not vehicles:
         raise ExportError(f"{log.path}: no vehicle topics (/<vehicle>/...) to make a ULog from")

@@ -191,15 +191,22 @@ class TableInfo:
     columns: int
 
 
+def require_vehicle(log: FlightLog, vehicle: str) -> None:
+    """:class:`ExportError` naming the log's vehicles unless ``vehicle`` is one of them."""
+    vehicles = log.vehicles()
+    if vehicle not in vehicles:
+        raise ExportError(
+            f"{log.path}: no vehicle {vehicle!r} in this log (vehicles: {', '.join(vehicles) or 'none'})"
+        )
+
+
 def select_topics(log: FlightLog, vehicle: str | None = None, topics: str | None = None) -> list[str]:
     """The log's topics kept by ``vehicle`` (its own ``/<vehicle>/...`` topics and the shared ones; other
     vehicles' topics are dropped) and ``topics`` (comma-separated shell globs over topic names)."""
     names = list(log.topics())
     if vehicle is not None:
-        vehicles = log.vehicles()
-        if vehicle not in vehicles:
-            raise ExportError(f"{log.path}: no vehicle {vehicle!r} in this log (vehicles: {', '.join(vehicles) or 'none'})")
-        others = set(vehicles) - {vehicle}
+        require_vehicle(log, vehicle)
+        others = set(log.vehicles()) - {vehicle}
         names = [t for t in names if t.lstrip("/").split("/")[0] not in others]
     if topics:
         globs = [g.strip() for g in topics.split(",") if g.strip()]

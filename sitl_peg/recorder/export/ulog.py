@@ -104,7 +104,7 @@ def _key_value(type_name: str, name: str, value: bytes) -> bytes:
     return bytes([len(key)]) + key + value
 
 
-def _encode_value(name: str, ulog_type: str, value: str | int | float) -> tuple[str, bytes]:
+def _encode_value(name: str, ulog_type: str, value: str | float) -> tuple[str, bytes]:
     """(type declaration, little-endian bytes) of one info/parameter value."""
     if ulog_type == "char":
         if not isinstance(value, str):
@@ -179,7 +179,7 @@ class ULogWriter:
         text = f"{name}:" + "".join(f"{f.declaration};" for f in fmt.fields)
         self._out.write(_payload(b"F", text.encode()))
 
-    def info(self, name: str, value: str | int | float, ulog_type: str = "char") -> None:
+    def info(self, name: str, value: str | float, ulog_type: str = "char") -> None:
         """``I``: one key/value (each key at most once per file). ``ulog_type`` ``char`` stores a string."""
         if name in self._info_keys:
             raise ULogError(f"info {name!r} is already written (a key occurs at most once)")
@@ -196,7 +196,7 @@ class ULogWriter:
             body = bytes([1 if i else 0]) + _key_value(f"char[{len(piece)}]", name, piece)
             self._out.write(_payload(b"M", body))
 
-    def parameter(self, name: str, value: int | float) -> None:
+    def parameter(self, name: str, value: float) -> None:
         """``P``: a parameter; an ``int`` is stored as ``int32_t``, a ``float`` as ``float`` (the two types allowed)."""
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ULogError(f"parameter {name}: value must be an int or a float, got {value!r}")
