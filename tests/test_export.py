@@ -4,7 +4,6 @@ per-channel sequence numbers, tables for pandas (CSV/Parquet) and ULog read back
 from __future__ import annotations
 
 import importlib
-import math
 import subprocess
 import sys
 from collections import defaultdict
@@ -17,6 +16,7 @@ from google.protobuf import descriptor_pb2
 from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 from pyulog import ULog
+from pyulog.px4 import PX4ULog
 
 from sitl_peg.airframe import load_airframe
 from sitl_peg.autopilot.params import ParamTable, airframe_seeds
@@ -28,6 +28,7 @@ from sitl_peg.recorder.export import ExportError
 from sitl_peg.recorder.reader import FlightLog
 from sitl_peg.recorder.synthetic import run_synthetic_match
 from sitl_peg.replay.screenshot import rerun_executable
+from sitl_peg.rotations import euler_zyx_to_quat
 
 
 @pytest.fixture(scope="module")
@@ -121,8 +122,9 @@ STATUS = [  # t_s, mode, armed, in_air
 ]
 
 
-def _q_yaw(a: float) -> tuple[float, float, float, float]:
-    return (math.cos(a / 2), 0.0, 0.0, math.sin(a / 2))
+def _q(k: int) -> tuple[float, ...]:
+    """A tilted, turning attitude (w, x, y, z) at step k."""
+    return tuple(euler_zyx_to_quat(0.2 - 0.004 * k, -0.1 + 0.003 * k, 0.05 * k - 2.0))
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +151,7 @@ def log_home(tmp_path_factory: pytest.TempPathFactory) -> Path:
                 pending = next(status, None)
             p = (1.0 + 0.5 * t, -2.0 + 0.1 * k, -3.0 - 0.25 * t)
             v = (0.5, 5.0, -0.25)
-            q = _q_yaw(0.05 * k)
+            q = _q(k)
             rec.vehicle_truth(t, "uav", p, v, q, (0.01 * k, -0.02 * k, 0.05))
             rec.vehicle_telemetry(t, "uav", (p[0] - 0.01, p[1], p[2]), v, q)
             rec.setpoint(t, "uav", "position_velocity_acceleration", p, v, (0.1, 0.2, 0.3), 0.05 * k)
@@ -334,6 +336,12 @@ def test_ulog_topics_and_values_match_the_mcap(log_home: Path, uav_ulog: ULog) -
         o = [m.pose.orientation for _, m in recs]
         for i, comp in enumerate("wxyz"):  # PX4 order w, x, y, z
             np.testing.assert_allclose(d[f"q[{i}]"], [getattr(q, comp) for q in o], **f32)
+    # pyulog's PX4 helper (as Flight Review uses it) turns q into the Euler angles the MCAP logged
+    PX4ULog(u).add_roll_pitch_yaw()
+    for topic, source in (("vehicle_attitude", "/uav/telemetry/state"), ("vehicle_attitude_groundtruth", "/uav/state")):
+        d, states = ds(topic), [m for _, m in fl.records(source)]
+        for angle in ("roll", "pitch", "yaw"):
+            np.testing.assert_allclose(d[angle], [getattr(m, f"{angle}_rad") for m in states], **f32)
     truth = [m for _, m in fl.records("/uav/state")]
     d = ds("vehicle_angular_velocity")
     np.testing.assert_allclose(d["xyz[0]"], [m.roll_rate_radps for m in truth], **f32)
@@ -387,7 +395,8 @@ def test_ulog_info_parameters_and_logging_messages(uav_ulog: ULog) -> None:
     assert u.msg_info_multiple_dict["sitl_peg_airframe_toml"] == [[X500.read_text()]]
     af = load_airframe(X500)
     table = ParamTable.for_airframe(af)
-    assert u.initial_parameters == {name: table.get(name) for name in airframe_seeds(af)}
+    assert u.initial_parameters == {"MAV_TYPE": 2} | {name: table.get(name) for name in airframe_seeds(af)}
+    assert PX4ULog(u).get_mav_type() == "Quadrotor"
     assert u.initial_parameters["MPC_XY_VEL_MAX"] == pytest.approx(12.0)
     assert u.initial_parameters["BAT_N_CELLS"] == 4 and isinstance(u.initial_parameters["BAT_N_CELLS"], int)
     logged = [(m.log_level_str(), m.timestamp, m.message) for m in u.logged_messages]

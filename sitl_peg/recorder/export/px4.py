@@ -35,9 +35,10 @@ they are left out. Text events on ``/events`` become logging messages (``L``) wi
 vehicles are left to those vehicles' files, shared ones (referee, orchestrator) are in every file with
 ``[source]`` in front. Info messages: ``sys_name``, ``ver_sw``, ``ver_hw``, ``sys_uuid`` (the vehicle name),
 ``sys_toolchain``/``sys_toolchain_ver``, ``time_ref_utc`` and ``sitl_peg_*`` keys for the run (mission, seed,
-speed factor, versions, source log), plus the mission and airframe TOML as info-multiple messages. Parameters: the
-ones the logged airframe determines (:func:`sitl_peg.autopilot.params.airframe_seeds`, e.g. ``MPC_XY_VEL_MAX``),
-with the values the built-in autopilot starts with; the log holds no other parameter values.
+speed factor, versions, source log), plus the mission and airframe TOML as info-multiple messages. Parameters:
+``MAV_TYPE`` (2, quadrotor, as the autopilot's heartbeat says) and the ones the logged airframe determines
+(:func:`sitl_peg.autopilot.params.airframe_seeds`, e.g. ``MPC_XY_VEL_MAX``) with the values the built-in
+autopilot starts with; the log holds no other parameter values.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
+from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_peg.airframe import AirframeError, parse_airframe
 from sitl_peg.autopilot.params import ParamTable, ParamType, airframe_seeds
@@ -525,6 +527,7 @@ def write_vehicle_ulog(
     airframe = log.scan.attachments.get(f"airframes/{vehicle}.toml")
     if airframe is not None:
         w.info_multiple("sitl_peg_airframe_toml", airframe.decode("utf-8", "replace"))
+    w.parameter("MAV_TYPE", mavlink.MAV_TYPE_QUADROTOR)  # what the built-in autopilot's heartbeat reports
     for name, value in airframe_parameters(log, vehicle):
         w.parameter(name, value)
     ids = {name: w.add_logged(name) for name in formats}
