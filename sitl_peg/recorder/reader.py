@@ -267,21 +267,28 @@ class FlightLog:
     def t_s(self, log_time_ns: int) -> float:
         return (log_time_ns - self.wall_epoch_ns) * 1e-9
 
-    def records(self, topic: str) -> list[tuple[RawMessage, Any]]:
-        """Decoded messages of ``topic`` with their raw records (log time, sequence), in time order; damaged
-        ones are skipped and counted in :attr:`undecodable`."""
-        cached = self._records.get(topic)
-        if cached is not None:
-            return cached
-        out = []
+    def iter_records(self, topic: str) -> Iterator[tuple[RawMessage, Any]]:
+        """Decoded messages of ``topic`` with their raw records (log time, sequence), in time order, decoded as
+        they are taken and not kept; damaged ones are skipped, and a full pass sets their count in
+        :attr:`undecodable`."""
+        bad = 0
         for m in self._by_topic.get(topic, []):
             ch = self.scan.channels[m.channel_id]
             try:
-                out.append((m, self._decoders.decode(ch.schema_id, m.data)))
+                msg = self._decoders.decode(ch.schema_id, m.data)
             except LogReadError:
-                self.undecodable[topic] = self.undecodable.get(topic, 0) + 1
-        self._records[topic] = out
-        return out
+                bad += 1
+                continue
+            yield m, msg
+        if bad:
+            self.undecodable[topic] = bad
+
+    def records(self, topic: str) -> list[tuple[RawMessage, Any]]:
+        """:meth:`iter_records` as a list, kept for the next call."""
+        cached = self._records.get(topic)
+        if cached is None:
+            cached = self._records[topic] = list(self.iter_records(topic))
+        return cached
 
     def messages(self, topic: str) -> list[tuple[float, Any]]:
         """Decoded messages of ``topic`` as ``(t_s, message)`` in time order (see :meth:`records`)."""

@@ -13,9 +13,9 @@ from sitl_peg.recorder.export.px4 import ULogFile, write_ulogs
 from sitl_peg.recorder.export.tables import (
     ExportError,
     TableInfo,
+    iter_tables,
     read_table,
     read_tables,
-    read_tables_with_info,
     select_topics,
     write_tables,
 )
@@ -56,10 +56,8 @@ def open_log(path: str | Path) -> FlightLog:
 
 
 def damage_note(fl: FlightLog) -> str | None:
-    """One sentence on what a damaged log lost and what is left, or None for an intact log. Decodes every
-    topic first, so undecodable messages are counted too."""
-    for topic in fl.topics():
-        fl.records(topic)
+    """One sentence on what a damaged log lost and what is left, or None for an intact log; messages found
+    undecodable so far (:attr:`FlightLog.undecodable`) count as lost."""
     s = fl.scan
     undecodable = sum(fl.undecodable.values())
     if s.intact and not undecodable:
@@ -100,19 +98,19 @@ def export_log(
     if fmt not in FORMATS:
         raise ExportError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     fl = open_log(path)
-    note = damage_note(fl)
     out_p = None if out is None else Path(out)
     if fmt == "ulog":
+        note = damage_note(fl)  # before any message is decoded: what the file lost
         notes = [f"exported from {fl.path.name}: {note}"] if note else []
         ulogs = write_ulogs(fl, out_p, vehicle=vehicle, topics=topics, notes=notes)
-        return ExportResult([u.path for u in ulogs], [], ulogs, len(fl.scan.messages), note)
+        return ExportResult([u.path for u in ulogs], [], ulogs, len(fl.scan.messages), damage_note(fl))
     select_topics(fl, vehicle, topics)  # bad selections fail before any file is written
-    tables, info = read_tables_with_info(fl, vehicle=vehicle, topics=topics)
-    if not tables:
-        raise ExportError(f"{fl.path}: no message of the selected topics could be decoded")
     folder = out_p if out_p is not None else fl.path.with_name(f"{fl.path.stem}_{fmt}")
-    files = write_tables(tables, info, folder, fmt)
-    return ExportResult(files, info, [], len(fl.scan.messages), note)
+    try:
+        files, info = write_tables(iter_tables(fl, vehicle=vehicle, topics=topics), folder, fmt)
+    except ExportError as e:
+        raise ExportError(f"{fl.path}: {e}") from None
+    return ExportResult(files, info, [], len(fl.scan.messages), damage_note(fl))
 
 
 __all__ = [
@@ -121,6 +119,7 @@ __all__ = [
     "ExportResult",
     "damage_note",
     "export_log",
+    "iter_tables",
     "open_log",
     "read_table",
     "read_tables",

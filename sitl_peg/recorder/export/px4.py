@@ -241,7 +241,7 @@ def _local_position(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
     h = ctx.home
     ref = (0, h.latitude_deg, h.longitude_deg) if h else (0, _NAN, _NAN)
     ref_alt = h.altitude_amsl_m if h else _NAN
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         t = ctx.us(raw.log_time_ns)
         yield _Row(
             t,
@@ -270,13 +270,13 @@ def _local_position(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
 
 
 def _attitude(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         t = ctx.us(raw.log_time_ns)
         yield _Row(t, topic, (t, t, _q_wxyz(m.pose)))
 
 
 def _angular_velocity(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         t = ctx.us(raw.log_time_ns)
         yield _Row(t, topic, (t, t, (m.roll_rate_radps, m.pitch_rate_radps, m.yaw_rate_radps)))
 
@@ -284,7 +284,7 @@ def _angular_velocity(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
 def _global_position(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
     if ctx.home is None:
         return
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         t = ctx.us(raw.log_time_ns)
         lat, lon, alt = ned_to_global(ctx.home, m.north_m, m.east_m, m.down_m)
         yield _Row(t, topic, (t, t, lat, lon, alt, True, True))
@@ -293,7 +293,7 @@ def _global_position(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
 def _gps_position(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
     if ctx.home is None:
         return
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         t = ctx.us(raw.log_time_ns)
         lat, lon, alt = ned_to_global(ctx.home, m.north_m, m.east_m, m.down_m)
         yield _Row(
@@ -317,7 +317,7 @@ def _gps_position(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
 
 
 def _trajectory_setpoint(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         t = ctx.us(raw.log_time_ns)
         yield _Row(
             t,
@@ -335,7 +335,7 @@ def _trajectory_setpoint(ctx: _Context, topic: str, source: str) -> Iterator[_Ro
 
 
 def _local_position_setpoint(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         t = ctx.us(raw.log_time_ns)
         yield _Row(
             t,
@@ -358,7 +358,7 @@ def _local_position_setpoint(ctx: _Context, topic: str, source: str) -> Iterator
 
 
 def _attitude_setpoint(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         q = (m.q_w, m.q_x, m.q_y, m.q_z)
         if not all(math.isfinite(c) for c in q):
             continue
@@ -370,7 +370,7 @@ def _vehicle_status(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
     armed_time = takeoff_time = nav_time = 0
     last_mode: str | None = None
     was_armed = was_in_air = False
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         t = ctx.us(raw.log_time_ns)
         if m.armed and not was_armed:
             armed_time = t
@@ -396,28 +396,27 @@ def _vehicle_status(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
 
 
 def _land_detected(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
-    for raw, m in ctx.log.records(source):
+    for raw, m in ctx.log.iter_records(source):
         t = ctx.us(raw.log_time_ns)
         yield _Row(t, topic, (t, not m.in_air))
 
 
 def _numeric(ctx: _Context, topic: str, source: str) -> Iterator[_Row]:
-    records = ctx.log.records(source)
-    if not records:
-        return
-    names = [f.name for f in _numeric_fields(records[0][1].DESCRIPTOR)]
-    for raw, m in records:
+    names: list[str] = []
+    for raw, m in ctx.log.iter_records(source):
+        if not names:
+            names = [f.name for f in _numeric_fields(m.DESCRIPTOR)]
         t = ctx.us(raw.log_time_ns)
         yield _Row(t, topic, (t, *(getattr(m, n) for n in names)))
 
 
 def _numeric_format(log: FlightLog, source: str) -> tuple[ULogField, ...]:
-    records = log.records(source)
-    if not records:
+    first = next(log.iter_records(source), None)
+    if first is None:
         return ()
     return (
         ULogField("uint64_t", "timestamp"),
-        *(ULogField(_CUSTOM_TYPES[f.type], f.name) for f in _numeric_fields(records[0][1].DESCRIPTOR)),
+        *(ULogField(_CUSTOM_TYPES[f.type], f.name) for f in _numeric_fields(first[1].DESCRIPTOR)),
     )
 
 
@@ -450,7 +449,7 @@ PX4_TOPICS: tuple[_Px4Topic, ...] = (
 
 def _events(ctx: _Context, vehicles: Iterable[str]) -> Iterator[_Row]:
     others = set(vehicles) - {ctx.vehicle}
-    for raw, m in ctx.log.records("/events"):
+    for raw, m in ctx.log.iter_records("/events"):
         if m.name in others:
             continue
         text = m.message if m.name == ctx.vehicle or not m.name else f"[{m.name}] {m.message}"

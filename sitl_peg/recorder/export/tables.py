@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import fnmatch
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from operator import attrgetter
 from pathlib import Path
 from typing import Any
 
@@ -77,8 +78,10 @@ def _time_ns(v: Any) -> int:
 class _Plan:
     """How one message type becomes one table's columns: scalar leaves and the repeated fields below it."""
 
-    columns: list[tuple[str, tuple[str, ...], Callable[[Any], Any] | None]] = field(default_factory=list)
-    children: list[tuple[str, tuple[str, ...], FieldDescriptor, str | None]] = field(default_factory=list)
+    # (column name, getter of the value from the table's message, converter or None)
+    columns: list[tuple[str, Callable[[Any], Any], Callable[[Any], Any] | None]] = field(default_factory=list)
+    # (field path, getter of the repeated container, field, unit)
+    children: list[tuple[str, Callable[[Any], Any], FieldDescriptor, str | None]] = field(default_factory=list)
 
 
 def _compile(desc: Descriptor, leaf_unit: str | None = None) -> _Plan:
@@ -89,23 +92,17 @@ def _compile(desc: Descriptor, leaf_unit: str | None = None) -> _Plan:
             unit = FOXGLOVE_UNITS.get((d.full_name, f.name))
             p = (*path, f.name)
             if _is_repeated(f):
-                plan.children.append((".".join(p), p, f, unit))
+                plan.children.append((".".join(p), attrgetter(".".join(p)), f, unit))
             elif f.type == FieldDescriptor.TYPE_MESSAGE and f.message_type.full_name in _TIME_TYPES:
-                plan.columns.append((f"{prefix}{f.name}_ns", p, _time_ns))
+                plan.columns.append((f"{prefix}{f.name}_ns", attrgetter(".".join(p)), _time_ns))
             elif f.type == FieldDescriptor.TYPE_MESSAGE:
                 walk(f.message_type, f"{prefix}{f.name}_{unit}_" if unit else f"{prefix}{f.name}_", p)
             else:
                 name = f"{prefix}{f.name}" + (f"_{unit}" if unit else "") + (f"_{leaf_unit}" if leaf_unit else "")
-                plan.columns.append((name, p, _scalar_converter(f)))
+                plan.columns.append((name, attrgetter(".".join(p)), _scalar_converter(f)))
 
     walk(desc, "", ())
     return plan
-
-
-def _get(msg: Any, path: tuple[str, ...]) -> Any:
-    for name in path:
-        msg = getattr(msg, name)
-    return msg
 
 
 class _TableBuilder:
@@ -122,19 +119,23 @@ class _TableBuilder:
                 unique, n = f"{name}_{n}", n + 1
             names.append(unique)
         self.data: dict[str, list[Any]] = {n: [] for n in names}
-        self.rows = 0
+        lists = list(self.data.values())
+        self._keys = lists[: len(key_columns)]
+        self._values = (
+            [(get, conv, col) for (_, get, conv), col in zip(plan.columns, lists[len(key_columns) :], strict=True)]
+            if plan
+            else []
+        )
+        self._scalar = None if plan else lists[-1]
 
     def add(self, keys: Sequence[Any], value: Any) -> None:
-        cols = iter(self.data.values())
-        for k in keys:
-            next(cols).append(k)
-        if self.plan is None:
-            next(cols).append(value)
-        else:
-            for (_, path, conv), col in zip(self.plan.columns, cols, strict=False):
-                v = _get(value, path)
-                col.append(conv(v) if conv else v)
-        self.rows += 1
+        for k, col in zip(keys, self._keys, strict=True):
+            col.append(k)
+        if self._scalar is not None:
+            self._scalar.append(value)
+        for get, conv, col in self._values:
+            v = get(value)
+            col.append(conv(v) if conv else v)
 
     def frame(self) -> pd.DataFrame:
         return pd.DataFrame(self.data)
@@ -146,7 +147,6 @@ class _TopicTables:
     def __init__(self, topic: str, desc: Descriptor) -> None:
         self.topic = topic
         self.tables: dict[str, _TableBuilder] = {}
-        self._plans: dict[str, tuple[_Plan, tuple[str, ...]]] = {}
         self._top = _compile(desc)
         self.tables[topic] = _TableBuilder(TOPIC_KEY_COLUMNS, self._top)
 
@@ -157,12 +157,12 @@ class _TopicTables:
     def _children(
         self, name: str, plan: _Plan, keys: tuple[Any, ...], index_cols: tuple[str, ...], msg: Any
     ) -> None:
-        for child, path, f, unit in plan.children:
-            items = _get(msg, path)
+        for child, get, f, unit in plan.children:
+            items = get(msg)
             if not items:
                 continue
             cname = f"{name}.{child}"
-            ccols = (*index_cols, f"{path[-1]}_index")
+            ccols = (*index_cols, f"{f.name}_index")
             builder = self.tables.get(cname)
             if builder is None:
                 key_cols = ("t_s", "log_time_ns", "message_index", *ccols)
@@ -223,22 +223,20 @@ def _open(log: str | Path | FlightLog) -> FlightLog:
 
 
 def _topic_tables(log: FlightLog, topic: str) -> _TopicTables | None:
-    records = log.records(topic)
-    if not records:
-        return None
-    tt = _TopicTables(topic, records[0][1].DESCRIPTOR)
-    for i, (raw, msg) in enumerate(records):
+    tt = None
+    for i, (raw, msg) in enumerate(log.iter_records(topic)):
+        if tt is None:
+            tt = _TopicTables(topic, msg.DESCRIPTOR)
         tt.add(log.t_s(raw.log_time_ns), raw.log_time_ns, raw.sequence, i, msg)
     return tt
 
 
-def read_tables_with_info(
+def iter_tables(
     log: str | Path | FlightLog, *, vehicle: str | None = None, topics: str | None = None
-) -> tuple[dict[str, pd.DataFrame], list[TableInfo]]:
-    """:func:`read_tables` plus one :class:`TableInfo` per table (what ``log export`` writes as its index)."""
+) -> Iterator[tuple[TableInfo, pd.DataFrame]]:
+    """The tables of :func:`read_tables` one topic at a time (what ``log export`` writes, without holding the
+    whole log as DataFrames)."""
     fl = _open(log)
-    out: dict[str, pd.DataFrame] = {}
-    info: list[TableInfo] = []
     for topic in select_topics(fl, vehicle, topics):
         tt = _topic_tables(fl, topic)
         if tt is None:
@@ -246,9 +244,7 @@ def read_tables_with_info(
         schema = fl.schema_name(topic)
         for name, builder in tt.tables.items():
             df = builder.frame()
-            out[name] = df
-            info.append(TableInfo(name, topic, schema, len(df), len(df.columns)))
-    return out, info
+            yield TableInfo(name, topic, schema, len(df), len(df.columns)), df
 
 
 def read_tables(
@@ -257,7 +253,7 @@ def read_tables(
     """Every table of the log (see the module docstring for names and columns): ``{table name: DataFrame}``,
     topic tables under their topic (``"/evader/state"``), repeated fields under ``"<topic>.<field path>"``.
     ``vehicle`` and ``topics`` select as :func:`select_topics` does. A damaged log gives what can be read."""
-    return read_tables_with_info(log, vehicle=vehicle, topics=topics)[0]
+    return {info.table: df for info, df in iter_tables(log, vehicle=vehicle, topics=topics)}
 
 
 def read_table(log: str | Path | FlightLog, table: str) -> pd.DataFrame:
@@ -283,18 +279,20 @@ def table_file(table: str, suffix: str) -> Path:
 
 
 def write_tables(
-    tables: dict[str, pd.DataFrame], info: Sequence[TableInfo], out_dir: Path, fmt: str
-) -> list[Path]:
+    tables: Iterable[tuple[TableInfo, pd.DataFrame]], out_dir: Path, fmt: str
+) -> tuple[list[Path], list[TableInfo]]:
     """Write each table as ``fmt`` (``csv`` or ``parquet``) under ``out_dir`` (see :func:`table_file`) and an
-    ``index.csv`` (table, topic, schema, file, rows, columns); returns the files written, the index last."""
+    ``index.csv`` (table, topic, schema, file, rows, columns); returns the files written (the index last) and
+    the tables."""
     if fmt not in ("csv", "parquet"):
         raise ExportError(f"table format must be csv or parquet, got {fmt!r}")
     if out_dir.exists() and not out_dir.is_dir():
         raise ExportError(f"{out_dir}: exists and is not a directory (--out for {fmt} is a folder)")
     written: list[Path] = []
+    infos: list[TableInfo] = []
     used: set[Path] = set()
     rows = []
-    for ti in info:
+    for ti, df in tables:
         rel = table_file(ti.table, f".{fmt}")
         n = 2
         while rel in used:  # two tables whose names differ only in replaced characters
@@ -303,14 +301,16 @@ def write_tables(
         used.add(rel)
         path = out_dir / rel
         path.parent.mkdir(parents=True, exist_ok=True)
-        df = tables[ti.table]
         if fmt == "csv":
             df.to_csv(path, index=False)
         else:
             df.to_parquet(path, index=False)
         written.append(path)
+        infos.append(ti)
         rows.append((ti.table, ti.topic, ti.schema, rel.as_posix(), ti.rows, ti.columns))
+    if not infos:
+        raise ExportError("no message of the selected topics could be decoded")
     index = out_dir / "index.csv"
     pd.DataFrame(rows, columns=["table", "topic", "schema", "file", "rows", "columns"]).to_csv(index, index=False)
     written.append(index)
-    return written
+    return written, infos
