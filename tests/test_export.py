@@ -451,6 +451,9 @@ def test_ulog_export_writes_one_file_per_vehicle(
     }
     code, _, err = _cli([*args, "--topics", "nope*"], capsys)
     assert code == 2 and "matches no uORB topic" in err
+    code, _, err = _cli([*args, "--topics", "vehicle_gps_position"], capsys)
+    assert code == 2 and "no data for pursuer_1's ULog in the uORB topics 'vehicle_gps_position'" in err
+    assert "need a [home]" in err
 
 
 # ---------------------------------------------------------------------------------------------------- bad input

@@ -168,8 +168,10 @@ def test_what_the_format_cannot_hold_is_refused() -> None:
         ULogField("char", "name")
     w.add_format("a", [ULogField("uint64_t", "timestamp"), ULogField("uint8_t", "n")])
     w.add_format("no_ts", [ULogField("float", "x")])
-    with pytest.raises(ULogError, match="no 'uint64_t timestamp'"):
-        w.add_logged("no_ts")
+    w.add_format("ts_second", [ULogField("float", "x"), ULogField("uint64_t", "timestamp")])
+    for name in ("no_ts", "ts_second"):
+        with pytest.raises(ULogError, match="does not start with a 'uint64_t timestamp'"):
+            w.add_logged(name)
     with pytest.raises(ULogError, match="already defined"):
         w.add_format("a", [ULogField("uint64_t", "timestamp")])
     a = w.add_logged("a")

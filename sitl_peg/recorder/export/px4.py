@@ -92,6 +92,7 @@ GPS_FIX_3D = 3
 # foxglove.Log level -> ULog logging level
 LOG_LEVEL: dict[int, int] = {0: INFO, 1: DEBUG, 2: INFO, 3: WARNING, 4: ERR, 5: EMERG}
 
+MAX_LOGGING_TEXT_BYTES = 60_000  # a logging message's text, well inside the uint16 message size
 _NAN = math.nan
 _NAN3 = (_NAN, _NAN, _NAN)
 
@@ -453,6 +454,8 @@ def _events(ctx: _Context, vehicles: Iterable[str]) -> Iterator[_Row]:
         if m.name in others:
             continue
         text = m.message if m.name == ctx.vehicle or not m.name else f"[{m.name}] {m.message}"
+        if len(text.encode()) > MAX_LOGGING_TEXT_BYTES:
+            text = text.encode()[:MAX_LOGGING_TEXT_BYTES].decode("utf-8", "ignore") + " [cut]"
         yield _Row(ctx.us(raw.log_time_ns), "", (LOG_LEVEL.get(m.level, INFO), text))
 
 
@@ -511,6 +514,12 @@ def write_vehicle_ulog(
         if got:
             formats[spec.name] = spec.fields if spec.fields is not None else _numeric_format(log, source)
             rows.extend(got)
+    if not formats:
+        raise ExportError(
+            f"{log.path}: no data for {vehicle}'s ULog"
+            + (f" in the uORB topics {topics!r}" if globs else "")
+            + ("" if ctx.home else " (global positions need a [home] in the logged mission)")
+        )
     rows.extend(_events(ctx, log.vehicles()))
     order = {name: i for i, name in enumerate(formats)}
     rows.sort(key=lambda r: (r.timestamp_us, order.get(r.topic, -1)))  # stable: a topic keeps its order

@@ -137,9 +137,8 @@ class _Format:
         self.name = name
         self.fields = tuple(fields)
         self.struct = struct.Struct("<" + "".join(f.struct_code for f in self.fields))
-        self.timestamp_index = next(
-            (i for i, f in enumerate(self.fields) if f.name == "timestamp" and not f.length), None
-        )
+        first = self.fields[0]
+        self.logable = (first.type, first.name, first.length) == ("uint64_t", "timestamp", 0)
 
 
 class ULogWriter:
@@ -162,7 +161,8 @@ class ULogWriter:
 
     # ---------------------------------------------------------------- definitions section
     def add_format(self, name: str, fields: Sequence[ULogField]) -> None:
-        """``F``: the layout of message ``name``. A logged message needs a ``uint64_t timestamp`` field [µs]."""
+        """``F``: the layout of message ``name``. A logged message needs ``uint64_t timestamp`` [µs] as its first
+        field (the spec only asks for the field; PX4 puts it first and PlotJuggler reads it from there)."""
         if not self._definitions:
             raise ULogError(f"format {name!r}: formats belong to the definitions section, which has ended")
         if not _NAME_RE.match(name):
@@ -209,8 +209,8 @@ class ULogWriter:
         fmt = self._formats.get(name)
         if fmt is None:
             raise ULogError(f"add_logged {name!r}: no such format")
-        if fmt.timestamp_index is None or fmt.fields[fmt.timestamp_index].type != "uint64_t":
-            raise ULogError(f"format {name!r} is logged but has no 'uint64_t timestamp' field")
+        if not fmt.logable:
+            raise ULogError(f"format {name!r} is logged but does not start with a 'uint64_t timestamp' field")
         if not 0 <= multi_id <= 255:
             raise ULogError(f"multi_id must be 0..255, got {multi_id}")
         if self._next_msg_id > INT_RANGES["uint16_t"][1]:
@@ -244,7 +244,7 @@ class ULogWriter:
                 flat.extend(items)
             else:
                 flat.append(v)
-        ts = values[fmt.timestamp_index]  # type: ignore[index]
+        ts = values[0]
         last = self._last_timestamp.get(msg_id)
         if last is not None and ts < last:  # type: ignore[operator]
             raise ULogError(f"{fmt.name}: timestamp {ts} us is before the previous sample's {last} us")
