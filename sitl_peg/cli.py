@@ -4,6 +4,7 @@
     sitl-peg run missions/one_vs_one.toml [--speed-factor K] [--seed S] [--log-dir logs/] [--connect URL ...]
     sitl-peg replay logs/FILE.mcap [--save out.rrd]
     sitl-peg log check|summary FILE
+    sitl-peg log export FILE --format csv|parquet|ulog [--out DIR_OR_FILE] [--vehicle NAME] [--topics GLOB]
     sitl-peg bench vehicle|guidance|match|log [--json]
 
 Subcommand modules are imported lazily so ``sitl-peg vehicle`` starts fast and does not pull in

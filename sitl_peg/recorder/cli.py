@@ -49,7 +49,12 @@ def main(argv: list[str]) -> int:
         help="tables for pandas (csv, parquet: one per topic, with an index) or one ULog per vehicle (ulog)",
     )
     p_exp.add_argument("file")
-    p_exp.add_argument("--format", required=True, choices=["csv", "parquet", "ulog"])
+    p_exp.add_argument(
+        "--format",
+        required=True,
+        choices=["csv", "parquet", "ulog"],
+        help="csv/parquet: a folder with one table per topic and index.csv; ulog: one .ulg per vehicle",
+    )
     p_exp.add_argument(
         "--out",
         metavar="DIR_OR_FILE",
