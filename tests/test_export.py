@@ -519,8 +519,9 @@ def _empty_sitl_peg_mcap(path: Path) -> Path:
             "not a sitl-peg flight log: no sitl_peg.* channels and profile 'ros2' (1 channels: /sensor/temp)",
         ),
         (_empty_sitl_peg_mcap, "the log holds no messages to export"),
+        (lambda p: _written(p, b"\x89MCAP0\r\n\x01\x00"), "no messages to export (damaged log: unreadable from byte 8"),
     ],
-    ids=["text", "empty", "missing", "foreign", "no-messages"],
+    ids=["text", "empty", "missing", "foreign", "no-messages", "cut-in-header"],
 )
 @pytest.mark.parametrize("fmt", ["csv", "ulog"])
 def test_bad_input_is_a_clear_message_and_exit_2(

@@ -41,6 +41,9 @@ def open_log(path: str | Path) -> FlightLog:
     for a file that is not MCAP at all) for a log with no sitl-peg channels or no messages."""
     fl = FlightLog(path)
     s = fl.scan
+    if not s.messages:
+        lost = f" ({damage_note(fl)})" if not s.intact else ""
+        raise ExportError(f"{fl.path}: the log holds no messages to export{lost}")
     ours = s.profile == PROFILE or any(sch.name.startswith("sitl_peg.") for sch in s.schemas.values())
     if not ours:
         topics = sorted({c.topic for c in s.channels.values()})
@@ -49,9 +52,6 @@ def open_log(path: str | Path) -> FlightLog:
             f"{fl.path}: not a sitl-peg flight log: no sitl_peg.* channels and profile {s.profile!r} "
             f"({len(topics)} channels{': ' + shown if topics else ''})"
         )
-    if not s.messages:
-        lost = f" ({damage_note(fl)})" if not s.intact else ""
-        raise ExportError(f"{fl.path}: the log holds no messages to export{lost}")
     return fl
 
 
@@ -77,10 +77,10 @@ def damage_note(fl: FlightLog) -> str | None:
     if undecodable:
         parts.append(f"{undecodable} undecodable message(s) skipped")
     kept = len(s.messages) - undecodable
-    span = ""
-    if s.messages:
-        span = f", sim time {fl.t_s(s.messages[0].log_time_ns):.3f} .. {fl.t_s(s.messages[-1].log_time_ns):.3f} s"
-    return f"damaged log: {'; '.join(parts)}; exported the {kept} messages that could be read{span}"
+    if kept <= 0:
+        return f"damaged log: {'; '.join(parts)}; no message could be read"
+    span = f"sim time {fl.t_s(s.messages[0].log_time_ns):.3f} .. {fl.t_s(s.messages[-1].log_time_ns):.3f} s"
+    return f"damaged log: {'; '.join(parts)}; exported the {kept} messages that could be read, {span}"
 
 
 def export_log(
