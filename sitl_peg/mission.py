@@ -45,16 +45,19 @@ import math
 import re
 import tomllib
 from dataclasses import dataclass, field
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import Any
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.game.match import Referee
-from sitl_peg.game.scoring import ScoringRules, ScoringRulesError
+from sitl_peg.game.scoring import ScoringRules
 from sitl_peg.game.volume import EngagementVolume
+from sitl_peg import settings as S
+from sitl_peg.settings import Settings, SettingsError, setting
 from sitl_peg.vocabulary import Role
 
 FloatArray = NDArray[np.float64]
@@ -80,12 +83,12 @@ class MissionError(ValueError):
 
 # ----- the mission ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class Home:
+class Home(Settings):
     """Geodetic origin of the local NED frame (the vehicles' home)."""
 
-    lat_deg: float
-    lon_deg: float
-    alt_m_amsl: float
+    lat_deg: float = setting(unit="deg", lo=-90.0, hi=90.0, doc="latitude")
+    lon_deg: float = setting(unit="deg", lo=-180.0, hi=180.0, doc="longitude")
+    alt_m_amsl: float = setting(unit="m", lo=-500.0, hi=9000.0, doc="altitude above mean sea level")
 
 
 # The offboard setpoint types the orchestrator can stream (MAVSDK offboard.set_position_velocity_acceleration_ned,
@@ -94,31 +97,40 @@ SETPOINT_MODES: tuple[str, ...] = ("position_velocity_acceleration", "accelerati
 
 
 @dataclass(frozen=True)
-class Rates:
-    control_hz: float = 10.0  # replanning rate of every guidance agent
-    setpoint_hz: float = 50.0  # offboard setpoint stream
-    telemetry_hz: float = 50.0  # position/velocity and attitude telemetry requested from each autopilot
-    setpoint_mode: str = SETPOINT_MODES[0]  # which offboard setpoint type the guidance is flown with
-    #: sim seconds from a decision's observation until its plan may take effect (a target onboard computer);
-    #: None ("measured" in the file): the solve time measured on this machine
-    compute_latency_s: float | None = None
+class Rates(Settings):
+    """Sim-time rates of a run."""
+
+    control_hz: float = setting(10.0, unit="Hz", lo=0.0, lo_open=True, hi=1000.0, doc="replanning rate of every guidance agent")
+    setpoint_hz: float = setting(50.0, unit="Hz", lo=0.0, lo_open=True, hi=1000.0, doc="offboard setpoint stream")
+    telemetry_hz: float = setting(50.0, unit="Hz", lo=0.0, lo_open=True, hi=1000.0,
+                                  doc="position/velocity and attitude telemetry requested from each autopilot")  # fmt: skip
+    setpoint_mode: str = setting(SETPOINT_MODES[0], choices=SETPOINT_MODES, doc="the offboard setpoint type flown")
+    compute_latency_s: float | None = setting(None, unit="s", lo=0.0, hi=10.0,
+        doc='sim time from a decision\'s observation until its plan may take effect (a target onboard computer); '
+            '"measured" (absent): the solve time measured on this machine')  # fmt: skip
+
+    def check(self, label: Callable[[str], str]) -> None:
+        if self.setpoint_hz < self.control_hz:
+            raise SettingsError(label("setpoint_hz"), f"{self.setpoint_hz} Hz must be >= control_hz ({self.control_hz} Hz)")
 
 
 @dataclass(frozen=True)
-class Limits:
-    game_time_limit_s: float | None = None
-    match_time_limit_s: float | None = None
-    takeoff_timeout_s: float = 30.0
-    reposition_timeout_s: float = 30.0
+class Limits(Settings):
+    """Set-up time limits (sim seconds); the game and match limits are the scoring rules'."""
+
+    takeoff_timeout_s: float = setting(30.0, unit="s", lo=0.0, lo_open=True, doc="takeoff must reach its altitude within this")
+    reposition_timeout_s: float = setting(30.0, unit="s", lo=0.0, lo_open=True, doc="vehicles must reach their starts within this")
 
 
 @dataclass(frozen=True)
-class InitialConditions:
-    margin_m: float = 1.0
-    min_separation_m: float = 1.0
-    min_pursuer_evader_distance_m: float = 0.0
-    resample: str = "per_set"  # "per_set" | "per_game"
-    max_attempts: int = 10000
+class InitialConditions(Settings):
+    """Random start positions: uniform in the volume shrunk by ``margin_m``, by rejection sampling."""
+
+    margin_m: float = setting(1.0, unit="m", lo=0.0, doc="distance of every start from the walls")
+    min_separation_m: float = setting(1.0, unit="m", lo=0.0, doc="between any two vehicles")
+    min_pursuer_evader_distance_m: float = setting(0.0, unit="m", lo=0.0, doc="between every pursuer and the evader")
+    resample: str = setting("per_set", choices=("per_set", "per_game"), doc="new starts every set, or every game")
+    max_attempts: int = setting(10000, lo=1, doc="rejection-sampling attempts before the mission is refused")
 
 
 class FrozenParams(Mapping[str, Any]):
@@ -215,44 +227,21 @@ class Mission:
 
     def to_dict(self) -> dict[str, Any]:
         """The mission as a TOML-shaped dict with every default written out (absent = no limit)."""
-        rules = self.scoring
+        rates = S.write(self.rates)
+        rates["compute_latency_s"] = "measured" if self.rates.compute_latency_s is None else self.rates.compute_latency_s
+        rules = S.write(self.scoring)  # {"scoring": ..., "limits": ..., "breach": ...}
         d: dict[str, Any] = {
             "mission": {"name": self.name, "description": self.description, "seed": self.seed},
-            "home": {
-                "lat_deg": self.home.lat_deg,
-                "lon_deg": self.home.lon_deg,
-                "alt_m_amsl": self.home.alt_m_amsl,
-            },
+            "home": S.write(self.home),
             "volume": {
                 "min_ned_m": [float(x) for x in self.volume.min_ned_m],
                 "max_ned_m": [float(x) for x in self.volume.max_ned_m],
             },
-            "scoring": {k: getattr(rules, k) for k in _SCORING_KEYS},
-            "rates": {
-                "control_hz": self.rates.control_hz,
-                "setpoint_hz": self.rates.setpoint_hz,
-                "telemetry_hz": self.rates.telemetry_hz,
-                "setpoint_mode": self.rates.setpoint_mode,
-                "compute_latency_s": "measured" if self.rates.compute_latency_s is None else self.rates.compute_latency_s,
-            },
-            "limits": {
-                k: v
-                for k, v in (
-                    ("game_time_limit_s", self.limits.game_time_limit_s),
-                    ("match_time_limit_s", self.limits.match_time_limit_s),
-                    ("takeoff_timeout_s", self.limits.takeoff_timeout_s),
-                    ("reposition_timeout_s", self.limits.reposition_timeout_s),
-                )
-                if v is not None
-            },
-            "initial_conditions": {
-                "margin_m": self.initial_conditions.margin_m,
-                "min_separation_m": self.initial_conditions.min_separation_m,
-                "min_pursuer_evader_distance_m": self.initial_conditions.min_pursuer_evader_distance_m,
-                "resample": self.initial_conditions.resample,
-                "max_attempts": self.initial_conditions.max_attempts,
-            },
-            "breach": {toml_key: getattr(rules, attr) for toml_key, attr in _BREACH_KEYS.items()},
+            "scoring": rules["scoring"],
+            "rates": rates,
+            "limits": {**rules.get("limits", {}), **S.write(self.limits)},
+            "initial_conditions": S.write(self.initial_conditions),
+            "breach": rules["breach"],
             "vehicles": [
                 {
                     "name": v.name,
@@ -263,8 +252,6 @@ class Mission:
                 for v in self.vehicles
             ],
         }
-        for table in ("scoring", "breach"):
-            d[table] = {k: (v.value if hasattr(v, "value") else v) for k, v in d[table].items()}
         return d
 
     def to_toml(self) -> str:
@@ -284,29 +271,9 @@ class Mission:
         return parse_mission(d, source=f"{self.source} (overridden: {', '.join(changes)})", base_dir=self.base_dir)
 
 
-_SCORING_KEYS = (
-    "time_point_period_s",
-    "capture_radius_m",
-    "time_points_per_game",
-    "set_win_lead",
-    "set_win_games",
-    "sets_per_match",
-    "sets_to_win_match",
-    "after_match_decided",
-)
-_BREACH_KEYS = {  # TOML key in [breach] -> ScoringRules attribute
-    "rule": "breach_rule",
-    "penalty_time_points": "breach_penalty_time_points",
-    "applies_to": "breach_applies_to",
-    "tolerance_m": "breach_tolerance_m",
-    "rearm_margin_m": "breach_rearm_margin_m",
-}
-_RULES_FIELD_TO_PATH = {
-    **{k: f"scoring.{k}" for k in _SCORING_KEYS},
-    **{attr: f"breach.{k}" for k, attr in _BREACH_KEYS.items()},
-    "game_time_limit_s": "limits.game_time_limit_s",
-    "match_time_limit_s": "limits.match_time_limit_s",
-}
+#: keys a mission file must give although the scoring rules have (the thesis's) defaults
+_REQUIRED_SCORING = ("scoring.time_point_period_s", "scoring.capture_radius_m", "scoring.time_points_per_game")
+_SETTINGS_TABLES = ("home", "scoring", "rates", "limits", "initial_conditions", "breach")
 
 
 def _thaw(value: Any) -> Any:
@@ -347,23 +314,6 @@ class _Table:
                 raise self.fail(key, "is missing")
             return default
         return self.data[key]
-
-    def number(
-        self, key: str, default: Any = _REQUIRED, *, lo: float | None = None, hi: float | None = None,
-        lo_open: bool = False,
-    ) -> Any:
-        v = self.raw(key, default)
-        if v is None or (v is default and key not in self.data):
-            return v
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self.fail(key, f"must be a number, got {v!r}")
-        if not math.isfinite(v):
-            raise self.fail(key, f"must be finite, got {v!r}")
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise self.fail(key, f"must be {'>' if lo_open else '>='} {lo}, got {v!r}")
-        if hi is not None and v > hi:
-            raise self.fail(key, f"must be <= {hi}, got {v!r}")
-        return float(v)
 
     def integer(self, key: str, default: Any = _REQUIRED, *, lo: int | None = None) -> Any:
         v = self.raw(key, default)
@@ -442,14 +392,9 @@ def parse_mission(
     seed = m.integer("seed", lo=0)
     m.done()
 
-    h = top.table("home")
-    home = Home(
-        lat_deg=h.number("lat_deg", lo=-90.0, hi=90.0),
-        lon_deg=h.number("lon_deg", lo=-180.0, hi=180.0),
-        alt_m_amsl=h.number("alt_m_amsl", lo=-500.0, hi=9000.0),
-    )
-    h.done()
-
+    if "home" not in data:
+        raise MissionError(source, "home", "is missing")
+    home = _settings(Home, data["home"], "home", source)
     vt = top.table("volume")
     lo_ned, hi_ned = vt.vec3("min_ned_m"), vt.vec3("max_ned_m")
     vt.done()
@@ -460,87 +405,31 @@ def parse_mission(
         raise vt.fail("max_ned_m", f"z max {hi_ned[2]} is below home (NED z is down): the box must have max z <= 0")
     volume = EngagementVolume(lo_ned, hi_ned)
 
-    sc = top.table("scoring")
-    scoring_kwargs: dict[str, Any] = {
-        "time_point_period_s": sc.number("time_point_period_s"),
-        "capture_radius_m": sc.number("capture_radius_m"),
-        "time_points_per_game": sc.integer("time_points_per_game"),
-        "set_win_lead": sc.integer("set_win_lead", 2),
-        "set_win_games": sc.integer("set_win_games", 3),
-        "sets_per_match": sc.integer("sets_per_match", 5),
-        "sets_to_win_match": sc.integer("sets_to_win_match", 3),
-        "after_match_decided": sc.string("after_match_decided", "stop"),
-    }
-    sc.done()
-
-    rt = top.table("rates", required=False)
-    rates = Rates(
-        control_hz=rt.number("control_hz", 10.0, lo=0.0, hi=1000.0, lo_open=True),
-        setpoint_hz=rt.number("setpoint_hz", 50.0, lo=0.0, hi=1000.0, lo_open=True),
-        telemetry_hz=rt.number("telemetry_hz", 50.0, lo=0.0, hi=1000.0, lo_open=True),
-        setpoint_mode=rt.string("setpoint_mode", SETPOINT_MODES[0], choices=SETPOINT_MODES),
-        compute_latency_s=_compute_latency(rt),
-    )
-    rt.done()
-    if rates.setpoint_hz < rates.control_hz:
-        raise rt.fail("setpoint_hz", f"{rates.setpoint_hz} Hz must be >= control_hz ({rates.control_hz} Hz)")
-
-    lt = top.table("limits", required=False)
-    limits = Limits(
-        game_time_limit_s=lt.number("game_time_limit_s", None, lo=0.0, lo_open=True),
-        match_time_limit_s=lt.number("match_time_limit_s", None, lo=0.0, lo_open=True),
-        takeoff_timeout_s=lt.number("takeoff_timeout_s", 30.0, lo=0.0, lo_open=True),
-        reposition_timeout_s=lt.number("reposition_timeout_s", 30.0, lo=0.0, lo_open=True),
-    )
-    lt.done()
-
-    bt = top.table("breach", required=False)
-    breach_kwargs = {
-        "breach_rule": bt.string("rule", "game_point_to_opponent"),
-        "breach_penalty_time_points": bt.integer("penalty_time_points", 0),
-        "breach_applies_to": bt.string("applies_to", "all"),
-        "breach_tolerance_m": bt.number("tolerance_m", 0.0),
-        "breach_rearm_margin_m": bt.number("rearm_margin_m", 0.1),
-    }
-    bt.done()
-    try:
-        scoring = ScoringRules(
-            **scoring_kwargs,
-            **breach_kwargs,
-            game_time_limit_s=limits.game_time_limit_s,
-            match_time_limit_s=limits.match_time_limit_s,
-        )
-    except ScoringRulesError as exc:
-        raise MissionError(source, _RULES_FIELD_TO_PATH.get(exc.field, exc.field), exc.reason) from None
+    for key in _REQUIRED_SCORING:
+        if not S._lookup(data, key)[0]:
+            raise MissionError(source, key, "is missing")
+    scoring, used_rules = _read(ScoringRules, data, "", source)
+    rates = _settings(Rates, _measured_as_absent(data.get("rates", {})), "rates", source)
+    limits = _settings(Limits, data.get("limits", {}), "limits", source, also_used={
+        k.split(".", 1)[1] for k in used_rules if k.startswith("limits.")})  # fmt: skip
+    for table in ("scoring", "breach"):
+        _no_unknown(data.get(table, {}), {k.split(".", 1)[1] for k in used_rules if k.startswith(table + ".")}, table, source)
+    for table in _SETTINGS_TABLES:
+        top.seen.add(table)
     half_min_side = float(np.min(volume.size_m)) / 2.0
     if scoring.breach_rearm_margin_m >= half_min_side:
-        raise bt.fail("rearm_margin_m", f"{scoring.breach_rearm_margin_m} m leaves no room inside the volume "
-                      f"(half its smallest side is {half_min_side} m)")
+        raise MissionError(source, "breach.rearm_margin_m", f"{scoring.breach_rearm_margin_m} m leaves no room inside "
+                           f"the volume (half its smallest side is {half_min_side} m)")  # fmt: skip
 
-    it = top.table("initial_conditions", required=False)
-    ic = InitialConditions(
-        margin_m=it.number("margin_m", 1.0, lo=0.0),
-        min_separation_m=it.number("min_separation_m", 1.0, lo=0.0),
-        min_pursuer_evader_distance_m=it.number("min_pursuer_evader_distance_m", 0.0, lo=0.0),
-        resample=it.string("resample", "per_set", choices=("per_set", "per_game")),
-        max_attempts=it.integer("max_attempts", 10000, lo=1),
-    )
-    it.done()
+    ic = _settings(InitialConditions, data.get("initial_conditions", {}), "initial_conditions", source)
     if ic.margin_m >= half_min_side:
-        raise it.fail(
-            "margin_m", f"{ic.margin_m} m leaves no room inside the volume (half its smallest side is {half_min_side} m)"
-        )
+        raise MissionError(source, "initial_conditions.margin_m",
+            f"{ic.margin_m} m leaves no room inside the volume (half its smallest side is {half_min_side} m)")  # fmt: skip
     inner_diag = float(np.linalg.norm(volume.size_m - 2.0 * ic.margin_m))
-    if ic.min_pursuer_evader_distance_m > inner_diag:
-        raise it.fail(
-            "min_pursuer_evader_distance_m",
-            f"{ic.min_pursuer_evader_distance_m} m exceeds the longest distance inside the start box ({inner_diag:.2f} m)",
-        )
-    if ic.min_separation_m > inner_diag:
-        raise it.fail(
-            "min_separation_m",
-            f"{ic.min_separation_m} m exceeds the longest distance inside the start box ({inner_diag:.2f} m)",
-        )
+    for key in ("min_pursuer_evader_distance_m", "min_separation_m"):
+        if getattr(ic, key) > inner_diag:
+            raise MissionError(source, f"initial_conditions.{key}",
+                f"{getattr(ic, key)} m exceeds the longest distance inside the start box ({inner_diag:.2f} m)")  # fmt: skip
 
     raw_vehicles = top.raw("vehicles")
     if not isinstance(raw_vehicles, list) or not raw_vehicles:
@@ -571,12 +460,36 @@ def parse_mission(
     return mission
 
 
-def _compute_latency(rt: _Table) -> float | None:
-    """``compute_latency_s``: seconds >= 0 (at most 10), or "measured" (the default)."""
-    if rt.data.get("compute_latency_s", "measured") == "measured":
-        rt.seen.add("compute_latency_s")
-        return None
-    return rt.number("compute_latency_s", lo=0.0, hi=10.0)
+def _read(cls: type[Any], data: Any, table: str, source: str) -> tuple[Any, set[str]]:
+    """A settings class from ``data`` (the table ``table``, or the root); errors as MissionError."""
+    if not isinstance(data, Mapping):
+        raise MissionError(source, table, f"must be a table, got {type(data).__name__}")
+    try:
+        return S.read(cls, data, prefix=f"{table}." if table else "")
+    except SettingsError as exc:
+        raise MissionError(source, exc.field, exc.reason) from None
+
+
+def _no_unknown(data: Any, used: set[str], table: str, source: str) -> None:
+    if not isinstance(data, Mapping):
+        raise MissionError(source, table, f"must be a table, got {type(data).__name__}")
+    unknown = S.unknown_keys(data, used)
+    if unknown:
+        raise MissionError(source, f"{table}.{unknown[0]}", f"unknown key (known here: {', '.join(sorted(used)) or 'none'})")
+
+
+def _settings(cls: type[Any], data: Any, table: str, source: str, also_used: set[str] = frozenset()) -> Any:  # type: ignore[assignment]
+    """Read one settings table, refusing keys nobody knows."""
+    obj, used = _read(cls, data, table, source)
+    _no_unknown(data, used | set(also_used) | {S.file_key(f) for f in dataclass_fields(cls)}, table, source)
+    return obj
+
+
+def _measured_as_absent(rates: Any) -> Any:
+    """``compute_latency_s = "measured"`` is the absent (measured) latency."""
+    if isinstance(rates, Mapping) and rates.get("compute_latency_s") == "measured":
+        return {k: v for k, v in rates.items() if k != "compute_latency_s"}
+    return rates
 
 
 def _parse_vehicle(raw: Any, i: int, source: str, base: Path) -> VehicleSpec:

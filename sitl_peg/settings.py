@@ -194,8 +194,8 @@ def _fmt(x: float) -> str:
 class Settings:
     """Base of declarative settings dataclasses: validation on construction, ``check()`` for cross-field rules."""
 
-    #: how fields are named in errors raised while validating (set while reading a file: the file keys)
-    _labels: ClassVar[Callable[[dataclasses.Field[Any]], str] | None] = None
+    #: the SettingsError subclass this kind of settings raises (a layer's own error type)
+    error: ClassVar[type[SettingsError]] = SettingsError
 
     def __post_init__(self) -> None:
         validate(self)
@@ -214,14 +214,19 @@ def validate(obj: Settings, label: Callable[[dataclasses.Field[Any]], str] | Non
     hints = _hints(cls)
     name_of = label or (lambda f: f.name)
     by_name = {f.name: f for f in fields(cls)}  # type: ignore[arg-type]
-    for f in by_name.values():
-        spec = spec_of(f)
-        lab = name_of(f)
-        value = _coerce(hints[f.name], getattr(obj, f.name), lab, spec)
-        if spec is not None and value is not None:
-            _check_range(spec, value, lab)
-        object.__setattr__(obj, f.name, value)
-    obj.check(lambda name: name_of(by_name[name]))
+    try:
+        for f in by_name.values():
+            spec = spec_of(f)
+            lab = name_of(f)
+            value = _coerce(hints[f.name], getattr(obj, f.name), lab, spec)
+            if spec is not None and value is not None:
+                _check_range(spec, value, lab)
+            object.__setattr__(obj, f.name, value)
+        obj.check(lambda name: name_of(by_name[name]))
+    except SettingsError as exc:
+        if type(exc) is SettingsError and cls.error is not SettingsError:
+            raise cls.error(exc.field, exc.reason) from None
+        raise
 
 
 # ----------------------------------------------------------------------------------------------- files

@@ -231,7 +231,8 @@ def test_a_guidance_that_raises_is_counted_and_the_match_goes_on():
 
 def _direct(speed_factor: float, worker_mode: str = "inline"):
     mission = load_mission(QUICK).with_overrides(
-        values={"rates.compute_latency_s": 0.02, "scoring.time_points_per_game": 6, "limits.match_time_limit_s": 40.0}
+        values={"rates.compute_latency_s": 0.02, "scoring.time_points_per_game": 6, "limits.game_time_limit_s": 2.0,
+                "limits.match_time_limit_s": 40.0}
     )
     return run_match(mission, fleet="direct", speed_factor=speed_factor, quiet=True, record=False,
                      worker_mode=worker_mode, handle_signals=False)  # fmt: skip
@@ -301,7 +302,7 @@ class _SlowChase(_Chase):
 def test_on_the_wall_clock_late_plans_are_counted_and_the_run_says_it_was_off_schedule():
     from sitl_peg.orchestrator.sinks import ScheduleWarning
 
-    mission = load_mission(QUICK).with_overrides(values={"scoring.time_points_per_game": 5})
+    mission = load_mission(QUICK).with_overrides(values={"scoring.time_points_per_game": 5, "limits.game_time_limit_s": 1.5})
     starts = sample_initial_positions(mission, 0, 0)
     fleet = WallScriptedFleet(dict(starts))
     workers = {v.name: GuidanceWorker(_SlowChase(v.role), mode="thread") for v in mission.vehicles}

@@ -254,7 +254,7 @@ def _kinematic_match(rules: ScoringRules, seed: int, pursuer_speed_mps: float) -
 
 @pytest.mark.parametrize("speed, expected", [(4.0, Role.PURSUER), (1.0, Role.EVADER)])
 def test_whole_in_process_match_score_consistent_with_distances(speed: float, expected: Role) -> None:
-    rules = ScoringRules(time_point_period_s=0.1, time_points_per_game=20, game_time_limit_s=30.0)
+    rules = ScoringRules(time_point_period_s=0.1, time_points_per_game=20)
     ref, samples = _kinematic_match(rules, seed=3, pursuer_speed_mps=speed)
     assert ref.score.is_over and ref.score.winner is expected
     times = np.array([s[0] for s in samples])

@@ -34,7 +34,7 @@ K = 4.0  # speed factor for these tests
 def _longer_game(path: Path = QUICK, **extra):
     values = {
         "scoring.time_points_per_game": 100,
-        "limits.game_time_limit_s": 30.0,
+        "limits.game_time_limit_s": 15.0,
         "limits.match_time_limit_s": 120.0,
         **extra,
     }

@@ -87,8 +87,8 @@ def test_quick_mission_is_short() -> None:
     r = m.scoring
     longest_game_s = (2 * r.time_points_per_game - 1) * r.time_point_period_s
     assert r.sets_per_match == 1 and r.set_win_games == 1 and longest_game_s < 5.0
-    assert m.limits.game_time_limit_s is not None and m.limits.match_time_limit_s is not None
-    assert m.limits.match_time_limit_s <= 60.0
+    assert m.scoring.game_time_limit_s is not None and m.scoring.match_time_limit_s is not None
+    assert m.scoring.match_time_limit_s <= 60.0
 
 
 # ----- specific wrong inputs -----------------------------------------------------------------------
@@ -109,7 +109,7 @@ def test_defaults_fill_optional_tables() -> None:
     m = parse(d)
     assert (m.rates.control_hz, m.rates.setpoint_hz) == (10.0, 50.0)
     assert (m.rates.telemetry_hz, m.rates.setpoint_mode) == (50.0, "position_velocity_acceleration")
-    assert m.limits.game_time_limit_s is None and m.scoring.breach_rule.value == "game_point_to_opponent"
+    assert m.scoring.game_time_limit_s is None and m.scoring.breach_rule.value == "game_point_to_opponent"
 
 
 @pytest.mark.parametrize(
@@ -131,6 +131,12 @@ def test_defaults_fill_optional_tables() -> None:
         ("rates.setpoint_mode", 3, "rates.setpoint_mode", "must be a string"),
         ("rates.telemetry_hz", -20.0, "rates.telemetry_hz", "> 0"),
         ("limits.game_time_limit_s", 0.01, "limits.game_time_limit_s", "time-point period"),
+        ("limits.game_time_limit_s", 30.0, "limits.game_time_limit_s", "can never be reached"),
+        ("limits.takeoff_timeout_s", 0.0, "limits.takeoff_timeout_s", "> 0"),
+        ("limits.takeoff_timeout", 5.0, "limits.takeoff_timeout", "unknown key"),
+        ("rates.compute_latency_s", "fast", "rates.compute_latency_s", "must be a number"),
+        ("rates.compute_latency_s", -0.1, "rates.compute_latency_s", ">= 0"),
+        ("scoring.capture_radius", 1.0, "scoring.capture_radius", "unknown key"),
         ("home.lat_deg", 91.0, "home.lat_deg", "<= 90"),
         ("mission.name", "bad name/x", "mission.name", "letters"),
         ("mission.name", "trailing_newline\n", "mission.name", "letters"),
@@ -373,7 +379,7 @@ def test_sampling_gives_up_with_a_clear_error_after_max_attempts() -> None:
 # ----- overrides and the TOML writer ---------------------------------------------------------------
 def test_with_overrides_revalidates_and_changes_seed() -> None:
     m = MISSIONS["one_vs_one"]
-    s = m.with_overrides(seed=99, values={"scoring.time_points_per_game": 10})
+    s = m.with_overrides(seed=99, values={"scoring.time_points_per_game": 10, "limits.game_time_limit_s": 1.5})
     assert s.seed == 99 and s.scoring.time_points_per_game == 10 and m.seed == 2022
     before, after = sample_initial_positions(m, 0), sample_initial_positions(s, 0)
     assert any(not np.array_equal(before[k], after[k]) for k in before)

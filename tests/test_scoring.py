@@ -143,9 +143,9 @@ def test_all_sets_played_without_reaching_the_target_is_a_draw() -> None:
 
 
 def test_evader_wins_game_on_time_limit() -> None:
-    m = MatchScore(small_rules(game_time_limit_s=5.0))
+    m = MatchScore(small_rules(game_time_limit_s=0.4))
     m.award_time_point(0.1, CLOSE)
-    ev = m.time_limit_reached(5.0)
+    ev = m.time_limit_reached(0.4)
     assert ev[0].kind is ScoreEventKind.GAME_POINT and ev[0].side is E and ev[0].detail == "time_limit"
 
 
@@ -276,7 +276,7 @@ rules_strategy = st.builds(
         after_match_decided=after,
         breach_rule=breach_rule,
         breach_penalty_time_points=2 if breach_rule == "time_points_penalty" else 0,
-        game_time_limit_s=100.0,
+        game_time_limit_s=None if n == 1 else (2 * n - 1) * 0.1 - 0.05,
     ),
     st.integers(1, 6),
     st.integers(1, 3),

@@ -40,10 +40,11 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from sitl_peg.settings import Settings, SettingsError, setting
 from sitl_peg.vocabulary import Role
 
 _TIME_EPS_S = 1e-9
@@ -53,13 +54,11 @@ class ScoringError(ValueError):
     """Bad input to the scoring state machine (message names the parameter)."""
 
 
-class ScoringRulesError(ScoringError):
-    """An invalid :class:`ScoringRules` field; ``field`` is the dataclass field name."""
+class ScoringRulesError(ScoringError, SettingsError):
+    """An invalid :class:`ScoringRules` field; ``field`` names it (the dataclass field, or the file key)."""
 
     def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.reason = message
+        SettingsError.__init__(self, field, message)
 
 
 class MatchOverError(ScoringError):
@@ -112,90 +111,76 @@ def _check_time(t_s: float, name: str = "t_s") -> float:
 
 
 @dataclass(frozen=True)
-class ScoringRules:
+class ScoringRules(Settings):
     """All numbers of the game; defaults are the thesis's (sec. 4.1). Validated on construction.
 
-    ``game_time_limit_s`` / ``match_time_limit_s`` of None mean no limit. The breach fields
-    ``breach_tolerance_m`` (how far outside the volume counts as a breach) and ``breach_rearm_margin_m``
-    (how far back inside, from every wall, a vehicle must come before a new excursion can count) are used by
-    the :class:`~sitl_peg.game.match.Referee`.
+    ``game_time_limit_s`` / ``match_time_limit_s`` of None mean no limit. The breach fields are used by the
+    :class:`~sitl_peg.game.match.Referee`. File keys are a mission file's (``scoring.*``, ``limits.*``,
+    ``breach.*``).
     """
 
-    time_point_period_s: float = 0.1
-    capture_radius_m: float = 1.0
-    time_points_per_game: int = 100
-    game_time_limit_s: float | None = None
-    set_win_lead: int = 2
-    set_win_games: int = 3
-    sets_per_match: int = 5
-    sets_to_win_match: int = 3
-    after_match_decided: AfterMatchDecided | str = AfterMatchDecided.STOP
-    match_time_limit_s: float | None = None
-    breach_rule: BreachRule | str = BreachRule.GAME_POINT_TO_OPPONENT
-    breach_penalty_time_points: int = 0
-    breach_applies_to: BreachAppliesTo | str = BreachAppliesTo.ALL
-    breach_tolerance_m: float = 0.0
-    breach_rearm_margin_m: float = 0.1
+    error = ScoringRulesError
 
-    def __post_init__(self) -> None:
-        def pos_float(name: str, *, allow_none: bool = False, allow_zero: bool = False) -> None:
-            v = getattr(self, name)
-            if v is None and allow_none:
-                return
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ScoringRulesError(name, f"expected a finite number, got {v!r}")
-            if v < 0 or (v == 0 and not allow_zero):
-                raise ScoringRulesError(name, f"must be {'>= 0' if allow_zero else '> 0'}, got {v!r}")
-            object.__setattr__(self, name, float(v))
+    time_point_period_s: float = setting(0.1, unit="s", lo=0.0, lo_open=True, key="scoring.time_point_period_s",
+                                         doc="Ts: a time-point is awarded every Ts of game time")  # fmt: skip
+    capture_radius_m: float = setting(1.0, unit="m", lo=0.0, lo_open=True, key="scoring.capture_radius_m",
+                                      doc="the pursuers take the time-point when the closest is within this distance")  # fmt: skip
+    time_points_per_game: int = setting(100, lo=1, key="scoring.time_points_per_game",
+                                        doc="time-points that win a game-point")  # fmt: skip
+    game_time_limit_s: float | None = setting(None, unit="s", lo=0.0, lo_open=True, key="limits.game_time_limit_s",
+                                              doc="the evader also wins a game by surviving this long (absent: no limit)")  # fmt: skip
+    set_win_lead: int = setting(2, lo=1, key="scoring.set_win_lead", doc="a set goes to a lead of this many games ...")
+    set_win_games: int = setting(3, lo=1, key="scoring.set_win_games", doc="... or to this many games")
+    sets_per_match: int = setting(5, lo=1, key="scoring.sets_per_match", doc="sets in a match")
+    sets_to_win_match: int = setting(3, lo=1, key="scoring.sets_to_win_match", doc="sets that win the match")
+    after_match_decided: AfterMatchDecided = setting(AfterMatchDecided.STOP, key="scoring.after_match_decided",
+                                                     doc="stop when a side has won, or play_out the remaining sets")  # fmt: skip
+    match_time_limit_s: float | None = setting(None, unit="s", lo=0.0, lo_open=True, key="limits.match_time_limit_s",
+                                               doc="sim time after the first game start that ends the match (absent: none)")  # fmt: skip
+    breach_rule: BreachRule = setting(BreachRule.GAME_POINT_TO_OPPONENT, key="breach.rule",
+                                      doc="what a volume breach costs")  # fmt: skip
+    breach_penalty_time_points: int = setting(0, lo=0, key="breach.penalty_time_points",
+                                              doc="time-points to the opponent for time_points_penalty")  # fmt: skip
+    breach_applies_to: BreachAppliesTo = setting(BreachAppliesTo.ALL, key="breach.applies_to",
+                                                 doc="whose breaches are scored")  # fmt: skip
+    breach_tolerance_m: float = setting(0.0, unit="m", lo=0.0, key="breach.tolerance_m",
+                                        doc="how far outside the volume counts as a breach")  # fmt: skip
+    breach_rearm_margin_m: float = setting(0.1, unit="m", lo=0.0, key="breach.rearm_margin_m",
+                                           doc="how far back inside, from every wall, before a new excursion counts")  # fmt: skip
 
-        def pos_int(name: str, *, allow_zero: bool = False) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ScoringRulesError(name, f"expected an integer, got {v!r}")
-            if v < 0 or (v == 0 and not allow_zero):
-                raise ScoringRulesError(name, f"must be {'>= 0' if allow_zero else '>= 1'}, got {v!r}")
+    @property
+    def longest_game_s(self) -> float:
+        """The longest a game can last on time-points alone: someone scores every Ts, so by (2 N - 1) Ts one side
+        has N time-points."""
+        return (2 * self.time_points_per_game - 1) * self.time_point_period_s
 
-        def choice(name: str, enum_type: type[enum.Enum]) -> None:
-            v = getattr(self, name)
-            try:
-                object.__setattr__(self, name, enum_type(v))
-            except ValueError:
-                allowed = ", ".join(repr(m.value) for m in enum_type)  # type: ignore[attr-defined]
-                raise ScoringRulesError(name, f"expected one of {allowed}, got {v!r}") from None
-
-        pos_float("time_point_period_s")
-        pos_float("capture_radius_m")
-        pos_int("time_points_per_game")
-        pos_float("game_time_limit_s", allow_none=True)
-        pos_int("set_win_lead")
-        pos_int("set_win_games")
-        pos_int("sets_per_match")
-        pos_int("sets_to_win_match")
-        choice("after_match_decided", AfterMatchDecided)
-        pos_float("match_time_limit_s", allow_none=True)
-        choice("breach_rule", BreachRule)
-        pos_int("breach_penalty_time_points", allow_zero=True)
-        choice("breach_applies_to", BreachAppliesTo)
-        pos_float("breach_tolerance_m", allow_zero=True)
-        pos_float("breach_rearm_margin_m", allow_zero=True)
+    def check(self, label: Callable[[str], str]) -> None:
         if self.sets_to_win_match > self.sets_per_match:
             raise ScoringRulesError(
-                "sets_to_win_match",
+                label("sets_to_win_match"),
                 f"{self.sets_to_win_match} cannot exceed sets_per_match = {self.sets_per_match}",
             )
         if 2 * self.sets_to_win_match <= self.sets_per_match:
             raise ScoringRulesError(
-                "sets_to_win_match",
+                label("sets_to_win_match"),
                 f"{self.sets_to_win_match} of {self.sets_per_match} sets is not a majority: both sides could reach it",
             )
         if self.breach_rule is BreachRule.TIME_POINTS_PENALTY and self.breach_penalty_time_points == 0:
             raise ScoringRulesError(
-                "breach_penalty_time_points", "must be >= 1 when breach_rule is 'time_points_penalty'"
+                label("breach_penalty_time_points"), "must be >= 1 when breach_rule is 'time_points_penalty'"
             )
-        if self.game_time_limit_s is not None and self.game_time_limit_s < self.time_point_period_s:
+        limit = self.game_time_limit_s
+        if limit is not None and limit < self.time_point_period_s:
             raise ScoringRulesError(
-                "game_time_limit_s",
-                f"{self.game_time_limit_s} s is shorter than one time-point period ({self.time_point_period_s} s)",
+                label("game_time_limit_s"),
+                f"{limit} s is shorter than one time-point period ({self.time_point_period_s} s)",
+            )
+        if limit is not None and limit >= self.longest_game_s - _TIME_EPS_S:
+            raise ScoringRulesError(
+                label("game_time_limit_s"),
+                f"{limit:g} s can never be reached: someone scores every {self.time_point_period_s:g} s, so a game "
+                f"ends after at most (2 x {self.time_points_per_game} - 1) x {self.time_point_period_s:g} = "
+                f"{self.longest_game_s:g} s; use a limit below that (or none)",
             )
 
     def to_dict(self) -> dict[str, Any]:
