@@ -26,11 +26,13 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
 
 from sitl_peg.rotations import GRAVITY_MPS2
+from sitl_peg.settings import Settings, SettingsError, file_key, setting
+from sitl_peg.settings import read as read_settings
 
 # Rotor geometry of PX4's quad X, in motor order 1..4: (sign of x forward, sign of y right, spin).
 # spin = +1 for CCW seen from above (body yaw reaction +c w^2), -1 for CW.
@@ -44,45 +46,92 @@ ROTOR_LAYOUT_X: tuple[tuple[float, float, float], ...] = (
 MIN_THRUST_TO_WEIGHT = 1.2
 
 
-class AirframeError(ValueError):
+class AirframeError(SettingsError):
     """An airframe file or value is wrong; the message names the file (if any) and the field."""
+
+    def __init__(self, field: str, reason: str = "", source: str | None = None) -> None:
+        SettingsError.__init__(self, field, reason)
+        self.source = source
+        where = f"{source}: " if source else ""
+        self.args = (f"{where}field '{field}' {reason}" if field else f"{where}{reason}",)
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
 @dataclass(frozen=True)
-class Airframe:
+class Airframe(Settings):
     """Physical and envelope parameters of one quadrotor (SI units, radians).
 
     Constructing one validates it (types, finiteness, ranges, physical sanity), so an ``Airframe`` in
-    hand is always flyable; ``dataclasses.replace`` re-validates.
+    hand is always flyable; ``dataclasses.replace`` re-validates. File keys are the airframe TOML's
+    (``[mass] mass_kg``, ...); ranges are in the file's units.
     """
 
-    name: str
-    mass_kg: float
-    inertia_diag_kgm2: tuple[float, float, float]
-    arm_length_m: float  # centre to rotor axis
-    rotor_thrust_coeff_n_per_radps2: float  # k: thrust = k w^2
-    rotor_torque_coeff_nm_per_radps2: float  # c: drag torque = c w^2
-    rotor_max_speed_radps: float
-    motor_time_constant_s: float  # first-order lag of rotor speed
-    linear_drag_body_n_per_mps: tuple[float, float, float]  # (d_u, d_v, d_w) on FRD body velocity
-    angular_drag_body_nm_per_radps: tuple[float, float, float]  # (d_p, d_q, d_r)
-    max_tilt_rad: float
-    max_horizontal_speed_mps: float
-    max_climb_speed_mps: float
-    max_descent_speed_mps: float
-    max_horizontal_accel_mps2: float  # seeds MPC_ACC_HOR (flight modes' trajectory shaping)
-    max_yaw_rate_radps: float
-    min_specific_thrust_mps2: float  # guidance's u_min > 0 (keeps the rotors loaded)
-    battery_cells: int
-    battery_capacity_mah: float
-    battery_cell_full_v: float
-    battery_cell_empty_v: float
-    battery_idle_current_a: float  # armed, rotors idle: avionics draw
-    battery_hover_current_a: float  # total draw in hover
-    ground_friction_coeff: float = 0.8  # Coulomb friction of the landing gear on the ground
+    error = AirframeError
 
-    def __post_init__(self) -> None:
-        _validate(self, source=None)
+    name: str = setting(key="vehicle.name", nonempty=True, doc="airframe name")
+    mass_kg: float = setting(key="mass.mass_kg", unit="kg", lo=0.05, hi=100.0, doc="take-off mass")
+    inertia_diag_kgm2: tuple[float, float, float] = setting(key="mass.inertia_diag_kgm2", unit="kg m^2", lo=1e-6, hi=10.0,
+                                                            doc="Ixx, Iyy, Izz about the FRD body axes")  # fmt: skip
+    arm_length_m: float = setting(key="rotor.arm_length_m", unit="m", lo=0.02, hi=2.0, doc="centre to rotor axis")
+    rotor_thrust_coeff_n_per_radps2: float = setting(key="rotor.thrust_coeff_n_per_radps2", unit="N/(rad/s)^2",
+                                                     lo=1e-9, hi=1e-2, doc="k: thrust = k w^2")  # fmt: skip
+    rotor_torque_coeff_nm_per_radps2: float = setting(key="rotor.torque_coeff_nm_per_radps2", unit="N m/(rad/s)^2",
+                                                      lo=1e-12, hi=1e-3, doc="c: drag torque = c w^2")  # fmt: skip
+    rotor_max_speed_radps: float = setting(key="rotor.max_speed_radps", unit="rad/s", lo=10.0, hi=10000.0,
+                                           doc="rotor speed at motor command 1")  # fmt: skip
+    motor_time_constant_s: float = setting(key="rotor.motor_time_constant_s", unit="s", lo=1e-3, hi=0.5,
+                                           doc="first-order lag of rotor speed")  # fmt: skip
+    linear_drag_body_n_per_mps: tuple[float, float, float] = setting(key="drag.linear_body_n_per_mps", unit="N/(m/s)",
+        lo=0.0, hi=100.0, doc="(d_u, d_v, d_w) on the FRD body velocity")  # fmt: skip
+    angular_drag_body_nm_per_radps: tuple[float, float, float] = setting(key="drag.angular_body_nm_per_radps",
+        unit="N m/(rad/s)", lo=0.0, hi=10.0, doc="(d_p, d_q, d_r)")  # fmt: skip
+    max_tilt_rad: float = setting(key="limits.max_tilt_deg", unit="rad", file_unit="deg", lo=5.0, hi=80.0,
+                                  doc="MPC_TILTMAX_AIR")  # fmt: skip
+    max_horizontal_speed_mps: float = setting(key="limits.max_horizontal_speed_mps", unit="m/s", lo=0.5, hi=100.0,
+                                              doc="MPC_XY_VEL_MAX")  # fmt: skip
+    max_climb_speed_mps: float = setting(key="limits.max_climb_speed_mps", unit="m/s", lo=0.2, hi=50.0, doc="MPC_Z_VEL_MAX_UP")
+    max_descent_speed_mps: float = setting(key="limits.max_descent_speed_mps", unit="m/s", lo=0.2, hi=50.0, doc="MPC_Z_VEL_MAX_DN")
+    max_horizontal_accel_mps2: float = setting(key="limits.max_horizontal_accel_mps2", unit="m/s^2", lo=0.5, hi=50.0,
+                                               doc="MPC_ACC_HOR: the flight modes' trajectory shaping")  # fmt: skip
+    max_yaw_rate_radps: float = setting(key="limits.max_yaw_rate_degps", unit="rad/s", file_unit="deg/s", lo=5.0,
+                                        hi=1800.0, doc="MC_YAWRATE_MAX")  # fmt: skip
+    min_specific_thrust_mps2: float = setting(key="limits.min_specific_thrust_mps2", unit="m/s^2", lo=0.0, lo_open=True,
+                                              hi=GRAVITY_MPS2, doc="guidance's u_min > 0 (keeps the rotors loaded)")  # fmt: skip
+    battery_cells: int = setting(key="battery.cells", lo=1, hi=14, doc="series cells")
+    battery_capacity_mah: float = setting(key="battery.capacity_mah", unit="mAh", lo=10.0, hi=1e6, doc="capacity")
+    battery_cell_full_v: float = setting(key="battery.cell_full_v", unit="V", lo=2.0, hi=5.0, doc="full cell voltage")
+    battery_cell_empty_v: float = setting(key="battery.cell_empty_v", unit="V", lo=2.0, hi=5.0, doc="empty cell voltage")
+    battery_idle_current_a: float = setting(key="battery.idle_current_a", unit="A", lo=0.0, hi=500.0,
+                                            doc="armed, rotors idle: avionics draw")  # fmt: skip
+    battery_hover_current_a: float = setting(key="battery.hover_current_a", unit="A", lo=0.01, hi=1000.0,
+                                             doc="total draw in hover")  # fmt: skip
+    ground_friction_coeff: float = setting(0.8, key="ground.friction_coeff", lo=0.0, hi=5.0,
+                                           doc="Coulomb friction of the landing gear on the ground")  # fmt: skip
+
+    def check(self, label: Callable[[str], str]) -> None:
+        """The physical checks (after every field is in range)."""
+        ixx, iyy, izz = self.inertia_diag_kgm2
+        if ixx + iyy < izz or iyy + izz < ixx or izz + ixx < iyy:
+            raise SettingsError(label("inertia_diag_kgm2"), "violates the triangle inequality of principal inertias")
+        tw = self.thrust_to_weight
+        if tw <= MIN_THRUST_TO_WEIGHT:
+            raise SettingsError(label("rotor_max_speed_radps"),
+                f"gives thrust-to-weight {tw:.2f} (4 k w_max^2 / m g); must exceed {MIN_THRUST_TO_WEIGHT}")  # fmt: skip
+        if tw * math.cos(self.max_tilt_rad) <= 1.0:
+            raise SettingsError(label("max_tilt_rad"),
+                f"is too large: at full tilt the vehicle cannot hold altitude (T/W cos(tilt) = "
+                f"{tw * math.cos(self.max_tilt_rad):.2f} <= 1)")  # fmt: skip
+        if self.min_specific_thrust_mps2 >= 0.9 * GRAVITY_MPS2:
+            raise SettingsError(label("min_specific_thrust_mps2"), "must be well below g (the vehicle must be able to descend)")
+        if self.yaw_moment_arm_m >= self.arm_length_m:
+            raise SettingsError(label("rotor_torque_coeff_nm_per_radps2"),
+                "is implausible: c/k (rotor drag torque per newton of thrust) must be far below the arm length")  # fmt: skip
+        if self.battery_cell_empty_v >= self.battery_cell_full_v:
+            raise SettingsError(label("battery_cell_empty_v"), "must be below the full-cell voltage")
+        if self.battery_idle_current_a >= self.battery_hover_current_a:
+            raise SettingsError(label("battery_idle_current_a"), "must be below the hover current")
 
     # ---- derived quantities -------------------------------------------------------------------
     @property
@@ -141,110 +190,36 @@ class Airframe:
         return self.battery_cells * self.battery_cell_empty_v
 
 
-# ---- schema -----------------------------------------------------------------------------------
-# (toml table, toml key, dataclass field, kind, min, max, min_inclusive)
-# kind: "str", "float", "int", "vec3", "deg" (float degrees -> radians), "degps" (deg/s -> rad/s)
-_SCHEMA: tuple[tuple[str, str, str, str, float, float, bool], ...] = (
-    ("vehicle", "name", "name", "str", 0, 0, True),
-    ("mass", "mass_kg", "mass_kg", "float", 0.05, 100.0, True),
-    ("mass", "inertia_diag_kgm2", "inertia_diag_kgm2", "vec3", 1e-6, 10.0, True),
-    ("rotor", "arm_length_m", "arm_length_m", "float", 0.02, 2.0, True),
-    ("rotor", "thrust_coeff_n_per_radps2", "rotor_thrust_coeff_n_per_radps2", "float", 1e-9, 1e-2, True),
-    ("rotor", "torque_coeff_nm_per_radps2", "rotor_torque_coeff_nm_per_radps2", "float", 1e-12, 1e-3, True),
-    ("rotor", "max_speed_radps", "rotor_max_speed_radps", "float", 10.0, 10000.0, True),
-    ("rotor", "motor_time_constant_s", "motor_time_constant_s", "float", 1e-3, 0.5, True),
-    ("drag", "linear_body_n_per_mps", "linear_drag_body_n_per_mps", "vec3", 0.0, 100.0, True),
-    ("drag", "angular_body_nm_per_radps", "angular_drag_body_nm_per_radps", "vec3", 0.0, 10.0, True),
-    ("limits", "max_tilt_deg", "max_tilt_rad", "deg", 5.0, 80.0, True),
-    ("limits", "max_horizontal_speed_mps", "max_horizontal_speed_mps", "float", 0.5, 100.0, True),
-    ("limits", "max_climb_speed_mps", "max_climb_speed_mps", "float", 0.2, 50.0, True),
-    ("limits", "max_descent_speed_mps", "max_descent_speed_mps", "float", 0.2, 50.0, True),
-    ("limits", "max_horizontal_accel_mps2", "max_horizontal_accel_mps2", "float", 0.5, 50.0, True),
-    ("limits", "max_yaw_rate_degps", "max_yaw_rate_radps", "degps", 5.0, 1800.0, True),
-    ("limits", "min_specific_thrust_mps2", "min_specific_thrust_mps2", "float", 0.0, GRAVITY_MPS2, False),
-    ("battery", "cells", "battery_cells", "int", 1, 14, True),
-    ("battery", "capacity_mah", "battery_capacity_mah", "float", 10.0, 1e6, True),
-    ("battery", "cell_full_v", "battery_cell_full_v", "float", 2.0, 5.0, True),
-    ("battery", "cell_empty_v", "battery_cell_empty_v", "float", 2.0, 5.0, True),
-    ("battery", "idle_current_a", "battery_idle_current_a", "float", 0.0, 500.0, True),
-    ("battery", "hover_current_a", "battery_hover_current_a", "float", 0.01, 1000.0, True),
-    ("ground", "friction_coeff", "ground_friction_coeff", "float", 0.0, 5.0, True),
-)
-_OPTIONAL_KEYS = {("ground", "friction_coeff")}
-_TOML_NAME = {f: f"{t}.{k}" for t, k, f, *_ in _SCHEMA}
+# ---- files --------------------------------------------------------------------------------------
+def _tables() -> dict[str, set[str]]:
+    known: dict[str, set[str]] = {}
+    for f in fields(Airframe):
+        table, key = file_key(f).split(".")
+        known.setdefault(table, set()).add(key)
+    return known
 
 
-def _fail(source: str | None, field_name: str, problem: str) -> AirframeError:
-    where = f"{source}: " if source else ""
-    return AirframeError(f"{where}field '{field_name}' {problem}")
-
-
-def _check_number(value: Any, source: str | None, fname: str, lo: float, hi: float, lo_incl: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _fail(source, fname, f"must be a number, got {type(value).__name__} {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise _fail(source, fname, f"must be finite, got {v}")
-    if (v < lo if lo_incl else v <= lo) or v > hi:
-        bracket = "[" if lo_incl else "("
-        raise _fail(source, fname, f"= {v} is out of range {bracket}{lo}, {hi}]")
-    return v
-
-
-def _validate(af: Airframe, source: str | None) -> None:
-    """Field-level then physical checks; raise AirframeError naming the offending field."""
-    for _, _, fname, kind, lo, hi, lo_incl in _SCHEMA:
-        label = _TOML_NAME[fname] if source else fname
-        value = getattr(af, fname)
-        if kind == "str":
-            if not isinstance(value, str) or not value.strip():
-                raise _fail(source, label, f"must be a non-empty string, got {value!r}")
-        elif kind == "int":
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise _fail(source, label, f"must be an integer, got {type(value).__name__} {value!r}")
-            if not lo <= value <= hi:
-                raise _fail(source, label, f"= {value} is out of range [{int(lo)}, {int(hi)}]")
-        elif kind == "vec3":
-            if not isinstance(value, tuple) or len(value) != 3:
-                raise _fail(source, label, f"must be a list of 3 numbers, got {value!r}")
-            for v in value:
-                _check_number(v, source, label, lo, hi, lo_incl)
-        else:
-            lo_v, hi_v = (math.radians(lo), math.radians(hi)) if kind in ("deg", "degps") else (lo, hi)
-            _check_number(value, source, label, lo_v, hi_v, lo_incl)
-
-    def name(f: str) -> str:
-        return _TOML_NAME[f] if source else f
-
-    ixx, iyy, izz = af.inertia_diag_kgm2
-    if ixx + iyy < izz or iyy + izz < ixx or izz + ixx < iyy:
-        raise _fail(source, name("inertia_diag_kgm2"), "violates the triangle inequality of principal inertias")
-    tw = af.thrust_to_weight
-    if tw <= MIN_THRUST_TO_WEIGHT:
-        raise _fail(
-            source,
-            name("rotor_max_speed_radps"),
-            f"gives thrust-to-weight {tw:.2f} (4 k w_max^2 / m g); must exceed {MIN_THRUST_TO_WEIGHT}",
-        )
-    if tw * math.cos(af.max_tilt_rad) <= 1.0:
-        raise _fail(
-            source,
-            name("max_tilt_rad"),
-            f"is too large: at full tilt the vehicle cannot hold altitude (T/W cos(tilt) = "
-            f"{tw * math.cos(af.max_tilt_rad):.2f} <= 1)",
-        )
-    if af.min_specific_thrust_mps2 >= 0.9 * GRAVITY_MPS2:
-        raise _fail(source, name("min_specific_thrust_mps2"), "must be well below g (the vehicle must be able to descend)")
-    if af.yaw_moment_arm_m >= af.arm_length_m:
-        raise _fail(
-            source,
-            name("rotor_torque_coeff_nm_per_radps2"),
-            "is implausible: c/k (rotor drag torque per newton of thrust) must be far below the arm length",
-        )
-    if af.battery_cell_empty_v >= af.battery_cell_full_v:
-        raise _fail(source, name("battery_cell_empty_v"), "must be below the full-cell voltage")
-    if af.battery_idle_current_a >= af.battery_hover_current_a:
-        raise _fail(source, name("battery_idle_current_a"), "must be below the hover current")
+def parse_airframe(toml_bytes: bytes, source: str) -> Airframe:
+    """Validate airframe TOML given as bytes (e.g. the copy attached to a flight log); ``source`` names it in
+    every AirframeError."""
+    try:
+        data = tomllib.loads(toml_bytes.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise AirframeError("", f"not valid TOML ({exc})", source) from None
+    known = _tables()
+    for table, content in data.items():
+        if table not in known:
+            raise AirframeError(table, f"is an unknown table (expected one of {sorted(known)})", source)
+        if not isinstance(content, dict):
+            raise AirframeError(table, "must be a table ([" + table + "])", source)
+        for key in content:
+            if key not in known[table]:
+                raise AirframeError(f"{table}.{key}", "is an unknown field", source)
+    try:
+        af, _ = read_settings(Airframe, data)
+    except SettingsError as exc:
+        raise AirframeError(exc.field, exc.reason, source) from None
+    return af
 
 
 def load_airframe(path: str | Path) -> Airframe:
@@ -254,53 +229,7 @@ def load_airframe(path: str | Path) -> Airframe:
     try:
         raw = p.read_bytes()
     except FileNotFoundError:
-        raise AirframeError(f"{source}: airframe file not found") from None
+        raise AirframeError("", "airframe file not found", source) from None
     except OSError as exc:
-        raise AirframeError(f"{source}: cannot read airframe file ({exc})") from None
+        raise AirframeError("", f"cannot read airframe file ({exc})", source) from None
     return parse_airframe(raw, source)
-
-
-def parse_airframe(toml_bytes: bytes, source: str) -> Airframe:
-    """Validate airframe TOML given as bytes (e.g. the copy attached to a flight log); ``source`` names it in
-    every AirframeError."""
-    try:
-        data = tomllib.loads(toml_bytes.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise AirframeError(f"{source}: not valid TOML ({exc})") from None
-
-    known_tables: dict[str, set[str]] = {}
-    for table, key, *_ in _SCHEMA:
-        known_tables.setdefault(table, set()).add(key)
-    for table, content in data.items():
-        if table not in known_tables:
-            raise _fail(source, table, f"is an unknown table (expected one of {sorted(known_tables)})")
-        if not isinstance(content, dict):
-            raise _fail(source, table, "must be a table ([" + table + "])")
-        for key in content:
-            if key not in known_tables[table]:
-                raise _fail(source, f"{table}.{key}", "is an unknown field")
-
-    kwargs: dict[str, Any] = {}
-    for table, key, fname, kind, lo, hi, lo_incl in _SCHEMA:
-        label = f"{table}.{key}"
-        if table not in data or key not in data[table]:
-            if (table, key) in _OPTIONAL_KEYS:
-                continue
-            raise _fail(source, label, "is missing")
-        raw = data[table][key]
-        if kind == "vec3":
-            if not isinstance(raw, list) or len(raw) != 3:
-                raise _fail(source, label, f"must be a list of 3 numbers, got {raw!r}")
-            kwargs[fname] = tuple(_check_number(v, source, label, lo, hi, lo_incl) for v in raw)
-        elif kind in ("deg", "degps"):
-            kwargs[fname] = math.radians(_check_number(raw, source, label, lo, hi, lo_incl))
-        elif kind == "float":
-            kwargs[fname] = _check_number(raw, source, label, lo, hi, lo_incl)
-        else:
-            kwargs[fname] = raw  # str / int: type-checked by validation below
-    # Build without __post_init__ so that validation reports the TOML names (table.key) of the fields.
-    af = object.__new__(Airframe)
-    for f in fields(Airframe):
-        object.__setattr__(af, f.name, kwargs.get(f.name, f.default))
-    _validate(af, source=source)
-    return af

@@ -137,7 +137,7 @@ def _coerce(tp: Any, value: Any, label: str, spec: Spec | None) -> Any:
         if not isinstance(value, str):
             raise SettingsError(label, f"must be a string, got {value!r}")
         if spec is not None and spec.nonempty and not value.strip():
-            raise SettingsError(label, "must not be empty")
+            raise SettingsError(label, "must be a non-empty string")
         return value
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         try:
@@ -154,7 +154,8 @@ def _coerce(tp: Any, value: Any, label: str, spec: Spec | None) -> Any:
         else:
             item_types = list(args)
             if len(value) != len(args):
-                raise SettingsError(label, f"must be a list of {len(args)} values, got {value!r}")
+                what = "numbers" if all(a is float for a in args) else "values"
+                raise SettingsError(label, f"must be a list of {len(args)} {what}, got {value!r}")
         return tuple(_coerce(t, v, label, None) for t, v in zip(item_types, value, strict=True))
     if origin is typing.Literal:
         if value not in typing.get_args(tp):
@@ -176,10 +177,15 @@ def _check_range(spec: Spec, value: Any, label: str) -> None:
             continue
         x = _to_file_unit(spec, float(v))
         unit = f" {spec.file_unit or spec.unit}".rstrip()
-        if spec.lo is not None and (x < spec.lo or (spec.lo_open and x == spec.lo)):
-            raise SettingsError(label, f"must be {'>' if spec.lo_open else '>='} {spec.lo:g}{unit}, got {_fmt(x)}")
-        if spec.hi is not None and (x > spec.hi or (spec.hi_open and x == spec.hi)):
-            raise SettingsError(label, f"must be {'<' if spec.hi_open else '<='} {spec.hi:g}{unit}, got {_fmt(x)}")
+        low = spec.lo is not None and (x < spec.lo or (spec.lo_open and x == spec.lo))
+        high = spec.hi is not None and (x > spec.hi or (spec.hi_open and x == spec.hi))
+        if low or high:
+            bounds = []
+            if spec.lo is not None:
+                bounds.append(f"{'>' if spec.lo_open else '>='} {spec.lo:g}")
+            if spec.hi is not None:
+                bounds.append(f"{'<' if spec.hi_open else '<='} {spec.hi:g}")
+            raise SettingsError(label, f"must be {' and '.join(bounds)}{unit}, got {_fmt(x)} (out of range)")
     if spec.choices is not None and value not in spec.choices:
         raise SettingsError(label, f"must be one of {', '.join(map(repr, spec.choices))}, got {value!r}")
     if spec.nonempty and isinstance(value, tuple) and not value:
