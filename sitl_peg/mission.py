@@ -44,19 +44,19 @@ from __future__ import annotations
 import math
 import re
 import tomllib
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import Any
-from collections.abc import Callable, Iterator, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
 
+from sitl_peg import settings as S
 from sitl_peg.game.match import Referee
 from sitl_peg.game.scoring import ScoringRules
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg import settings as S
 from sitl_peg.settings import Settings, SettingsError, setting
 from sitl_peg.vocabulary import Role
 

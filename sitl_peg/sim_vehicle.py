@@ -54,9 +54,10 @@ class SimVehicle:
         start = np.array(start_ned_m, dtype=float)
         if start.shape != (3,) or not np.all(np.isfinite(start)):
             raise ValueError(f"start_ned_m must be three finite numbers, got {start_ned_m!r}")
-        self.physics = QuadrotorPhysics(airframe, initial_position_ned_m=start, ground_z_ned_m=float(start[2]))
+        start_ned = (float(start[0]), float(start[1]), float(start[2]))
+        self.physics = QuadrotorPhysics(airframe, initial_position_ned_m=start_ned, ground_z_ned_m=start_ned[2])
         if start_yaw_rad:
-            self.physics.reset(start, start_yaw_rad)
+            self.physics.reset(start_ned, start_yaw_rad)
         self.cascade = ControlCascade(airframe, self.params)
         battery = BatteryModel(
             cells=airframe.battery_cells,

@@ -220,7 +220,7 @@ def test_keepout_holds_between_the_plan_points_of_a_fast_crossing_teammate() -> 
     tau = np.linspace(0.0, N, 40 * N + 1)
     k = np.minimum(tau.astype(int), N - 1)
     a = (tau - k)[:, None]
-    dense = lambda P: (1 - a) * P[k] + a * P[k + 1]  # noqa: E731
+    dense = lambda P: (1 - a) * P[k] + a * P[k + 1]
     assert np.min(np.linalg.norm(dense(own) - dense(others[0]), axis=1)) >= 2.0 - 1e-3
 
 

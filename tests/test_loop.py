@@ -55,7 +55,8 @@ class _Vehicle:
     alive: bool = True
     connected: bool = True
     telemetry_t: float = 0.0
-    frozen: bool = False
+    frozen: bool = False  # alive but its telemetry stops
+    stuck: bool = False  # in OFFBOARD but it does not move
     log: list[object] = field(default_factory=list)
 
 
@@ -92,7 +93,7 @@ class ScriptedFleet:
     def send(self, name: str, command) -> None:
         v = self.v[name]
         v.log.append(command)
-        if isinstance(command, (PositionSetpoint, PositionVelocityAccelerationSetpoint)) and v.mode == "OFFBOARD":
+        if isinstance(command, (PositionSetpoint, PositionVelocityAccelerationSetpoint)) and v.mode == "OFFBOARD" and not v.stuck:
             v.position = np.array(command.position_ned_m, dtype=float)
 
     async def advance_to(self, t_s: float) -> None:
@@ -135,7 +136,7 @@ def _after(seconds: float, action):
 
 
 def test_a_match_on_a_healthy_fleet_is_decided_and_plans_take_effect_after_the_latency():
-    loop, fleet, sink = _loop()
+    loop, _, sink = _loop()
     asyncio.run(loop.run())
     assert loop.referee.score.is_over and not loop.faults
     decisions = sink.of(DecisionMade)
@@ -157,7 +158,7 @@ def test_a_match_on_a_healthy_fleet_is_decided_and_plans_take_effect_after_the_l
     ],
 )
 def test_a_lost_vehicle_voids_the_game_and_aborts_the_match(break_it, kind, words):
-    loop, fleet, sink = _loop(_after(0.3, lambda loop, f: break_it(f)))
+    loop, fleet, _ = _loop(_after(0.3, lambda loop, f: break_it(f)))
     with pytest.raises(MatchAborted, match="vehicle lost: evader"):
         asyncio.run(loop.run())
     assert loop.faults[0].kind is kind and loop.faults[0].reason.startswith(words)
@@ -181,7 +182,7 @@ def test_offboard_losses_beyond_the_recovery_budget_abort_the_match():
         if loop.referee.game_start_s is not None and t - loop.referee.game_start_s > 0.2:
             loop.fleet.v["evader"].mode = "POSCTL"
 
-    loop, fleet, _ = _loop(lose_every_game, max_offboard_recoveries=1)
+    loop, _, _ = _loop(lose_every_game, max_offboard_recoveries=1)
     with pytest.raises(MatchAborted, match="no offboard recoveries left"):
         asyncio.run(loop.run())
     assert [f.kind for f in loop.faults] == [FaultKind.OFFBOARD_LOST] * 2
@@ -192,28 +193,18 @@ def test_a_failed_offboard_recovery_aborts_the_match():
         f.refuse_restart = True
         f.v["pursuer"].mode = "HOLD"
 
-    loop, fleet, _ = _loop(_after(0.3, refuse))
+    loop, _, _ = _loop(_after(0.3, refuse))
     with pytest.raises(MatchAborted, match="recovery failed: vehicle 'pursuer': offboard start refused"):
         asyncio.run(loop.run())
 
 
 def test_a_vehicle_that_never_reaches_its_start_times_the_repositioning_out():
     loop, fleet, _ = _loop(reposition_timeout_s=1.0)
-    fleet.v["evader"].mode = "HOLD"  # ignores setpoints, so it never moves to the start
-
-    def keep_offboard_reported(*_):  # the rule under test is the timeout, not the mode
-        return None
-
-    from sitl_peg.orchestrator import loop as loop_module
-
-    rules = loop_module.FAULT_RULES
-    loop_module.FAULT_RULES = (loop_module._vehicle_lost,)
-    try:
-        fleet.v["evader"].position += 5.0
-        with pytest.raises(MatchAborted, match="repositioning timed out after 1 s of sim time"):
-            asyncio.run(loop.run())
-    finally:
-        loop_module.FAULT_RULES = rules
+    fleet.v["evader"].stuck = True  # in OFFBOARD, but it does not move
+    fleet.v["evader"].position += 5.0
+    with pytest.raises(MatchAborted, match="repositioning timed out after 1 s of sim time"):
+        asyncio.run(loop.run())
+    assert not loop.faults
 
 
 def test_a_guidance_that_raises_is_counted_and_the_match_goes_on():
@@ -221,7 +212,7 @@ def test_a_guidance_that_raises_is_counted_and_the_match_goes_on():
         def decide(self, *a):
             raise RuntimeError("solver exploded")
 
-    loop, fleet, sink = _loop()
+    loop, _, sink = _loop()
     loop.agents["evader"].worker = GuidanceWorker(Broken(Role.EVADER), mode="inline")
     asyncio.run(loop.run())
     assert loop.referee.score.is_over

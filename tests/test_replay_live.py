@@ -12,8 +12,8 @@ from test_replay import (  # tests/ is on sys.path (rootdir-less prepend import)
     _verify,
 )
 
-from sitl_peg.orchestrator.sinks import FanoutSink, NullSink, TextLogged, TruthSampled
 from sitl_peg.orchestrator.fleet import TruthState
+from sitl_peg.orchestrator.sinks import FanoutSink, NullSink, TextLogged, TruthSampled
 from sitl_peg.recorder.sink import McapSink
 from sitl_peg.recorder.synthetic import run_synthetic_match
 from sitl_peg.replay.convert import convert_log

@@ -3,7 +3,8 @@
 import math
 
 import numpy as np
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from sitl_peg.rotations import (
     attitude_from_thrust_direction,

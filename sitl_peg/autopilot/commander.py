@@ -211,7 +211,7 @@ class Geofence:
         return not self.polygons and not self.circles
 
     def violation(self, north_m: float, east_m: float) -> str | None:
-        areas = (*self.polygons, *self.circles)
+        areas: tuple[FencePolygon | FenceCircle, ...] = (*self.polygons, *self.circles)
         inclusions = [a for a in areas if a.inclusion]
         if inclusions and not any(a.contains(north_m, east_m) for a in inclusions):
             return "outside the inclusion fence"

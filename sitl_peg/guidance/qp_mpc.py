@@ -192,7 +192,10 @@ class QpMpcPlanner:
         Sel_vz = sp.kron(sp.eye(N, N + 1, k=1), sp.csc_matrix(([1.0], ([0], [5])), shape=(1, 6)))
         Sel_vxy = sp.kron(sp.eye(N, N + 1, k=1), sp.hstack([sp.csc_matrix((2, 3)), sp.eye(2, 3)]))
         ones3 = sp.kron(sp.eye(N), np.ones((3, 1)))
-        Z = lambda r, c: sp.csc_matrix((r, c))
+
+        def Z(r: int, c: int) -> sp.csc_matrix:
+            return sp.csc_matrix((r, c))
+
         lo = volume_lo = self.volume.lower + cfg.volume_margin_m
         hi = self.volume.upper - cfg.volume_margin_m
         centre = self.volume.centre_ned_m
@@ -268,7 +271,7 @@ class QpMpcPlanner:
             warnings.simplefilter("ignore")  # non-convergence is reported through the status instead
             try:
                 sol = qpsolvers.solve_problem(problem, solver=name, **_SOLVER_SETTINGS.get(name, {}))
-            except Exception as exc:  # noqa: BLE001 - a backend failure is a failed solve, not a crash
+            except Exception as exc:
                 return self._failed(f"solver_error:{type(exc).__name__}", name, time.perf_counter() - t0)
         wall = time.perf_counter() - t0
         z = None if sol.x is None else np.asarray(sol.x, float)

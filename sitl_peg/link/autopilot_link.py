@@ -33,6 +33,7 @@ from sitl_peg.autopilot.commander import (
     Severity,
 )
 from sitl_peg.autopilot.params import ParamTable, ParamType
+from sitl_peg.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
 from sitl_peg.link.fence_mission import FenceMissionServer
 from sitl_peg.link.geo import GeoPoint, global_to_ned, ned_to_global
@@ -287,6 +288,7 @@ class AutopilotLink:
     # ----------------------------------------------------------------------------------- setpoints
     def _on_setpoint(self, msg: Any, kind: str) -> None:
         st = self._state_fn()
+        sp: TrajectorySetpoint | AttitudeSetpoint
         try:
             if kind == "SET_ATTITUDE_TARGET":
                 sp = decode_attitude_target(msg)

@@ -53,7 +53,6 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from sitl_peg.orchestrator.api import MissionLoadError, run_match
-
     from sitl_peg.orchestrator.fleet import parse_speed_factor
 
     try:

@@ -26,6 +26,8 @@ import numpy as np
 
 from sitl_peg.airframe import Airframe
 from sitl_peg.autopilot.commander import CommandResult, FencePolygon, FlightMode, Geofence
+from sitl_peg.autopilot.setpoints import AttitudeSetpoint as AttitudeTarget
+from sitl_peg.autopilot.setpoints import TrajectorySetpoint
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.link import offboard_wire as wire
 from sitl_peg.link.geo import GeoPoint
@@ -199,6 +201,7 @@ class DirectFleet:
                     msg = wire.attitude(command.roll_rad, command.pitch_rad, command.yaw_rad, command.thrust_normalised)
                 case _:
                     raise TypeError(f"not an offboard command: {command!r}")
+            sp: TrajectorySetpoint | AttitudeTarget
             if isinstance(msg, wire.AttitudeTarget):
                 sp = decode_attitude_target(msg)
             else:

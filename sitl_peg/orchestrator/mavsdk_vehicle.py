@@ -23,7 +23,7 @@ import asyncio
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any
@@ -48,6 +48,7 @@ from sitl_peg.link.geo import GeoPoint, ned_to_global
 from sitl_peg.orchestrator.fleet import FleetCommandError
 
 FloatArray = NDArray[np.float64]
+Vector = FloatArray | Sequence[float]  # three NED components
 
 # Telemetry streams whose rate the mission sets (MAVSDK set_rate_<name>): what the orchestrator subscribes to.
 TELEMETRY_RATE_STREAMS = ("position_velocity_ned", "attitude_quaternion")
@@ -444,7 +445,7 @@ class MavsdkVehicle:
         self.setpoints_sent += 1
 
     def send_position_velocity_acceleration(
-        self, position_ned_m: FloatArray, velocity_ned_mps: FloatArray, acceleration_ned_mps2: FloatArray, yaw_rad: float
+        self, position_ned_m: Vector, velocity_ned_mps: Vector, acceleration_ned_mps2: Vector, yaw_rad: float
     ) -> None:
         assert self._offboard is not None
         yaw_deg = math.degrees(yaw_rad)
@@ -456,7 +457,7 @@ class MavsdkVehicle:
         )
         self.setpoints_sent += 1
 
-    def send_acceleration(self, acceleration_ned_mps2: FloatArray) -> None:
+    def send_acceleration(self, acceleration_ned_mps2: Vector) -> None:
         assert self._offboard is not None
         a = acceleration_ned_mps2
         self._offboard.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))

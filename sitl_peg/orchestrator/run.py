@@ -178,7 +178,7 @@ def software_versions() -> dict[str, str]:
     for mod in ("mavsdk", "pymavlink", "numpy", "clarabel"):
         try:
             versions[mod] = str(__import__(mod).__version__)
-        except Exception:  # noqa: BLE001 - a version we cannot read is simply not listed
+        except Exception:
             pass
     return versions
 
@@ -266,15 +266,15 @@ class Run:
                     self.request_stop("cancelled")
                     with contextlib.suppress(asyncio.CancelledError):
                         await self._main
-        except BaseException as exc:  # noqa: BLE001 - close the log on every exit, then re-raise
+        except BaseException as exc:
             error = exc
         finally:
             for w in self.workers.values():
                 w.close()
         if self._main is not None and self._main.done() and not self._main.cancelled():
-            exc = self._main.exception()
-            if exc is not None and error is None:
-                error = exc
+            failure = self._main.exception()
+            if failure is not None and error is None:
+                error = failure
         result = self._result(time.monotonic() - wall0)
         if error is not None:
             raise error
@@ -332,7 +332,7 @@ class Run:
             if view.url:
                 self.scoreboard.message(f"live view: no display here; connect a viewer with: rerun --connect {view.url}", "view")
             return [RerunLiveSink(view)]
-        except Exception as exc:  # noqa: BLE001 - the run goes on without a viewer
+        except Exception as exc:
             self.scoreboard.message(f"--view unavailable: {type(exc).__name__}: {exc}", "warning")
             return []
 
@@ -421,7 +421,7 @@ class Run:
                     self.sink.on_referee(RefereeUpdated(up, self.referee.snapshot()))
                 up = self.referee.end_match(t, reason)
                 self.sink.on_referee(RefereeUpdated(up, self.referee.snapshot()))
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             self.scoreboard.message(f"could not close the score: {exc}", "error")
 
     # ------------------------------------------------------------------ result
@@ -430,7 +430,7 @@ class Run:
         loop = self.loop
         if loop is None:
             return out
-        fleet_stats = getattr(self.fleet, "stats", lambda: {})()
+        fleet_stats: dict[str, dict[str, Any]] = getattr(self.fleet, "stats", dict)()
         for n, a in loop.agents.items():
             st = a.stats
             out[n] = {
@@ -492,6 +492,6 @@ class Run:
             stats = convert_log(mcap, mcap.with_suffix(".rrd"))
             self.scoreboard.message(f"Rerun recording: {stats.rrd_path}  (open it with: rerun {stats.rrd_path})")
             return Path(stats.rrd_path)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             self.scoreboard.message(f"--save-rrd failed: {type(exc).__name__}: {exc}", "error")
             return None

@@ -66,7 +66,8 @@ class VehicleControl(Protocol):
 class ManagedFleet(Fleet, Protocol):
     """A fleet together with its set-up controls."""
 
-    controls: Mapping[str, VehicleControl]
+    @property
+    def controls(self) -> Mapping[str, VehicleControl]: ...
 
     def set_hold(self, name: str, setpoint: PositionSetpoint | None) -> None:
         """While free-running, stream this position hold for ``name`` (None: stream nothing)."""

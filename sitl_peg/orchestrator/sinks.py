@@ -206,10 +206,10 @@ class FanoutSink(NullSink):
         for s in self.sinks:
             try:
                 getattr(s, method)(event)
-            except Exception as exc:  # noqa: BLE001 - one sink must not stop the run or the others
+            except Exception as exc:
                 broken.append((s, exc))
-        for s, exc in broken:
-            self._drop(s, exc, getattr(event, "t_s", 0.0))
+        for s, error in broken:
+            self._drop(s, error, getattr(event, "t_s", 0.0))
 
     def _drop(self, sink: RunSink, exc: BaseException, t_s: float) -> None:
         if sink not in self.sinks:
@@ -221,14 +221,14 @@ class FanoutSink(NullSink):
         for s in list(self.sinks):
             try:
                 s.on_text(warning)
-            except Exception:  # noqa: BLE001
+            except Exception:
                 pass
 
     def close(self) -> None:
         for s in list(self.sinks):
             try:
                 s.close()
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:
                 self.failed[type(s).__name__] = f"close: {type(exc).__name__}: {exc}"
 
 

@@ -106,7 +106,7 @@ class LoopWatchdog:
                 self.stalls += 1
                 try:
                     self.on_stall(age)
-                except Exception:  # noqa: BLE001 - the watchdog must survive whatever it calls
+                except Exception:
                     pass
             elif age <= self.stall_wall_s:
                 fired = False
@@ -220,7 +220,7 @@ class LockstepClock:
         pending = {n: f for n, f in self._waiters.items() if n in names and not f.done()}
         started = time.monotonic()
         while pending:
-            done, _ = await asyncio.wait(pending.values(), timeout=self.resend_wall_s)
+            await asyncio.wait(pending.values(), timeout=self.resend_wall_s)
             pending = {n: f for n, f in pending.items() if not f.done()}
             if not pending:
                 break

@@ -176,11 +176,11 @@ def recover_log(path: str | Path, out: str | Path) -> int:
             )
         n = 0
         for m in s.messages:
-            cid = channel_ids.get(m.channel_id)
-            if cid is None:
+            out_id = channel_ids.get(m.channel_id)
+            if out_id is None:
                 continue
             w.add_message(
-                channel_id=cid,
+                channel_id=out_id,
                 log_time=m.log_time_ns,
                 data=m.data,
                 publish_time=m.log_time_ns,

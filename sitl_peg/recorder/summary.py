@@ -122,8 +122,8 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
             row["min_distance_m"], row["min_distance_t_s"] = min_dist[v]
         vehicles[v] = row
     out["vehicles"] = vehicles
-    levels = Counter()
-    errors = []
+    levels: Counter[int] = Counter()
+    errors: list[str] = []
     for t, m in log.messages("/events"):
         levels[m.level] += 1
         if m.level >= 4:  # foxglove.Log ERROR / FATAL

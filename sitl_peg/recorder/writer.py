@@ -191,7 +191,9 @@ class RunRecorder:
         self._max_chunk_age_s = float(max_chunk_age_s)
         self._file = _UnbufferedFile(self.path)
         self._mcap = McapWriter(
-            self._file, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD
+            self._file,  # type: ignore[arg-type]  # a file object without Python-level buffering (see _UnbufferedFile)
+            chunk_size=chunk_size_bytes,
+            compression=CompressionType.ZSTD,
         )
         self._mcap.start(profile=PROFILE, library="sitl-peg recorder")
         self._lock = threading.RLock()
@@ -251,7 +253,7 @@ class RunRecorder:
                     level="error",
                     source="recorder",
                 )
-            except Exception:  # noqa: BLE001, S110  (never mask the exception that ended the run)
+            except Exception:
                 pass
         self.close()
 

@@ -67,7 +67,7 @@ def send_log(log: FlightLog, rec: rr.RecordingStream) -> int:
             f"/{v}/telemetry/pose"
         )  # truth, else telemetry
         if poses:
-            t = np.array([p[0] for p in poses])
+            times = np.array([p[0] for p in poses])
             pos = np.array(
                 [
                     [m.pose.position.x, m.pose.position.y, m.pose.position.z]
@@ -85,8 +85,8 @@ def send_log(log: FlightLog, rec: rr.RecordingStream) -> int:
                     for _, m in poses
                 ]
             )
-            L.send_poses(rec, v, t, pos, q)
-            rows, strips = L.trail_strips(t, pos)
+            L.send_poses(rec, v, times, pos, q)
+            rows, strips = L.trail_strips(times, pos)
             L.send_strips(rec, f"world/trails/{v}", rows, [[s] for s in strips])
             used += len(poses)
         states = log.messages(f"/{v}/state") or log.messages(f"/{v}/telemetry/state")
@@ -173,7 +173,9 @@ def _send_markers(log: FlightLog, rec: rr.RecordingStream, pursuers: list[str]) 
         if ev.kind == "game_point" and ev.side == "pursuer" and evaders:
             p = _position_at(log, evaders[0], t)
             if p is not None:
-                ct.append(t), cp.append(p), cl.append(f"capture {t:.1f} s")
+                ct.append(t)
+                cp.append(p)
+                cl.append(f"capture {t:.1f} s")
     L.send_points_accumulated(
         rec, "world/captures", np.array(ct), np.array(cp).reshape(-1, 3), cl
     )
@@ -181,11 +183,9 @@ def _send_markers(log: FlightLog, rec: rr.RecordingStream, pursuers: list[str]) 
     for t, b in log.messages("/game/breaches"):
         p = _position_at(log, b.vehicle, t)
         if p is not None:
-            (
-                bt.append(t),
-                bp.append(p),
-                bl.append(f"breach {b.vehicle} {b.depth_m:.1f} m"),
-            )
+            bt.append(t)
+            bp.append(p)
+            bl.append(f"breach {b.vehicle} {b.depth_m:.1f} m")
     L.send_points_accumulated(
         rec, "world/breaches", np.array(bt), np.array(bp).reshape(-1, 3), bl
     )

@@ -536,8 +536,8 @@ def write_vehicle_ulog(
     if airframe is not None:
         w.info_multiple("sitl_peg_airframe_toml", airframe.decode("utf-8", "replace"))
     w.parameter("MAV_TYPE", mavlink.MAV_TYPE_QUADROTOR)  # what the built-in autopilot's heartbeat reports
-    for name, value in airframe_parameters(log, vehicle):
-        w.parameter(name, value)
+    for name, param_value in airframe_parameters(log, vehicle):
+        w.parameter(name, param_value)
     ids = {name: w.add_logged(name) for name in formats}
     for note in notes:
         w.logging(WARNING, start, note)

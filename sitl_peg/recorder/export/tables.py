@@ -111,9 +111,9 @@ class _TableBuilder:
     def __init__(self, key_columns: Sequence[str], plan: _Plan | None, scalar_name: str | None = None) -> None:
         self.plan = plan
         names = list(key_columns)
-        for name in [c[0] for c in plan.columns] if plan else [scalar_name or "value"]:
-            if name in key_columns:
-                name = f"msg_{name}"  # a field named like a key column (ScoreEvent.t_s -> msg_t_s)
+        for field_name in [c[0] for c in plan.columns] if plan else [scalar_name or "value"]:
+            # a field named like a key column gets a prefix (ScoreEvent.t_s -> msg_t_s)
+            name = f"msg_{field_name}" if field_name in key_columns else field_name
             unique, n = name, 2
             while unique in names:
                 unique, n = f"{name}_{n}", n + 1
