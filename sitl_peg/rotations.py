@@ -7,9 +7,8 @@ Quaternions are (w, x, y, z), Hamilton convention, rotating FRD body vectors int
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
