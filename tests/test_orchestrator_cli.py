@@ -70,3 +70,30 @@ def test_guidance_override_is_checked(tmp_path):
         prepare(QUICK, guidance_overrides={"nobody": WrongRole()})
     with pytest.raises(MissionLoadError, match="Guidance protocol"):
         prepare(QUICK, guidance_overrides={"evader": object()})
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--log-dir", "/proc/no/such/dir"], "--log-dir: cannot create '/proc/no/such/dir'"),
+        (["--log-dir", str(QUICK / "sub")], "is not a directory"),
+        (["--speed-factor", "1e9", "--clock", "wall"], "--speed-factor: 1e9 is above 1000"),
+        (["--speed-factor", "0"], "speed factor must be a positive finite number or 'max'"),
+        (["--speed-factor", "fast"], "speed factor must be a positive number or 'max'"),
+        (["--connect", "udpin:/x", "udpin://0.0.0.0:14541"], "--connect: 'udpin:/x' is not a MAVSDK connection URL"),
+        (["--connect", "udpin://0.0.0.0:99999", "udpin://0.0.0.0:14541"], "is not a MAVSDK connection URL"),
+        (["--fleet", "direct", "--clock", "wall"], "the direct fleet always runs in lockstep"),
+        (["--clock", "wall", "--speed-factor", "max"], "--speed-factor max needs the lockstep clock"),
+        (["--connect", "udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541", "--clock", "lockstep"], "--connect needs --clock wall"),
+    ],
+)
+def test_bad_options_are_refused_at_the_door(tmp_path, args, words):
+    before = _children()
+    proc = subprocess.run(
+        [sys.executable, "-m", "sitl_peg.cli", "run", str(QUICK), "--log-dir", str(tmp_path / "logs"), *args],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert words in proc.stderr and "Traceback" not in proc.stderr
+    assert not list((tmp_path / "logs").glob("*.mcap")) if (tmp_path / "logs").exists() else True
+    assert _children() == before

@@ -64,7 +64,7 @@ def _load_plugins() -> None:
         except ModuleNotFoundError as exc:  # a baseline module that does not exist is simply absent
             if exc.name != module:
                 _plugin_errors[module] = f"{type(exc).__name__}: {exc}"
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - a broken plugin must not take down the other kinds
             # recorded and reported when a kind is missing, rather than failing every build_guidance call
             _plugin_errors[module] = f"{type(exc).__name__}: {exc}"
 

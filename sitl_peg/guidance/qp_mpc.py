@@ -271,7 +271,7 @@ class QpMpcPlanner:
             warnings.simplefilter("ignore")  # non-convergence is reported through the status instead
             try:
                 sol = qpsolvers.solve_problem(problem, solver=name, **_SOLVER_SETTINGS.get(name, {}))
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - a backend failure is a failed solve, not a crash
                 return self._failed(f"solver_error:{type(exc).__name__}", name, time.perf_counter() - t0)
         wall = time.perf_counter() - t0
         z = None if sol.x is None else np.asarray(sol.x, float)

@@ -250,7 +250,7 @@ class AutopilotLink:
         for msg in msgs:
             try:
                 self._dispatch(ep, msg)
-            except Exception as exc:  # a handler bug must not take the vehicle down
+            except Exception as exc:  # noqa: BLE001 - a handler bug must not take the vehicle down
                 self.counters.invalid_value += 1
                 self._rate_log.warn("handler", f"{ep.name} link: error handling {msg.get_type()}: {exc!r}")
         self._flush()

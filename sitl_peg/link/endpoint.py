@@ -126,7 +126,7 @@ class MavlinkEndpoint:
         good: list[Any] = []
         try:
             parsed = self._rx.parse_buffer(data) or []
-        except Exception as exc:  # pymavlink raises on some malformed input even in robust mode
+        except Exception as exc:  # noqa: BLE001 - pymavlink raises on some malformed input even in robust mode
             self.counters.bad_data += 1
             self._rate_log.warn("parse_error", f"{self.name} link: parser error {type(exc).__name__}: {exc}")
             parsed = []

@@ -4,6 +4,9 @@ process with ``--fleet direct``)."""
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import re
 import sys
 from pathlib import Path
 
@@ -50,6 +53,31 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+#: the fastest a vehicle process paces itself on the wall clock (lockstep and the direct fleet have no limit)
+MAX_WALL_SPEED_FACTOR = 1000.0
+_URL = re.compile(r"(udpin|udpout|udp|tcpin|tcpout|tcp)://[^:/\s]*:(\d{1,5})|serial://\S+")
+
+
+def check_options(args: argparse.Namespace, speed_factor: float) -> None:
+    """The options that can be checked before anything starts (ValueError naming the option)."""
+    wall = args.clock == "wall" or (args.clock is None and args.connect)
+    if wall and MAX_WALL_SPEED_FACTOR < speed_factor < math.inf:
+        raise ValueError(f"--speed-factor: {args.speed_factor} is above {MAX_WALL_SPEED_FACTOR:g}, the fastest a vehicle "
+                         "paces itself on the wall clock (lockstep runs have no limit: --clock lockstep)")  # fmt: skip
+    for url in args.connect or ():
+        m = _URL.fullmatch(url)
+        if m is None or (m.group(2) is not None and not 0 < int(m.group(2)) < 65536):
+            raise ValueError(f"--connect: {url!r} is not a MAVSDK connection URL (e.g. udpin://0.0.0.0:14540, "
+                             "tcpout://host:5760, serial:///dev/ttyACM0:57600)")  # fmt: skip
+    log_dir = Path(args.log_dir).absolute()
+    existing = next(p for p in (log_dir, *log_dir.parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(f"--log-dir: cannot create {str(args.log_dir)!r}: {str(existing)!r} is not a directory")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        what = "is not writable" if existing == log_dir else f"cannot be created in {str(existing)!r} (not writable)"
+        raise ValueError(f"--log-dir: {str(args.log_dir)!r} {what}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from sitl_peg.orchestrator.api import MissionLoadError, run_match
@@ -57,8 +85,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         speed_factor = parse_speed_factor(args.speed_factor)
+        check_options(args, speed_factor)
     except ValueError as exc:
-        print(f"sitl-peg run: --speed-factor: {exc}", file=sys.stderr)
+        print(f"sitl-peg run: {exc}", file=sys.stderr)
         return 2
     try:
         result = run_match(

@@ -370,7 +370,7 @@ class MatchLoop:
                     decision, solve_s = await a.worker.decide(t, own, opps, plans)
                 except asyncio.CancelledError:
                     raise
-                except Exception as exc:
+                except Exception as exc:  # noqa: BLE001 - a broken guidance must not take the match down silently
                     self._decision_failed(a, t, exc)
                     continue
                 latency = self.settings.compute_latency_s

@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import asyncio
 import math
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import Executor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,6 +60,35 @@ _NO_POSITION: PositionVelocitySample = (-math.inf, math.nan, math.nan, math.nan,
 
 # Results worth retrying: the command may simply have been lost or the vehicle was not ready yet.
 _RETRYABLE = {"TIMEOUT", "BUSY", "COMMAND_DENIED", "CONNECTION_ERROR", "NO_SYSTEM", "UNKNOWN", "FAILED"}
+
+
+class DaemonThreadExecutor(Executor):
+    """Runs each blocking MAVSDK call in a daemon thread of its own. A call stuck inside MAVSDK (its link gone, or
+    MAVSDK destroyed under it) then never keeps the process from exiting; the threads of a ThreadPoolExecutor are
+    joined when the interpreter exits, which kept a stopped run alive for a minute."""
+
+    def __init__(self, name: str = "mavsdk-cmd") -> None:
+        self.name = name
+        self._shutdown = False
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        if self._shutdown:
+            raise RuntimeError("executor is shut down")
+        fut: Future[Any] = Future()
+
+        def run() -> None:
+            if not fut.set_running_or_notify_cancel():
+                return
+            try:
+                fut.set_result(fn(*args, **kwargs))
+            except BaseException as exc:  # noqa: BLE001 - handed to the awaiting coroutine
+                fut.set_exception(exc)
+
+        threading.Thread(target=run, name=self.name, daemon=True).start()
+        return fut
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        self._shutdown = True
 
 
 class VehicleError(FleetCommandError):
@@ -133,6 +163,8 @@ class MavsdkVehicle:
         self.armable = False
         self.status_texts: list[str] = []
         self.setpoints_sent = 0
+        #: why the vehicle cannot answer any more ("" while it can); the fleet sets it (e.g. its process exited)
+        self.gone: Callable[[], str] = lambda: ""
 
     # ------------------------------------------------------------------ connection
     async def connect(self, timeout_s: float = 20.0) -> None:
@@ -329,7 +361,7 @@ class MavsdkVehicle:
             except TimeoutError as exc:
                 last = exc
                 break
-            except Exception as exc:  # MAVSDK raises its own *Error types with a .result
+            except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own *Error types with a .result
                 last = exc
                 result = getattr(getattr(exc, "result", None), "name", "")
                 if result not in _RETRYABLE:
@@ -338,8 +370,13 @@ class MavsdkVehicle:
         raise VehicleError(f"vehicle {self.name!r}: {what} failed after retries: {last!r}")
 
     async def wait_until(self, what: str, predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.05) -> None:
+        """Poll ``predicate`` until true; VehicleError after ``timeout_s`` (wall), or at once when :attr:`gone`
+        says the vehicle cannot answer any more."""
         deadline = time.monotonic() + timeout_s
         while not predicate():
+            gone = self.gone()
+            if gone:
+                raise VehicleError(f"vehicle {self.name!r}: {gone} while waiting for {what}")
             if time.monotonic() > deadline:
                 raise VehicleError(f"vehicle {self.name!r}: timed out after {timeout_s:.0f} s waiting for {what}")
             await asyncio.sleep(poll_s)
@@ -423,7 +460,7 @@ class MavsdkVehicle:
         if action is not None:
             try:
                 action.hold()
-            except Exception:
+            except Exception:  # noqa: BLE001 - the watchdog's emergency HOLD: best effort from any thread
                 pass
 
     async def land(self, timeout_s: float = 60.0, wait: bool = True) -> None:
@@ -477,20 +514,20 @@ class MavsdkVehicle:
         for obj, attr, handle in self._subs:
             try:
                 getattr(obj, f"unsubscribe_{attr}")(handle)
-            except Exception:
+            except Exception:  # noqa: BLE001 - teardown: a subscription already gone is fine
                 pass
         self._subs.clear()
         for plugin in (self._offboard, self._action, self._telemetry, self._param, self._geofence):
             if plugin is not None:
                 try:
                     plugin.destroy()
-                except Exception:
+                except Exception:  # noqa: BLE001 - teardown: a plugin already gone is fine
                     pass
         self._offboard = self._action = self._telemetry = self._param = self._geofence = None
         if self._mavsdk is not None:
             try:
                 self._mavsdk.destroy()
-            except Exception:
+            except Exception:  # noqa: BLE001 - teardown: MAVSDK already gone is fine
                 pass
             self._mavsdk = None
         self.connected = False
@@ -510,7 +547,7 @@ def route_mavsdk_log(handler: Callable[[str, str], None] | None) -> None:
         if level >= mavsdk_logging.LogLevel.WARN:
             try:
                 handler("warning" if level == mavsdk_logging.LogLevel.WARN else "error", f"MAVSDK: {message}")
-            except Exception:
+            except Exception:  # noqa: BLE001 - a log handler must never raise into MAVSDK's thread
                 pass
         return True
 

@@ -178,7 +178,7 @@ def software_versions() -> dict[str, str]:
     for mod in ("mavsdk", "pymavlink", "numpy", "clarabel"):
         try:
             versions[mod] = str(__import__(mod).__version__)
-        except Exception:
+        except Exception:  # noqa: BLE001 - a version we cannot read is simply not listed
             pass
     return versions
 
@@ -227,6 +227,11 @@ class Run:
         self.options = options
         self.command_line = list(command_line) or list(sys.argv)
         self.clock = options.clock_mode()
+        if options.record:
+            try:
+                Path(options.log_dir).mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise MatchError(f"--log-dir: cannot create {str(options.log_dir)!r}: {exc.strerror or exc}") from None
         self.referee = mission.make_referee()
         self.workers: dict[str, GuidanceWorker] = {}
         self.log_path: Path | None = None
@@ -266,7 +271,7 @@ class Run:
                     self.request_stop("cancelled")
                     with contextlib.suppress(asyncio.CancelledError):
                         await self._main
-        except BaseException as exc:
+        except BaseException as exc:  # noqa: BLE001 - close the log on every exit, then re-raise
             error = exc
         finally:
             for w in self.workers.values():
@@ -332,7 +337,7 @@ class Run:
             if view.url:
                 self.scoreboard.message(f"live view: no display here; connect a viewer with: rerun --connect {view.url}", "view")
             return [RerunLiveSink(view)]
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - the run goes on without a viewer
             self.scoreboard.message(f"--view unavailable: {type(exc).__name__}: {exc}", "warning")
             return []
 
@@ -421,7 +426,7 @@ class Run:
                     self.sink.on_referee(RefereeUpdated(up, self.referee.snapshot()))
                 up = self.referee.end_match(t, reason)
                 self.sink.on_referee(RefereeUpdated(up, self.referee.snapshot()))
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001
             self.scoreboard.message(f"could not close the score: {exc}", "error")
 
     # ------------------------------------------------------------------ result
@@ -492,6 +497,6 @@ class Run:
             stats = convert_log(mcap, mcap.with_suffix(".rrd"))
             self.scoreboard.message(f"Rerun recording: {stats.rrd_path}  (open it with: rerun {stats.rrd_path})")
             return Path(stats.rrd_path)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - the run's result stands without its .rrd
             self.scoreboard.message(f"--save-rrd failed: {type(exc).__name__}: {exc}", "error")
             return None

@@ -206,7 +206,7 @@ class FanoutSink(NullSink):
         for s in self.sinks:
             try:
                 getattr(s, method)(event)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - one sink must not stop the run or the others
                 broken.append((s, exc))
         for s, error in broken:
             self._drop(s, error, getattr(event, "t_s", 0.0))
@@ -221,14 +221,14 @@ class FanoutSink(NullSink):
         for s in list(self.sinks):
             try:
                 s.on_text(warning)
-            except Exception:
+            except Exception:  # noqa: BLE001
                 pass
 
     def close(self) -> None:
         for s in list(self.sinks):
             try:
                 s.close()
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001
                 self.failed[type(s).__name__] = f"close: {type(exc).__name__}: {exc}"
 
 

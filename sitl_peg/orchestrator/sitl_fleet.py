@@ -24,7 +24,6 @@ import sys
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,7 +48,7 @@ from sitl_peg.orchestrator.fleet import (
     TruthState,
     VehicleHealth,
 )
-from sitl_peg.orchestrator.mavsdk_vehicle import MavsdkVehicle, route_mavsdk_log
+from sitl_peg.orchestrator.mavsdk_vehicle import DaemonThreadExecutor, MavsdkVehicle, route_mavsdk_log
 from sitl_peg.orchestrator.processes import FleetError, VehicleLaunch, VehicleProcesses, free_udp_ports
 from sitl_peg.orchestrator.sinks import NullSink, RunSink, StatusChanged, TelemetrySampled, TextLogged, TruthSampled
 from sitl_peg.orchestrator.truth import TruthReceiver, TruthSample
@@ -106,7 +105,7 @@ class LoopWatchdog:
                 self.stalls += 1
                 try:
                     self.on_stall(age)
-                except Exception:
+                except Exception:  # noqa: BLE001 - the watchdog must survive whatever it calls
                     pass
             elif age <= self.stall_wall_s:
                 fired = False
@@ -123,6 +122,30 @@ class LoopWatchdog:
             self._task.cancel()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+
+
+class RepeatLimiter:
+    """Lets a repeated line through at most ``burst`` times per ``window_wall_s`` (lines are alike when their first
+    ``key_chars`` characters are); the next line let through says how many were held back. A dead link makes MAVSDK
+    repeat the same warning thousands of times, which must not flood the log."""
+
+    def __init__(self, burst: int = 3, window_wall_s: float = 10.0, key_chars: int = 48) -> None:
+        self.burst, self.window_wall_s, self.key_chars = burst, window_wall_s, key_chars
+        self._seen: dict[str, tuple[float, int, int]] = {}  # key -> (window start, admitted, suppressed)
+        self._lock = threading.Lock()
+
+    def admit(self, text: str) -> str | None:
+        key = text[: self.key_chars]
+        now = time.monotonic()
+        with self._lock:
+            start, admitted, suppressed = self._seen.get(key, (now, 0, 0))
+            if now - start > self.window_wall_s:
+                start, admitted = now, 0
+            if admitted >= self.burst:
+                self._seen[key] = (start, admitted, suppressed + 1)
+                return None
+            self._seen[key] = (start, admitted + 1, 0)
+        return text + (f" (+{suppressed} similar suppressed)" if suppressed else "")
 
 
 # ----------------------------------------------------------------------------------------------- lockstep clock
@@ -314,7 +337,7 @@ class SitlFleet:
         self.wall_clock = SimClock(options.speed_factor) if options.clock is ClockMode.WALL else None
         self.pacer = Pacer(options.speed_factor)
         self.setup_pacer = Pacer(min(options.speed_factor, SETUP_SPEED_CAP))
-        self._executor = ThreadPoolExecutor(max_workers=max(8, 3 * len(self.names) + 2), thread_name_prefix="mavsdk-cmd")
+        self._executor = DaemonThreadExecutor()
         self._holds: dict[str, PositionSetpoint | None] = dict.fromkeys(self.names)
         self._free_task: asyncio.Task[None] | None = None
         self._watchdog: LoopWatchdog | None = None
@@ -511,9 +534,14 @@ class SitlFleet:
         def log(text: str, level: str = "info") -> None:
             sink.on_text(TextLogged(fleet.now_s(), text, level, "orchestrator"))
 
+        limiter = RepeatLimiter()
+
         def mavsdk_log(level: str, text: str) -> None:  # MAVSDK thread -> loop
+            line = limiter.admit(text)
+            if line is None:
+                return
             try:
-                loop.call_soon_threadsafe(lambda: sink.on_text(TextLogged(fleet.now_s(), text, level, "mavsdk")))
+                loop.call_soon_threadsafe(lambda: sink.on_text(TextLogged(fleet.now_s(), line, level, "mavsdk")))
             except RuntimeError:
                 pass
 
@@ -578,7 +606,8 @@ class SitlFleet:
             urls = list(o.connect)
             log("connecting to external autopilots: " + ", ".join(f"{n} {u}" for n, u in zip(names, urls, strict=True)))
         for name, url in zip(names, urls, strict=True):
-            self.vehicles[name] = MavsdkVehicle(name, url, executor=self._executor, on_status_change=self._on_status)
+            v = self.vehicles[name] = MavsdkVehicle(name, url, executor=self._executor, on_status_change=self._on_status)
+            v.gone = lambda n=name: self.health(n).problem if not self.health(n).alive else ""  # type: ignore[misc]
         self.controls = {n: _MavsdkControl(self, v) for n, v in self.vehicles.items()}
         self.free_run(True)  # lockstep: sim time runs (capped) while MAVSDK connects and the vehicles get healthy
 

@@ -69,7 +69,7 @@ class TruthParser:
         out.clear()
         try:
             msgs = self._mav.parse_buffer(data) or []
-        except Exception:
+        except Exception:  # noqa: BLE001 - pymavlink raises on some garbage even in robust mode: counted
             self.bad += 1
             return out
         for msg in msgs:

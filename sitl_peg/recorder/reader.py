@@ -122,7 +122,7 @@ def scan(path: str | Path) -> LogScan:
             for record in reader.records:
                 _take(result, record)
                 last_good = f.tell()
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001  (damaged bytes can fail any record parser: stop here, keep the rest)
             result.truncated_at = last_good
             result.error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
     result.messages.sort(key=lambda m: m.log_time_ns)
@@ -133,7 +133,7 @@ def _take(result: LogScan, record: Any) -> None:
     if isinstance(record, Chunk):
         try:
             inner = breakup_chunk(record, validate_crc=True)
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001  (CRC mismatch, corrupt zstd frame, bad inner record: skip the chunk)
             result.chunks_bad.append(
                 f"chunk {record.message_start_time}-{record.message_end_time}: {e}"
             )
@@ -190,7 +190,7 @@ class _Decoders:
                 self._classes[sid] = message_factory.GetMessageClass(
                     self._pool.FindMessageTypeByName(schema.name)
                 )
-            except Exception as e:
+            except Exception as e:  # noqa: BLE001  (a damaged schema record: its topics become undecodable)
                 self.errors[sid] = (
                     f"schema {schema.name!r} is unreadable: {type(e).__name__}: {e}"
                 )
@@ -203,7 +203,7 @@ class _Decoders:
             )
         try:
             return cls.FromString(data)
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001  (protobuf DecodeError on damaged bytes)
             raise LogReadError(
                 f"undecodable {cls.DESCRIPTOR.full_name} message: {e}"
             ) from None

@@ -253,7 +253,7 @@ class RunRecorder:
                     level="error",
                     source="recorder",
                 )
-            except Exception:
+            except Exception:  # noqa: BLE001  (never mask the exception that ended the run)
                 pass
         self.close()
 
