@@ -1,14 +1,19 @@
-"""``sitl-peg bench match``: real-time factor, CPU and control-loop jitter of whole matches flown through
-MAVSDK (vehicle processes + orchestrator + guidance workers), for 1-vs-1, 2-vs-1 and 3-vs-1, at speed
-factor 1 and at the highest tried speed factor that keeps every agent on schedule.
+"""``sitl-peg bench match``: whole matches of the shipped missions, on every fleet and clock, and where the time
+goes per simulated second.
 
-Method: each run flies the shipped mission with a short match time limit. Measurement starts at the first
-referee tick (after takeoff and positioning) and ends at the last one. CPU = user+sys time (psutil) of the
-orchestrator and all its child processes (vehicles, guidance workers) over that window / wall time
-(100 % = one core). Jitter = percentiles of the achieved wall period of every agent's setpoint tick and
-replanning tick, reported in sim milliseconds (wall x speed factor) so rows compare with the nominal
-20 ms / 100 ms. "On schedule": setpoint p99 <= 1.5x nominal, replanning p99 <= 1.5x nominal, < 2 % of
-setpoint ticks missed and < 5 % of plans later than one control period.
+Rows: the thesis ``one_vs_one``, ``two_vs_one`` and ``three_vs_one`` as shipped (halls, airframes, guidance, rates,
+the fixed 20 ms compute latency), each flown with a short match time limit on
+
+- the in-process fleet (``direct``, lockstep) at ``--speed-factor max``;
+- the SITL fleet in lockstep (vehicle processes + MAVSDK, the orchestrator granting sim time) at ``max``;
+- the SITL fleet on the wall clock at speed factor 1 (and a higher one for 1-vs-1), where lateness is possible.
+
+Measured from the start of the first game to the end of the run's last control tick. Columns: real-time factor
+(sim s / wall s), late plans (took effect more than one control period after their observation), setpoint ticks
+missed (wall clock), and CPU seconds per simulated second by component: ``guidance`` (decisions, wherever they
+ran), ``physics`` (vehicle physics + autopilot: the vehicle processes, or the in-process stepping), ``logging`` (the
+MCAP sink), ``orchestrator`` (everything else in the orchestrator process: the loop, MAVSDK, telemetry). CPU is
+psutil user+sys time; 1.0 per sim s at real time is one core.
 """
 
 from __future__ import annotations
@@ -21,154 +26,153 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import psutil
 
 from sitl_peg.bench import BenchResult
 from sitl_peg.mission import MISSIONS_DIR, load_mission
+from sitl_peg.orchestrator.sinks import EVENT_METHODS, NullSink
 
 SCENARIOS = {"1v1": "one_vs_one.toml", "2v1": "two_vs_one.toml", "3v1": "three_vs_one.toml"}
 
 
-def _cpu_s(procs: dict[int, psutil.Process]) -> float:
-    total = 0.0
-    for p in list(procs.values()):
+class TimedSink(NullSink):
+    """Forwards every event to ``inner`` and adds up this thread's CPU time spent inside it."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.cpu_s = 0.0
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def _timed(method: str) -> Any:
+    def call(self: TimedSink, e: Any) -> None:
+        c0 = time.thread_time()
+        try:
+            getattr(self.inner, method)(e)
+        finally:
+            self.cpu_s += time.thread_time() - c0
+
+    return call
+
+
+for _m in EVENT_METHODS:
+    setattr(TimedSink, _m, _timed(_m))
+
+
+def _tree_cpu() -> dict[int, tuple[str, float]]:
+    """pid -> (kind, CPU seconds) of this process and its children."""
+    me = psutil.Process(os.getpid())
+    out = {}
+    for p in [me, *me.children(recursive=True)]:
         try:
             t = p.cpu_times()
-            total += t.user + t.system
+            cmd = " ".join(p.cmdline())
         except (psutil.NoSuchProcess, psutil.AccessDenied):
-            pass
-    return total
-
-
-def _tree() -> dict[int, psutil.Process]:
-    me = psutil.Process(os.getpid())
-    out = {me.pid: me}
-    for c in me.children(recursive=True):
-        out[c.pid] = c
+            continue
+        kind = "orchestrator" if p.pid == me.pid else ("vehicle" if " vehicle " in f" {cmd} " else "worker")
+        out[p.pid] = (kind, t.user + t.system)
     return out
 
 
-def run_once(scenario: str, speed_factor: float, match_sim_s: float, log_dir: Path) -> dict[str, Any]:
-    """Fly one short match and measure it (see module docstring)."""
+def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_sim_s: float, log_dir: Path) -> dict[str, Any]:
     from sitl_peg.orchestrator.api import run_match
+    from sitl_peg.recorder.sink import McapSink
 
     mission = load_mission(MISSIONS_DIR / SCENARIOS[scenario]).with_overrides(
         values={"limits.match_time_limit_s": match_sim_s}
     )
     marks: dict[str, Any] = {}
+    mcap = TimedSink(McapSink(log_dir / f"{scenario}_{fleet}_{clock}_{speed_factor:g}.mcap"))
 
-    def hook(runner: Any, t_s: float) -> None:
-        if "t0_wall" not in marks:
-            procs = _tree()
-            marks.update(t0_wall=time.monotonic(), t0_sim=t_s, procs=procs)
-            marks["cpu_base"] = {pid: _cpu_s({pid: p}) for pid, p in procs.items()}
-            marks["cpu0"] = sum(marks["cpu_base"].values())
-            cmds = {}
-            for pid, p in procs.items():
-                try:
-                    cmds[pid] = " ".join(p.cmdline())
-                except (psutil.NoSuchProcess, psutil.AccessDenied):
-                    cmds[pid] = ""
-            marks["cmds"] = cmds
-            for a in runner.agents.values():
-                a.setpoint_ticker.reset_history()
-                a.control_ticker.reset_history()
-                a.stats.late_plans = 0
-                a.stats.decisions = 0
-        marks.update(t1_wall=time.monotonic(), t1_sim=t_s)
-        marks["cpu_end"] = {pid: _cpu_s({pid: p}) for pid, p in marks["procs"].items()}
-        marks["cpu1"] = sum(marks["cpu_end"].values())
+    def hook(loop: Any, t_s: float) -> None:
+        if loop.referee.game_start_s is None:
+            return
+        snap = {
+            "wall": time.monotonic(), "sim": t_s, "cpu": _tree_cpu(), "log": mcap.cpu_s,
+            "physics": getattr(loop.fleet, "physics_cpu_s", 0.0),
+            "solve": sum(a.stats.solve_s_total for a in loop.agents.values()),
+            "late": sum(a.stats.late_plans for a in loop.agents.values()),
+            "decisions": sum(a.stats.decisions for a in loop.agents.values()),
+            "missed": loop.schedule.missed_ticks, "ticks": loop.schedule.ticks,
+        }  # fmt: skip
+        marks.setdefault("first", snap)
+        marks["last"] = snap
 
     result = run_match(
-        mission, speed_factor=speed_factor, log_dir=log_dir, quiet=True, fault_hook=hook, handle_signals=False,
-        output=io.StringIO(),
+        mission, fleet=fleet, clock=clock, speed_factor=speed_factor, record=False, sinks=(mcap,), quiet=True,
+        tick_hook=hook, handle_signals=False, output=io.StringIO(), worker_mode="process",
     )  # fmt: skip
-    split = {"orchestrator": 0.0, "workers": 0.0, "vehicles": 0.0}
-    for pid, proc in marks.get("procs", {}).items():
-        try:
-            cmd = " ".join(proc.cmdline())
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            cmd = marks.get("cmds", {}).get(pid, "")
-        kind = "orchestrator" if pid == os.getpid() else ("vehicles" if "vehicle" in cmd else "workers")
-        split[kind] += marks.get("cpu_end", {}).get(pid, 0.0) - marks["cpu_base"].get(pid, 0.0)
-    k = speed_factor
-    wall = marks.get("t1_wall", 0.0) - marks.get("t0_wall", 0.0)
-    sim = marks.get("t1_sim", 0.0) - marks.get("t0_sim", 0.0)
-    missed, ticks, late, decisions = 0, 0, 0, 0
-    runner_stats = result.vehicles
-    for v in runner_stats.values():
-        late += v["late_plans"]
-        decisions += v["decisions"]
-        missed += v["setpoints_missed"]
-        ticks += max(1, v["setpoints_sent"])
-    # the runner reports per-vehicle percentiles; recompute the worst across vehicles in sim ms
-    sp_p50 = max(v["setpoint_period_ms_p50"] for v in runner_stats.values()) * k
-    sp_p99 = max(v["setpoint_period_ms_p99"] for v in runner_stats.values()) * k
-    cp_p50 = max(v["control_period_ms_p50"] for v in runner_stats.values()) * k
-    cp_p99 = max(v["control_period_ms_p99"] for v in runner_stats.values()) * k
-    solve_p50 = float(np.nanmax([v["solve_ms_p50"] for v in runner_stats.values()]))
-    nominal_sp = 1000.0 / mission.rates.setpoint_hz
-    nominal_cp = 1000.0 / mission.rates.control_hz
-    late_frac = late / decisions if decisions else math.nan
-    on_schedule = bool(
-        wall > 0
-        and sp_p99 <= 1.5 * nominal_sp
-        and cp_p99 <= 1.5 * nominal_cp
-        and missed / ticks < 0.02
-        and (late_frac < 0.05 if decisions else False)
-    )
+    a, b = marks.get("first"), marks.get("last")
+    row: dict[str, Any] = {"scenario": scenario, "fleet": fleet, "clock": clock,
+                           "speed_factor": "max" if math.isinf(speed_factor) else speed_factor}  # fmt: skip
+    if a is None or b is None or b["sim"] <= a["sim"]:
+        return {**row, "error": result.end_reason}
+    sim = b["sim"] - a["sim"]
+    wall = b["wall"] - a["wall"]
+    by_kind = {"orchestrator": 0.0, "vehicle": 0.0, "worker": 0.0}
+    for pid, (kind, cpu1) in b["cpu"].items():
+        cpu0 = a["cpu"].get(pid, (kind, 0.0))[1]
+        by_kind[kind] += cpu1 - cpu0
+    logging = b["log"] - a["log"]
+    physics_inproc = b["physics"] - a["physics"]
+    guidance = by_kind["worker"]  # process workers
+    decisions = b["decisions"] - a["decisions"]
+    late = b["late"] - a["late"]
     return {
-        "scenario": scenario,
-        "speed_factor": k,
-        "real_time_factor": sim / wall if wall > 0 else math.nan,
-        "cpu_pct": 100.0 * (marks.get("cpu1", 0.0) - marks.get("cpu0", 0.0)) / wall if wall > 0 else math.nan,
-        "cpu_orch_pct": 100.0 * split["orchestrator"] / wall if wall > 0 else math.nan,
-        "cpu_workers_pct": 100.0 * split["workers"] / wall if wall > 0 else math.nan,
-        "cpu_vehicles_pct": 100.0 * split["vehicles"] / wall if wall > 0 else math.nan,
-        "load_avg_1min": os.getloadavg()[0],
-        "setpoint_ms_p50": sp_p50,
-        "setpoint_ms_p99": sp_p99,
-        "replan_ms_p50": cp_p50,
-        "replan_ms_p99": cp_p99,
-        "solve_ms_p50": solve_p50,
-        "late_plans_pct": 100.0 * late_frac if decisions else math.nan,
-        "on_schedule": on_schedule,
-        "aborted": result.aborted,
+        **row,
+        "sim_s": sim,
+        "real_time_factor": sim / wall,
+        "late_plans_pct": 100.0 * late / decisions if decisions else math.nan,
+        "missed_ticks": b["missed"] - a["missed"],
+        "cpu_per_sim_s": sum(by_kind.values()) / sim,
+        "guidance_per_sim_s": guidance / sim,
+        "physics_per_sim_s": (by_kind["vehicle"] + physics_inproc) / sim,
+        "logging_per_sim_s": logging / sim,
+        "orchestrator_per_sim_s": max(0.0, by_kind["orchestrator"] - logging - physics_inproc) / sim,
+        "solve_wall_per_sim_s": (b["solve"] - a["solve"]) / sim,
+        "load_1min": os.getloadavg()[0],
+        "off_schedule": result.off_schedule,
     }
 
 
 def run(quick: bool) -> BenchResult:
-    match_sim_s = 8.0 if quick else 20.0
-    factors = {"1v1": [1.0, 5.0] if quick else [1.0, 3.0, 5.0, 8.0], "2v1": [1.0] if quick else [1.0, 2.0, 4.0],
-               "3v1": [1.0] if quick else [1.0, 2.0, 3.0]}  # fmt: skip
-    rows: list[dict[str, Any]] = []
-    summary: dict[str, Any] = {}
+    sim_s = 15.0 if quick else 40.0
+    inf = math.inf
+    cases = [("1v1", "direct", "lockstep", inf), ("1v1", "sitl", "lockstep", inf), ("1v1", "sitl", "wall", 1.0)]
+    if not quick:
+        cases += [("1v1", "sitl", "wall", 3.0), ("2v1", "direct", "lockstep", inf), ("2v1", "sitl", "lockstep", inf)]
+    cases += [("3v1", "direct", "lockstep", inf), ("3v1", "sitl", "lockstep", inf), ("3v1", "sitl", "wall", 1.0)]
+    rows = []
     with tempfile.TemporaryDirectory(prefix="sitl_peg_bench_match_") as tmp:
-        for scenario, ks in factors.items():
-            best = math.nan
-            for k in ks:
-                row = run_once(scenario, k, match_sim_s * (1 if k == 1 else min(k, 3)), Path(tmp))
-                rows.append(row)
-                if row["on_schedule"]:
-                    best = k
-                elif k > 1:
-                    break  # higher factors will not do better
-            summary[f"{scenario}_max_speed_factor_on_schedule"] = best
-    summary["aim_3v1_k1_on_schedule_under_one_core"] = any(
-        r["scenario"] == "3v1" and r["speed_factor"] == 1.0 and r["on_schedule"] and r["cpu_pct"] < 100 for r in rows
-    )
-    summary["aim_1v1_k5_on_schedule"] = any(
-        r["scenario"] == "1v1" and r["speed_factor"] >= 5 and r["on_schedule"] for r in rows
-    )
+        for scenario, fleet, clock, k in cases:
+            rows.append(run_once(scenario, fleet, clock, k, sim_s, Path(tmp)))
+
+    def rtf(scenario: str, fleet: str, clock: str) -> float:
+        for r in rows:
+            if (r["scenario"], r["fleet"], r["clock"], r["speed_factor"]) == (scenario, fleet, clock, "max"):
+                return float(r.get("real_time_factor", math.nan))
+        return math.nan
+
+    summary = {
+        "1v1_sitl_lockstep_max_rtf": rtf("1v1", "sitl", "lockstep"),
+        "aim_1v1_sitl_lockstep_at_least_5x": rtf("1v1", "sitl", "lockstep") >= 5.0,
+        "3v1_sitl_lockstep_max_rtf": rtf("3v1", "sitl", "lockstep"),
+        "aim_3v1_sitl_lockstep_at_least_2x": rtf("3v1", "sitl", "lockstep") >= 2.0,
+        "1v1_direct_max_rtf": rtf("1v1", "direct", "lockstep"),
+        "aim_1v1_direct_at_least_20x": rtf("1v1", "direct", "lockstep") >= 20.0,
+        "lockstep_late_plans": sum(1 for r in rows if r["clock"] == "lockstep" and r.get("late_plans_pct", 0) > 0),
+    }
     return BenchResult(
         area="match",
-        title="Matches through MAVSDK: real-time factor, CPU (orchestrator+workers+vehicles), setpoint/replan jitter",
+        title="Whole matches of the shipped missions: real-time factor and CPU per simulated second by component",
         rows=rows,
         summary=summary,
         notes=[
-            "jitter columns are sim milliseconds (wall x speed factor); nominal 20 ms setpoints, 100 ms replanning",
-            "cpu_pct: 100 = one core, all processes of the run (split: orchestrator, guidance workers, vehicles)",
-            "load_avg_1min: the machine is shared with other jobs; solve times and jitter include their contention",
+            "CPU columns: seconds per simulated second (1.0 = one core busy at real time); guidance = worker processes",
+            "physics = vehicle processes (sitl) or the in-process stepping (direct); logging = the MCAP sink",
+            "late plans in lockstep come only from a compute latency above the control period; the shipped missions fix it at 20 ms",
+            "load_1min: the machine is shared with other jobs; compare rows of one run",
         ],
     )

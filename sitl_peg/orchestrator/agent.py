@@ -167,6 +167,7 @@ class AgentStats:
     late_plans: int = 0  # came into effect more than one control period after their observation
     skipped: int = 0  # control ticks with no new decision because the previous one was still being computed
     over_budget: int = 0  # measured solve time above the fixed compute latency the run assumed
+    solve_s_total: float = 0.0  # wall seconds of every decision's computation
     solve_times_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
     latencies_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
     statuses: dict[str, int] = field(default_factory=dict)
@@ -241,6 +242,7 @@ class Agent:
             return False
         st.decisions += 1
         st.solve_times_s.append(solve_s)
+        st.solve_s_total += solve_s
         st.latencies_s.append(active_from_s - observed_s)
         status = decision.stats.status
         st.last_status = status

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from collections.abc import AsyncIterator, Mapping, Sequence
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -167,6 +168,7 @@ class DirectFleet:
         self.setpoints_rejected = 0
         self.setpoints_sent = dict.fromkeys(self.names, 0)
         self.sink: RunSink = sink if sink is not None else NullSink()
+        self.physics_cpu_s = 0.0  # CPU time spent stepping physics + autopilot (and sampling telemetry)
         self._last_status: dict[str, tuple[str, bool, bool]] = {}
 
     # ------------------------------------------------------------------ Fleet
@@ -230,8 +232,18 @@ class DirectFleet:
     async def restart_offboard(self, name: str, position_ned_m: Any, yaw_rad: float) -> None:
         await self.controls[name].start_offboard(position_ned_m, yaw_rad)
 
+    def stats(self) -> dict[str, dict[str, Any]]:
+        return {n: {"setpoints_sent": self.setpoints_sent[n]} for n in self.names}
+
     # ------------------------------------------------------------------ stepping
     def _run_until(self, target_steps: int) -> None:
+        c0 = time.thread_time()
+        try:
+            self._steps_until(target_steps)
+        finally:
+            self.physics_cpu_s += time.thread_time() - c0
+
+    def _steps_until(self, target_steps: int) -> None:
         every = self._telemetry_steps
         vehicles = list(self.vehicles.items())
         while self._steps < target_steps:

@@ -449,6 +449,7 @@ class Run:
                 "statuses": dict(st.statuses),
                 "solve_ms_p50": _percentile(list(st.solve_times_s), 50) * 1e3,
                 "solve_ms_p99": _percentile(list(st.solve_times_s), 99) * 1e3,
+                "solve_s_total": st.solve_s_total,
                 "latency_ms_p50": _percentile(list(st.latencies_s), 50) * 1e3,
                 "latency_ms_p99": _percentile(list(st.latencies_s), 99) * 1e3,
                 **fleet_stats.get(n, {}),
