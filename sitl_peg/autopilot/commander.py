@@ -8,12 +8,19 @@ Modes and their PX4 custom_mode encoding (``(main << 16) | (sub << 24)``) are in
 Failsafe choices (documented where PX4 needs a pilot):
 
 * offboard loss (no setpoint for COM_OF_LOSS_T) -> COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized
-  all need RC sticks, which a simulated vehicle never has, so they fall back to HOLD (PX4 would walk its
-  mode-fallback chain; with no RC that ends in a loiter or RC-loss action). 3 Return, 4 Land, 5 Hold,
+  need stick input: with a live MAVLink joystick 0 and 1 enter Position / Altitude mode; otherwise (and
+  always for 2, Stabilized is not flown) they fall back to HOLD (PX4 would walk its mode-fallback chain;
+  with no sticks that ends in a loiter or the manual-control-loss action). 3 Return, 4 Land, 5 Hold,
   6 Terminate (motors off), 7 Disarm.
+* manual control loss (no MANUAL_CONTROL for COM_RC_LOSS_T once one was seen, in a mode not excepted by
+  COM_RCL_EXCEPT) -> NAV_RCL_ACT: 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm, 7 Hold without failsafe.
+* battery at BAT_CRIT_THR / BAT_EMERGEN_THR -> COM_LOW_BAT_ACT: 0 warning, 2 Land, 3 Return then Land.
 * geofence breach -> GF_ACTION: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land.
-* data-link loss (no GCS HEARTBEAT for COM_DL_LOSS_T, once one was seen) -> NAV_DLL_ACT: 0 off, 1 Hold,
-  2 Return, 3 Land, 5 Terminate, 6 Lockdown (motors off).
+* data-link loss (no GCS HEARTBEAT for COM_DL_LOSS_T, once one was seen, in a mode not excepted by
+  COM_DLL_EXCEPT) -> NAV_DLL_ACT: 0 off, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Lockdown (motors off).
+
+Mission, Return, Goto (DO_REPOSITION: Hold with a target), Orbit and the joystick-driven Position and
+Altitude modes are flown by :mod:`sitl_peg.autopilot.mission` and :mod:`sitl_peg.autopilot.navigator`.
 * auto-disarm COM_DISARM_LAND s after a landing is detected, COM_DISARM_PRFLT s after arming without
   taking off (either disabled when <= 0).
 """
@@ -24,20 +31,19 @@ import enum
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from sitl_peg.autopilot.params import ParamSpec, ParamTable, ParamType
+from sitl_peg.autopilot.mission import MissionRunner, MissionState, NavContext
+from sitl_peg.autopilot.navigator import ManualControl, Orbit, OrbitRequest, Reposition, ReturnToLaunch
+from sitl_peg.autopilot.params import ParamReader, ParamSpec, ParamTable, ParamType
+from sitl_peg.autopilot.px4_params import add_px4_params
 from sitl_peg.autopilot.setpoints import Setpoint, TrajectorySetpoint
 from sitl_peg.physics.floatmath import yaw_of
 
 FloatArray = NDArray[np.float64]
 
-
-class ParamReader(Protocol):
-    def get(self, name: str) -> float: ...
 
 
 # Parameters the commander reads beyond the shared table (PX4 names and defaults).
@@ -50,10 +56,12 @@ COMMANDER_PARAMS: tuple[ParamSpec, ...] = (
 
 
 def add_commander_params(table: ParamTable) -> None:
-    """Append the commander's own parameters to a table that lacks them (idempotent)."""
+    """Append the commander's own parameters and the navigator's PX4 parameters (:mod:`px4_params`) to a
+    table that lacks them (idempotent)."""
     for spec in COMMANDER_PARAMS:
         if spec.name not in table:
             table.add(spec)
+    add_px4_params(table)
 
 
 class FlightMode(enum.Enum):
@@ -62,6 +70,7 @@ class FlightMode(enum.Enum):
     MANUAL = (1, 0)
     ALTCTL = (2, 0)
     POSCTL = (3, 0)
+    ORBIT = (3, 1)  # PX4 reports Orbit as POSCTL with sub mode ORBIT (MAVSDK shows POSCTL)
     TAKEOFF = (4, 2)
     HOLD = (4, 3)
     MISSION = (4, 4)
@@ -86,11 +95,21 @@ class FlightMode(enum.Enum):
         return None
 
 
-SUPPORTED_MODES = frozenset({FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.RETURN_TO_LAUNCH, FlightMode.LAND, FlightMode.OFFBOARD})
+SUPPORTED_MODES = frozenset({
+    FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.RETURN_TO_LAUNCH, FlightMode.LAND, FlightMode.OFFBOARD,
+    FlightMode.MISSION, FlightMode.POSCTL, FlightMode.ALTCTL, FlightMode.ORBIT,
+})  # fmt: skip
+MANUAL_MODES = frozenset({FlightMode.POSCTL, FlightMode.ALTCTL})
+#: COM_RCL_EXCEPT / COM_DLL_EXCEPT bit of each mode that can be excepted from the manual-control / datalink loss failsafe
+EXCEPTION_BIT = {
+    FlightMode.MISSION: 1, FlightMode.HOLD: 2, FlightMode.TAKEOFF: 2, FlightMode.LAND: 2,
+    FlightMode.RETURN_TO_LAUNCH: 2, FlightMode.ORBIT: 2, FlightMode.OFFBOARD: 4,
+}  # fmt: skip
 
 # Acceleration limit of the takeoff ramp at its start and end (PX4 smooths the same ramp with its jerk-limited
 # trajectory generator; constant acceleration is the simplest profile without velocity steps).
 TAKEOFF_RAMP_ACCEL_MPS2 = 1.0
+HOLD_BRAKE_MIN_SPEED_MPS = 0.5  # slower than this, Hold holds the position where it was entered
 
 
 class LandedState(enum.IntEnum):
@@ -318,8 +337,17 @@ class Commander:
         self._takeoff_target_z = 0.0
         self._takeoff_ramp_z = 0.0
         self._takeoff_ramp_speed_mps = 0.0
-        self._rtl_phase = ""
-        self._rtl_alt_z = 0.0
+        self.nav = NavContext()  # the state the mission and navigator modes see, refreshed each step they run
+        self.mission = MissionRunner(self.params)
+        self.rtl = ReturnToLaunch(self.params, self.mission.speeds)
+        self.reposition = Reposition(self.params, self.mission.speeds)
+        self.orbit = Orbit(self.params, self.mission.speeds)
+        self.manual = ManualControl(self.params)  # type: ignore[arg-type]
+        self._manual_lost = False
+        self._battery_action_level = 0  # 0 none, 1 critical action taken, 2 emergency action taken
+        self._takeoff_target_ne: tuple[float, float] | None = None
+        self._land_fn = lambda north_m, east_m: self._land_setpoint((north_m, east_m))
+        self.last_setpoint: Setpoint | None = None  # what the cascade tracked at the last step (telemetry)
         self._land_xy = np.zeros(2)
         self._still_since_s: float | None = None
         self._next_fence_check_s = 0.0
@@ -342,9 +370,33 @@ class Commander:
             return LandedState.ON_GROUND
         if self.mode == FlightMode.TAKEOFF:
             return LandedState.TAKEOFF
-        if self.mode == FlightMode.LAND or (self.mode == FlightMode.RETURN_TO_LAUNCH and self._rtl_phase == "land"):
+        if self._landing_now():
             return LandedState.LANDING
         return LandedState.IN_AIR
+
+    def _landing_now(self) -> bool:
+        """The current mode is descending to land (LAND, Return's land phase, a mission NAV_LAND)."""
+        m = self.mode
+        return (
+            m == FlightMode.LAND
+            or (m == FlightMode.RETURN_TO_LAUNCH and self.rtl.landing)
+            or (m == FlightMode.MISSION and self.mission.landing)
+        )
+
+    def refresh_nav(self, t_s: float | None = None, dt_s: float | None = None) -> NavContext:
+        """The navigation context from the last known state (positions as float tuples)."""
+        n = self.nav
+        if t_s is not None:
+            n.t_s = t_s
+        if dt_s is not None:
+            n.dt_s = dt_s
+        p, v, h = self.last_position_ned_m, self.last_velocity_ned_mps, self.home_position_ned_m
+        n.position = (float(p[0]), float(p[1]), float(p[2]))
+        n.velocity = (float(v[0]), float(v[1]), float(v[2]))
+        n.home = (float(h[0]), float(h[1]), float(h[2]))
+        n.yaw_rad = self.last_yaw_rad
+        n.in_air = self._in_air
+        return n
 
     def drain_events(self) -> list[tuple[Severity, str]]:
         """Status messages since the last call (the link sends them as STATUSTEXT)."""
@@ -372,12 +424,20 @@ class Commander:
         if not force:
             if self._in_air:
                 return self._deny("Arming denied: vehicle not landed")
-            if self.mode not in (FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.OFFBOARD):
+            if self._p("COM_ARMABLE") < 0.5:
+                return self._deny("Arming denied: arming disabled (COM_ARMABLE 0)")
+            if self.mode not in (FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.OFFBOARD, FlightMode.MISSION, *MANUAL_MODES):
                 return self._deny(f"Arming denied: not possible in {self.mode.name} mode")
             if self.mode == FlightMode.OFFBOARD and not self._offboard_fresh(t_s):
                 return self._deny("Arming denied: no offboard setpoint stream")
-            if self.battery.remaining < self._p("BAT_CRIT_THR"):
-                return self._deny(f"Arming denied: battery {self.battery.remaining:.0%} below critical threshold")
+            if (self.mode == FlightMode.MISSION or self._p("COM_ARM_MIS_REQ") >= 0.5) and not self.mission.valid:
+                return self._deny("Arming denied: no valid mission")
+            if self.mode in MANUAL_MODES and not self._manual_available(t_s):
+                return self._deny("Arming denied: no manual control input")
+            arm_min = self._p("COM_ARM_BAT_MIN")
+            threshold = arm_min if arm_min >= 0 else self._p("BAT_CRIT_THR")
+            if self.battery.remaining < threshold:
+                return self._deny(f"Arming denied: battery {self.battery.remaining:.0%} below {threshold:.0%}")
             where = self.geofence.violation(float(self.last_position_ned_m[0]), float(self.last_position_ned_m[1]))
             if where is not None:
                 return self._deny(f"Arming denied: {where}")
@@ -389,8 +449,13 @@ class Commander:
             self.home_position_ned_m = np.array(self.last_position_ned_m, dtype=float)
             self.home_yaw_rad = self.last_yaw_rad
         self._emit(Severity.INFO, "Armed" + (" (forced)" if force else ""))
+        self._battery_action_level = 0
         if self.mode == FlightMode.TAKEOFF:
             self._start_takeoff(None)
+        elif self.mode == FlightMode.MISSION and self.mission.state != MissionState.ACTIVE:
+            self.mission.begin(self.refresh_nav(t_s))
+        elif self.mode in MANUAL_MODES:
+            self.manual.reset()
         return ACCEPTED
 
     def disarm(self, t_s: float, force: bool = False, reason: str = "") -> Outcome:
@@ -403,8 +468,9 @@ class Commander:
         self._hold_sp = None
         self._landed_since_s = None
         self._emit(Severity.INFO, "Disarmed" + (f" ({reason})" if reason else " (forced)" if force else ""))
-        if self.mode in (FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RETURN_TO_LAUNCH):
+        if self.mode in (FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RETURN_TO_LAUNCH, FlightMode.ORBIT):
             self.mode = FlightMode.HOLD
+        self.reposition.stop()
         return ACCEPTED
 
     def set_mode(self, mode: FlightMode, t_s: float) -> Outcome:
@@ -412,7 +478,19 @@ class Commander:
         if mode == self.mode and mode != FlightMode.TAKEOFF:
             return ACCEPTED
         if mode not in SUPPORTED_MODES:
-            return Outcome(CommandResult.DENIED, f"{mode.name} mode not available (no RC / no mission)")
+            return Outcome(CommandResult.DENIED, f"{mode.name} mode not available in this vehicle")
+        if mode == FlightMode.MISSION:
+            if not self.mission.valid:
+                return self._deny("Mission mode denied: no valid mission uploaded")
+            self._enter(FlightMode.MISSION)
+            return ACCEPTED
+        if mode in MANUAL_MODES:
+            if not self._manual_available(t_s):
+                return self._deny(f"{mode.name} denied: no manual control input (RC or MAVLink joystick)")
+            self._enter(mode)
+            return ACCEPTED
+        if mode == FlightMode.ORBIT:
+            return self._deny("Orbit denied: start an orbit with MAV_CMD_DO_ORBIT")
         if mode == FlightMode.OFFBOARD:
             if not self._offboard_fresh(t_s):
                 return self._deny("Offboard denied: no setpoint stream (send setpoints first)")
@@ -427,8 +505,15 @@ class Commander:
         self._enter(mode)
         return ACCEPTED
 
-    def takeoff(self, t_s: float, altitude_amsl_m: float | None, home_alt_amsl_m: float | None = None) -> Outcome:
-        """MAV_CMD_NAV_TAKEOFF: climb to param7 (AMSL, when finite) or MIS_TAKEOFF_ALT above home, then HOLD.
+    def takeoff(
+        self,
+        t_s: float,
+        altitude_amsl_m: float | None,
+        home_alt_amsl_m: float | None = None,
+        target_ne_m: tuple[float, float] | None = None,
+    ) -> Outcome:
+        """MAV_CMD_NAV_TAKEOFF: climb to param7 (AMSL, when finite) or MIS_TAKEOFF_ALT above home, then HOLD;
+        with ``target_ne_m`` (the command's latitude/longitude) the vehicle then flies there and holds.
 
         Accepted while disarmed too (PX4 switches the mode; the vehicle lifts off once armed)."""
         height_m: float | None = None
@@ -438,8 +523,11 @@ class Commander:
             height_m = altitude_amsl_m - home_alt_amsl_m
             if not 0.5 <= height_m <= 1000.0:
                 return self._deny(f"Takeoff denied: altitude {height_m:.1f} m above home outside 0.5..1000 m")
+        if target_ne_m is not None and not all(math.isfinite(c) for c in target_ne_m):
+            return self._deny("Takeoff denied: position not finite")
         self.mode = FlightMode.TAKEOFF
         self.failsafe_active = False
+        self._takeoff_target_ne = target_ne_m
         self._start_takeoff(height_m)
         return ACCEPTED
 
@@ -452,6 +540,102 @@ class Commander:
             return self._deny("Return denied: vehicle not in air")
         self._enter(FlightMode.RETURN_TO_LAUNCH)
         return ACCEPTED
+
+    # ---- navigation commands (Goto, speed, Orbit, mission current) ---------------------------------------
+    def goto(self, t_s: float, target_ned_m: tuple[float, float, float], yaw_rad: float, speed_mps: float | None) -> Outcome:
+        """MAV_CMD_DO_REPOSITION: Hold mode flying to ``target`` (NaN components: keep the current one)."""
+        if not (self.armed and self._in_air):
+            return self._deny("Reposition denied: vehicle not flying")
+        nav = self.refresh_nav(t_s)
+        p = nav.position
+        target = tuple(t if math.isfinite(t) else c for t, c in zip(target_ned_m, p, strict=True))
+        if self.mode != FlightMode.HOLD:
+            self._enter(FlightMode.HOLD)
+        self.reposition.start(nav, target, yaw_rad, speed_mps)  # type: ignore[arg-type]
+        return ACCEPTED
+
+    def change_speed(self, t_s: float, speed_type: float, speed_mps: float) -> Outcome:
+        """MAV_CMD_DO_CHANGE_SPEED for the automatic modes (the leg being flown is re-timed at once)."""
+        if not self.mission.speeds.apply(speed_type, speed_mps, self._p("MPC_XY_VEL_MAX")):
+            return Outcome(CommandResult.DENIED, f"speed type {speed_type} not supported")
+        for auto in (self.reposition, self.rtl, self.orbit):
+            auto.tracker.retime(auto.cruise_mps(), self._p("MPC_Z_V_AUTO_UP"), self._p("MPC_Z_V_AUTO_DN"))
+        self.mission.retime_leg()
+        if self.mode == FlightMode.ORBIT and self.mission.speeds.horizontal_mps is not None:
+            self.orbit.req.speed_mps = self.mission.speeds.horizontal_mps
+        return ACCEPTED
+
+    def start_orbit(self, t_s: float, req: OrbitRequest) -> Outcome:
+        """MAV_CMD_DO_ORBIT (radius positive clockwise, NaN speed: keep or 1 m/s, NaN altitude: current)."""
+        if not (self.armed and self._in_air):
+            return self._deny("Orbit denied: vehicle not flying")
+        r = abs(req.radius_m)
+        if not (math.isfinite(r) and 1.0 <= r <= self._p("MC_ORBIT_RAD_MAX")):
+            return self._deny(f"Orbit denied: radius {req.radius_m} m outside 1..{self._p('MC_ORBIT_RAD_MAX'):g} m")
+        nav = self.refresh_nav(t_s)
+        self.mode = FlightMode.ORBIT
+        self.failsafe_active = False
+        self.orbit.start(nav, req)
+        return ACCEPTED
+
+    def set_mission_current(self, seq: int) -> Outcome:
+        if not self.mission.set_current(seq):
+            return Outcome(CommandResult.DENIED, f"mission item {seq} does not exist")
+        if self.mode == FlightMode.MISSION:
+            self.mission.begin(self.refresh_nav())
+        return ACCEPTED
+
+    # ---- manual control (MANUAL_CONTROL as a joystick) -------------------------------------------------
+    def _manual_source_enabled(self) -> bool:
+        mode = int(self._p("COM_RC_IN_MODE"))
+        return mode not in (0, 4)  # 0 RC only (no RC receiver here), 4 manual control disabled
+
+    def _manual_available(self, t_s: float) -> bool:
+        return self._manual_source_enabled() and self.manual.fresh(t_s)
+
+    def manual_input(self, t_s: float, x: float, y: float, z: float, r: float) -> bool:
+        """MANUAL_CONTROL sticks (x, y, r in [-1, 1], z throttle in [0, 1]); False if COM_RC_IN_MODE ignores it."""
+        if not self._manual_source_enabled():
+            return False
+        self.manual.input(x, y, z, r, t_s)
+        if self._manual_lost:
+            self._manual_lost = False
+            self._emit(Severity.INFO, "Manual control regained")
+        return True
+
+    def _check_manual_loss(self, t_s: float) -> None:
+        if self._manual_lost or not self.manual.seen or not self._manual_source_enabled():
+            return
+        if self.manual.fresh(t_s):
+            return
+        self._manual_lost = True
+        bit = EXCEPTION_BIT.get(self.mode, 0)
+        if self.mode not in MANUAL_MODES and int(self._p("COM_RCL_EXCEPT")) & bit:
+            self._emit(Severity.WARNING, "Manual control lost")
+            return
+        action = int(self._p("NAV_RCL_ACT"))
+        if action == 7:
+            self._emit(Severity.WARNING, "Manual control lost, switching to Hold")
+            self._enter(FlightMode.HOLD)
+            return
+        self._emit(Severity.CRITICAL, "Failsafe: manual control lost")
+        self._apply_nav_action(action, t_s, "manual control lost")
+
+    def _apply_nav_action(self, action: int, t_s: float, why: str) -> None:
+        """NAV_RCL_ACT / NAV_DLL_ACT style action: 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm/lockdown."""
+        if action == 2 and self._in_air:
+            self._enter(FlightMode.RETURN_TO_LAUNCH)
+        elif action == 3:
+            self._enter(FlightMode.LAND)
+        elif action == 5:
+            self.terminate(t_s, why)
+            self._enter(FlightMode.HOLD)
+        elif action == 6:
+            self.disarm(t_s, force=True, reason=f"failsafe: {why}")
+            self._enter(FlightMode.HOLD)
+        else:
+            self._enter(FlightMode.HOLD)
+        self.failsafe_active = True
 
     def terminate(self, t_s: float, reason: str) -> None:
         """Flight termination: motors off now, whatever the state."""
@@ -475,22 +659,11 @@ class Commander:
             return
         self._datalink_lost = True
         why = "data link lost"
+        if int(self._p("COM_DLL_EXCEPT")) & EXCEPTION_BIT.get(self.mode, 0):
+            self._emit(Severity.WARNING, "Data link lost")
+            return
         self._emit(Severity.CRITICAL, f"Failsafe: {why}")
-        if action == 1:
-            self._enter(FlightMode.HOLD)
-        elif action == 2 and self._in_air:
-            self._enter(FlightMode.RETURN_TO_LAUNCH)
-        elif action == 3:
-            self._enter(FlightMode.LAND)
-        elif action == 5:
-            self.terminate(t_s, why)
-            self._enter(FlightMode.HOLD)
-        elif action == 6:
-            self.disarm(t_s, force=True, reason=f"failsafe: {why}")
-            self._enter(FlightMode.HOLD)
-        else:
-            self._enter(FlightMode.HOLD)
-        self.failsafe_active = True
+        self._apply_nav_action(action, t_s, why)
 
     def offboard_setpoint(self, setpoint: Setpoint, t_s: float) -> None:
         """A valid offboard setpoint arrived (in any mode: PX4 needs the stream before OFFBOARD)."""
@@ -510,21 +683,45 @@ class Commander:
 
     # ------------------------------------------------------------------------------ mode entries
     def _enter(self, mode: FlightMode) -> None:
+        if self.mode == FlightMode.MISSION and mode != FlightMode.MISSION:
+            self.mission.pause()
         self.mode = mode
         self.failsafe_active = False
         pos = self.last_position_ned_m
+        self.reposition.stop()
+        if mode == FlightMode.MISSION:
+            self.mission.begin(self.refresh_nav())
+        elif mode in MANUAL_MODES:
+            self.manual.reset()
         if mode == FlightMode.HOLD:
             self._hold_sp = TrajectorySetpoint(
                 position_ned_m=np.array(pos, dtype=float), yaw_rad=self.last_yaw_rad
             )
+            self._brake_into_hold()
         elif mode == FlightMode.LAND:
             self._land_xy = np.array(pos[:2], dtype=float)
             self._still_since_s = None
         elif mode == FlightMode.RETURN_TO_LAUNCH:
-            rtl_z = self._ground_z() - self._p("RTL_RETURN_ALT")
-            self._rtl_alt_z = min(float(pos[2]), rtl_z)  # never descend to the return altitude
-            self._rtl_phase = "climb"
+            self.rtl.start(self.refresh_nav())
             self._still_since_s = None
+
+    def _brake_into_hold(self) -> None:
+        """Entering Hold while moving: decelerate at MPC_ACC_HOR to the stopping point and hold there, as PX4's
+        loiter does, instead of flying back to where Hold was entered."""
+        if not self._in_air:
+            return
+        v = self.last_velocity_ned_mps
+        vn, ve = float(v[0]), float(v[1])
+        speed = math.hypot(vn, ve)
+        if speed < HOLD_BRAKE_MIN_SPEED_MPS:
+            return
+        nav = self.refresh_nav()
+        d = speed * speed / (2.0 * self._p("MPC_ACC_HOR"))
+        p = nav.position
+        stop = (p[0] + vn / speed * d, p[1] + ve / speed * d, p[2])
+        self.reposition.start(nav, stop, self.last_yaw_rad, speed, from_point=p)
+        self.reposition.tracker.speed_mps = min(speed, self.reposition.tracker.max_speed_mps)
+        self._hold_sp = TrajectorySetpoint(position_ned_m=np.array(stop), yaw_rad=self.last_yaw_rad)
 
     def _start_takeoff(self, height_m: float | None) -> None:
         if height_m is None:
@@ -540,6 +737,12 @@ class Commander:
     def _failsafe(self, action: int, t_s: float, why: str) -> None:
         """Apply a PX4 failsafe action code of COM_OBL_RC_ACT's enumeration."""
         names = {0: "Hold", 1: "Hold", 2: "Hold", 3: "Return", 4: "Land", 5: "Hold", 6: "Terminate", 7: "Disarm"}
+        if action in (0, 1) and self._in_air and self._manual_available(t_s):
+            manual = FlightMode.POSCTL if action == 0 else FlightMode.ALTCTL
+            self._emit(Severity.CRITICAL, f"Failsafe: {why}, activating {manual.name}")
+            self._enter(manual)
+            self.failsafe_active = True
+            return
         self._emit(Severity.CRITICAL, f"Failsafe: {why}, activating {names.get(action, 'Hold')}")
         if action in (6, 7):
             if action == 6:
@@ -577,21 +780,24 @@ class Commander:
             self._check_offboard_loss(t_s)
         if self.armed:
             self._check_datalink_loss(t_s)
+        if self.armed and self.manual.seen:
+            self._check_manual_loss(t_s)
         if t_s >= self._next_fence_check_s:
             self._next_fence_check_s = t_s + 0.02
             self._check_geofence(t_s)
-            self._check_battery()
+            self._check_battery(t_s)
         if not self.armed:
+            self.last_setpoint = None
             return None
-        return self._mode_setpoint(t_s, dt_s)
+        sp = self._mode_setpoint(t_s, dt_s)
+        self.last_setpoint = sp
+        return sp
 
     def _update_land_detector(self, t_s: float, ground_contact: bool, vel: FloatArray) -> None:
         """In air once the physics leaves the ground while armed; landed on ground contact, or (PX4's land
         detector) after 1 s of commanding a descent without moving."""
         if self._in_air:
-            descending = self.mode == FlightMode.LAND or (
-                self.mode == FlightMode.RETURN_TO_LAUNCH and self._rtl_phase == "land"
-            )
+            descending = self._landing_now()
             speed = math.sqrt(float(vel[0]) ** 2 + float(vel[1]) ** 2 + float(vel[2]) ** 2)
             if descending and speed < 0.15:
                 if self._still_since_s is None:
@@ -668,7 +874,7 @@ class Commander:
             self._enter(FlightMode.LAND)
         self.failsafe_active = action >= 2
 
-    def _check_battery(self) -> None:
+    def _check_battery(self, t_s: float) -> None:
         rem = self.battery.remaining
         if rem < self._p("BAT_CRIT_THR") and self._battery_warned < 2:
             self._battery_warned = 2
@@ -676,6 +882,22 @@ class Commander:
         elif rem < self._p("BAT_LOW_THR") and self._battery_warned < 1:
             self._battery_warned = 1
             self._emit(Severity.WARNING, f"Low battery level {rem:.0%}")
+        action = int(self._p("COM_LOW_BAT_ACT"))
+        if action == 0 or not (self.armed and self._in_air):
+            return
+        if rem < self._p("BAT_EMERGEN_THR") and self._battery_action_level < 2 and action in (2, 3):
+            self._battery_action_level = 2
+            if self.mode != FlightMode.LAND:
+                self._emit(Severity.CRITICAL, "Failsafe: emergency battery level, landing")
+                self._enter(FlightMode.LAND)
+                self.failsafe_active = True
+        elif rem < self._p("BAT_CRIT_THR") and self._battery_action_level < 1:
+            self._battery_action_level = 1
+            target = FlightMode.LAND if action == 2 else FlightMode.RETURN_TO_LAUNCH
+            if self.mode not in (target, FlightMode.LAND):
+                self._emit(Severity.CRITICAL, f"Failsafe: critical battery level, activating {target.name}")
+                self._enter(target)
+                self.failsafe_active = True
 
     def _mode_setpoint(self, t_s: float, dt_s: float) -> Setpoint | None:
         mode = self.mode
@@ -686,13 +908,47 @@ class Commander:
         if mode == FlightMode.LAND:
             return self._land_setpoint(self._land_xy) if self._in_air else None
         if mode == FlightMode.RETURN_TO_LAUNCH:
-            return self._rtl_setpoint()
-        # HOLD: idle on the ground, hold the captured position in the air
+            return self.rtl.step(self.refresh_nav(t_s, dt_s), self.home_yaw_rad, self._land_fn)
+        if mode == FlightMode.MISSION:
+            return self._mission_setpoint(t_s, dt_s)
+        if mode in MANUAL_MODES:
+            return self._manual_setpoint(t_s, dt_s)
+        if self.mission.state == MissionState.ACTIVE:
+            self.mission.pause()  # left Mission mode by a direct mode change
+        if mode == FlightMode.ORBIT:
+            if self._in_air:
+                return self.orbit.step(self.refresh_nav(t_s, dt_s))
+            self._enter(FlightMode.HOLD)
+            return None
+        # HOLD: idle on the ground, hold the captured position (or fly to the Goto target) in the air
         if not self._in_air:
             return None
+        if self.reposition.active:
+            return self.reposition.step(self.refresh_nav(t_s, dt_s))
         if self._hold_sp is None:
             self._enter(FlightMode.HOLD)
         return self._hold_sp
+
+    def _mission_setpoint(self, t_s: float, dt_s: float) -> Setpoint | None:
+        m = self.mission
+        sp = m.step(self.refresh_nav(t_s, dt_s), self._land_fn)
+        for severity, text in m.drain_events():
+            self._emit(Severity[severity], text)
+        if m.request_rtl:
+            m.request_rtl = False
+            if self._in_air:
+                self._enter(FlightMode.RETURN_TO_LAUNCH)
+                return self.rtl.step(self.refresh_nav(t_s, dt_s), self.home_yaw_rad, self._land_fn)
+        return sp
+
+    def _manual_setpoint(self, t_s: float, dt_s: float) -> Setpoint | None:
+        nav = self.refresh_nav(t_s, dt_s)
+        if not self._in_air and not self.manual.wants_takeoff():
+            self.manual.reset()
+            return None  # idle on the ground until the throttle asks for a climb
+        if self.mode == FlightMode.POSCTL:
+            return self.manual.position_mode(nav)
+        return self.manual.altitude_mode(nav)
 
     def _takeoff_setpoint(self, dt_s: float) -> Setpoint:
         """Vertical ramp at MPC_TKO_SPEED to the takeoff altitude (velocity feed-forward), then HOLD there.
@@ -727,6 +983,11 @@ class Commander:
             self._hold_sp = TrajectorySetpoint(
                 position_ned_m=np.array(sp.position_ned_m), yaw_rad=self._hold_sp.yaw_rad
             )
+            if self._takeoff_target_ne is not None:  # takeoff to a position: fly there at the takeoff altitude
+                n, e = self._takeoff_target_ne
+                self._takeoff_target_ne = None
+                here = (float(sp.position_ned_m[0]), float(sp.position_ned_m[1]), target_z)
+                self.reposition.start(self.refresh_nav(), (n, e, target_z), math.nan, None, from_point=here)
         return sp
 
     def _descent_speed_mps(self) -> float:
@@ -749,23 +1010,3 @@ class Commander:
         sp.yaw_rad = float("nan")
         sp.yaw_rate_radps = 0.0
         return sp
-
-    def _rtl_setpoint(self) -> Setpoint | None:
-        """Climb to the return altitude, fly home at it, land there."""
-        pos = self.last_position_ned_m
-        home = self.home_position_ned_m
-        if self._rtl_phase == "climb":
-            if float(pos[2]) <= self._rtl_alt_z + 0.3:
-                self._rtl_phase = "return"
-            else:
-                return TrajectorySetpoint(position_ned_m=np.array([pos[0], pos[1], self._rtl_alt_z]), yaw_rad=self.last_yaw_rad)
-        if self._rtl_phase == "return":
-            if math.hypot(float(pos[0] - home[0]), float(pos[1] - home[1])) < 0.5:
-                self._rtl_phase = "land"
-                self._still_since_s = None
-            else:
-                return TrajectorySetpoint(position_ned_m=np.array([home[0], home[1], self._rtl_alt_z]), yaw_rad=float("nan"))
-        if not self._in_air:
-            return None
-        return self._land_setpoint(home[:2])
-

@@ -16,7 +16,7 @@ import math
 import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
     from sitl_peg.airframe import Airframe
@@ -34,6 +34,12 @@ class ParamType(enum.Enum):
 
 ParamValue = int | float
 ParamListener = Callable[[str, ParamValue], None]
+
+
+class ParamReader(Protocol):
+    """What the autopilot's logic needs of a parameter table: a value by name."""
+
+    def get(self, name: str) -> float: ...
 
 
 def _f32(x: float) -> float:
@@ -146,7 +152,7 @@ DEFAULT_PARAMS: tuple[ParamSpec, ...] = (
        "(Hold) to make the failsafe deterministic."),
     _F("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "Auto-disarm this long after landing (-1 off)"),
     _F("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s", "Auto-disarm this long after arming without takeoff (-1 off)"),
-    _F("COM_DL_LOSS_T", 10.0, 5.0, 300.0, "s", "GCS datalink loss timeout"),
+    _I("COM_DL_LOSS_T", 10, 5, 300, "GCS datalink loss timeout", "s"),
     _I("NAV_DLL_ACT", 0, 0, 6, "Datalink loss action: 0 off, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Lockdown"),
     _F("MIS_TAKEOFF_ALT", 2.5, 0.0, 1000.0, "m", "Takeoff altitude above home"),
     _F("RTL_RETURN_ALT", 60.0, 0.0, 1000.0, "m", "Return-to-launch altitude above home"),
