@@ -1,9 +1,23 @@
 """One simulated vehicle process, like one PX4 SITL instance: ``sitl-peg vehicle --model M --instance I``.
 
-A single-threaded loop: a fixed 250 Hz physics step in simulated time (RK4 physics, the PX4-like cascade
-at the same rate, the commander), MAVLink input whenever a socket is readable, telemetry scheduled in sim
-time. The loop is paced to wall clock x speed factor with ``select`` sleeps. If the machine cannot keep
-up it never skips physics steps: it runs slower than asked, counts an overrun and re-bases the pacing.
+A single-threaded loop around a fixed 250 Hz physics step in simulated time (RK4 physics, the PX4-like
+cascade at the same rate, the commander). Sim time is an integer count of 4000 us steps, so it never drifts.
+Two clocks drive it:
+
+* **Paced** (default): sim time runs at ``speed_factor`` x wall time. The loop sleeps in ``select`` until
+  the next work is due: the step at which a telemetry stream (or the truth stream) is due, a wall-clock
+  duty (keepalive heartbeat, fence retry), at most ``MAX_SLEEP_WALL_S``, or MAVLink input, which wakes it
+  at once. On each wake it first runs every physics step due by then (exactly, one 250 Hz RK4 step after
+  the other), then handles the input at the sim time reached. If the machine cannot keep up it never skips
+  physics steps: it runs slower than asked, counts an overrun and re-bases the pacing.
+* **Lockstep** (``--lockstep-port P``): sim time advances only through GRANTs on the clock channel
+  (:mod:`sitl_peg.link.clock`, :mod:`sitl_peg.link.lockstep`). On a grant the vehicle reads every MAVLink
+  datagram already waiting, runs the granted steps as fast as it can (MAVLink input is serviced between
+  batches of ``LOCKSTEP_BATCH_STEPS``, streams are sent at the steps they are due, as when paced) and answers
+  REACHED with its exact state. While no grant comes it keeps serving MAVLink at once and sends a HEARTBEAT
+  once per wall second, so MAVSDK stays connected while sim time waits. The vehicle never paces itself here.
+
+Every timeout inside the vehicle (COM_OF_LOSS_T, auto-disarm, ...) and every MAVLink timestamp is sim time.
 
 Ports follow PX4 multi-instance SITL: sysid I+1, compid 1; API link bound to 14580+I sending to 14540+I
 (MAVSDK ``udpin://:14540+I``); GCS link bound to 18570+I sending to 14550. Overrides exist so tests and
@@ -26,23 +40,30 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from sitl_peg.airframe import Airframe, AirframeError, load_airframe
 from sitl_peg.autopilot.commander import BatteryModel, Commander, add_commander_params
 from sitl_peg.autopilot.control import ControlCascade
 from sitl_peg.autopilot.params import ParamTable
 from sitl_peg.link.autopilot_link import AutopilotLink
+from sitl_peg.link.clock import ClockFlags, Grant
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
 from sitl_peg.link.geo import DEFAULT_HOME, GeoPoint
+from sitl_peg.link.lockstep import LockstepClockEndpoint
 from sitl_peg.physics import QuadrotorPhysics
 
 log = logging.getLogger("sitl_peg.vehicle")
 
-PHYSICS_RATE_HZ = 250.0
-MAX_LAG_WALL_S = 0.1
-PACING_QUANTUM_WALL_S = 0.008  # behind schedule by more than this: count an overrun and re-base instead of bursting
+PHYSICS_STEP_US = 4000
+PHYSICS_RATE_HZ = 1e6 / PHYSICS_STEP_US
+MAX_LAG_WALL_S = 0.1  # behind schedule by more than this: count an overrun and re-base instead of bursting
+MAX_SLEEP_WALL_S = 0.02  # longest sleep of the paced loop: bounds the delay of event-driven output (failsafe heartbeats)
+PACED_BATCH_STEPS = 32  # steps run back to back before input is polled again when behind schedule
+LOCKSTEP_BATCH_STEPS = 25  # steps run back to back inside a grant before input is polled again
+HELLO_PERIOD_WALL_S = 1.0
+LOCKSTEP_KEEPALIVE_WALL_S = 1.0
+MAX_DRAIN_ROUNDS = 16  # a grant reads at most this many rounds of MAVLink datagrams (each round bounded per socket)
 MAX_SPEED_FACTOR = 1000.0
+_MOTORS_OFF = (0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -59,6 +80,7 @@ class VehicleConfig:
     gcs_port: int | None = None  # default 14550; 0 disables the GCS link
     gcs_local_port: int | None = None  # default 18570 + instance
     truth_port: int | None = None
+    lockstep_port: int | None = None  # the orchestrator's clock port on 127.0.0.1; None = paced by speed_factor
     start_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start_yaw_rad: float = 0.0
     params: dict[str, float] = field(default_factory=dict)
@@ -68,12 +90,12 @@ class VehicleConfig:
             raise ValueError(f"instance must be in 0..253 (sysid = instance + 1), got {self.instance}")
         if not (math.isfinite(self.speed_factor) and 0 < self.speed_factor <= MAX_SPEED_FACTOR):
             raise ValueError(f"speed_factor must be in (0, {MAX_SPEED_FACTOR:g}], got {self.speed_factor}")
-        for name in ("api_port", "local_port", "gcs_port", "gcs_local_port", "truth_port"):
+        for name in ("api_port", "local_port", "gcs_port", "gcs_local_port", "truth_port", "lockstep_port"):
             v = getattr(self, name)
             if v is not None and not 0 <= v <= 65535:
                 raise ValueError(f"{name} must be in 0..65535, got {v}")
-        if self.api_port == 0 or self.truth_port == 0:
-            raise ValueError("api_port and truth_port name the peer's port and cannot be 0")
+        if self.api_port == 0 or self.truth_port == 0 or self.lockstep_port == 0:
+            raise ValueError("api_port, truth_port and lockstep_port name the peer's port and cannot be 0")
         if len(self.start_ned_m) != 3 or not all(math.isfinite(v) for v in self.start_ned_m):
             raise ValueError(f"start_ned_m must be three finite numbers, got {self.start_ned_m!r}")
 
@@ -89,6 +111,8 @@ class LoopStats:
     wall_time_s: float = 0.0
     overruns: int = 0
     cpu_time_s: float = 0.0
+    wakes: int = 0  # returns from select (paced and lockstep)
+    grants: int = 0  # lockstep grants served
 
     @property
     def real_time_factor(self) -> float:
@@ -96,12 +120,12 @@ class LoopStats:
 
 
 class Vehicle:
-    """Physics + cascade + commander + link, stepped by :meth:`step` or run paced by :meth:`run`."""
+    """Physics + cascade + commander + link, stepped by :meth:`step` or run by :meth:`run` (paced or lockstep)."""
 
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
         af = cfg.airframe
-        self.dt_s = 1.0 / PHYSICS_RATE_HZ
+        self.dt_s = PHYSICS_STEP_US / 1e6
         self.params = ParamTable.for_airframe(af)
         add_commander_params(self.params)
         self.params.set("MAV_SYS_ID", cfg.system_id)
@@ -115,8 +139,8 @@ class Vehicle:
                 self.params.set(name, value)
             except ValueError as exc:
                 raise ValueError(f"--param {name}={value}: {exc}") from exc
-        start = np.array(cfg.start_ned_m, dtype=float)
-        self.physics = QuadrotorPhysics(af, initial_position_ned_m=start, ground_z_ned_m=float(start[2]))
+        start = tuple(float(x) for x in cfg.start_ned_m)
+        self.physics = QuadrotorPhysics(af, initial_position_ned_m=start, ground_z_ned_m=start[2])
         if cfg.start_yaw_rad:
             self.physics.reset(start, cfg.start_yaw_rad)
         self.cascade = ControlCascade(af, self.params)
@@ -129,11 +153,13 @@ class Vehicle:
             hover_current_a=af.battery_hover_current_a,
             hover_thrust_sum=4.0 * af.hover_thrust_normalised,
         )
-        self.commander = Commander(self.params, battery, start)
+        self.commander = Commander(self.params, battery, start)  # type: ignore[arg-type]
         self.commander.last_yaw_rad = cfg.start_yaw_rad
-        self.motors = np.zeros(4)
+        self.motors: Sequence[float] = _MOTORS_OFF
+        """The last step's four motor commands in [0, 1] (PX4 order)."""
         self._cascade_active = False
-        self.t_s = 0.0
+        self.steps = 0
+        """Physics steps run since boot: sim time is ``steps`` x 4000 us."""
         self.counters = RejectCounters()
         rate_log = RateLimitedLog(logging.getLogger("sitl_peg.link"))
         i = cfg.instance
@@ -168,96 +194,259 @@ class Vehicle:
             counters=self.counters,
             rate_log=rate_log,
         )
-        if cfg.speed_factor < 1.0:
+        self.clock: LockstepClockEndpoint | None = None
+        if cfg.lockstep_port is not None:
+            self.clock = LockstepClockEndpoint(cfg.lockstep_port, cfg.system_id, self.counters, rate_log)
+            self.link.wall_keepalive_s = LOCKSTEP_KEEPALIVE_WALL_S
+        elif cfg.speed_factor < 1.0:
             self.link.wall_keepalive_s = 1.0
         self.stats = LoopStats()
         self._stop = False
+        self._next_report_wall_s = 0.0
+        self._reported_total = 0
 
     @property
     def api_local_port(self) -> int:
         return self.link.links[0].endpoint.local_port
 
-    def step(self, wall_s: float = 0.0) -> None:
-        """One physics period: commander -> cascade -> physics -> battery, then the link's scheduled output."""
+    @property
+    def t_us(self) -> int:
+        """Sim time since boot in microseconds (exact)."""
+        return self.steps * PHYSICS_STEP_US
+
+    @property
+    def t_s(self) -> float:
+        """Sim time since boot in seconds."""
+        return self.steps * self.dt_s
+
+    # ----------------------------------------------------------------------------------- stepping
+    def _advance(self) -> None:
+        """One physics period without the link: commander -> cascade -> physics -> battery (plain floats)."""
         dt = self.dt_s
         phys = self.physics
-        st = phys.state
         c = self.commander
-        sp = c.update(self.t_s, st.position_ned_m, st.velocity_ned_mps, st.attitude_q_wxyz, phys.landed, dt)
+        p, v, q, w = phys.kinematics()
+        sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
         if sp is None:
-            self.motors = np.zeros(4)
+            self.motors = _MOTORS_OFF
             self._cascade_active = False
         else:
             if not self._cascade_active:
                 self.cascade.reset()
                 self._cascade_active = True
-            self.motors = self.cascade.update(st, sp, dt, landed=not c.in_air)
+            self.motors = self.cascade.update_floats(p, v, q, w, sp, dt, landed=not c.in_air)
         phys.step(self.motors, dt)
         c.battery.update(self.motors if sp is not None else None, c.armed, dt)
-        self.t_s += dt
+        self.steps += 1
+
+    def step(self, wall_s: float = 0.0) -> None:
+        """One physics period, then the link's scheduled output at the new sim time and its wall-clock duties."""
+        self._advance()
         self.stats.steps += 1
-        self.link.service(self.t_s, wall_s)
+        self.link.service(self.steps * self.dt_s, wall_s)
+        self.link.poll_wall(wall_s)
+
+    def _run_steps(self, n: int, wall_s: float) -> None:
+        """``n`` physics periods back to back, each followed by the link's output due at its sim time."""
+        link = self.link
+        dt = self.dt_s
+        for _ in range(n):
+            self._advance()
+            link.service(self.steps * dt, wall_s)
+        self.stats.steps += n
 
     def stop(self) -> None:
         self._stop = True
 
+    def _max_steps(self, max_sim_time_s: float | None) -> int | None:
+        if max_sim_time_s is None:
+            return None
+        return max(0, math.ceil(max_sim_time_s * 1e6 / PHYSICS_STEP_US - 1e-6))
+
     def run(self, max_sim_time_s: float | None = None) -> LoopStats:
-        """Paced loop until :meth:`stop` (or a signal) or ``max_sim_time_s``."""
-        k = self.cfg.speed_factor
-        dt_wall = self.dt_s / k
-        fds = self.link.fds()
-        eps = {fd: self.link.endpoint_for_fd(fd) for fd in fds}
+        """Run until :meth:`stop` (or a signal) or ``max_sim_time_s``: paced, or lockstep with a clock port."""
         mono = time.monotonic
-        wall0 = mono()  # pacing origin (moves forward on overruns)
-        start_wall = wall0
+        start_wall = mono()
         cpu0 = time.process_time()
-        steps_done = 0
-        next_report = wall0 + 10.0
-        last_total = 0
-        # Sleep until a batch of steps is due (at most PACING_QUANTUM_WALL_S of wall time), then run every
-        # step that is due. Input wakes the loop at once, so batching costs no latency; it only halves the
-        # wake-ups (each one a context switch) at K = 1.
-        batch = max(1, int(PACING_QUANTUM_WALL_S / dt_wall))
+        max_steps = self._max_steps(max_sim_time_s)
+        try:
+            if self.clock is not None:
+                self._run_lockstep(max_steps)
+            else:
+                self._run_paced(max_steps)
+        finally:
+            self.stats.sim_time_s = self.t_s
+            self.stats.wall_time_s = mono() - start_wall
+            self.stats.cpu_time_s = time.process_time() - cpu0
+        return self.stats
+
+    def _handle_ready(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
+        t_s = self.t_s
+        for fd in ready:
+            ep = eps.get(fd)
+            if ep is not None:
+                self.link.handle_input(ep, t_s, wall_s)
+
+    def _poll_input(self, fds: list[int], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
+        """Handle MAVLink input that is waiting now, without sleeping."""
+        ready, _, _ = select.select(fds, [], [], 0)
+        if ready:
+            self._handle_ready(ready, eps, wall_s)
+
+    def _report_rejects(self, wall_s: float) -> None:
+        if wall_s >= self._next_report_wall_s:
+            self._next_report_wall_s = wall_s + 10.0
+            total = self.counters.total()
+            if total != self._reported_total:
+                self._reported_total = total
+                log.warning("rejected input so far: %s", json.dumps(self.counters.as_dict()))
+
+    # -------------------------------------------------------------------------------------- paced
+    def _run_paced(self, max_steps: int | None) -> None:
+        """Sim time = speed_factor x wall time; wake only when work is due (see the module docstring)."""
+        dt_wall = self.dt_s / self.cfg.speed_factor
+        link = self.link
+        fds = link.fds()
+        eps = {fd: ep for fd in fds if (ep := link.endpoint_for_fd(fd)) is not None}
+        mono = time.monotonic
+        stats = self.stats
+        # the step that takes the step count from n to n + 1 is due at wall0 + (n - steps0) * dt_wall
+        wall0 = mono()
+        steps0 = self.steps
+        self._next_report_wall_s = wall0 + 10.0
+        self._reported_total = 0
+        inv_step = 1e6 / PHYSICS_STEP_US
         while not self._stop:
-            if max_sim_time_s is not None and self.t_s >= max_sim_time_s - 1e-9:
+            if max_steps is not None and self.steps >= max_steps:
                 break
             now = mono()
-            wait = wall0 + (steps_done + batch - 1) * dt_wall - now
-            if wait > 0:
-                ready, _, _ = select.select(fds, [], [], min(wait, 0.5))
-                if ready:
-                    for fd in ready:
-                        self.link.handle_input(eps[fd], self.t_s, mono())  # type: ignore[arg-type]
-                    continue
-                now = mono()
-            else:
-                lag = now - (wall0 + steps_done * dt_wall)
-                if lag > MAX_LAG_WALL_S:
-                    self.stats.overruns += 1
-                    wall0 += lag  # run slower than asked rather than skip or burst physics steps
-                ready, _, _ = select.select(fds, [], [], 0)  # behind schedule: still read input every batch
-                for fd in ready:
-                    self.link.handle_input(eps[fd], self.t_s, now)  # type: ignore[arg-type]
-            for _ in range(batch):
-                if wall0 + steps_done * dt_wall > now:
-                    break
-                self.step(now)
-                steps_done += 1
-                if max_sim_time_s is not None and self.t_s >= max_sim_time_s - 1e-9:
-                    break
-            if now >= next_report:
-                next_report = now + 10.0
-                total = self.counters.total()
-                if total != last_total:
-                    last_total = total
-                    log.warning("rejected input so far: %s", json.dumps(self.counters.as_dict()))
-        self.stats.sim_time_s = self.t_s
-        self.stats.wall_time_s = mono() - start_wall
-        self.stats.cpu_time_s = time.process_time() - cpu0
-        return self.stats
+            due = steps0 + int((now - wall0) / dt_wall) + 1  # step count the schedule asks for by now
+            if max_steps is not None and due > max_steps:
+                due = max_steps
+            behind = due - self.steps
+            if behind > 0:
+                if now - (wall0 + (self.steps - steps0) * dt_wall) > MAX_LAG_WALL_S:
+                    stats.overruns += 1  # cannot keep up: run slower than asked rather than skip or burst
+                    wall0, steps0 = now, self.steps
+                    behind = 1
+                self._run_steps(min(behind, PACED_BATCH_STEPS), now)
+                if behind > PACED_BATCH_STEPS:
+                    self._poll_input(fds, eps, now)  # still behind: read input between batches
+                    link.poll_wall(now)
+                continue
+            # on schedule: sleep until the step at which output is due, a wall duty, or input
+            next_due_s = link.next_due_s()
+            # step count at which a stream is due (every stream stopped: only the sleep cap wakes the loop)
+            n_due = math.ceil((next_due_s - 1e-9) * inv_step) if next_due_s < math.inf else self.steps + 1 << 40
+            if n_due <= self.steps:
+                n_due = self.steps + 1
+            if max_steps is not None and n_due > max_steps:
+                n_due = max_steps
+            wake = wall0 + (n_due - 1 - steps0) * dt_wall
+            wake = min(wake, link.next_wall_due_s(), now + MAX_SLEEP_WALL_S)
+            timeout = wake - now
+            ready, _, _ = select.select(fds, [], [], max(0.0, timeout))
+            stats.wakes += 1
+            now = mono()
+            if ready:
+                # run the steps that became due while asleep first: the input acts at the sim time of its arrival
+                due = steps0 + int((now - wall0) / dt_wall) + 1
+                if max_steps is not None and due > max_steps:
+                    due = max_steps
+                if due > self.steps and due - self.steps <= PACED_BATCH_STEPS * 4:
+                    self._run_steps(due - self.steps, now)
+                self._handle_ready(ready, eps, now)
+            link.poll_wall(now)
+            self._report_rejects(now)
+
+    # ----------------------------------------------------------------------------------- lockstep
+    def _run_lockstep(self, max_steps: int | None) -> None:
+        """Sim time advances only through grants (see the module docstring and :mod:`sitl_peg.link.clock`)."""
+        clock = self.clock
+        assert clock is not None
+        link = self.link
+        fds = link.fds()
+        eps = {fd: ep for fd in fds if (ep := link.endpoint_for_fd(fd)) is not None}
+        cfd = clock.fileno()
+        all_fds = [*fds, cfd]
+        mono = time.monotonic
+        self._next_report_wall_s = mono() + 10.0
+        self._reported_total = 0
+        next_hello = 0.0
+        while not self._stop:
+            if max_steps is not None and self.steps >= max_steps:
+                break
+            now = mono()
+            if not clock.granted and now >= next_hello:
+                clock.send_hello(self.t_us)
+                next_hello = now + HELLO_PERIOD_WALL_S
+            link.poll_wall(now)
+            wake = min(link.next_wall_due_s(), now + 0.5)
+            if not clock.granted:
+                wake = min(wake, next_hello)
+            timeout = wake - now
+            ready, _, _ = select.select(all_fds, [], [], max(0.0, timeout))
+            self.stats.wakes += 1
+            now = mono()
+            if ready:
+                self._handle_ready([fd for fd in ready if fd != cfd], eps, now)
+                if cfd in ready:
+                    for grant in clock.receive():
+                        self._serve_grant(grant, max_steps, fds, eps)
+                        if self._stop:
+                            break
+            self._report_rejects(now)
+
+    def _drain_input(self, fds: list[int], eps: dict[int, MavlinkEndpoint]) -> None:
+        """Read every MAVLink datagram already waiting (bounded rounds, so a flood cannot hold a grant)."""
+        for _ in range(MAX_DRAIN_ROUNDS):
+            ready, _, _ = select.select(fds, [], [], 0)
+            if not ready:
+                return
+            self._handle_ready(ready, eps, time.monotonic())
+
+    def _serve_grant(self, grant: Grant, max_steps: int | None, fds: list[int], eps: dict[int, MavlinkEndpoint]) -> None:
+        """Run up to the granted time (never past it) and answer REACHED; a grant at or before now only re-answers."""
+        clock = self.clock
+        assert clock is not None
+        until_steps, rest_us = divmod(grant.until_us, PHYSICS_STEP_US)
+        if rest_us:
+            self.counters.clock_invalid += 1  # off the step grid: run to the last whole step before it
+        if max_steps is not None and until_steps > max_steps:
+            until_steps = max_steps
+        self.stats.grants += 1
+        if until_steps > self.steps:
+            self._drain_input(fds, eps)  # setpoints sent before the grant act from its first step
+            mono = time.monotonic
+            link = self.link
+            while self.steps < until_steps:
+                if self._stop:
+                    return
+                wall = mono()
+                self._run_steps(min(LOCKSTEP_BATCH_STEPS, until_steps - self.steps), wall)
+                if self.steps < until_steps:
+                    self._poll_input(fds, eps, wall)
+                    link.poll_wall(wall)
+        self._send_reached(grant.seq)
+
+    def _send_reached(self, seq: int) -> None:
+        assert self.clock is not None
+        phys = self.physics
+        c = self.commander
+        flags = ClockFlags(0)
+        if c.armed:
+            flags |= ClockFlags.ARMED
+        if c.in_air:
+            flags |= ClockFlags.IN_AIR
+        if phys.landed:
+            flags |= ClockFlags.LANDED
+        p, v, q, w = phys.kinematics()
+        self.clock.send_reached(seq, self.t_us, self.steps, flags, p, v, q, w, phys.acceleration_ned_mps2.tolist())
 
     def close(self) -> None:
         self.link.close()
+        if self.clock is not None:
+            self.clock.close()
 
 
 def _parse_start(text: str) -> tuple[float, float, float]:
@@ -297,6 +486,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs-port", type=int, help="UDP port of the ground station (default 14550; 0 no GCS link)")
     p.add_argument("--gcs-local-port", type=int, help="UDP port of the GCS link here (default 18570+I; 0 any)")
     p.add_argument("--truth-port", type=int, help="stream the simulator truth to 127.0.0.1:PORT at 50 Hz")
+    p.add_argument(
+        "--lockstep-port", type=int,
+        help="lockstep: sim time advances only through GRANTs from the orchestrator's clock socket 127.0.0.1:PORT "
+        "(HELLO is sent there; --speed-factor is then not used)",
+    )  # fmt: skip
     p.add_argument("--start-ned", type=_parse_start, default=(0.0, 0.0, 0.0), help="start position x,y,z (NED m from home)")
     p.add_argument("--start-yaw-deg", type=float, default=0.0, help="start heading, degrees")
     p.add_argument("--param", type=_parse_param, action="append", default=[], metavar="NAME=VALUE", help="set a parameter at boot")
@@ -324,6 +518,7 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         gcs_port=args.gcs_port,
         gcs_local_port=args.gcs_local_port,
         truth_port=args.truth_port,
+        lockstep_port=args.lockstep_port,
         start_ned_m=args.start_ned,
         start_yaw_rad=math.radians(args.start_yaw_deg),
         params=dict(args.param),
@@ -360,7 +555,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     # one line on stdout tells a parent process which ports were bound (useful with port 0)
-    print(json.dumps({"event": "ready", "sysid": cfg.system_id, "api_local_port": vehicle.api_local_port}), flush=True)
+    ready: dict[str, Any] = {"event": "ready", "sysid": cfg.system_id, "api_local_port": vehicle.api_local_port}
+    if vehicle.clock is not None:
+        ready["clock_local_port"] = vehicle.clock.local_port
+    print(json.dumps(ready), flush=True)
     try:
         stats = vehicle.run(args.max_sim_time)
     finally:
@@ -376,6 +574,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "real_time_factor": round(stats.real_time_factor, 3),
         "overruns": stats.overruns,
         "cpu_time_s": round(stats.cpu_time_s, 3),
+        "steps": vehicle.steps,
+        "wakes": stats.wakes,
+        "clock": "lockstep" if vehicle.clock is not None else "paced",
+        "grants": stats.grants,
         "rejects": vehicle.counters.as_dict(),
     }
     print(json.dumps(summary), file=sys.stderr, flush=True)

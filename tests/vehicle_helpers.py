@@ -47,6 +47,7 @@ class VehicleHandle:
     api_local_port: int
     speed_factor: float
     stderr_path: Path
+    ready: dict[str, Any] = field(default_factory=dict)  # the vehicle's "ready" line (ports it bound)
     _stopped: bool = field(default=False, repr=False)
 
     @property
@@ -101,6 +102,7 @@ def start_vehicle(
     truth: bool = False,
     params: dict[str, float] | None = None,
     start_ned: Sequence[float] | None = None,
+    lockstep_port: int | None = None,
     extra_args: Sequence[str] = (),
     tmp_dir: Path | None = None,
     ready_timeout_s: float = 30.0,
@@ -116,6 +118,8 @@ def start_vehicle(
     ]  # fmt: skip
     if truth_port is not None:
         cmd += ["--truth-port", str(truth_port)]
+    if lockstep_port is not None:
+        cmd += ["--lockstep-port", str(lockstep_port)]
     if start_ned is not None:
         cmd.append("--start-ned=" + ",".join(repr(float(v)) for v in start_ned))
     for name, value in (params or {}).items():
@@ -144,6 +148,7 @@ def start_vehicle(
     return VehicleHandle(
         proc=proc, instance=instance, api_port=api_port, gcs_port=gcs_port, truth_port=truth_port,
         api_local_port=int(ready["api_local_port"]), speed_factor=float(speed_factor), stderr_path=stderr_path,
+        ready=ready,
     )  # fmt: skip
 
 
@@ -294,3 +299,62 @@ class TruthListener:
                 if m.get_type() == "HIL_STATE_QUATERNION":
                     out.append((now, m.time_usec * 1e-6, m))
         return out
+
+
+class ClockPeer:
+    """The orchestrator's side of the lockstep clock channel, for tests: a UDP socket on 127.0.0.1."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = int(self.sock.getsockname()[1])
+        self.vehicle_addr: tuple[str, int] | None = None
+        self.seq = 0
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _recv(self, timeout_s: float) -> Any:
+        from sitl_peg.link.clock import decode
+
+        r, _, _ = select.select([self.sock], [], [], timeout_s)
+        if not r:
+            return None
+        data, addr = self.sock.recvfrom(4096)
+        self.vehicle_addr = (addr[0], int(addr[1]))
+        return decode(data)
+
+    def wait_hello(self, timeout_s: float = 30.0) -> Any:
+        from sitl_peg.link.clock import Hello
+
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = self._recv(max(0.0, deadline - time.monotonic()))
+            if isinstance(msg, Hello):
+                return msg
+        raise TimeoutError(f"no HELLO within {timeout_s} s")
+
+    def send_grant(self, until_us: int, seq: int | None = None, sysid: int = 0) -> int:
+        from sitl_peg.link.clock import Grant, encode_grant
+
+        assert self.vehicle_addr is not None, "wait for the HELLO first"
+        if seq is None:
+            self.seq += 1
+            seq = self.seq
+        self.sock.sendto(encode_grant(Grant(seq=seq, until_us=until_us, sysid=sysid)), self.vehicle_addr)
+        return seq
+
+    def wait_reached(self, seq: int, timeout_s: float = 60.0) -> Any:
+        """The REACHED answering grant ``seq`` (HELLOs and older answers are skipped)."""
+        from sitl_peg.link.clock import Reached
+
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = self._recv(max(0.0, deadline - time.monotonic()))
+            if isinstance(msg, Reached) and msg.seq == seq:
+                return msg
+        raise TimeoutError(f"no REACHED for grant {seq} within {timeout_s} s")
+
+    def grant(self, until_us: int, timeout_s: float = 60.0) -> Any:
+        """Grant up to ``until_us`` and wait for the answer."""
+        return self.wait_reached(self.send_grant(until_us), timeout_s)

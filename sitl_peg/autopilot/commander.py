@@ -23,6 +23,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -252,14 +253,16 @@ class BatteryModel:
     def cell_voltage_v(self) -> float:
         return self.voltage_v / self.cells
 
-    def update(self, motor_commands: FloatArray | None, armed: bool, dt_s: float) -> None:
+    def update(self, motor_commands: Sequence[float] | FloatArray | None, armed: bool, dt_s: float) -> None:
         if not armed:
             self.current_a = 0.0
             return
         if motor_commands is None:
             self.current_a = self.idle_current_a
         else:
-            thrust_sum = sum(float(c) * float(c) for c in motor_commands)
+            thrust_sum = 0.0
+            for c in motor_commands:
+                thrust_sum += float(c) * float(c)
             ratio = max(0.0, thrust_sum / self.hover_thrust_sum)
             self.current_a = self.idle_current_a + (self.hover_current_a - self.idle_current_a) * ratio**1.5
         self.consumed_mah += self.current_a * dt_s / 3.6
@@ -328,8 +331,8 @@ class Commander:
         self._datalink_lost = False
         self.failsafe_active = False
         self.last_yaw_rad = 0.0
-        self.last_position_ned_m = np.array(self.home_position_ned_m, dtype=float)
-        self.last_velocity_ned_mps = np.zeros(3)
+        self.last_position_ned_m: Sequence[float] | FloatArray = np.array(self.home_position_ned_m, dtype=float)
+        self.last_velocity_ned_mps: Sequence[float] | FloatArray = np.zeros(3)
 
     # ------------------------------------------------------------------------------------ queries
     @property
@@ -345,6 +348,10 @@ class Commander:
         if self.mode == FlightMode.LAND or (self.mode == FlightMode.RETURN_TO_LAUNCH and self._rtl_phase == "land"):
             return LandedState.LANDING
         return LandedState.IN_AIR
+
+    def has_events(self) -> bool:
+        """True when :meth:`drain_events` has something to return."""
+        return bool(self._events)
 
     def drain_events(self) -> list[tuple[Severity, str]]:
         """Status messages since the last call (the link sends them as STATUSTEXT)."""
@@ -559,13 +566,16 @@ class Commander:
     def update(
         self,
         t_s: float,
-        position_ned_m: FloatArray,
-        velocity_ned_mps: FloatArray,
-        attitude_q_wxyz: FloatArray,
+        position_ned_m: Sequence[float] | FloatArray,
+        velocity_ned_mps: Sequence[float] | FloatArray,
+        attitude_q_wxyz: Sequence[float] | FloatArray,
         ground_contact: bool,
         dt_s: float,
     ) -> Setpoint | None:
-        """Advance the state machine one step; the setpoint to track, or None for motors off."""
+        """Advance the state machine one step; the setpoint to track, or None for motors off.
+
+        The state may be numpy arrays or float tuples (the vehicle passes the physics' tuples); the commander
+        keeps references to them as ``last_position_ned_m`` / ``last_velocity_ned_mps`` and never mutates them."""
         self._now_s = t_s
         self.last_position_ned_m = position_ned_m
         self.last_velocity_ned_mps = velocity_ned_mps
@@ -585,7 +595,7 @@ class Commander:
             return None
         return self._mode_setpoint(t_s, dt_s)
 
-    def _update_land_detector(self, t_s: float, ground_contact: bool, vel: FloatArray) -> None:
+    def _update_land_detector(self, t_s: float, ground_contact: bool, vel: Sequence[float] | FloatArray) -> None:
         """In air once the physics leaves the ground while armed; landed on ground contact, or (PX4's land
         detector) after 1 s of commanding a descent without moving."""
         if self._in_air:

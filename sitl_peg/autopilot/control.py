@@ -32,6 +32,7 @@ holds the heading (integrating ``yaw_rate_radps`` if given).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -107,17 +108,27 @@ class ControlCascade:
         """Forget integrators, filters and the held heading (e.g. on arming or a mode change)."""
         self._vel_int = [0.0, 0.0, 0.0]
         self._rate_int = [0.0, 0.0, 0.0]
-        self._vel_prev: list[float] | None = None
+        self._vel_prev: Sequence[float] | None = None
         self._acc_f = [0.0, 0.0, 0.0]
-        self._rate_prev: list[float] | None = None
+        self._rate_prev: Sequence[float] | None = None
         self._dw_f = [0.0, 0.0, 0.0]
         self._yaw_hold: float | None = None
         self._sat_pos = [False, False, False]  # mixer could not give more torque on that axis
         self._sat_neg = [False, False, False]
         self._last_kind: type | None = None
         self.last_thrust_normalised = 0.0
-        self.last_attitude_setpoint_q_wxyz: FloatArray = np.array([1.0, 0.0, 0.0, 0.0])
-        self.last_rate_setpoint_radps: FloatArray = np.zeros(3)
+        self._last_q_sp: Quat = (1.0, 0.0, 0.0, 0.0)
+        self._last_rate_sp: list[float] = [0.0, 0.0, 0.0]
+
+    @property
+    def last_attitude_setpoint_q_wxyz(self) -> FloatArray:
+        """Attitude setpoint of the last :meth:`update` (w, x, y, z, body -> NED)."""
+        return np.array(self._last_q_sp)
+
+    @property
+    def last_rate_setpoint_radps(self) -> FloatArray:
+        """Body-rate setpoint (FRD) of the last :meth:`update`."""
+        return np.array(self._last_rate_sp)
 
     @property
     def hover_thrust_normalised(self) -> float:
@@ -151,13 +162,32 @@ class ControlCascade:
         ``landed`` (from the land detector) resets the rate integrators and freezes the velocity
         integrator, as PX4 does on the ground, so nothing winds up before takeoff.
         """
+        motors = self.update_floats(
+            state.position_ned_m.tolist(),
+            state.velocity_ned_mps.tolist(),
+            state.attitude_q_wxyz.tolist(),
+            state.body_rates_radps.tolist(),
+            setpoint,
+            dt_s,
+            landed,
+        )
+        return np.array(motors)
+
+    def update_floats(
+        self,
+        p: Sequence[float],
+        v: Sequence[float],
+        qs: Sequence[float],
+        w: Sequence[float],
+        setpoint: TrajectorySetpoint | AttitudeSetpoint,
+        dt_s: float,
+        landed: bool = False,
+    ) -> list[float]:
+        """:meth:`update` on plain floats: position NED m, velocity NED m/s, attitude q (w, x, y, z), body rates
+        FRD rad/s in; the four motor commands in [0, 1] out (the vehicle's per-step path, no numpy)."""
         if not (dt_s > 0.0 and dt_s < 1.0):
             raise ValueError(f"dt_s must be in (0, 1) s, got {dt_s}")
         self._refresh_params()
-        p = state.position_ned_m.tolist()
-        v = state.velocity_ned_mps.tolist()
-        qs = state.attitude_q_wxyz.tolist()
-        w = state.body_rates_radps.tolist()
         if len(p) != 3 or len(v) != 3 or len(qs) != 4 or len(w) != 3 or not math.isfinite(sum(p) + sum(v) + sum(qs) + sum(w)):
             raise ValueError("state must hold finite position(3), velocity(3), attitude quaternion(4), body rates(3)")
         q: Quat = qnormalize((qs[0], qs[1], qs[2], qs[3]))
@@ -197,13 +227,13 @@ class ControlCascade:
 
         torque = self._rates(w, rate_sp, dt_s, landed)
         self.last_thrust_normalised = thrust
-        self.last_attitude_setpoint_q_wxyz = np.array(q_sp)
-        self.last_rate_setpoint_radps = np.array(rate_sp)
-        return np.array(self._mix(thrust, torque))
+        self._last_q_sp = q_sp
+        self._last_rate_sp = rate_sp
+        return self._mix(thrust, torque)
 
     # ---- stages ---------------------------------------------------------------------------------
     def _trajectory(
-        self, p: list[float], v: list[float], yaw_now: float, sp: TrajectorySetpoint, dt_s: float, landed: bool
+        self, p: Sequence[float], v: Sequence[float], yaw_now: float, sp: TrajectorySetpoint, dt_s: float, landed: bool
     ) -> tuple[Quat, float, float]:
         """Position/velocity/acceleration loops -> (attitude setpoint, collective thrust, yaw-rate ff)."""
         pos_sp = self._vec_or_nan(sp.position_ned_m, "TrajectorySetpoint.position_ned_m")
@@ -332,7 +362,7 @@ class ControlCascade:
             rates = [rates[i] + zb[i] * yaw_rate_ff for i in range(3)]
         return [self._clamp_rate(i, rates[i]) for i in range(3)]
 
-    def _rates(self, w: list[float], rate_sp: list[float], dt_s: float, landed: bool) -> list[float]:
+    def _rates(self, w: Sequence[float], rate_sp: list[float], dt_s: float, landed: bool) -> list[float]:
         """Body-rate PID -> normalised torques, with saturation-aware integrators."""
         kp, ki, kd, lim = self._rate_p, self._rate_i, self._rate_d, self._rate_int_lim
         out = [0.0, 0.0, 0.0]
@@ -392,7 +422,7 @@ class ControlCascade:
         return out
 
     # ---- helpers ----------------------------------------------------------------------------------
-    def _update_filters(self, v: list[float], w: list[float], dt_s: float) -> None:
+    def _update_filters(self, v: Sequence[float], w: Sequence[float], dt_s: float) -> None:
         if self._vel_prev is not None:
             a = _lpf_alpha(dt_s, self._veld_lp)
             for i in range(3):

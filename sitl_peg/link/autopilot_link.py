@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
@@ -148,7 +148,7 @@ class AutopilotLink:
         home: GeoPoint,
         state_fn: Callable[[], Any],
         accel_fn: Callable[[], np.ndarray],
-        motors_fn: Callable[[], np.ndarray],
+        motors_fn: Callable[[], Sequence[float]],
         api: MavlinkEndpoint,
         gcs: MavlinkEndpoint | None,
         truth: MavlinkEndpoint | None,
@@ -169,7 +169,7 @@ class AutopilotLink:
         if gcs is not None:
             self.links.append(_Link(gcs, StreamSchedule(GCS_STREAMS_HZ, available=set(API_STREAMS_HZ))))
         self.truth = truth
-        self._next_truth_s = 0.0
+        self._next_truth_s = 0.0 if truth is not None else math.inf
         self.fence = FenceMissionServer(home, self._apply_fence, on_log=lambda m: log.info("%s", m))
         self.commands_handled = 0
         self._announced = (commander.armed, commander.mode)  # state the last heartbeat told the links
@@ -177,8 +177,10 @@ class AutopilotLink:
         self.wall_keepalive_s: float | None = None  # the vehicle sets 1.0 when it runs slower than real time
         self.setpoints_accepted = 0
         self._t_s = 0.0
+        self._t_us = 0
         self._wall_s = 0.0
         self._pending: dict[int, list[Any]] = {}
+        self._next_due_s = self._earliest_due()
         self.setpoint_observer: Callable[[Any, float], None] | None = None  # bench hook: (msg, receive wall time)
 
     # ----------------------------------------------------------------------------------- plumbing
@@ -207,11 +209,34 @@ class AutopilotLink:
             ep.send_many(entry[1:])
         self._pending.clear()
 
+    def _set_time(self, t_s: float, wall_s: float) -> None:
+        self._t_s, self._wall_s = t_s, wall_s
+        self._t_us = round(t_s * 1e6)  # sim time is a whole number of physics steps: exact in microseconds
+
     def _time_boot_ms(self) -> int:
-        return int(self._t_s * 1000.0) & 0xFFFFFFFF
+        return (self._t_us // 1000) & 0xFFFFFFFF
 
     def _time_usec(self) -> int:
-        return int(self._t_s * 1e6)
+        return self._t_us
+
+    def _earliest_due(self) -> float:
+        """Sim time of the next scheduled output on any link (streams, truth)."""
+        due = self._next_truth_s
+        for lk in self.links:
+            if lk.streams is not None:
+                due = min(due, lk.streams.next_due_s())
+        return due
+
+    def next_due_s(self) -> float:
+        """Sim time at which :meth:`service` next has a stream to send (the vehicle loop sleeps until then)."""
+        return self._next_due_s
+
+    def next_wall_due_s(self) -> float:
+        """Wall time at which :meth:`poll_wall` next has work (keepalive heartbeat, fence-upload retry)."""
+        due = self.fence.next_poll_s()
+        if self.wall_keepalive_s is not None:
+            due = min(due, self._last_heartbeat_wall_s + self.wall_keepalive_s)
+        return due
 
     def _targeted_here(self, msg: Any) -> bool:
         ts = getattr(msg, "target_system", 0)
@@ -233,14 +258,14 @@ class AutopilotLink:
     # --------------------------------------------------------------------------------------- input
     def handle_input(self, ep: MavlinkEndpoint, t_s: float, wall_s: float) -> int:
         """Receive everything pending on ``ep`` and act on it; returns the number of valid messages."""
-        self._t_s, self._wall_s = t_s, wall_s
+        self._set_time(t_s, wall_s)
         msgs = ep.receive()
         self._handle_messages(ep, msgs)
         return len(msgs)
 
     def handle_datagram(self, ep: MavlinkEndpoint, data: bytes, t_s: float, wall_s: float) -> int:
         """Act on one datagram as if it had arrived on ``ep`` (the in-process entry used by fuzzing)."""
-        self._t_s, self._wall_s = t_s, wall_s
+        self._set_time(t_s, wall_s)
         msgs = ep.parse_datagram(data)
         self._handle_messages(ep, msgs)
         return len(msgs)
@@ -252,6 +277,8 @@ class AutopilotLink:
             except Exception as exc:  # a handler bug must not take the vehicle down
                 self.counters.invalid_value += 1
                 self._rate_log.warn("handler", f"{ep.name} link: error handling {msg.get_type()}: {exc!r}")
+        if msgs:
+            self._next_due_s = self._earliest_due()  # SET_MESSAGE_INTERVAL may have moved a stream
         self._flush()
 
     def _dispatch(self, ep: MavlinkEndpoint, msg: Any) -> None:
@@ -278,7 +305,7 @@ class AutopilotLink:
                 self.counters.wrong_target += 1
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:  # a request: answer with our (sim) clock in ns, PX4 style
-                self._queue(ep, M.MAVLink_timesync_message(int(self._t_s * 1e9), msg.ts1))
+                self._queue(ep, M.MAVLink_timesync_message(self._t_us * 1000, msg.ts1))
         elif kind == "HEARTBEAT":
             if msg.type == M.MAV_TYPE_GCS:
                 self.commander.gcs_heartbeat(self._t_s)
@@ -659,29 +686,35 @@ class AutopilotLink:
 
     # ----------------------------------------------------------------------------------- service
     def service(self, t_s: float, wall_s: float) -> None:
-        """Once per physics step: status texts, due streams per link, the truth stream, fence retries."""
-        self._t_s, self._wall_s = t_s, wall_s
-        for severity, text in self.commander.drain_events():
-            self.statustext(int(severity), text)
-            log.info("status: %s", text)
-        announced = (self.commander.armed, self.commander.mode)
-        keepalive = self.wall_keepalive_s is not None and wall_s - self._last_heartbeat_wall_s >= self.wall_keepalive_s
-        if keepalive:
-            self._last_heartbeat_wall_s = wall_s
-        if announced != self._announced or keepalive:
-            # failsafes and auto-disarm change state without a command: tell every link now, not at 1 Hz;
-            # below real time also keep 1 Hz of wall time (MAVSDK drops a link after 3 s without one)
+        """Once per physics step: status texts, state-change heartbeats, the streams due per link, the truth
+        stream. Costs a few comparisons on the steps where nothing is due."""
+        self._set_time(t_s, wall_s)
+        c = self.commander
+        if c.has_events():
+            for severity, text in c.drain_events():
+                self.statustext(int(severity), text)
+                log.info("status: %s", text)
+        announced = (c.armed, c.mode)
+        if announced != self._announced:
+            # failsafes and auto-disarm change state without a command: tell every link now, not at 1 Hz
             self._announced = announced
             for lk in self.links:
                 self._queue(lk.endpoint, self._heartbeat())
+        if t_s + 1e-9 >= self._next_due_s:
+            self._send_due(t_s, wall_s)
+            self._next_due_s = self._earliest_due()
+        if self._pending:
+            self._flush()
+
+    def _send_due(self, t_s: float, wall_s: float) -> None:
         st = None
         for lk in self.links:
             assert lk.streams is not None
             due = lk.streams.due(t_s)
-            if MSG_HEARTBEAT in due:
-                self._last_heartbeat_wall_s = wall_s
             if not due:
                 continue
+            if MSG_HEARTBEAT in due:
+                self._last_heartbeat_wall_s = wall_s
             if st is None:
                 st = self._state_fn()
             for mid in due:
@@ -694,6 +727,17 @@ class AutopilotLink:
                 st = self._state_fn()
             for m in self._truth_datagram(st):
                 self._queue(self.truth, m)
-        self.fence.poll(wall_s)
-        self._flush()
 
+    def poll_wall(self, wall_s: float) -> None:
+        """Wall-clock duties, at every wake of the vehicle loop whether or not sim time moves: the keepalive
+        heartbeat (``wall_keepalive_s``: below real time, or while lockstep sim time waits, MAVSDK would drop
+        the link after 3 s of wall time without one) and fence-upload retries."""
+        self._wall_s = wall_s
+        if self.wall_keepalive_s is not None and wall_s - self._last_heartbeat_wall_s >= self.wall_keepalive_s:
+            self._last_heartbeat_wall_s = wall_s
+            self._announced = (self.commander.armed, self.commander.mode)
+            for lk in self.links:
+                self._queue(lk.endpoint, self._heartbeat())
+        self.fence.poll(wall_s)
+        if self._pending:
+            self._flush()

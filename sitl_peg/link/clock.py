@@ -14,16 +14,24 @@ dropped.
 Messages (little-endian, fixed size, version 1):
 
 ``GRANT``   orchestrator -> vehicle: ``seq`` (u32, increasing), ``until_us`` (u64): simulate up to this sim
-            time. Before stepping, the vehicle reads every datagram already waiting on its MAVLink sockets, so a
-            setpoint sent before the grant acts from the grant's first step. ``until_us`` is a multiple of the
-            physics step; a grant at or before the vehicle's time only asks for a fresh ``REACHED`` (a lost
-            reply is recovered by re-sending the same grant).
-``REACHED`` vehicle -> orchestrator: ``seq`` of the grant answered, ``t_us`` (the vehicle's sim time, equal to
+            time; ``sysid`` 0 addresses any vehicle, another vehicle's sysid is dropped. Before stepping, the
+            vehicle reads every datagram already waiting on its MAVLink sockets, so a setpoint sent before the
+            grant acts from the grant's first step. ``until_us`` is a multiple of the physics step (4000 us);
+            a vehicle never simulates past a grant, so one off the grid runs to the last whole step before it
+            (counted as ``clock_invalid``) and REACHED says where it stopped. A grant at or before the
+            vehicle's time only asks for a fresh ``REACHED`` (a lost reply is recovered by re-sending the same
+            grant; time never runs backwards).
+``REACHED`` vehicle -> orchestrator: ``seq`` of the grant answered (one REACHED per valid GRANT, re-answers
+            included), ``t_us`` (the vehicle's sim time, equal to
             the grant's ``until_us`` once reached), the physics steps run so far, flags (armed, in air, landed),
             and the simulator truth at ``t_us``: position NED m, velocity NED m/s, attitude quaternion
             (w, x, y, z, body -> NED), body rates FRD rad/s, acceleration NED m/s^2. Sent after the MAVLink
             streams due at ``t_us`` have been sent.
-``HELLO``   vehicle -> orchestrator: ``sysid`` and the vehicle's current ``t_us`` (0 at boot).
+``HELLO``   vehicle -> orchestrator: ``sysid`` and the vehicle's current ``t_us`` (0 at boot); ``seq`` is 0.
+
+While sim time waits for a grant the vehicle keeps serving MAVLink at once and sends a HEARTBEAT on every link
+once per wall second (MAVSDK drops a system after 3 s of wall time without one). The vehicle's "ready" line
+on stdout names its clock port (``clock_local_port``).
 
 Times are integers in microseconds of sim time since the vehicle's boot, so a grant of ``k`` physics steps is
 exact (no float drift between vehicles).

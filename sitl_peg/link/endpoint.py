@@ -31,6 +31,8 @@ class RejectCounters:
     invalid_value: int = 0  # NaN/inf/absurd field in a setpoint or command
     unsupported: int = 0  # command, frame or type mask the vehicle does not implement
     socket_error: int = 0
+    clock_foreign: int = 0  # lockstep clock datagram from an address other than the orchestrator's
+    clock_invalid: int = 0  # lockstep clock datagram that is not a well-formed GRANT (or until_us off the step grid)
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: int(getattr(self, f.name)) for f in fields(self)}

@@ -249,6 +249,11 @@ class FenceMissionServer:
             )
         )  # fmt: skip
 
+    def next_poll_s(self) -> float:
+        """Time (the clock :meth:`poll` is given) at which :meth:`poll` next has work; inf when none."""
+        up = self._upload
+        return math.inf if up is None else up.last_request_s + RETRY_PERIOD_S
+
     def poll(self, now_s: float) -> None:
         """Re-request a missing item after RETRY_PERIOD_S; abandon the upload after MAX_RETRIES."""
         send = self._upload_send

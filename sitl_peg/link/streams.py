@@ -21,6 +21,15 @@ class StreamSchedule:
         self._available |= set(default_rates_hz)
         self._period: dict[int, float | None] = dict(self._defaults)
         self._next: dict[int, float] = {m: 0.0 for m in self._period}
+        self._next_any = self._earliest()
+
+    def _earliest(self) -> float:
+        due = [self._next[m] for m, period in self._period.items() if period is not None]
+        return min(due) if due else math.inf
+
+    def next_due_s(self) -> float:
+        """Sim time at which the next message is due (inf when every stream is stopped)."""
+        return self._next_any
 
     def is_available(self, msgid: int) -> bool:
         return msgid in self._available
@@ -41,11 +50,14 @@ class StreamSchedule:
         else:
             return False
         self._next[msgid] = now_s
+        self._next_any = self._earliest()
         return True
 
     def due(self, now_s: float) -> list[int]:
         """Messages due at ``now_s``; each is rescheduled one period later (never in a burst to catch up)."""
         out: list[int] = []
+        if now_s + 1e-9 < self._next_any:
+            return out
         for msgid, period in self._period.items():
             if period is None:
                 continue
@@ -54,4 +66,5 @@ class StreamSchedule:
                 out.append(msgid)
                 nxt += period
                 self._next[msgid] = nxt if nxt > now_s else now_s + period
+        self._next_any = self._earliest()
         return out

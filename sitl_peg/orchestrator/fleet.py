@@ -64,6 +64,7 @@ class VehicleLaunch:
     gcs_port: int = 0
     gcs_local_port: int = 0
     truth_port: int | None = 0  # None = no truth stream; 0 = pick a free one
+    lockstep_port: int | None = None  # the orchestrator's clock socket port (lockstep); None = paced by speed_factor
     extra_args: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -111,6 +112,8 @@ class VehicleLaunch:
         ]  # fmt: skip
         if self.truth_port is not None:
             cmd += ["--truth-port", str(self.truth_port)]
+        if self.lockstep_port is not None:
+            cmd += ["--lockstep-port", str(self.lockstep_port)]
         for name, value in self.params:
             cmd += ["--param", f"{name}={value!r}"]
         cmd += list(self.extra_args)

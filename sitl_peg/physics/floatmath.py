@@ -8,6 +8,12 @@ budget. Everything outside the hot loops should use :mod:`sitl_peg.rotations`.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import NDArray
 
 Quat = tuple[float, float, float, float]
 Vec3 = tuple[float, float, float]
@@ -63,8 +69,8 @@ def body_z_ned(q: Quat) -> Vec3:
     return (2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y))
 
 
-def yaw_of(q: Quat) -> float:
-    """ZYX yaw of q in radians."""
+def yaw_of(q: Sequence[float] | NDArray[np.float64]) -> float:
+    """ZYX yaw of q (w, x, y, z) in radians."""
     w, x, y, z = q
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.airframe import Airframe
-from sitl_peg.physics.floatmath import qnormalize, yaw_of
+from sitl_peg.physics.floatmath import Quat, Vec3, qnormalize, yaw_of
 from sitl_peg.rotations import GRAVITY_MPS2
 
 FloatArray = NDArray[np.float64]
@@ -120,6 +120,13 @@ class QuadrotorPhysics:
             )
         return self._state_cache
 
+    def kinematics(self) -> tuple[Vec3, Vec3, Quat, Vec3]:
+        """(position NED m, velocity NED m/s, attitude q wxyz body -> NED, body rates FRD rad/s) as float tuples.
+
+        The allocation-free view of :attr:`state` for the per-step loop: each step replaces the tuples, so a
+        caller may keep them as a snapshot."""
+        return self._p, self._v, self._q, self._w
+
     @property
     def landed(self) -> bool:
         """On the ground with the landing gear carrying weight (thrust below what lifts it)."""
@@ -146,10 +153,10 @@ class QuadrotorPhysics:
         p = self._vec3(position_ned_m, "position_ned_m")
         if not math.isfinite(yaw_rad):
             raise ValueError(f"yaw_rad must be finite, got {yaw_rad}")
-        self._p = [p[0], p[1], min(p[2], self.ground_z_ned_m)]
-        self._v = [0.0, 0.0, 0.0]
-        self._q = [math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad)]
-        self._w = [0.0, 0.0, 0.0]
+        self._p: Vec3 = (p[0], p[1], min(p[2], self.ground_z_ned_m))
+        self._v: Vec3 = (0.0, 0.0, 0.0)
+        self._q: Quat = (math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad))
+        self._w: Vec3 = (0.0, 0.0, 0.0)
         self._rotor = [0.0, 0.0, 0.0, 0.0]
         self._thrust_n = 0.0
         self._accel_ned = (0.0, 0.0, 0.0)
@@ -168,8 +175,8 @@ class QuadrotorPhysics:
             raise ValueError(f"attitude_q_wxyz must be 4 finite numbers with non-zero norm, got {q}")
         if len(r) != 4 or not all(math.isfinite(x) and 0.0 <= x <= self._wmax * 1.0001 for x in r):
             raise ValueError(f"rotor_speeds_radps must be 4 numbers in [0, {self._wmax}], got {r}")
-        self._p, self._v, self._w = list(p), list(v), list(w)
-        self._q = list(qnormalize((q[0], q[1], q[2], q[3])))
+        self._p, self._v, self._w = p, v, w
+        self._q = qnormalize((q[0], q[1], q[2], q[3]))
         self._rotor = r
         self._contact = self._p[2] >= self.ground_z_ned_m - _CONTACT_EPS_M
         self._landed = False
@@ -230,14 +237,14 @@ class QuadrotorPhysics:
         s0 = (*self._v, *self._q, *self._w)
         k1 = f(s0, thrust, tx, ty, tz, fex, fey, fez)
         h2 = 0.5 * dt_s
-        s1 = tuple(s0[j] + h2 * k1[j] for j in range(10))
+        s1 = [a + h2 * b for a, b in zip(s0, k1)]
         k2 = f(s1, thrust, tx, ty, tz, fex, fey, fez)
-        s2 = tuple(s0[j] + h2 * k2[j] for j in range(10))
+        s2 = [a + h2 * b for a, b in zip(s0, k2)]
         k3 = f(s2, thrust, tx, ty, tz, fex, fey, fez)
-        s3 = tuple(s0[j] + dt_s * k3[j] for j in range(10))
+        s3 = [a + dt_s * b for a, b in zip(s0, k3)]
         k4 = f(s3, thrust, tx, ty, tz, fex, fey, fez)
         h6 = dt_s / 6.0
-        s = [s0[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]) for j in range(10)]
+        s = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)]
         # p' = v at each stage: p += dt/6 (v0 + 2 v1 + 2 v2 + v3)
         px += h6 * (s0[0] + 2.0 * s1[0] + 2.0 * s2[0] + s3[0])
         py += h6 * (s0[1] + 2.0 * s1[1] + 2.0 * s2[1] + s3[1])
@@ -273,10 +280,10 @@ class QuadrotorPhysics:
         self._accel_ned = ((v[0] - s0[0]) / dt_s, (v[1] - s0[1]) / dt_s, (v[2] - s0[2]) / dt_s)
         self._contact = contact
         self._landed = landed
-        self._p = [px, py, pz]
-        self._v = v
-        self._q = list(q)
-        self._w = w
+        self._p = (px, py, pz)
+        self._v = (v[0], v[1], v[2])
+        self._q = q
+        self._w = (w[0], w[1], w[2])
         self.time_s += dt_s
         self._state_cache = None
 
