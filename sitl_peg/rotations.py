@@ -8,6 +8,7 @@ Quaternions are (w, x, y, z), Hamilton convention, rotating FRD body vectors int
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -88,7 +89,7 @@ def euler_zyx_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Floa
     )
 
 
-def quat_to_euler_zyx(q: FloatArray) -> tuple[float, float, float]:
+def quat_to_euler_zyx(q: FloatArray | Sequence[float]) -> tuple[float, float, float]:
     """(roll, pitch, yaw) in radians."""
     w, x, y, z = q
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))

@@ -185,7 +185,7 @@ class Vehicle:
             commander=self.commander,
             params=self.params,
             home=cfg.home,
-            state_fn=lambda: self.physics.state,
+            kinematics_fn=self.physics.kinematics,
             accel_fn=lambda: self.physics.acceleration_ned_mps2,
             motors_fn=lambda: self.motors,
             api=api,

@@ -2,8 +2,10 @@
 
 :class:`AutopilotLink` owns the endpoints (API link to MAVSDK, GCS link, truth link) and translates between
 MAVLink and the commander, the parameter table and the physics state. It never blocks: the vehicle loop
-calls :meth:`AutopilotLink.handle_input` when a socket is readable and :meth:`AutopilotLink.service` once per
-physics step. All MAVLink timestamps (time_boot_ms, time_usec) are simulated time.
+calls :meth:`AutopilotLink.handle_input` when a socket is readable, :meth:`AutopilotLink.service` once per
+physics step and :meth:`AutopilotLink.poll_wall` on every wake. All MAVLink timestamps (time_boot_ms,
+time_usec) are simulated time. Streamed telemetry is encoded by the precompiled packers of
+:mod:`sitl_peg.link.fastpack`; replies and rare messages are pymavlink messages.
 
 Addressing: messages with a target_system/target_component (0 = broadcast) that is not this vehicle are
 counted in ``wrong_target`` and ignored. Replies go to the link the request came from.
@@ -33,7 +35,10 @@ from sitl_peg.autopilot.commander import (
     Severity,
 )
 from sitl_peg.autopilot.params import ParamTable, ParamType
+from sitl_peg.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
+from sitl_peg.link import fastpack as fp
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
+from sitl_peg.link.fastpack import Frame
 from sitl_peg.link.fence_mission import FenceMissionServer
 from sitl_peg.link.geo import GeoPoint, global_to_ned, ned_to_global
 from sitl_peg.link.setpoint_decode import (
@@ -42,7 +47,7 @@ from sitl_peg.link.setpoint_decode import (
     decode_position_target_local_ned,
 )
 from sitl_peg.link.streams import StreamSchedule
-from sitl_peg.physics.floatmath import qrotate_inv
+from sitl_peg.physics.floatmath import Quat, Vec3, qrotate_inv, yaw_of
 from sitl_peg.rotations import GRAVITY_MPS2, quat_to_euler_zyx
 
 log = logging.getLogger("sitl_peg.link")
@@ -127,6 +132,12 @@ def _clamp_i16(v: float) -> int:
     return int(max(-32767, min(32767, round(v))))
 
 
+_Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+_ZEROS4 = (0, 0, 0, 0)
+_ZEROS28 = (0.0,) * 28
+_NAN21 = (math.nan,) * 21
+
+
 @dataclass
 class _Link:
     endpoint: MavlinkEndpoint
@@ -134,9 +145,9 @@ class _Link:
 
 
 class AutopilotLink:
-    """See the module docstring. ``state_fn`` returns the current physics state (a RigidBodyState),
-    ``accel_fn`` the NED acceleration (for the truth stream's specific force), ``motors_fn`` the last motor
-    commands in [0, 1]."""
+    """See the module docstring. ``kinematics_fn`` returns the current physics state as float tuples
+    (position NED m, velocity NED m/s, attitude q wxyz, body rates FRD rad/s), ``accel_fn`` the NED
+    acceleration (for the truth stream's specific force), ``motors_fn`` the last motor commands in [0, 1]."""
 
     def __init__(
         self,
@@ -146,8 +157,8 @@ class AutopilotLink:
         commander: Commander,
         params: ParamTable,
         home: GeoPoint,
-        state_fn: Callable[[], Any],
-        accel_fn: Callable[[], np.ndarray],
+        kinematics_fn: Callable[[], tuple[Vec3, Vec3, Quat, Vec3]],
+        accel_fn: Callable[[], Sequence[float] | np.ndarray],
         motors_fn: Callable[[], Sequence[float]],
         api: MavlinkEndpoint,
         gcs: MavlinkEndpoint | None,
@@ -160,7 +171,7 @@ class AutopilotLink:
         self.commander = commander
         self.params = params
         self.home = home
-        self._state_fn = state_fn
+        self._kinematics_fn = kinematics_fn
         self._accel_fn = accel_fn
         self._motors_fn = motors_fn
         self.counters = counters
@@ -313,15 +324,15 @@ class AutopilotLink:
 
     # ----------------------------------------------------------------------------------- setpoints
     def _on_setpoint(self, msg: Any, kind: str) -> None:
-        st = self._state_fn()
+        pos, _, q, _ = self._kinematics_fn()
+        sp: TrajectorySetpoint | AttitudeSetpoint
         try:
             if kind == "SET_ATTITUDE_TARGET":
                 sp = decode_attitude_target(msg)
             elif kind == "SET_POSITION_TARGET_LOCAL_NED":
-                yaw = quat_to_euler_zyx(st.attitude_q_wxyz)[2]
-                sp = decode_position_target_local_ned(msg, st.position_ned_m, yaw)
+                sp = decode_position_target_local_ned(msg, np.array(pos), yaw_of(q))
             else:
-                sp = self._decode_global(msg, st)
+                sp = self._decode_global(msg, pos)
         except SetpointRejected as exc:
             if exc.unsupported:
                 self.counters.unsupported += 1
@@ -334,7 +345,7 @@ class AutopilotLink:
         if self.setpoint_observer is not None:
             self.setpoint_observer(msg, self._wall_s)
 
-    def _decode_global(self, msg: Any, st: Any) -> Any:
+    def _decode_global(self, msg: Any, position_ned_m: Vec3) -> TrajectorySetpoint:
         """SET_POSITION_TARGET_GLOBAL_INT: convert lat/lon/alt to the local frame, then decode as LOCAL_NED."""
         frame = int(msg.coordinate_frame)
         if frame not in (0, 3, 5, 6):
@@ -348,7 +359,7 @@ class AutopilotLink:
 
         fields = {name: getattr(msg, name) for name in ("type_mask", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate")}
         local = SimpleNamespace(x=n, y=e, z=d, coordinate_frame=1, **fields)
-        return decode_position_target_local_ned(local, st.position_ned_m, 0.0)
+        return decode_position_target_local_ned(local, np.array(position_ned_m), 0.0)
 
     # ------------------------------------------------------------------------------------ commands
     def _ack(self, ep: MavlinkEndpoint, msg: Any, command: int, result: int, reason: str = "") -> None:
@@ -548,7 +559,7 @@ class AutopilotLink:
         if msgid == MSG_STATUSTEXT:
             text = " ".join(f"{k}={v}" for k, v in self.counters.as_dict().items() if v) or "no rejects"
             return [M.MAVLink_statustext_message(Severity.INFO, ("rejects: " + text).encode()[:50])]
-        msg = self._build(msgid, self._state_fn())
+        msg = self._build(msgid, self._kinematics_fn())
         return None if msg is None else [msg]
 
     def _autopilot_version(self) -> Any:
@@ -557,15 +568,16 @@ class AutopilotLink:
             CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18
         )
 
-    def _home_position(self) -> Any:
+    def _home_position(self) -> Frame:
         h = self.commander.home_position_ned_m
-        lat, lon, alt = ned_to_global(self.home, float(h[0]), float(h[1]), float(h[2]))
-        return M.MAVLink_home_position_message(
-            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), float(h[0]), float(h[1]), float(h[2]),
-            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self._time_usec(),
-        )  # fmt: skip
+        hn, he, hd = float(h[0]), float(h[1]), float(h[2])
+        lat, lon, alt = ned_to_global(self.home, hn, he, hd)
+        return Frame(
+            fp.HOME_POSITION,
+            (round(lat * 1e7), round(lon * 1e7), round(alt * 1000), hn, he, hd, _Q_IDENTITY, 0.0, 0.0, 0.0, self._t_us),
+        )
 
-    def _heartbeat(self) -> Any:
+    def _heartbeat(self) -> Frame:
         c = self.commander
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if c.armed else 0)
         if c.mode in (FlightMode.OFFBOARD, FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.LAND, FlightMode.RETURN_TO_LAUNCH):
@@ -576,9 +588,9 @@ class AutopilotLink:
             status = M.MAV_STATE_CRITICAL
         else:
             status = M.MAV_STATE_ACTIVE if c.armed else M.MAV_STATE_STANDBY
-        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, c.mode.custom_mode, status, 3)
+        return Frame(fp.HEARTBEAT, (M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, c.mode.custom_mode, status, 3))
 
-    def _sys_status(self) -> Any:
+    def _sys_status(self) -> Frame:
         c = self.commander
         bat = c.battery
         present = SENSORS_BASE | SENSOR_PREARM | SENSOR_BATTERY
@@ -591,12 +603,13 @@ class AutopilotLink:
                 health |= SENSOR_GEOFENCE
         if c.armed:
             health |= SENSOR_PREARM  # PX4 keeps the pre-arm bit once armed
-        return M.MAVLink_sys_status_message(
-            present, present, health, 100, int(bat.voltage_v * 1000), int(bat.current_a * 100), int(round(bat.remaining * 100)),
-            0, 0, 0, 0, 0, 0, 0, 0, 0,
+        return Frame(
+            fp.SYS_STATUS,
+            (present, present, health, 100, int(bat.voltage_v * 1000), int(bat.current_a * 100), round(bat.remaining * 100),
+             0, 0, 0, 0, 0, 0, 0, 0, 0),
         )  # fmt: skip
 
-    def _battery_status(self) -> Any:
+    def _battery_status(self) -> Frame:
         bat = self.commander.battery
         cell_mv = int(bat.cell_voltage_v * 1000)
         volts = [cell_mv] * min(bat.cells, 10) + [65535] * (10 - min(bat.cells, 10))
@@ -607,81 +620,83 @@ class AutopilotLink:
             charge = M.MAV_BATTERY_CHARGE_STATE_LOW
         else:
             charge = M.MAV_BATTERY_CHARGE_STATE_OK
-        return M.MAVLink_battery_status_message(
-            0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 2500, volts, int(bat.current_a * 100),
-            int(bat.consumed_mah), -1, int(round(rem * 100)), 0, charge, [0, 0, 0, 0], 0, 0,
+        return Frame(
+            fp.BATTERY_STATUS,
+            (0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 2500, volts, int(bat.current_a * 100),
+             int(bat.consumed_mah), -1, round(rem * 100), 0, charge, _ZEROS4, 0, 0),
         )  # fmt: skip
 
-    def _build(self, msgid: int, st: Any) -> Any | None:
+    def _build(self, msgid: int, kin: tuple[Vec3, Vec3, Quat, Vec3]) -> Frame | None:
         """One telemetry message from the current state (None if this vehicle cannot produce it)."""
         if msgid == MSG_LOCAL_POSITION_NED:
-            p, v = st.position_ned_m, st.velocity_ned_mps
-            return M.MAVLink_local_position_ned_message(self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
+            p, v = kin[0], kin[1]
+            return Frame(fp.LOCAL_POSITION_NED, (self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2]))
         if msgid == MSG_ATTITUDE_QUATERNION:
-            q, w = st.attitude_q_wxyz, st.body_rates_radps
-            return M.MAVLink_attitude_quaternion_message(self._time_boot_ms(), q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0] * 4)
+            q, w = kin[2], kin[3]
+            return Frame(fp.ATTITUDE_QUATERNION, (self._time_boot_ms(), q[0], q[1], q[2], q[3], w[0], w[1], w[2], _ZEROS4))
         if msgid == MSG_ATTITUDE:
-            r, pch, y = quat_to_euler_zyx(st.attitude_q_wxyz)
-            w = st.body_rates_radps
-            return M.MAVLink_attitude_message(self._time_boot_ms(), r, pch, y, w[0], w[1], w[2])
+            r, pch, y = quat_to_euler_zyx(kin[2])
+            w = kin[3]
+            return Frame(fp.ATTITUDE, (self._time_boot_ms(), r, pch, y, w[0], w[1], w[2]))
         if msgid == MSG_HEARTBEAT:
             return self._heartbeat()
         if msgid == MSG_SYS_STATUS:
             return self._sys_status()
         if msgid == MSG_EXTENDED_SYS_STATE:
-            return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, int(self.commander.landed_state))
+            return Frame(fp.EXTENDED_SYS_STATE, (M.MAV_VTOL_STATE_UNDEFINED, int(self.commander.landed_state)))
         if msgid == MSG_BATTERY_STATUS:
             return self._battery_status()
         if msgid == MSG_HOME_POSITION:
             return self._home_position()
         if msgid == MSG_GLOBAL_POSITION_INT:
-            p, v = st.position_ned_m, st.velocity_ned_mps
-            lat, lon, alt = ned_to_global(self.home, float(p[0]), float(p[1]), float(p[2]))
-            rel = float(self.commander.home_position_ned_m[2]) - float(p[2])
-            yaw = quat_to_euler_zyx(st.attitude_q_wxyz)[2]
-            hdg = int(round(math.degrees(yaw) % 360.0 * 100)) % 36000
-            return M.MAVLink_global_position_int_message(
-                self._time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), int(round(rel * 1000)),
-                _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), hdg,
+            p, v, q = kin[0], kin[1], kin[2]
+            lat, lon, alt = ned_to_global(self.home, p[0], p[1], p[2])
+            rel = float(self.commander.home_position_ned_m[2]) - p[2]
+            hdg = round(math.degrees(yaw_of(q)) % 360.0 * 100) % 36000
+            return Frame(
+                fp.GLOBAL_POSITION_INT,
+                (self._time_boot_ms(), round(lat * 1e7), round(lon * 1e7), round(alt * 1000), round(rel * 1000),
+                 _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), hdg),
             )  # fmt: skip
         if msgid == MSG_ODOMETRY:
-            p, v, q, w = st.position_ned_m, st.velocity_ned_mps, st.attitude_q_wxyz, st.body_rates_radps
+            p, v, q, w = kin
             # velocity in the body frame (PX4 sends child frame BODY_FRD; MAVSDK only maps 8/16/18, so 8 here)
-            qw, qx, qy, qz = (float(x) for x in q)
-            vb = qrotate_inv((qw, qx, qy, qz), (float(v[0]), float(v[1]), float(v[2])))
-            nan21 = [float("nan")] * 21
-            return M.MAVLink_odometry_message(
-                self._time_usec(), 18, 8,  # MAV_FRAME_ESTIM_NED, MAV_FRAME_BODY_NED
-                p[0], p[1], p[2], [qw, qx, qy, qz],
-                vb[0], vb[1], vb[2], w[0], w[1], w[2], nan21, nan21, 0, M.MAV_ESTIMATOR_TYPE_NAIVE, 100,
+            vb = qrotate_inv(q, v)
+            return Frame(
+                fp.ODOMETRY,
+                (self._t_us, 18, 8,  # MAV_FRAME_ESTIM_NED, MAV_FRAME_BODY_NED
+                 p[0], p[1], p[2], q, vb[0], vb[1], vb[2], w[0], w[1], w[2], _NAN21, _NAN21, 0,
+                 M.MAV_ESTIMATOR_TYPE_NAIVE, 100),
             )  # fmt: skip
         if msgid == MSG_FENCE_STATUS:
             fs = self.commander.fence_status
-            return M.MAVLink_fence_status_message(
-                1 if fs.breached else 0, fs.breach_count & 0xFFFF, int(fs.breach_type), int(fs.breach_time_s * 1000) & 0xFFFFFFFF, 0
+            return Frame(
+                fp.FENCE_STATUS,
+                (1 if fs.breached else 0, fs.breach_count & 0xFFFF, int(fs.breach_type), int(fs.breach_time_s * 1000) & 0xFFFFFFFF, 0),
             )
         return None
 
-    def _truth_datagram(self, st: Any) -> list[Any]:
+    def _truth_datagram(self, kin: tuple[Vec3, Vec3, Quat, Vec3]) -> list[Frame]:
         """Exact state for the recorder: LOCAL_POSITION_NED + HIL_STATE_QUATERNION + ACTUATOR_OUTPUT_STATUS,
         all stamped with the same sim time (see sitl_peg.orchestrator.truth for the field mapping)."""
-        p, v, q, w = st.position_ned_m, st.velocity_ned_mps, st.attitude_q_wxyz, st.body_rates_radps
-        lat, lon, alt = ned_to_global(self.home, float(p[0]), float(p[1]), float(p[2]))
+        p, v, q, w = kin
+        lat, lon, alt = ned_to_global(self.home, p[0], p[1], p[2])
         a = self._accel_fn()
-        qw, qx, qy, qz = (float(x) for x in q)
-        f_body = qrotate_inv((qw, qx, qy, qz), (float(a[0]), float(a[1]), float(a[2]) - GRAVITY_MPS2))
+        f_body = qrotate_inv(q, (float(a[0]), float(a[1]), float(a[2]) - GRAVITY_MPS2))
         to_mg = 1000.0 / GRAVITY_MPS2
-        speed_cm = min(65535, int(math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2) * 100))
-        motors = [float(m) for m in self._motors_fn()]
-        usec = self._time_usec()
+        speed_cm = min(65535, int(math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2) * 100))
+        mo = self._motors_fn()
+        motors = [float(mo[0]), float(mo[1]), float(mo[2]), float(mo[3]), *_ZEROS28]
+        usec = self._t_us
         return [
-            M.MAVLink_local_position_ned_message(self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2]),
-            M.MAVLink_hil_state_quaternion_message(
-                usec, [qw, qx, qy, qz], w[0], w[1], w[2], int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), speed_cm, speed_cm,
-                _clamp_i16(f_body[0] * to_mg), _clamp_i16(f_body[1] * to_mg), _clamp_i16(f_body[2] * to_mg),
+            Frame(fp.LOCAL_POSITION_NED, (self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2])),
+            Frame(
+                fp.HIL_STATE_QUATERNION,
+                (usec, q, w[0], w[1], w[2], round(lat * 1e7), round(lon * 1e7), round(alt * 1000),
+                 _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), speed_cm, speed_cm,
+                 _clamp_i16(f_body[0] * to_mg), _clamp_i16(f_body[1] * to_mg), _clamp_i16(f_body[2] * to_mg)),
             ),  # fmt: skip
-            M.MAVLink_actuator_output_status_message(usec, 4, motors + [0.0] * 28),
+            Frame(fp.ACTUATOR_OUTPUT_STATUS, (usec, 4, motors)),
         ]
 
     # ----------------------------------------------------------------------------------- service
@@ -716,7 +731,7 @@ class AutopilotLink:
             if MSG_HEARTBEAT in due:
                 self._last_heartbeat_wall_s = wall_s
             if st is None:
-                st = self._state_fn()
+                st = self._kinematics_fn()
             for mid in due:
                 msg = self._build(mid, st)
                 if msg is not None:
@@ -724,7 +739,7 @@ class AutopilotLink:
         if self.truth is not None and t_s + 1e-9 >= self._next_truth_s:
             self._next_truth_s = max(self._next_truth_s + 1.0 / TRUTH_RATE_HZ, t_s)
             if st is None:
-                st = self._state_fn()
+                st = self._kinematics_fn()
             for m in self._truth_datagram(st):
                 self._queue(self.truth, m)
 

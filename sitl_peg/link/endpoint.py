@@ -15,6 +15,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl_peg.link.fastpack import Frame
+
 log = logging.getLogger("sitl_peg.link")
 
 MAX_DATAGRAMS_PER_POLL = 256  # bounds the work one poll can do under a flood
@@ -173,13 +175,17 @@ class MavlinkEndpoint:
         self.send_many([msg])
 
     def send_many(self, msgs: list[Any]) -> None:
-        """Several frames in one datagram (one syscall); MAVLink receivers parse frame after frame."""
+        """Several frames in one datagram (one syscall); MAVLink receivers parse frame after frame. Each item is
+        a pymavlink message or a :class:`~sitl_peg.link.fastpack.Frame`."""
         if self.peer is None or not msgs:
             return
         tx = self._tx
         parts = []
         for msg in msgs:
-            parts.append(msg.pack(tx))
+            if type(msg) is Frame:  # precompiled packer, same sequence counter
+                parts.append(msg.packer.frame(tx.seq, tx.srcSystem, tx.srcComponent, msg.values))
+            else:
+                parts.append(msg.pack(tx))
             tx.seq = (tx.seq + 1) % 256
         try:
             self.sock.sendto(b"".join(parts), self.peer)
