@@ -4,12 +4,14 @@ A single-threaded loop around a fixed 250 Hz physics step in simulated time (RK4
 cascade at the same rate, the commander). Sim time is an integer count of 4000 us steps, so it never drifts.
 Two clocks drive it:
 
-* **Paced** (default): sim time runs at ``speed_factor`` x wall time. The loop sleeps in ``select`` until
-  the next work is due: the step at which a telemetry stream (or the truth stream) is due, a wall-clock
-  duty (keepalive heartbeat, fence retry), at most ``MAX_SLEEP_WALL_S``, or MAVLink input, which wakes it
-  at once. On each wake it first runs every physics step due by then (exactly, one 250 Hz RK4 step after
-  the other), then handles the input at the sim time reached. If the machine cannot keep up it never skips
-  physics steps: it runs slower than asked, counts an overrun and re-bases the pacing.
+* **Paced** (default): sim time runs at ``speed_factor`` x wall time. The loop sleeps until the next work is
+  due: the step at which a telemetry stream (or the truth stream) is due, a wall-clock duty (keepalive
+  heartbeat, fence retry), or at most ``MAX_SLEEP_WALL_S``. On each wake it reads the MAVLink datagrams that
+  arrived, each with its kernel arrival time, and runs every physics step due by then (exactly, one 250 Hz
+  RK4 step after the other), acting on each datagram at the step the schedule asked for when it arrived. So
+  input acts at the sim time of its arrival, and replies (acks, parameters, PING) leave at the next wake.
+  If the machine cannot keep up it never skips physics steps: it runs slower than asked, counts an overrun
+  and re-bases the pacing.
 * **Lockstep** (``--lockstep-port P``): sim time advances only through GRANTs on the clock channel
   (:mod:`sitl_peg.link.clock`, :mod:`sitl_peg.link.lockstep`). On a grant the vehicle reads every MAVLink
   datagram already waiting, runs the granted steps as fast as it can (MAVLink input is serviced between
@@ -35,10 +37,11 @@ import select
 import signal
 import sys
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from sitl_peg.airframe import Airframe, AirframeError, load_airframe
 from sitl_peg.autopilot.commander import BatteryModel, Commander, add_commander_params
@@ -56,14 +59,25 @@ log = logging.getLogger("sitl_peg.vehicle")
 PHYSICS_STEP_US = 4000
 PHYSICS_RATE_HZ = 1e6 / PHYSICS_STEP_US
 MAX_LAG_WALL_S = 0.1  # behind schedule by more than this: count an overrun and re-base instead of bursting
-MAX_SLEEP_WALL_S = 0.02  # longest sleep of the paced loop: bounds the delay of event-driven output (failsafe heartbeats)
+MAX_SLEEP_WALL_S = 0.02  # longest sleep of the paced loop: bounds the delay of replies and event-driven output
 PACED_BATCH_STEPS = 32  # steps run back to back before input is polled again when behind schedule
 LOCKSTEP_BATCH_STEPS = 25  # steps run back to back inside a grant before input is polled again
 HELLO_PERIOD_WALL_S = 1.0
 LOCKSTEP_KEEPALIVE_WALL_S = 1.0
 MAX_DRAIN_ROUNDS = 16  # a grant reads at most this many rounds of MAVLink datagrams (each round bounded per socket)
 MAX_SPEED_FACTOR = 1000.0
+MAX_INBOX = 4096  # datagrams read but not yet acted on (paced loop)
 _MOTORS_OFF = (0.0, 0.0, 0.0, 0.0)
+
+
+class _Input(NamedTuple):
+    """A datagram read from a MAVLink socket, waiting for the physics step it acts at."""
+
+    due_steps: int  # the step count the schedule asked for when it arrived
+    endpoint: MavlinkEndpoint
+    data: bytes
+    addr: tuple[str, int]
+    wall_s: float  # monotonic time it was read
 
 
 @dataclass
@@ -105,6 +119,21 @@ class VehicleConfig:
 
 
 @dataclass
+class ComponentCpu:
+    """CPU time (thread time, s) per part of the vehicle, measured when the vehicle is built with
+    ``profile_components``; the rest of the process's CPU time is the loop itself (select, wake-ups, pacing)."""
+
+    physics_s: float = 0.0  # QuadrotorPhysics.step
+    cascade_s: float = 0.0  # ControlCascade.update_floats
+    commander_s: float = 0.0  # Commander.update + battery
+    link_input_s: float = 0.0  # receive, parse and act on MAVLink (and clock) input
+    streams_s: float = 0.0  # per-step link service: telemetry encode + send, wall duties, REACHED
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: round(v, 6) for k, v in self.__dict__.items()}
+
+
+@dataclass
 class LoopStats:
     steps: int = 0
     sim_time_s: float = 0.0
@@ -113,6 +142,7 @@ class LoopStats:
     cpu_time_s: float = 0.0
     wakes: int = 0  # returns from select (paced and lockstep)
     grants: int = 0  # lockstep grants served
+    components: ComponentCpu | None = None
 
     @property
     def real_time_factor(self) -> float:
@@ -122,7 +152,7 @@ class LoopStats:
 class Vehicle:
     """Physics + cascade + commander + link, stepped by :meth:`step` or run by :meth:`run` (paced or lockstep)."""
 
-    def __init__(self, cfg: VehicleConfig) -> None:
+    def __init__(self, cfg: VehicleConfig, profile_components: bool = False) -> None:
         self.cfg = cfg
         af = cfg.airframe
         self.dt_s = PHYSICS_STEP_US / 1e6
@@ -202,6 +232,11 @@ class Vehicle:
             self.link.wall_keepalive_s = 1.0
         self.stats = LoopStats()
         self._stop = False
+        if profile_components:
+            self.stats.components = ComponentCpu()
+            self._run_steps = self._run_steps_timed  # type: ignore[method-assign]
+            self._handle_ready = self._handle_ready_timed  # type: ignore[method-assign]
+            self._dispatch_input = self._dispatch_input_timed  # type: ignore[method-assign]
         self._next_report_wall_s = 0.0
         self._reported_total = 0
 
@@ -255,6 +290,54 @@ class Vehicle:
             link.service(self.steps * dt, wall_s)
         self.stats.steps += n
 
+    def _run_steps_timed(self, n: int, wall_s: float) -> None:
+        """:meth:`_run_steps` with the CPU time of each part accounted in ``stats.components``."""
+        comp = self.stats.components
+        assert comp is not None
+        clock = time.thread_time
+        dt = self.dt_s
+        phys, c, link = self.physics, self.commander, self.link
+        for _ in range(n):
+            t0 = clock()
+            p, v, q, w = phys.kinematics()
+            sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
+            t1 = clock()
+            if sp is None:
+                self.motors = _MOTORS_OFF
+                self._cascade_active = False
+            else:
+                if not self._cascade_active:
+                    self.cascade.reset()
+                    self._cascade_active = True
+                self.motors = self.cascade.update_floats(p, v, q, w, sp, dt, landed=not c.in_air)
+            t2 = clock()
+            phys.step(self.motors, dt)
+            t3 = clock()
+            c.battery.update(self.motors if sp is not None else None, c.armed, dt)
+            self.steps += 1
+            t4 = clock()
+            link.service(self.steps * dt, wall_s)
+            t5 = clock()
+            comp.commander_s += (t1 - t0) + (t4 - t3)
+            comp.cascade_s += t2 - t1
+            comp.physics_s += t3 - t2
+            comp.streams_s += t5 - t4
+        self.stats.steps += n
+
+    def _dispatch_input_timed(self, inbox: deque[_Input], steps: int) -> None:
+        comp = self.stats.components
+        assert comp is not None
+        t0 = time.thread_time()
+        Vehicle._dispatch_input(self, inbox, steps)
+        comp.link_input_s += time.thread_time() - t0
+
+    def _handle_ready_timed(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
+        comp = self.stats.components
+        assert comp is not None
+        t0 = time.thread_time()
+        Vehicle._handle_ready(self, ready, eps, wall_s)
+        comp.link_input_s += time.thread_time() - t0
+
     def stop(self) -> None:
         self._stop = True
 
@@ -303,61 +386,108 @@ class Vehicle:
 
     # -------------------------------------------------------------------------------------- paced
     def _run_paced(self, max_steps: int | None) -> None:
-        """Sim time = speed_factor x wall time; wake only when work is due (see the module docstring)."""
+        """Sim time = speed_factor x wall time; wake only when work is due (see the module docstring).
+
+        Input does not wake the loop: on every wake the datagrams that arrived are read with their kernel arrival
+        times, stamped with the step count the schedule asked for at that instant, and acted on exactly there
+        while the due steps run."""
         dt_wall = self.dt_s / self.cfg.speed_factor
         link = self.link
         fds = link.fds()
         eps = {fd: ep for fd in fds if (ep := link.endpoint_for_fd(fd)) is not None}
+        stamped = all(ep.enable_receive_timestamps() for ep in eps.values())
         mono = time.monotonic
         stats = self.stats
+        inbox: deque[_Input] = deque()
         # the step that takes the step count from n to n + 1 is due at wall0 + (n - steps0) * dt_wall
         wall0 = mono()
         steps0 = self.steps
         self._next_report_wall_s = wall0 + 10.0
         self._reported_total = 0
         inv_step = 1e6 / PHYSICS_STEP_US
+
+        def scheduled(now: float) -> int:
+            """Step count the schedule asks for at wall time ``now``."""
+            n = steps0 + int((now - wall0) / dt_wall) + 1
+            return n if max_steps is None or n < max_steps else max_steps
+
         while not self._stop:
             if max_steps is not None and self.steps >= max_steps:
                 break
             now = mono()
-            due = steps0 + int((now - wall0) / dt_wall) + 1  # step count the schedule asks for by now
-            if max_steps is not None and due > max_steps:
-                due = max_steps
-            behind = due - self.steps
-            if behind > 0:
+            due = scheduled(now)
+            if due > self.steps:
                 if now - (wall0 + (self.steps - steps0) * dt_wall) > MAX_LAG_WALL_S:
                     stats.overruns += 1  # cannot keep up: run slower than asked rather than skip or burst
                     wall0, steps0 = now, self.steps
-                    behind = 1
-                self._run_steps(min(behind, PACED_BATCH_STEPS), now)
-                if behind > PACED_BATCH_STEPS:
-                    self._poll_input(fds, eps, now)  # still behind: read input between batches
+                    due = scheduled(now)
+                    for i, item in enumerate(inbox):  # input stamped on the old schedule acts now
+                        if item.due_steps > self.steps:
+                            inbox[i] = item._replace(due_steps=self.steps)
+                self._read_input(eps, inbox, scheduled, now, stamped)
+                end = min(due, self.steps + PACED_BATCH_STEPS)
+                self._steps_with_input(end, inbox)
+                if end < due:  # still behind: the next batch reads input again first
                     link.poll_wall(now)
-                continue
-            # on schedule: sleep until the step at which output is due, a wall duty, or input
+                    continue
+            else:
+                self._read_input(eps, inbox, scheduled, now, stamped)
+            self._dispatch_input(inbox, self.steps)
+            link.poll_wall(now)
+            self._report_rejects(now)
+            # on schedule: sleep until the step at which output is due, a wall duty, the sleep cap, or input
             next_due_s = link.next_due_s()
             # step count at which a stream is due (every stream stopped: only the sleep cap wakes the loop)
-            n_due = math.ceil((next_due_s - 1e-9) * inv_step) if next_due_s < math.inf else self.steps + 1 << 40
+            n_due = math.ceil((next_due_s - 1e-9) * inv_step) if next_due_s < math.inf else self.steps + (1 << 40)
             if n_due <= self.steps:
                 n_due = self.steps + 1
             if max_steps is not None and n_due > max_steps:
                 n_due = max_steps
             wake = wall0 + (n_due - 1 - steps0) * dt_wall
             wake = min(wake, link.next_wall_due_s(), now + MAX_SLEEP_WALL_S)
-            timeout = wake - now
-            ready, _, _ = select.select(fds, [], [], max(0.0, timeout))
+            timeout = wake - mono()
+            if timeout > 0.0:
+                if stamped:
+                    time.sleep(timeout)
+                else:  # no kernel arrival times: wake on input to note when it came
+                    select.select(fds, [], [], timeout)
             stats.wakes += 1
-            now = mono()
-            if ready:
-                # run the steps that became due while asleep first: the input acts at the sim time of its arrival
-                due = steps0 + int((now - wall0) / dt_wall) + 1
-                if max_steps is not None and due > max_steps:
-                    due = max_steps
-                if due > self.steps and due - self.steps <= PACED_BATCH_STEPS * 4:
-                    self._run_steps(due - self.steps, now)
-                self._handle_ready(ready, eps, now)
-            link.poll_wall(now)
-            self._report_rejects(now)
+
+    def _read_input(
+        self, eps: dict[int, MavlinkEndpoint], inbox: deque[_Input], scheduled: Any, now: float, stamped: bool
+    ) -> None:
+        """Read the datagrams waiting on the MAVLink sockets into ``inbox``, each stamped with the step count
+        ``scheduled`` gives for its arrival (kernel time mapped to the monotonic clock; never later than now)."""
+        if len(inbox) >= MAX_INBOX:
+            return  # a flood: leave the rest to the kernel (it drops what overflows its buffer)
+        due_now = scheduled(now)
+        to_mono = now - time.time() if stamped else 0.0
+        for ep in eps.values():
+            for data, addr, arrival in ep.read_datagrams():
+                due = due_now
+                if arrival is not None:
+                    due = min(due_now, scheduled(arrival + to_mono))
+                inbox.append(_Input(due, ep, data, addr, now))
+
+    def _steps_with_input(self, end_steps: int, inbox: deque[_Input]) -> None:
+        """Run physics up to ``end_steps``, acting on each input at the step count it is stamped with."""
+        while True:
+            if inbox:
+                self._dispatch_input(inbox, self.steps)
+            n = end_steps - self.steps
+            if n <= 0:
+                return
+            if inbox:
+                n = min(n, max(1, inbox[0].due_steps - self.steps))
+            self._run_steps(n, time.monotonic())
+
+    def _dispatch_input(self, inbox: deque[_Input], steps: int) -> None:
+        """Act on the input stamped at or before ``steps`` (the sim time it acts at is the current one)."""
+        link = self.link
+        t_s = self.t_s
+        while inbox and inbox[0].due_steps <= steps:
+            item = inbox.popleft()
+            link.handle_received(item.endpoint, item.data, item.addr, t_s, item.wall_s)
 
     # ----------------------------------------------------------------------------------- lockstep
     def _run_lockstep(self, max_steps: int | None) -> None:
@@ -500,6 +630,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="on exit, write one JSON line per accepted SET_POSITION_TARGET_LOCAL_NED: CLOCK_MONOTONIC receive time "
         "and yaw (the latency benchmark encodes a sequence number in the yaw)",
     )  # fmt: skip
+    p.add_argument(
+        "--profile-components", action="store_true",
+        help="account CPU time per component (physics, cascade, commander, link input, streams; about 2 us per step) "
+        "and report it in the exit summary",
+    )  # fmt: skip
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -532,7 +667,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level, stream=sys.stderr, format=f"vehicle{args.instance} %(levelname)s %(name)s: %(message)s")
     try:
         cfg = config_from_args(args)
-        vehicle = Vehicle(cfg)
+        vehicle = Vehicle(cfg, profile_components=args.profile_components)
     except (AirframeError, ValueError, OSError) as exc:
         print(f"sitl-peg vehicle: {exc}", file=sys.stderr)
         return 2
@@ -578,6 +713,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "wakes": stats.wakes,
         "clock": "lockstep" if vehicle.clock is not None else "paced",
         "grants": stats.grants,
+        **({"components_cpu_s": stats.components.as_dict()} if stats.components is not None else {}),
         "rejects": vehicle.counters.as_dict(),
     }
     print(json.dumps(summary), file=sys.stderr, flush=True)

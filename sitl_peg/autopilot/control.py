@@ -101,6 +101,8 @@ class ControlCascade:
         self.airframe = airframe
         self.params = params
         self._param_version = -1
+        self._alpha_dt_s = -1.0
+        self._alpha_v = self._alpha_w = 1.0
         self.reset()
 
     # ---- public API ---------------------------------------------------------------------------
@@ -257,7 +259,7 @@ class ControlCascade:
             yaw_rate_ff = yaw_rate
 
         # position P -> velocity setpoint; NaN marks axes without velocity control
-        gp = (self._xy_p, self._xy_p, self._z_p)
+        gp = self._gain_pos
         vsp = [math.nan, math.nan, math.nan]
         vpos = [0.0, 0.0, 0.0]
         for i in range(3):
@@ -278,8 +280,8 @@ class ControlCascade:
             vsp[2] = max(-self._vz_up, min(self._vz_dn, vsp[2]))
 
         # velocity PID -> acceleration setpoint (+ feed-forward)
-        gvp = (self._xy_vp, self._xy_vp, self._z_vp)
-        gvd = (self._xy_vd, self._xy_vd, self._z_vd)
+        gvp = self._gain_vel_p
+        gvd = self._gain_vel_d
         acc = [0.0, 0.0, 0.0]
         verr = [0.0, 0.0, 0.0]
         for i in range(3):
@@ -326,7 +328,7 @@ class ControlCascade:
                 verr[0] -= arw * (acc[0] - ax_prod)
                 verr[1] -= arw * (acc[1] - ay_prod)
         if not landed:
-            gvi = (self._xy_vi, self._xy_vi, self._z_vi)
+            gvi = self._gain_vel_i
             for i in range(3):
                 if vsp[i] == vsp[i]:
                     self._vel_int[i] += verr[i] * gvi[i] * dt_s
@@ -356,11 +358,12 @@ class ControlCascade:
         qe = qmul(qconj(q), qd_mixed)
         sgn = 2.0 if qe[0] >= 0.0 else -2.0
         ex, ey, ez = sgn * qe[1], sgn * qe[2], sgn * qe[3]
-        rates = [self._roll_p * ex, self._pitch_p * ey, self._yaw_p_eff * ez]
+        rx, ry, rz = self._roll_p * ex, self._pitch_p * ey, self._yaw_p_eff * ez
         if yaw_rate_ff != 0.0:
             zb = qrotate_inv(q, (0.0, 0.0, 1.0))
-            rates = [rates[i] + zb[i] * yaw_rate_ff for i in range(3)]
-        return [self._clamp_rate(i, rates[i]) for i in range(3)]
+            rx, ry, rz = rx + zb[0] * yaw_rate_ff, ry + zb[1] * yaw_rate_ff, rz + zb[2] * yaw_rate_ff
+        lx, ly, lz = self._rate_max
+        return [max(-lx, min(lx, rx)), max(-ly, min(ly, ry)), max(-lz, min(lz, rz))]
 
     def _rates(self, w: Sequence[float], rate_sp: list[float], dt_s: float, landed: bool) -> list[float]:
         """Body-rate PID -> normalised torques, with saturation-aware integrators."""
@@ -423,14 +426,22 @@ class ControlCascade:
 
     # ---- helpers ----------------------------------------------------------------------------------
     def _update_filters(self, v: Sequence[float], w: Sequence[float], dt_s: float) -> None:
-        if self._vel_prev is not None:
-            a = _lpf_alpha(dt_s, self._veld_lp)
+        if dt_s != self._alpha_dt_s:
+            self._alpha_v = _lpf_alpha(dt_s, self._veld_lp)
+            self._alpha_w = _lpf_alpha(dt_s, self._dterm_lp)
+            self._alpha_dt_s = dt_s
+        vp = self._vel_prev
+        if vp is not None:
+            a = self._alpha_v
+            f = self._acc_f
             for i in range(3):
-                self._acc_f[i] += a * ((v[i] - self._vel_prev[i]) / dt_s - self._acc_f[i])
-        if self._rate_prev is not None:
-            a = _lpf_alpha(dt_s, self._dterm_lp)
+                f[i] += a * ((v[i] - vp[i]) / dt_s - f[i])
+        wp = self._rate_prev
+        if wp is not None:
+            a = self._alpha_w
+            f = self._dw_f
             for i in range(3):
-                self._dw_f[i] += a * ((w[i] - self._rate_prev[i]) / dt_s - self._dw_f[i])
+                f[i] += a * ((w[i] - wp[i]) / dt_s - f[i])
         self._vel_prev = v
         self._rate_prev = w
 
@@ -440,8 +451,12 @@ class ControlCascade:
 
     @staticmethod
     def _vec_or_nan(value: FloatArray, name: str) -> list[float]:
-        vals = np.asarray(value, dtype=float).reshape(-1).tolist()
-        if len(vals) != 3 or any(math.isinf(x) for x in vals):
+        if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (3,):
+            vals = value.tolist()  # the usual case: no conversion needed
+        else:
+            vals = np.asarray(value, dtype=float).reshape(-1).tolist()
+        isinf = math.isinf
+        if len(vals) != 3 or isinf(vals[0]) or isinf(vals[1]) or isinf(vals[2]):
             raise ValueError(f"{name} must be 3 numbers, each finite or NaN (free), got {value!r}")
         return vals
 
@@ -487,4 +502,9 @@ class ControlCascade:
         self._rate_d = (float(g("MC_ROLLRATE_D")), float(g("MC_PITCHRATE_D")), 0.0)
         self._rate_int_lim = (float(g("MC_RR_INT_LIM")), float(g("MC_PR_INT_LIM")), float(g("MC_YR_INT_LIM")))
         self._dterm_lp = float(g("MC_DTERM_CUTOFF"))
+        self._gain_pos = (self._xy_p, self._xy_p, self._z_p)
+        self._gain_vel_p = (self._xy_vp, self._xy_vp, self._z_vp)
+        self._gain_vel_i = (self._xy_vi, self._xy_vi, self._z_vi)
+        self._gain_vel_d = (self._xy_vd, self._xy_vd, self._z_vd)
+        self._alpha_dt_s = -1.0  # low-pass coefficients are recomputed for the next dt
         self._param_version = pt.version

@@ -274,6 +274,13 @@ class AutopilotLink:
         self._handle_messages(ep, msgs)
         return len(msgs)
 
+    def handle_received(self, ep: MavlinkEndpoint, data: bytes, addr: tuple[str, int], t_s: float, wall_s: float) -> int:
+        """Act on one datagram read earlier from ``ep``'s socket (sent by ``addr``); returns the valid messages."""
+        self._set_time(t_s, wall_s)
+        msgs = ep.accept(data, addr)
+        self._handle_messages(ep, msgs)
+        return len(msgs)
+
     def handle_datagram(self, ep: MavlinkEndpoint, data: bytes, t_s: float, wall_s: float) -> int:
         """Act on one datagram as if it had arrived on ``ep`` (the in-process entry used by fuzzing)."""
         self._set_time(t_s, wall_s)

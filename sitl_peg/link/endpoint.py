@@ -9,6 +9,7 @@ from __future__ import annotations
 import errno
 import logging
 import socket
+import struct
 import time
 from dataclasses import dataclass, fields
 from typing import Any
@@ -20,6 +21,9 @@ from sitl_peg.link.fastpack import Frame
 log = logging.getLogger("sitl_peg.link")
 
 MAX_DATAGRAMS_PER_POLL = 256  # bounds the work one poll can do under a flood
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: kernel receive time (CLOCK_REALTIME) per datagram
+_TIMESPEC = struct.Struct("@qq")
+_ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size)
 
 
 @dataclass
@@ -103,6 +107,16 @@ class MavlinkEndpoint:
         self._rx.robust_parsing = True
         self.messages_in = 0
         self.messages_out = 0
+        self._rx_timestamps = False
+
+    def enable_receive_timestamps(self) -> bool:
+        """Ask the kernel to stamp each datagram with its arrival time (see :meth:`read_datagrams`)."""
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        except OSError:
+            return False
+        self._rx_timestamps = True
+        return True
 
     @property
     def local_port(self) -> int:
@@ -151,23 +165,46 @@ class MavlinkEndpoint:
         self._reset_parser()
         return good
 
-    def receive(self) -> list[Any]:
-        """Drain the socket (bounded) and return the valid messages, learning the peer address."""
-        out: list[Any] = []
-        for _ in range(MAX_DATAGRAMS_PER_POLL):
+    def read_datagrams(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL) -> list[tuple[bytes, tuple[str, int], float | None]]:
+        """Raw datagrams waiting on the socket (bounded), oldest first, without parsing them: (data, sender,
+        kernel arrival time in CLOCK_REALTIME seconds, or None without :meth:`enable_receive_timestamps`)."""
+        out: list[tuple[bytes, tuple[str, int], float | None]] = []
+        sock = self.sock
+        stamped = self._rx_timestamps
+        for _ in range(max_datagrams):
             try:
-                data, addr = self.sock.recvfrom(65535)
+                if stamped:
+                    data, ancillary, _flags, addr = sock.recvmsg(65535, _ANCILLARY_BYTES)
+                else:
+                    data, addr = sock.recvfrom(65535)
             except BlockingIOError:
                 break
             except OSError as exc:  # e.g. ECONNREFUSED reported for an earlier send
                 if exc.errno not in (errno.ECONNREFUSED, errno.EAGAIN):
                     self.counters.socket_error += 1
                 continue
-            msgs = self.parse_datagram(data)
-            if msgs:
-                self.peer = (addr[0], int(addr[1]))
-                self.messages_in += len(msgs)
-                out.extend(msgs)
+            arrival: float | None = None
+            if stamped:
+                for level, kind, payload in ancillary:
+                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+                        sec, nsec = _TIMESPEC.unpack_from(payload)
+                        arrival = sec + nsec * 1e-9
+            out.append((data, addr, arrival))
+        return out
+
+    def accept(self, data: bytes, addr: tuple[str, int]) -> list[Any]:
+        """The valid messages of one datagram from ``addr``; a datagram with any valid frame makes ``addr`` the peer."""
+        msgs = self.parse_datagram(data)
+        if msgs:
+            self.peer = (addr[0], int(addr[1]))
+            self.messages_in += len(msgs)
+        return msgs
+
+    def receive(self) -> list[Any]:
+        """Drain the socket (bounded) and return the valid messages, learning the peer address."""
+        out: list[Any] = []
+        for data, addr, _ in self.read_datagrams():
+            out.extend(self.accept(data, addr))
         return out
 
     def send(self, msg: Any) -> None:

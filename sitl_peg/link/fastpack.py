@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import inspect
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+_mcrf4xx: Callable[[bytes, int], int] | None
 try:
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
 except ImportError:  # pymavlink's own fallback (pure Python, slower)

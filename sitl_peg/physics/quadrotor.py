@@ -41,6 +41,13 @@ FloatArray = NDArray[np.float64]
 _CONTACT_EPS_M = 1e-9
 
 
+def _floats3(value: FloatArray | Sequence[float]) -> list[float]:
+    """Three Python floats from a float array (the usual case) or any 3-sequence."""
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        return value.tolist()  # type: ignore[no-any-return]
+    return [float(value[0]), float(value[1]), float(value[2])]
+
+
 def _zeros3() -> FloatArray:
     return np.zeros(3)
 
@@ -94,6 +101,10 @@ class QuadrotorPhysics:
         self._roll_coef = tuple(-p[1] * self._k for p in pos)
         self._pitch_coef = tuple(p[0] * self._k for p in pos)
         self._yaw_coef = tuple(s * self._c for s in spin)
+        # rigid-body constants of the derivative, in the order _derivative unpacks them
+        self._body_consts = (
+            self._du, self._dv, self._dw, 1.0 / self._m, self._ixx, self._iyy, self._izz, self._dp, self._dq, self._dr
+        )
         self._lag_cache_dt = -1.0
         self._lag_e = self._lag_a1 = self._lag_a2 = 0.0
 
@@ -192,7 +203,9 @@ class QuadrotorPhysics:
             raise ValueError(f"motor_commands_normalised must have 4 entries (PX4 motor order), got {len(u)}")
         for i in range(4):
             ui = u[i]
-            if isinstance(ui, bool) or not isinstance(ui, (int, float)) or not math.isfinite(ui):
+            if type(ui) is not float and (isinstance(ui, bool) or not isinstance(ui, (int, float))):
+                raise ValueError(f"motor_commands_normalised[{i}] must be a finite number, got {ui!r}")
+            if not -math.inf < ui < math.inf:
                 raise ValueError(f"motor_commands_normalised[{i}] must be a finite number, got {ui!r}")
             u[i] = 0.0 if ui < 0.0 else (1.0 if ui > 1.0 else float(ui))
         if not (dt_s > 0.0 and dt_s < 1.0):
@@ -223,13 +236,13 @@ class QuadrotorPhysics:
             tz += yc[i] * w2
         thrust = self._k * thrust_w2
         self._thrust_n = thrust
-        ext_f = self.external_force_ned_n
-        ext_t = self.external_torque_body_nm
-        tx += float(ext_t[0])
-        ty += float(ext_t[1])
-        tz += float(ext_t[2])
+        efx, efy, efz = _floats3(self.external_force_ned_n)
+        etx, ety, etz = _floats3(self.external_torque_body_nm)
+        tx += etx
+        ty += ety
+        tz += etz
         m = self._m
-        fex, fey, fez = float(ext_f[0]) / m, float(ext_f[1]) / m, float(ext_f[2]) / m + GRAVITY_MPS2
+        fex, fey, fez = efx / m, efy / m, efz / m + GRAVITY_MPS2
 
         # -- rigid body: RK4 -------------------------------------------------------------------------
         f = self._derivative
@@ -301,6 +314,7 @@ class QuadrotorPhysics:
     ) -> tuple[float, ...]:
         """d/dt of (v, q, omega) with constant rotor thrust/torques; (gx, gy, gz) = g e3 + f_ext/m."""
         vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = s
+        du, dv, dw, im, ixx, iyy, izz, dp, dq, dr = self._body_consts
         # rotation matrix entries (q may be slightly non-unit inside RK stages; fine to first order)
         xx, yy, zz = qx * qx, qy * qy, qz * qz
         xy, xz, yz = qx * qy, qx * qz, qy * qz
@@ -312,10 +326,9 @@ class QuadrotorPhysics:
         ub = r00 * vx + r10 * vy + r20 * vz
         vb = r01 * vx + r11 * vy + r21 * vz
         wb = r02 * vx + r12 * vy + r22 * vz
-        fbx = -self._du * ub
-        fby = -self._dv * vb
-        fbz = -thrust - self._dw * wb
-        im = 1.0 / self._m
+        fbx = -du * ub
+        fby = -dv * vb
+        fbz = -thrust - dw * wb
         ax = gx + im * (r00 * fbx + r01 * fby + r02 * fbz)
         ay = gy + im * (r10 * fbx + r11 * fby + r12 * fbz)
         az = gz + im * (r20 * fbx + r21 * fby + r22 * fbz)
@@ -325,10 +338,9 @@ class QuadrotorPhysics:
         dqy = 0.5 * (qw * wy - qx * wz + qz * wx)
         dqz = 0.5 * (qw * wz + qx * wy - qy * wx)
         # Euler's equations with diagonal inertia: I w' = tau - w x I w - D w
-        ixx, iyy, izz = self._ixx, self._iyy, self._izz
-        dwx = (tx + (iyy - izz) * wy * wz - self._dp * wx) / ixx
-        dwy = (ty + (izz - ixx) * wz * wx - self._dq * wy) / iyy
-        dwz = (tz + (ixx - iyy) * wx * wy - self._dr * wz) / izz
+        dwx = (tx + (iyy - izz) * wy * wz - dp * wx) / ixx
+        dwy = (ty + (izz - ixx) * wz * wx - dq * wy) / iyy
+        dwz = (tz + (ixx - iyy) * wx * wy - dr * wz) / izz
         return (ax, ay, az, dqw, dqx, dqy, dqz, dwx, dwy, dwz)
 
     @staticmethod
