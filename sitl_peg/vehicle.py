@@ -77,7 +77,7 @@ class _Input(NamedTuple):
     endpoint: MavlinkEndpoint
     data: bytes
     addr: tuple[str, int]
-    wall_s: float  # monotonic time it was read
+    wall_s: float  # monotonic time it arrived (kernel receive time; the time it was read without one)
 
 
 @dataclass
@@ -225,11 +225,15 @@ class Vehicle:
             rate_log=rate_log,
         )
         self.clock: LockstepClockEndpoint | None = None
+        self._rx_stamped = False
         if cfg.lockstep_port is not None:
             self.clock = LockstepClockEndpoint(cfg.lockstep_port, cfg.system_id, self.counters, rate_log)
             self.link.wall_keepalive_s = LOCKSTEP_KEEPALIVE_WALL_S
-        elif cfg.speed_factor < 1.0:
-            self.link.wall_keepalive_s = 1.0
+        else:
+            # paced input is stamped with its kernel arrival time (turned on early: the kernel enables it lazily)
+            self._rx_stamped = all(lk.endpoint.enable_receive_timestamps() for lk in self.link.links)
+            if cfg.speed_factor < 1.0:
+                self.link.wall_keepalive_s = 1.0
         self.stats = LoopStats()
         self._stop = False
         if profile_components:
@@ -395,7 +399,7 @@ class Vehicle:
         link = self.link
         fds = link.fds()
         eps = {fd: ep for fd in fds if (ep := link.endpoint_for_fd(fd)) is not None}
-        stamped = all(ep.enable_receive_timestamps() for ep in eps.values())
+        stamped = self._rx_stamped
         mono = time.monotonic
         stats = self.stats
         inbox: deque[_Input] = deque()
@@ -464,10 +468,11 @@ class Vehicle:
         to_mono = now - time.time() if stamped else 0.0
         for ep in eps.values():
             for data, addr, arrival in ep.read_datagrams():
-                due = due_now
+                due, wall = due_now, now
                 if arrival is not None:
-                    due = min(due_now, scheduled(arrival + to_mono))
-                inbox.append(_Input(due, ep, data, addr, now))
+                    wall = min(now, arrival + to_mono)
+                    due = scheduled(wall)
+                inbox.append(_Input(due, ep, data, addr, wall))
 
     def _steps_with_input(self, end_steps: int, inbox: deque[_Input]) -> None:
         """Run physics up to ``end_steps``, acting on each input at the step count it is stamped with."""
@@ -627,8 +632,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-sim-time", type=float, help="exit after this many simulated seconds")
     p.add_argument(
         "--setpoint-log", type=Path,
-        help="on exit, write one JSON line per accepted SET_POSITION_TARGET_LOCAL_NED: CLOCK_MONOTONIC receive time "
-        "and yaw (the latency benchmark encodes a sequence number in the yaw)",
+        help="on exit, write one JSON line per accepted SET_POSITION_TARGET_LOCAL_NED: CLOCK_MONOTONIC arrival time "
+        "(kernel receive time when paced), the time the loop acted on it, and yaw (the latency benchmark encodes a "
+        "sequence number in the yaw)",
     )  # fmt: skip
     p.add_argument(
         "--profile-components", action="store_true",
@@ -678,12 +684,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     def _on_signal(signum: int, _frame: Any) -> None:
         vehicle.stop()
 
-    received: list[tuple[float, float]] = []
+    received: list[tuple[float, float, float]] = []
     if args.setpoint_log is not None:
 
         def _record(msg: Any, wall_s: float) -> None:
             if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-                received.append((wall_s, float(msg.yaw)))
+                received.append((wall_s, time.monotonic(), float(msg.yaw)))
 
         vehicle.link.setpoint_observer = _record
 
@@ -700,8 +706,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         vehicle.close()
         if args.setpoint_log is not None:
             with args.setpoint_log.open("w") as fh:
-                for wall_s, yaw in received:
-                    fh.write(json.dumps({"recv_monotonic_s": wall_s, "yaw_rad": yaw}) + "\n")
+                for wall_s, acted_s, yaw in received:
+                    fh.write(json.dumps({"recv_monotonic_s": wall_s, "acted_monotonic_s": acted_s, "yaw_rad": yaw}) + "\n")
     summary = {
         "event": "exit",
         "sim_time_s": round(stats.sim_time_s, 3),

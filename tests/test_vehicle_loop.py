@@ -37,14 +37,22 @@ def test_input_is_stamped_with_the_step_due_at_its_arrival_not_at_its_reading() 
         def scheduled(t: float) -> int:  # one step per wall millisecond since base
             return int((t - base) * 1000.0)
 
-        sender.sendto(_ping(1), ("127.0.0.1", v.api_local_port))
-        time.sleep(0.05)  # read at least 50 "steps" after it arrived
-        now = time.monotonic()
-        inbox: deque[_Input] = deque()
-        v._read_input({ep.fileno(): ep}, inbox, scheduled, now, True)
-        (item,) = inbox
-        assert item.due_steps <= scheduled(now) - 40
-        assert item.data == _ping(1)
+        # The kernel turns arrival stamping on a moment after the first socket asks for it (until then a datagram
+        # is stamped when it is read, so it acts at the read step): try a few datagrams.
+        stamped_early = False
+        for i in range(50):
+            sender.sendto(_ping(i), ("127.0.0.1", v.api_local_port))
+            time.sleep(0.05)  # read at least 50 "steps" after it arrived
+            now = time.monotonic()
+            inbox: deque[_Input] = deque()
+            v._read_input({ep.fileno(): ep}, inbox, scheduled, now, True)
+            (item,) = inbox
+            assert item.data == _ping(i)
+            assert item.due_steps <= scheduled(now) and item.wall_s <= now  # never later than its reading
+            if item.due_steps <= scheduled(now) - 40:
+                stamped_early = True
+                break
+        assert stamped_early
     finally:
         sender.close()
         v.close()

@@ -60,6 +60,7 @@ _G = GRAVITY_MPS2
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 # PX4 quad X mixer rows (per motor): d(thrust fraction) per unit roll, pitch, yaw normalised torque.
 _MIX = tuple((-sy * _INV_SQRT2, sx * _INV_SQRT2, s) for sx, sy, s in ROTOR_LAYOUT_X)
+_MIX_ROLL, _MIX_PITCH, _MIX_YAW = (tuple(row[k] for row in _MIX) for k in range(3))
 _I_FACTOR_RATE_RADPS = math.radians(400.0)  # PX4: integrate less when the rate error is large
 
 
@@ -189,7 +190,8 @@ class ControlCascade:
         FRD rad/s in; the four motor commands in [0, 1] out (the vehicle's per-step path, no numpy)."""
         if not (dt_s > 0.0 and dt_s < 1.0):
             raise ValueError(f"dt_s must be in (0, 1) s, got {dt_s}")
-        self._refresh_params()
+        if self.params.version != self._param_version:
+            self._refresh_params()
         if len(p) != 3 or len(v) != 3 or len(qs) != 4 or len(w) != 3 or not math.isfinite(sum(p) + sum(v) + sum(qs) + sum(w)):
             raise ValueError("state must hold finite position(3), velocity(3), attitude quaternion(4), body rates(3)")
         q: Quat = qnormalize((qs[0], qs[1], qs[2], qs[3]))
@@ -284,11 +286,12 @@ class ControlCascade:
         gvd = self._gain_vel_d
         acc = [0.0, 0.0, 0.0]
         verr = [0.0, 0.0, 0.0]
+        vel_int, acc_f = self._vel_int, self._acc_f
         for i in range(3):
             ff = acc_ff[i] if acc_ff[i] == acc_ff[i] else 0.0
             if vsp[i] == vsp[i]:
                 verr[i] = vsp[i] - v[i]
-                acc[i] = gvp[i] * verr[i] + self._vel_int[i] - gvd[i] * self._acc_f[i] + ff
+                acc[i] = gvp[i] * verr[i] + vel_int[i] - gvd[i] * acc_f[i] + ff
             else:
                 acc[i] = ff
 
@@ -331,9 +334,9 @@ class ControlCascade:
             gvi = self._gain_vel_i
             for i in range(3):
                 if vsp[i] == vsp[i]:
-                    self._vel_int[i] += verr[i] * gvi[i] * dt_s
+                    vel_int[i] += verr[i] * gvi[i] * dt_s
         # keep the vertical integral within what thrust can express (PX4 bounds it by g)
-        self._vel_int[2] = max(-_G, min(_G, self._vel_int[2]))
+        vel_int[2] = max(-_G, min(_G, vel_int[2]))
 
         n = collective
         body_z = (-hx / n, -hy / n, up / n)
@@ -368,24 +371,25 @@ class ControlCascade:
     def _rates(self, w: Sequence[float], rate_sp: list[float], dt_s: float, landed: bool) -> list[float]:
         """Body-rate PID -> normalised torques, with saturation-aware integrators."""
         kp, ki, kd, lim = self._rate_p, self._rate_i, self._rate_d, self._rate_int_lim
+        rate_int, sat_pos, sat_neg, dw_f = self._rate_int, self._sat_pos, self._sat_neg, self._dw_f
         out = [0.0, 0.0, 0.0]
         for i in range(3):
             err = rate_sp[i] - w[i]
             if landed:
-                self._rate_int[i] = 0.0
+                rate_int[i] = 0.0
             else:
-                blocked = (self._sat_pos[i] and err > 0.0) or (self._sat_neg[i] and err < 0.0)
+                blocked = (sat_pos[i] and err > 0.0) or (sat_neg[i] and err < 0.0)
                 if not blocked:
                     i_factor = max(0.0, 1.0 - (err / _I_FACTOR_RATE_RADPS) ** 2)
-                    acc = self._rate_int[i] + i_factor * ki[i] * err * dt_s
-                    self._rate_int[i] = max(-lim[i], min(lim[i], acc))
-            out[i] = kp[i] * err + self._rate_int[i] - kd[i] * self._dw_f[i]
+                    acc = rate_int[i] + i_factor * ki[i] * err * dt_s
+                    rate_int[i] = max(-lim[i], min(lim[i], acc))
+            out[i] = kp[i] * err + rate_int[i] - kd[i] * dw_f[i]
         return out
 
     def _mix(self, thrust: float, torque: list[float]) -> list[float]:
         """Quad X allocation with roll/pitch over yaw priority; returns motor commands in [0, 1]."""
         roll, pitch, yaw = torque
-        rp = [m[0] * roll + m[1] * pitch for m in _MIX]
+        rp = [mr * roll + mp * pitch for mr, mp in zip(_MIX_ROLL, _MIX_PITCH, strict=True)]
         lo, hi = min(rp), max(rp)
         spread = hi - lo
         sat_pos = [False, False, False]
@@ -404,12 +408,12 @@ class ControlCascade:
         base = [t + x for x in rp]
         # yaw: the largest fraction of the demand that still fits
         ys = 1.0
-        for i in range(4):
-            dy = _MIX[i][2] * yaw
-            if dy > 0.0 and base[i] + dy > 1.0:
-                ys = min(ys, (1.0 - base[i]) / dy)
-            elif dy < 0.0 and base[i] + dy < 0.0:
-                ys = min(ys, -base[i] / dy)
+        for b, my in zip(base, _MIX_YAW, strict=True):
+            dy = my * yaw
+            if dy > 0.0 and b + dy > 1.0:
+                ys = min(ys, (1.0 - b) / dy)
+            elif dy < 0.0 and b + dy < 0.0:
+                ys = min(ys, -b / dy)
         ys = max(0.0, ys)
         if ys < 1.0:
             if yaw > 0.0:
@@ -418,10 +422,11 @@ class ControlCascade:
                 sat_neg[2] = True
         self._sat_pos, self._sat_neg = sat_pos, sat_neg
         out = []
-        for i in range(4):
-            f = base[i] + ys * _MIX[i][2] * yaw
+        sqrt = math.sqrt
+        for b, my in zip(base, _MIX_YAW, strict=True):
+            f = b + ys * my * yaw
             f = 0.0 if f < 0.0 else (min(f, 1.0))
-            out.append(math.sqrt(f))
+            out.append(sqrt(f))
         return out
 
     # ---- helpers ----------------------------------------------------------------------------------

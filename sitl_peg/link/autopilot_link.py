@@ -702,7 +702,7 @@ class AutopilotLink:
                 (usec, q, w[0], w[1], w[2], round(lat * 1e7), round(lon * 1e7), round(alt * 1000),
                  _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), speed_cm, speed_cm,
                  _clamp_i16(f_body[0] * to_mg), _clamp_i16(f_body[1] * to_mg), _clamp_i16(f_body[2] * to_mg)),
-            ),  # fmt: skip
+            ),
             Frame(fp.ACTUATOR_OUTPUT_STATUS, (usec, 4, motors)),
         ]
 

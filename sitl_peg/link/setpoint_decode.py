@@ -24,6 +24,7 @@ IGNORE_VX, IGNORE_VY, IGNORE_VZ = 8, 16, 32
 IGNORE_AX, IGNORE_AY, IGNORE_AZ = 64, 128, 256
 FORCE_SET = 512
 IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
+_ALL_MOTION = 0x1FF  # every position, velocity and acceleration bit
 
 # SET_ATTITUDE_TARGET type_mask bits (ATTITUDE_TARGET_TYPEMASK)
 ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE = 1, 2, 4
@@ -59,12 +60,9 @@ def _checked(name: str, value: float, limit: float) -> float:
     return v
 
 
-def _group(msg: Any, names: tuple[str, str, str], bits: tuple[int, int, int], mask: int, limit: float) -> np.ndarray:
-    out = np.full(3, np.nan)
-    for i, (name, bit) in enumerate(zip(names, bits)):
-        if not mask & bit:
-            out[i] = _checked(name, getattr(msg, name), limit)
-    return out
+def _group(msg: Any, names: tuple[str, str, str], bits: tuple[int, int, int], mask: int, limit: float) -> list[float]:
+    nan = math.nan
+    return [nan if mask & bit else _checked(name, getattr(msg, name), limit) for name, bit in zip(names, bits, strict=True)]
 
 
 def decode_position_target_local_ned(
@@ -82,23 +80,25 @@ def decode_position_target_local_ned(
     acc = _group(msg, ("afx", "afy", "afz"), (IGNORE_AX, IGNORE_AY, IGNORE_AZ), mask, MAX_ABS_ACCELERATION_MPS2)
     yaw = float("nan") if mask & IGNORE_YAW else _checked("yaw", msg.yaw, MAX_ABS_YAW_RAD)
     yaw_rate = float("nan") if mask & IGNORE_YAW_RATE else _checked("yaw_rate", msg.yaw_rate, MAX_ABS_RATE_RADPS)
-    if np.all(np.isnan(pos)) and np.all(np.isnan(vel)) and np.all(np.isnan(acc)):
+    if (mask & _ALL_MOTION) == _ALL_MOTION:
         raise SetpointRejected(f"type_mask 0x{mask:X} ignores position, velocity and acceleration")
     if frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED):
         c, s = math.cos(current_yaw_rad), math.sin(current_yaw_rad)
 
-        def rotate(v: np.ndarray) -> np.ndarray:
+        def rotate(v: list[float]) -> list[float]:
             # NaN components stay NaN only if both horizontal components are free; mixing is meaningless
-            if np.isnan(v[0]) != np.isnan(v[1]):
+            if math.isnan(v[0]) != math.isnan(v[1]):
                 raise SetpointRejected("body-frame setpoint must give both horizontal components or neither")
-            return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+            return [c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]]
 
         pos, vel, acc = rotate(pos), rotate(vel), rotate(acc)
+    position = np.array(pos)
     if frame != FRAME_LOCAL_NED:
-        pos = pos + np.asarray(current_position_ned_m, dtype=float)
+        position = position + np.asarray(current_position_ned_m, dtype=float)
     return TrajectorySetpoint(
-        position_ned_m=pos, velocity_ned_mps=vel, acceleration_ned_mps2=acc, yaw_rad=yaw, yaw_rate_radps=yaw_rate
-    )
+        position_ned_m=position, velocity_ned_mps=np.array(vel), acceleration_ned_mps2=np.array(acc), yaw_rad=yaw,
+        yaw_rate_radps=yaw_rate,
+    )  # fmt: skip
 
 
 def decode_attitude_target(msg: Any) -> AttitudeSetpoint:
