@@ -95,3 +95,57 @@ def test_sim_time_is_an_exact_step_count() -> None:
         assert v.link._time_boot_ms() == 12_345 * PHYSICS_STEP_US // 1000
     finally:
         v.close()
+
+
+class _CountingNumpy:
+    """Stands in for ``numpy`` in a module: counts calls of the array constructors, forwards everything else."""
+
+    CONSTRUCTORS = frozenset({"array", "asarray", "zeros", "ones", "full", "empty", "concatenate", "stack"})
+
+    def __init__(self, real: Any) -> None:
+        self._real = real
+        self.calls: list[str] = []
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._real, name)
+        if name in self.CONSTRUCTORS:
+
+            def counted(*args: Any, **kwargs: Any) -> Any:
+                self.calls.append(name)
+                return attr(*args, **kwargs)
+
+            return counted
+        return attr
+
+
+def test_the_per_step_path_creates_no_numpy_arrays(monkeypatch: Any) -> None:
+    """Hovering in OFFBOARD, taking off and landing: physics, cascade and commander build no numpy arrays per step."""
+    import numpy as np
+
+    from sitl_peg.autopilot import commander as commander_mod
+    from sitl_peg.autopilot import control as control_mod
+    from sitl_peg.physics import quadrotor as quadrotor_mod
+
+    v = _vehicle()
+    try:
+        c = v.commander
+        c.arm(0.0)
+        c.takeoff(0.0, None)
+        counters = {}
+        for mod in (control_mod, quadrotor_mod, commander_mod):
+            counters[mod.__name__] = _CountingNumpy(np)
+            monkeypatch.setattr(mod, "np", counters[mod.__name__])
+        for _ in range(300):  # the takeoff ramp
+            v._advance()
+        assert c.mode.name == "TAKEOFF"
+        takeoff_calls = {k: list(x.calls) for k, x in counters.items()}
+        for _ in range(900):  # climbs out, holds
+            v._advance()
+        for x in counters.values():
+            x.calls.clear()
+        for _ in range(250):  # hover in HOLD: the stored setpoint
+            v._advance()
+        assert all(not x.calls for x in counters.values()), {k: x.calls[:5] for k, x in counters.items()}
+        assert all(not calls for calls in takeoff_calls.values()), takeoff_calls
+    finally:
+        v.close()

@@ -269,6 +269,12 @@ class BatteryModel:
 
 
 # --------------------------------------------------------------------------------------------- commander
+def _set3(arr: FloatArray, x: float, y: float, z: float) -> None:
+    arr[0] = x
+    arr[1] = y
+    arr[2] = z
+
+
 @dataclass
 class _Event:
     severity: Severity
@@ -724,11 +730,12 @@ class Commander:
         self._takeoff_ramp_speed_mps = speed
         self._takeoff_ramp_z = max(target_z, self._takeoff_ramp_z - speed * dt_s)
         assert self._hold_sp is not None
-        sp = self._target_sp
-        sp.position_ned_m = np.array([self._hold_sp.position_ned_m[0], self._hold_sp.position_ned_m[1], self._takeoff_ramp_z])
+        sp = self._target_sp  # reused: its arrays are written in place every step
+        hold = self._hold_sp.position_ned_m
         climbing = self._takeoff_ramp_z > target_z
-        sp.velocity_ned_mps = np.array([np.nan, np.nan, -speed if climbing else 0.0])
-        sp.acceleration_ned_mps2 = np.array([np.nan, np.nan, -ramp_accel_up_mps2 if climbing else 0.0])
+        _set3(sp.position_ned_m, float(hold[0]), float(hold[1]), self._takeoff_ramp_z)
+        _set3(sp.velocity_ned_mps, math.nan, math.nan, -speed if climbing else 0.0)
+        _set3(sp.acceleration_ned_mps2, math.nan, math.nan, -ramp_accel_up_mps2 if climbing else 0.0)
         sp.yaw_rad = self._hold_sp.yaw_rad
         sp.yaw_rate_radps = float("nan")
         if abs(float(self.last_position_ned_m[2]) - target_z) < 0.1 and self._takeoff_ramp_z <= target_z:
@@ -752,10 +759,10 @@ class Commander:
         return slow + a * (max(slow, fast) - slow)
 
     def _land_setpoint(self, xy: FloatArray) -> Setpoint:
-        sp = self._target_sp
-        sp.position_ned_m = np.array([xy[0], xy[1], np.nan])
-        sp.velocity_ned_mps = np.array([np.nan, np.nan, self._descent_speed_mps()])
-        sp.acceleration_ned_mps2 = np.full(3, np.nan)
+        sp = self._target_sp  # reused: its arrays are written in place every step
+        _set3(sp.position_ned_m, float(xy[0]), float(xy[1]), math.nan)
+        _set3(sp.velocity_ned_mps, math.nan, math.nan, self._descent_speed_mps())
+        _set3(sp.acceleration_ned_mps2, math.nan, math.nan, math.nan)
         sp.yaw_rad = float("nan")
         sp.yaw_rate_radps = 0.0
         return sp
