@@ -23,6 +23,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -252,20 +253,28 @@ class BatteryModel:
     def cell_voltage_v(self) -> float:
         return self.voltage_v / self.cells
 
-    def update(self, motor_commands: FloatArray | None, armed: bool, dt_s: float) -> None:
+    def update(self, motor_commands: Sequence[float] | FloatArray | None, armed: bool, dt_s: float) -> None:
         if not armed:
             self.current_a = 0.0
             return
         if motor_commands is None:
             self.current_a = self.idle_current_a
         else:
-            thrust_sum = sum(float(c) * float(c) for c in motor_commands)
+            thrust_sum = 0.0
+            for c in motor_commands:
+                thrust_sum += float(c) * float(c)
             ratio = max(0.0, thrust_sum / self.hover_thrust_sum)
             self.current_a = self.idle_current_a + (self.hover_current_a - self.idle_current_a) * ratio**1.5
         self.consumed_mah += self.current_a * dt_s / 3.6
 
 
 # --------------------------------------------------------------------------------------------- commander
+def _set3(arr: FloatArray, x: float, y: float, z: float) -> None:
+    arr[0] = x
+    arr[1] = y
+    arr[2] = z
+
+
 @dataclass
 class _Event:
     severity: Severity
@@ -328,8 +337,8 @@ class Commander:
         self._datalink_lost = False
         self.failsafe_active = False
         self.last_yaw_rad = 0.0
-        self.last_position_ned_m = np.array(self.home_position_ned_m, dtype=float)
-        self.last_velocity_ned_mps = np.zeros(3)
+        self.last_position_ned_m: Sequence[float] | FloatArray = np.array(self.home_position_ned_m, dtype=float)
+        self.last_velocity_ned_mps: Sequence[float] | FloatArray = np.zeros(3)
 
     # ------------------------------------------------------------------------------------ queries
     @property
@@ -345,6 +354,10 @@ class Commander:
         if self.mode == FlightMode.LAND or (self.mode == FlightMode.RETURN_TO_LAUNCH and self._rtl_phase == "land"):
             return LandedState.LANDING
         return LandedState.IN_AIR
+
+    def has_events(self) -> bool:
+        """True when :meth:`drain_events` has something to return."""
+        return bool(self._events)
 
     def drain_events(self) -> list[tuple[Severity, str]]:
         """Status messages since the last call (the link sends them as STATUSTEXT)."""
@@ -559,13 +572,16 @@ class Commander:
     def update(
         self,
         t_s: float,
-        position_ned_m: FloatArray,
-        velocity_ned_mps: FloatArray,
-        attitude_q_wxyz: FloatArray,
+        position_ned_m: Sequence[float] | FloatArray,
+        velocity_ned_mps: Sequence[float] | FloatArray,
+        attitude_q_wxyz: Sequence[float] | FloatArray,
         ground_contact: bool,
         dt_s: float,
     ) -> Setpoint | None:
-        """Advance the state machine one step; the setpoint to track, or None for motors off."""
+        """Advance the state machine one step; the setpoint to track, or None for motors off.
+
+        The state may be numpy arrays or float tuples (the vehicle passes the physics' tuples); the commander
+        keeps references to them as ``last_position_ned_m`` / ``last_velocity_ned_mps`` and never mutates them."""
         self._now_s = t_s
         self.last_position_ned_m = position_ned_m
         self.last_velocity_ned_mps = velocity_ned_mps
@@ -585,7 +601,7 @@ class Commander:
             return None
         return self._mode_setpoint(t_s, dt_s)
 
-    def _update_land_detector(self, t_s: float, ground_contact: bool, vel: FloatArray) -> None:
+    def _update_land_detector(self, t_s: float, ground_contact: bool, vel: Sequence[float] | FloatArray) -> None:
         """In air once the physics leaves the ground while armed; landed on ground contact, or (PX4's land
         detector) after 1 s of commanding a descent without moving."""
         if self._in_air:
@@ -714,11 +730,12 @@ class Commander:
         self._takeoff_ramp_speed_mps = speed
         self._takeoff_ramp_z = max(target_z, self._takeoff_ramp_z - speed * dt_s)
         assert self._hold_sp is not None
-        sp = self._target_sp
-        sp.position_ned_m = np.array([self._hold_sp.position_ned_m[0], self._hold_sp.position_ned_m[1], self._takeoff_ramp_z])
+        sp = self._target_sp  # reused: its arrays are written in place every step
+        hold = self._hold_sp.position_ned_m
         climbing = self._takeoff_ramp_z > target_z
-        sp.velocity_ned_mps = np.array([np.nan, np.nan, -speed if climbing else 0.0])
-        sp.acceleration_ned_mps2 = np.array([np.nan, np.nan, -ramp_accel_up_mps2 if climbing else 0.0])
+        _set3(sp.position_ned_m, float(hold[0]), float(hold[1]), self._takeoff_ramp_z)
+        _set3(sp.velocity_ned_mps, math.nan, math.nan, -speed if climbing else 0.0)
+        _set3(sp.acceleration_ned_mps2, math.nan, math.nan, -ramp_accel_up_mps2 if climbing else 0.0)
         sp.yaw_rad = self._hold_sp.yaw_rad
         sp.yaw_rate_radps = float("nan")
         if abs(float(self.last_position_ned_m[2]) - target_z) < 0.1 and self._takeoff_ramp_z <= target_z:
@@ -742,10 +759,10 @@ class Commander:
         return slow + a * (max(slow, fast) - slow)
 
     def _land_setpoint(self, xy: FloatArray) -> Setpoint:
-        sp = self._target_sp
-        sp.position_ned_m = np.array([xy[0], xy[1], np.nan])
-        sp.velocity_ned_mps = np.array([np.nan, np.nan, self._descent_speed_mps()])
-        sp.acceleration_ned_mps2 = np.full(3, np.nan)
+        sp = self._target_sp  # reused: its arrays are written in place every step
+        _set3(sp.position_ned_m, float(xy[0]), float(xy[1]), math.nan)
+        _set3(sp.velocity_ned_mps, math.nan, math.nan, self._descent_speed_mps())
+        _set3(sp.acceleration_ned_mps2, math.nan, math.nan, math.nan)
         sp.yaw_rad = float("nan")
         sp.yaw_rate_radps = 0.0
         return sp

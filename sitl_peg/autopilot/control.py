@@ -32,6 +32,7 @@ holds the heading (integrating ``yaw_rate_radps`` if given).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,6 +60,7 @@ _G = GRAVITY_MPS2
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 # PX4 quad X mixer rows (per motor): d(thrust fraction) per unit roll, pitch, yaw normalised torque.
 _MIX = tuple((-sy * _INV_SQRT2, sx * _INV_SQRT2, s) for sx, sy, s in ROTOR_LAYOUT_X)
+_MIX_ROLL, _MIX_PITCH, _MIX_YAW = (tuple(row[k] for row in _MIX) for k in range(3))
 _I_FACTOR_RATE_RADPS = math.radians(400.0)  # PX4: integrate less when the rate error is large
 
 
@@ -100,6 +102,8 @@ class ControlCascade:
         self.airframe = airframe
         self.params = params
         self._param_version = -1
+        self._alpha_dt_s = -1.0
+        self._alpha_v = self._alpha_w = 1.0
         self.reset()
 
     # ---- public API ---------------------------------------------------------------------------
@@ -107,17 +111,27 @@ class ControlCascade:
         """Forget integrators, filters and the held heading (e.g. on arming or a mode change)."""
         self._vel_int = [0.0, 0.0, 0.0]
         self._rate_int = [0.0, 0.0, 0.0]
-        self._vel_prev: list[float] | None = None
+        self._vel_prev: Sequence[float] | None = None
         self._acc_f = [0.0, 0.0, 0.0]
-        self._rate_prev: list[float] | None = None
+        self._rate_prev: Sequence[float] | None = None
         self._dw_f = [0.0, 0.0, 0.0]
         self._yaw_hold: float | None = None
         self._sat_pos = [False, False, False]  # mixer could not give more torque on that axis
         self._sat_neg = [False, False, False]
         self._last_kind: type | None = None
         self.last_thrust_normalised = 0.0
-        self.last_attitude_setpoint_q_wxyz: FloatArray = np.array([1.0, 0.0, 0.0, 0.0])
-        self.last_rate_setpoint_radps: FloatArray = np.zeros(3)
+        self._last_q_sp: Quat = (1.0, 0.0, 0.0, 0.0)
+        self._last_rate_sp: list[float] = [0.0, 0.0, 0.0]
+
+    @property
+    def last_attitude_setpoint_q_wxyz(self) -> FloatArray:
+        """Attitude setpoint of the last :meth:`update` (w, x, y, z, body -> NED)."""
+        return np.array(self._last_q_sp)
+
+    @property
+    def last_rate_setpoint_radps(self) -> FloatArray:
+        """Body-rate setpoint (FRD) of the last :meth:`update`."""
+        return np.array(self._last_rate_sp)
 
     @property
     def hover_thrust_normalised(self) -> float:
@@ -151,13 +165,33 @@ class ControlCascade:
         ``landed`` (from the land detector) resets the rate integrators and freezes the velocity
         integrator, as PX4 does on the ground, so nothing winds up before takeoff.
         """
+        motors = self.update_floats(
+            state.position_ned_m.tolist(),
+            state.velocity_ned_mps.tolist(),
+            state.attitude_q_wxyz.tolist(),
+            state.body_rates_radps.tolist(),
+            setpoint,
+            dt_s,
+            landed,
+        )
+        return np.array(motors)
+
+    def update_floats(
+        self,
+        p: Sequence[float],
+        v: Sequence[float],
+        qs: Sequence[float],
+        w: Sequence[float],
+        setpoint: TrajectorySetpoint | AttitudeSetpoint,
+        dt_s: float,
+        landed: bool = False,
+    ) -> list[float]:
+        """:meth:`update` on plain floats: position NED m, velocity NED m/s, attitude q (w, x, y, z), body rates
+        FRD rad/s in; the four motor commands in [0, 1] out (the vehicle's per-step path, no numpy)."""
         if not (dt_s > 0.0 and dt_s < 1.0):
             raise ValueError(f"dt_s must be in (0, 1) s, got {dt_s}")
-        self._refresh_params()
-        p = state.position_ned_m.tolist()
-        v = state.velocity_ned_mps.tolist()
-        qs = state.attitude_q_wxyz.tolist()
-        w = state.body_rates_radps.tolist()
+        if self.params.version != self._param_version:
+            self._refresh_params()
         if len(p) != 3 or len(v) != 3 or len(qs) != 4 or len(w) != 3 or not math.isfinite(sum(p) + sum(v) + sum(qs) + sum(w)):
             raise ValueError("state must hold finite position(3), velocity(3), attitude quaternion(4), body rates(3)")
         q: Quat = qnormalize((qs[0], qs[1], qs[2], qs[3]))
@@ -197,13 +231,13 @@ class ControlCascade:
 
         torque = self._rates(w, rate_sp, dt_s, landed)
         self.last_thrust_normalised = thrust
-        self.last_attitude_setpoint_q_wxyz = np.array(q_sp)
-        self.last_rate_setpoint_radps = np.array(rate_sp)
-        return np.array(self._mix(thrust, torque))
+        self._last_q_sp = q_sp
+        self._last_rate_sp = rate_sp
+        return self._mix(thrust, torque)
 
     # ---- stages ---------------------------------------------------------------------------------
     def _trajectory(
-        self, p: list[float], v: list[float], yaw_now: float, sp: TrajectorySetpoint, dt_s: float, landed: bool
+        self, p: Sequence[float], v: Sequence[float], yaw_now: float, sp: TrajectorySetpoint, dt_s: float, landed: bool
     ) -> tuple[Quat, float, float]:
         """Position/velocity/acceleration loops -> (attitude setpoint, collective thrust, yaw-rate ff)."""
         pos_sp = self._vec_or_nan(sp.position_ned_m, "TrajectorySetpoint.position_ned_m")
@@ -227,7 +261,7 @@ class ControlCascade:
             yaw_rate_ff = yaw_rate
 
         # position P -> velocity setpoint; NaN marks axes without velocity control
-        gp = (self._xy_p, self._xy_p, self._z_p)
+        gp = self._gain_pos
         vsp = [math.nan, math.nan, math.nan]
         vpos = [0.0, 0.0, 0.0]
         for i in range(3):
@@ -248,15 +282,16 @@ class ControlCascade:
             vsp[2] = max(-self._vz_up, min(self._vz_dn, vsp[2]))
 
         # velocity PID -> acceleration setpoint (+ feed-forward)
-        gvp = (self._xy_vp, self._xy_vp, self._z_vp)
-        gvd = (self._xy_vd, self._xy_vd, self._z_vd)
+        gvp = self._gain_vel_p
+        gvd = self._gain_vel_d
         acc = [0.0, 0.0, 0.0]
         verr = [0.0, 0.0, 0.0]
+        vel_int, acc_f = self._vel_int, self._acc_f
         for i in range(3):
             ff = acc_ff[i] if acc_ff[i] == acc_ff[i] else 0.0
             if vsp[i] == vsp[i]:
                 verr[i] = vsp[i] - v[i]
-                acc[i] = gvp[i] * verr[i] + self._vel_int[i] - gvd[i] * self._acc_f[i] + ff
+                acc[i] = gvp[i] * verr[i] + vel_int[i] - gvd[i] * acc_f[i] + ff
             else:
                 acc[i] = ff
 
@@ -296,12 +331,12 @@ class ControlCascade:
                 verr[0] -= arw * (acc[0] - ax_prod)
                 verr[1] -= arw * (acc[1] - ay_prod)
         if not landed:
-            gvi = (self._xy_vi, self._xy_vi, self._z_vi)
+            gvi = self._gain_vel_i
             for i in range(3):
                 if vsp[i] == vsp[i]:
-                    self._vel_int[i] += verr[i] * gvi[i] * dt_s
+                    vel_int[i] += verr[i] * gvi[i] * dt_s
         # keep the vertical integral within what thrust can express (PX4 bounds it by g)
-        self._vel_int[2] = max(-_G, min(_G, self._vel_int[2]))
+        vel_int[2] = max(-_G, min(_G, vel_int[2]))
 
         n = collective
         body_z = (-hx / n, -hy / n, up / n)
@@ -326,33 +361,35 @@ class ControlCascade:
         qe = qmul(qconj(q), qd_mixed)
         sgn = 2.0 if qe[0] >= 0.0 else -2.0
         ex, ey, ez = sgn * qe[1], sgn * qe[2], sgn * qe[3]
-        rates = [self._roll_p * ex, self._pitch_p * ey, self._yaw_p_eff * ez]
+        rx, ry, rz = self._roll_p * ex, self._pitch_p * ey, self._yaw_p_eff * ez
         if yaw_rate_ff != 0.0:
             zb = qrotate_inv(q, (0.0, 0.0, 1.0))
-            rates = [rates[i] + zb[i] * yaw_rate_ff for i in range(3)]
-        return [self._clamp_rate(i, rates[i]) for i in range(3)]
+            rx, ry, rz = rx + zb[0] * yaw_rate_ff, ry + zb[1] * yaw_rate_ff, rz + zb[2] * yaw_rate_ff
+        lx, ly, lz = self._rate_max
+        return [max(-lx, min(lx, rx)), max(-ly, min(ly, ry)), max(-lz, min(lz, rz))]
 
-    def _rates(self, w: list[float], rate_sp: list[float], dt_s: float, landed: bool) -> list[float]:
+    def _rates(self, w: Sequence[float], rate_sp: list[float], dt_s: float, landed: bool) -> list[float]:
         """Body-rate PID -> normalised torques, with saturation-aware integrators."""
         kp, ki, kd, lim = self._rate_p, self._rate_i, self._rate_d, self._rate_int_lim
+        rate_int, sat_pos, sat_neg, dw_f = self._rate_int, self._sat_pos, self._sat_neg, self._dw_f
         out = [0.0, 0.0, 0.0]
         for i in range(3):
             err = rate_sp[i] - w[i]
             if landed:
-                self._rate_int[i] = 0.0
+                rate_int[i] = 0.0
             else:
-                blocked = (self._sat_pos[i] and err > 0.0) or (self._sat_neg[i] and err < 0.0)
+                blocked = (sat_pos[i] and err > 0.0) or (sat_neg[i] and err < 0.0)
                 if not blocked:
                     i_factor = max(0.0, 1.0 - (err / _I_FACTOR_RATE_RADPS) ** 2)
-                    acc = self._rate_int[i] + i_factor * ki[i] * err * dt_s
-                    self._rate_int[i] = max(-lim[i], min(lim[i], acc))
-            out[i] = kp[i] * err + self._rate_int[i] - kd[i] * self._dw_f[i]
+                    acc = rate_int[i] + i_factor * ki[i] * err * dt_s
+                    rate_int[i] = max(-lim[i], min(lim[i], acc))
+            out[i] = kp[i] * err + rate_int[i] - kd[i] * dw_f[i]
         return out
 
     def _mix(self, thrust: float, torque: list[float]) -> list[float]:
         """Quad X allocation with roll/pitch over yaw priority; returns motor commands in [0, 1]."""
         roll, pitch, yaw = torque
-        rp = [m[0] * roll + m[1] * pitch for m in _MIX]
+        rp = [mr * roll + mp * pitch for mr, mp in zip(_MIX_ROLL, _MIX_PITCH, strict=True)]
         lo, hi = min(rp), max(rp)
         spread = hi - lo
         sat_pos = [False, False, False]
@@ -371,12 +408,12 @@ class ControlCascade:
         base = [t + x for x in rp]
         # yaw: the largest fraction of the demand that still fits
         ys = 1.0
-        for i in range(4):
-            dy = _MIX[i][2] * yaw
-            if dy > 0.0 and base[i] + dy > 1.0:
-                ys = min(ys, (1.0 - base[i]) / dy)
-            elif dy < 0.0 and base[i] + dy < 0.0:
-                ys = min(ys, -base[i] / dy)
+        for b, my in zip(base, _MIX_YAW, strict=True):
+            dy = my * yaw
+            if dy > 0.0 and b + dy > 1.0:
+                ys = min(ys, (1.0 - b) / dy)
+            elif dy < 0.0 and b + dy < 0.0:
+                ys = min(ys, -b / dy)
         ys = max(0.0, ys)
         if ys < 1.0:
             if yaw > 0.0:
@@ -385,22 +422,31 @@ class ControlCascade:
                 sat_neg[2] = True
         self._sat_pos, self._sat_neg = sat_pos, sat_neg
         out = []
-        for i in range(4):
-            f = base[i] + ys * _MIX[i][2] * yaw
+        sqrt = math.sqrt
+        for b, my in zip(base, _MIX_YAW, strict=True):
+            f = b + ys * my * yaw
             f = 0.0 if f < 0.0 else (min(f, 1.0))
-            out.append(math.sqrt(f))
+            out.append(sqrt(f))
         return out
 
     # ---- helpers ----------------------------------------------------------------------------------
-    def _update_filters(self, v: list[float], w: list[float], dt_s: float) -> None:
-        if self._vel_prev is not None:
-            a = _lpf_alpha(dt_s, self._veld_lp)
+    def _update_filters(self, v: Sequence[float], w: Sequence[float], dt_s: float) -> None:
+        if dt_s != self._alpha_dt_s:
+            self._alpha_v = _lpf_alpha(dt_s, self._veld_lp)
+            self._alpha_w = _lpf_alpha(dt_s, self._dterm_lp)
+            self._alpha_dt_s = dt_s
+        vp = self._vel_prev
+        if vp is not None:
+            a = self._alpha_v
+            f = self._acc_f
             for i in range(3):
-                self._acc_f[i] += a * ((v[i] - self._vel_prev[i]) / dt_s - self._acc_f[i])
-        if self._rate_prev is not None:
-            a = _lpf_alpha(dt_s, self._dterm_lp)
+                f[i] += a * ((v[i] - vp[i]) / dt_s - f[i])
+        wp = self._rate_prev
+        if wp is not None:
+            a = self._alpha_w
+            f = self._dw_f
             for i in range(3):
-                self._dw_f[i] += a * ((w[i] - self._rate_prev[i]) / dt_s - self._dw_f[i])
+                f[i] += a * ((w[i] - wp[i]) / dt_s - f[i])
         self._vel_prev = v
         self._rate_prev = w
 
@@ -410,8 +456,12 @@ class ControlCascade:
 
     @staticmethod
     def _vec_or_nan(value: FloatArray, name: str) -> list[float]:
-        vals = np.asarray(value, dtype=float).reshape(-1).tolist()
-        if len(vals) != 3 or any(math.isinf(x) for x in vals):
+        if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (3,):
+            vals = value.tolist()  # the usual case: no conversion needed
+        else:
+            vals = np.asarray(value, dtype=float).reshape(-1).tolist()
+        isinf = math.isinf
+        if len(vals) != 3 or isinf(vals[0]) or isinf(vals[1]) or isinf(vals[2]):
             raise ValueError(f"{name} must be 3 numbers, each finite or NaN (free), got {value!r}")
         return vals
 
@@ -457,4 +507,9 @@ class ControlCascade:
         self._rate_d = (float(g("MC_ROLLRATE_D")), float(g("MC_PITCHRATE_D")), 0.0)
         self._rate_int_lim = (float(g("MC_RR_INT_LIM")), float(g("MC_PR_INT_LIM")), float(g("MC_YR_INT_LIM")))
         self._dterm_lp = float(g("MC_DTERM_CUTOFF"))
+        self._gain_pos = (self._xy_p, self._xy_p, self._z_p)
+        self._gain_vel_p = (self._xy_vp, self._xy_vp, self._z_vp)
+        self._gain_vel_i = (self._xy_vi, self._xy_vi, self._z_vi)
+        self._gain_vel_d = (self._xy_vd, self._xy_vd, self._z_vd)
+        self._alpha_dt_s = -1.0  # low-pass coefficients are recomputed for the next dt
         self._param_version = pt.version

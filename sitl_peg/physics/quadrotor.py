@@ -33,12 +33,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.airframe import Airframe
-from sitl_peg.physics.floatmath import qnormalize, yaw_of
+from sitl_peg.physics.floatmath import Quat, Vec3, qnormalize, yaw_of
 from sitl_peg.rotations import GRAVITY_MPS2
 
 FloatArray = NDArray[np.float64]
 
 _CONTACT_EPS_M = 1e-9
+
+
+def _floats3(value: FloatArray | Sequence[float]) -> list[float]:
+    """Three Python floats from a float array (the usual case) or any 3-sequence."""
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        return value.tolist()  # type: ignore[no-any-return]
+    return [float(value[0]), float(value[1]), float(value[2])]
 
 
 def _zeros3() -> FloatArray:
@@ -94,6 +101,10 @@ class QuadrotorPhysics:
         self._roll_coef = tuple(-p[1] * self._k for p in pos)
         self._pitch_coef = tuple(p[0] * self._k for p in pos)
         self._yaw_coef = tuple(s * self._c for s in spin)
+        # rigid-body constants of the derivative, in the order _derivative unpacks them
+        self._body_consts = (
+            self._du, self._dv, self._dw, 1.0 / self._m, self._ixx, self._iyy, self._izz, self._dp, self._dq, self._dr
+        )
         self._lag_cache_dt = -1.0
         self._lag_e = self._lag_a1 = self._lag_a2 = 0.0
 
@@ -119,6 +130,13 @@ class QuadrotorPhysics:
                 rotor_speeds_radps=np.array(self._rotor),
             )
         return self._state_cache
+
+    def kinematics(self) -> tuple[Vec3, Vec3, Quat, Vec3]:
+        """(position NED m, velocity NED m/s, attitude q wxyz body -> NED, body rates FRD rad/s) as float tuples.
+
+        The allocation-free view of :attr:`state` for the per-step loop: each step replaces the tuples, so a
+        caller may keep them as a snapshot."""
+        return self._p, self._v, self._q, self._w
 
     @property
     def landed(self) -> bool:
@@ -146,10 +164,10 @@ class QuadrotorPhysics:
         p = self._vec3(position_ned_m, "position_ned_m")
         if not math.isfinite(yaw_rad):
             raise ValueError(f"yaw_rad must be finite, got {yaw_rad}")
-        self._p = [p[0], p[1], min(p[2], self.ground_z_ned_m)]
-        self._v = [0.0, 0.0, 0.0]
-        self._q = [math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad)]
-        self._w = [0.0, 0.0, 0.0]
+        self._p: Vec3 = (p[0], p[1], min(p[2], self.ground_z_ned_m))
+        self._v: Vec3 = (0.0, 0.0, 0.0)
+        self._q: Quat = (math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad))
+        self._w: Vec3 = (0.0, 0.0, 0.0)
         self._rotor = [0.0, 0.0, 0.0, 0.0]
         self._thrust_n = 0.0
         self._accel_ned = (0.0, 0.0, 0.0)
@@ -168,8 +186,8 @@ class QuadrotorPhysics:
             raise ValueError(f"attitude_q_wxyz must be 4 finite numbers with non-zero norm, got {q}")
         if len(r) != 4 or not all(math.isfinite(x) and 0.0 <= x <= self._wmax * 1.0001 for x in r):
             raise ValueError(f"rotor_speeds_radps must be 4 numbers in [0, {self._wmax}], got {r}")
-        self._p, self._v, self._w = list(p), list(v), list(w)
-        self._q = list(qnormalize((q[0], q[1], q[2], q[3])))
+        self._p, self._v, self._w = p, v, w
+        self._q = qnormalize((q[0], q[1], q[2], q[3]))
         self._rotor = r
         self._contact = self._p[2] >= self.ground_z_ned_m - _CONTACT_EPS_M
         self._landed = False
@@ -185,7 +203,9 @@ class QuadrotorPhysics:
             raise ValueError(f"motor_commands_normalised must have 4 entries (PX4 motor order), got {len(u)}")
         for i in range(4):
             ui = u[i]
-            if isinstance(ui, bool) or not isinstance(ui, (int, float)) or not math.isfinite(ui):
+            if type(ui) is not float and (isinstance(ui, bool) or not isinstance(ui, (int, float))):
+                raise ValueError(f"motor_commands_normalised[{i}] must be a finite number, got {ui!r}")
+            if not -math.inf < ui < math.inf:
                 raise ValueError(f"motor_commands_normalised[{i}] must be a finite number, got {ui!r}")
             u[i] = 0.0 if ui < 0.0 else (1.0 if ui > 1.0 else float(ui))
         if not (dt_s > 0.0 and dt_s < 1.0):
@@ -216,13 +236,13 @@ class QuadrotorPhysics:
             tz += yc[i] * w2
         thrust = self._k * thrust_w2
         self._thrust_n = thrust
-        ext_f = self.external_force_ned_n
-        ext_t = self.external_torque_body_nm
-        tx += float(ext_t[0])
-        ty += float(ext_t[1])
-        tz += float(ext_t[2])
+        efx, efy, efz = _floats3(self.external_force_ned_n)
+        etx, ety, etz = _floats3(self.external_torque_body_nm)
+        tx += etx
+        ty += ety
+        tz += etz
         m = self._m
-        fex, fey, fez = float(ext_f[0]) / m, float(ext_f[1]) / m, float(ext_f[2]) / m + GRAVITY_MPS2
+        fex, fey, fez = efx / m, efy / m, efz / m + GRAVITY_MPS2
 
         # -- rigid body: RK4 -------------------------------------------------------------------------
         f = self._derivative
@@ -230,14 +250,14 @@ class QuadrotorPhysics:
         s0 = (*self._v, *self._q, *self._w)
         k1 = f(s0, thrust, tx, ty, tz, fex, fey, fez)
         h2 = 0.5 * dt_s
-        s1 = tuple(s0[j] + h2 * k1[j] for j in range(10))
+        s1 = [a + h2 * b for a, b in zip(s0, k1)]
         k2 = f(s1, thrust, tx, ty, tz, fex, fey, fez)
-        s2 = tuple(s0[j] + h2 * k2[j] for j in range(10))
+        s2 = [a + h2 * b for a, b in zip(s0, k2)]
         k3 = f(s2, thrust, tx, ty, tz, fex, fey, fez)
-        s3 = tuple(s0[j] + dt_s * k3[j] for j in range(10))
+        s3 = [a + dt_s * b for a, b in zip(s0, k3)]
         k4 = f(s3, thrust, tx, ty, tz, fex, fey, fez)
         h6 = dt_s / 6.0
-        s = [s0[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]) for j in range(10)]
+        s = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)]
         # p' = v at each stage: p += dt/6 (v0 + 2 v1 + 2 v2 + v3)
         px += h6 * (s0[0] + 2.0 * s1[0] + 2.0 * s2[0] + s3[0])
         py += h6 * (s0[1] + 2.0 * s1[1] + 2.0 * s2[1] + s3[1])
@@ -273,10 +293,10 @@ class QuadrotorPhysics:
         self._accel_ned = ((v[0] - s0[0]) / dt_s, (v[1] - s0[1]) / dt_s, (v[2] - s0[2]) / dt_s)
         self._contact = contact
         self._landed = landed
-        self._p = [px, py, pz]
-        self._v = v
-        self._q = list(q)
-        self._w = w
+        self._p = (px, py, pz)
+        self._v = (v[0], v[1], v[2])
+        self._q = q
+        self._w = (w[0], w[1], w[2])
         self.time_s += dt_s
         self._state_cache = None
 
@@ -294,6 +314,7 @@ class QuadrotorPhysics:
     ) -> tuple[float, ...]:
         """d/dt of (v, q, omega) with constant rotor thrust/torques; (gx, gy, gz) = g e3 + f_ext/m."""
         vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = s
+        du, dv, dw, im, ixx, iyy, izz, dp, dq, dr = self._body_consts
         # rotation matrix entries (q may be slightly non-unit inside RK stages; fine to first order)
         xx, yy, zz = qx * qx, qy * qy, qz * qz
         xy, xz, yz = qx * qy, qx * qz, qy * qz
@@ -305,10 +326,9 @@ class QuadrotorPhysics:
         ub = r00 * vx + r10 * vy + r20 * vz
         vb = r01 * vx + r11 * vy + r21 * vz
         wb = r02 * vx + r12 * vy + r22 * vz
-        fbx = -self._du * ub
-        fby = -self._dv * vb
-        fbz = -thrust - self._dw * wb
-        im = 1.0 / self._m
+        fbx = -du * ub
+        fby = -dv * vb
+        fbz = -thrust - dw * wb
         ax = gx + im * (r00 * fbx + r01 * fby + r02 * fbz)
         ay = gy + im * (r10 * fbx + r11 * fby + r12 * fbz)
         az = gz + im * (r20 * fbx + r21 * fby + r22 * fbz)
@@ -318,10 +338,9 @@ class QuadrotorPhysics:
         dqy = 0.5 * (qw * wy - qx * wz + qz * wx)
         dqz = 0.5 * (qw * wz + qx * wy - qy * wx)
         # Euler's equations with diagonal inertia: I w' = tau - w x I w - D w
-        ixx, iyy, izz = self._ixx, self._iyy, self._izz
-        dwx = (tx + (iyy - izz) * wy * wz - self._dp * wx) / ixx
-        dwy = (ty + (izz - ixx) * wz * wx - self._dq * wy) / iyy
-        dwz = (tz + (ixx - iyy) * wx * wy - self._dr * wz) / izz
+        dwx = (tx + (iyy - izz) * wy * wz - dp * wx) / ixx
+        dwy = (ty + (izz - ixx) * wz * wx - dq * wy) / iyy
+        dwz = (tz + (ixx - iyy) * wx * wy - dr * wz) / izz
         return (ax, ay, az, dqw, dqx, dqy, dqz, dwx, dwy, dwz)
 
     @staticmethod
