@@ -293,7 +293,7 @@ def test_a_stalled_event_loop_holds_the_vehicles_voids_the_game_and_the_match_re
             stalled["t"] = t_s
             time.sleep(2.5)  # blocks the event loop: MAVSDK keeps re-sending the last setpoint meanwhile
 
-    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, tick_hook=stall_once)
+    result = run_match(mission, speed_factor=K, clock="wall", log_dir=tmp_path, quiet=True, tick_hook=stall_once)
     assert stalled
     assert not result.aborted, result.end_reason
     assert result.faults and result.faults[0]["kind"] == "offboard_lost"
@@ -336,7 +336,10 @@ def test_mission_rates_choose_the_setpoint_type_and_the_telemetry_rate(tmp_path,
     assert not any("not applied" in x for _, x in _events(log))  # no stream was refused
 
 
-def test_a_vehicle_that_stops_answering_is_detected_by_telemetry_age(tmp_path):
+@pytest.mark.parametrize(
+    "clock, reason", [("lockstep", "no answer to a lockstep grant"), ("wall", "no telemetry")]
+)
+def test_a_vehicle_that_stops_answering_is_detected_and_the_others_land(tmp_path, clock, reason):
     mission = _longer_game()
     frozen: dict[str, int] = {}
 
@@ -345,14 +348,14 @@ def test_a_vehicle_that_stops_answering_is_detected_by_telemetry_age(tmp_path):
         if start is not None and t_s - start > 1.0 and not frozen:
             proc = loop.fleet.processes.processes["evader"]
             frozen["pid"] = proc.pid
-            proc.popen.send_signal(signal.SIGSTOP)  # alive, but silent: no heartbeat, no telemetry
+            proc.popen.send_signal(signal.SIGSTOP)  # alive, but silent: no heartbeat, no telemetry, no clock
 
     before = _children()
     t0 = time.monotonic()
-    result = run_match(mission, speed_factor=K, log_dir=tmp_path, quiet=True, tick_hook=freeze_evader)
+    result = run_match(mission, speed_factor=K, clock=clock, log_dir=tmp_path, quiet=True, tick_hook=freeze_evader)
     assert frozen and result.aborted
     fault = result.faults[0]
-    assert fault["kind"] == "vehicle_lost" and fault["vehicle"] == "evader" and "no telemetry" in fault["reason"]
+    assert fault["kind"] == "vehicle_lost" and fault["vehicle"] == "evader" and reason in fault["reason"]
     log = _assert_closed_log(result.log_path)
     assert any("pursuer: landed and disarmed" in x for _, x in _events(log))
     assert time.monotonic() - t0 < 90

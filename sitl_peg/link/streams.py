@@ -49,7 +49,10 @@ class StreamSchedule:
             self._period[msgid] = max(interval_us * 1e-6, 1e-3)  # at most 1 kHz
         else:
             return False
-        self._next[msgid] = now_s
+        period = self._period[msgid]
+        # the stream stays on its period's grid from boot (not phased to the request's arrival): the same stream
+        # comes at the same sim times whenever the request came
+        self._next[msgid] = now_s if period is None else math.ceil(now_s / period - 1e-9) * period
         self._next_any = self._earliest()
         return True
 

@@ -110,27 +110,26 @@ class _DirectControl:
     async def arm(self) -> None:
         self._check("arm", self.vehicle.commander.arm(self.vehicle.t_s))
 
-    async def takeoff(self, altitude_m: float, timeout_s: float) -> None:
+    async def takeoff(self, altitude_m: float) -> None:
         await self.set_param("MIS_TAKEOFF_ALT", float(altitude_m))
         self._check("takeoff", self.vehicle.commander.takeoff(self.vehicle.t_s, None))
-        await asyncio.sleep(0)  # every vehicle's command goes out before the first one waits
+
+    def took_off(self, altitude_m: float) -> bool:
+        """By telemetry, as the SITL fleet sees it through MAVSDK."""
         ground_z = float(self.vehicle.commander.home_position_ned_m[2])
-        await self.fleet.wait_sim(
-            f"vehicle {self.name!r}: takeoff to {altitude_m:.1f} m",
-            lambda: self.vehicle.commander.in_air
-            and ground_z - float(self.vehicle.physics.state.position_ned_m[2]) > altitude_m - 0.5,
-            timeout_s,
-        )
+        obs = self.fleet.observe(self.name)
+        return self.vehicle.commander.in_air and ground_z - float(obs.position_ned_m[2]) > altitude_m - 0.5
 
     async def start_offboard(self, position_ned_m: Any, yaw_rad: float) -> None:
         self.fleet.send(self.name, PositionSetpoint(tuple(float(x) for x in position_ned_m), yaw_rad))  # type: ignore[arg-type]
         self._check("offboard start", self.vehicle.commander.set_mode(FlightMode.OFFBOARD, self.vehicle.t_s))
 
-    async def land(self, timeout_s: float) -> None:
+    async def land(self) -> None:
+        self._check("land", self.vehicle.commander.land(self.vehicle.t_s))
+
+    def landed(self) -> bool:
         c = self.vehicle.commander
-        self._check("land", c.land(self.vehicle.t_s))
-        await asyncio.sleep(0)
-        await self.fleet.wait_sim(f"vehicle {self.name!r}: landing and auto-disarm", lambda: not c.in_air and not c.armed, timeout_s)
+        return not c.in_air and not c.armed
 
     def answering(self) -> bool:
         return True

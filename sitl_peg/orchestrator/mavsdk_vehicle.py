@@ -424,16 +424,21 @@ class MavsdkVehicle:
         await self._run("arm", self._action.arm)
         await self.wait_until("armed telemetry", lambda: self.armed, timeout_s)
 
-    async def takeoff(self, altitude_m: float, timeout_s: float = 30.0, tolerance_m: float = 0.5) -> None:
-        """Take off (vehicle climbs to MIS_TAKEOFF_ALT, set here) and wait until the altitude is reached."""
+    async def takeoff(self, altitude_m: float, timeout_s: float = 30.0, tolerance_m: float = 0.5, wait: bool = True) -> None:
+        """Take off (vehicle climbs to MIS_TAKEOFF_ALT, set here) and, if ``wait``, wait until the altitude is
+        reached (:meth:`reached_altitude`)."""
         assert self._action is not None
         await self.set_param_float("MIS_TAKEOFF_ALT", float(altitude_m))
         await self._run("takeoff", self._action.takeoff)
-        await self.wait_until(
-            f"takeoff to {altitude_m:.1f} m",
-            lambda: self.in_air and -float(self._pv[3]) > altitude_m - tolerance_m,
-            timeout_s,
-        )
+        if wait:
+            await self.wait_until(
+                f"takeoff to {altitude_m:.1f} m", lambda: self.reached_altitude(altitude_m, tolerance_m), timeout_s
+            )
+
+    def reached_altitude(self, altitude_m: float, tolerance_m: float = 0.5) -> bool:
+        """Within ``tolerance_m`` below ``altitude_m`` above home, by the 50 Hz position telemetry (the 1 Hz
+        landed state would make the answer depend on that stream's phase)."""
+        return -float(self._pv[3]) > altitude_m - tolerance_m
 
     async def start_offboard(self, position_ned_m: Iterable[float], yaw_rad: float = 0.0, timeout_s: float = 10.0) -> None:
         """Stream a position setpoint first (PX4 needs the stream before the switch), then start offboard

@@ -105,7 +105,7 @@ class RunOptions:
     def clock_mode(self) -> ClockMode:
         if self.clock is not None:
             return ClockMode(self.clock)
-        return ClockMode.LOCKSTEP if self.fleet == "direct" else ClockMode.WALL
+        return ClockMode.WALL if self.connect is not None else ClockMode.LOCKSTEP
 
 
 @dataclass

@@ -46,16 +46,24 @@ class VehicleControl(Protocol):
 
     async def arm(self) -> None: ...
 
-    async def takeoff(self, altitude_m: float, timeout_s: float) -> None:
-        """Climb to ``altitude_m`` above home and wait until it is reached."""
+    async def takeoff(self, altitude_m: float) -> None:
+        """Command a climb to ``altitude_m`` above home (returns once the command is accepted)."""
+        ...
+
+    def took_off(self, altitude_m: float) -> bool:
+        """In the air and near ``altitude_m`` above home, by telemetry."""
         ...
 
     async def start_offboard(self, position_ned_m: FloatArray, yaw_rad: float) -> None:
         """Switch to OFFBOARD on top of the hold stream already set, and wait until the mode is reported."""
         ...
 
-    async def land(self, timeout_s: float) -> None:
-        """Land and wait until on the ground and disarmed."""
+    async def land(self) -> None:
+        """Command a landing (returns once the command is accepted)."""
+        ...
+
+    def landed(self) -> bool:
+        """On the ground and disarmed (PX4 auto-disarms after landing), by telemetry."""
         ...
 
     def answering(self) -> bool:
@@ -75,6 +83,10 @@ class ManagedFleet(Fleet, Protocol):
 
     def free_run(self, on: bool) -> None:
         """Run sim time by itself (set-up, teardown) or leave it to the match loop."""
+        ...
+
+    async def wait_sim(self, what: str, predicate: Callable[[], bool], timeout_s: float) -> None:
+        """Let sim time run until ``predicate()``; FleetCommandError after ``timeout_s`` sim seconds."""
         ...
 
 
@@ -111,9 +123,13 @@ async def bring_up(
 
     await each("parameters and geofence", fleet, configure, log)
     await each("arm", fleet, lambda c: c.arm(), log)
-    await each(
-        "takeoff", fleet, lambda c: c.takeoff(max(1.0, -float(starts_ned_m[c.name][2])), takeoff_timeout_s), log
+    altitude = {name: max(1.0, -float(starts_ned_m[name][2])) for name in fleet.names}
+    await each("takeoff command", fleet, lambda c: c.takeoff(altitude[c.name]))
+    # every command is out before sim time runs on: the climbs then happen at the same sim times in every run
+    await fleet.wait_sim(
+        "takeoff", lambda: all(c.took_off(altitude[c.name]) for c in fleet.controls.values()), takeoff_timeout_s
     )
+    log("takeoff: done for all vehicles")
     for name in fleet.names:
         obs = fleet.observe(name)
         fleet.set_hold(name, PositionSetpoint(tuple(float(x) for x in obs.position_ned_m), 0.0))  # type: ignore[arg-type]
@@ -131,12 +147,19 @@ async def bring_down(fleet: ManagedFleet, land_timeout_s: float, skip: set[str],
     for name in fleet.names:
         fleet.set_hold(name, None)
 
-    async def land(c: VehicleControl) -> None:
+    async def land(c: VehicleControl) -> VehicleControl | None:
         try:
-            await c.land(land_timeout_s)
-            log(f"{c.name}: landed and disarmed")
+            await c.land()
+            return c
         except FleetCommandError as exc:
             log(f"{c.name}: {exc}")
+            return None
 
     live = [c for n, c in fleet.controls.items() if n not in skip and c.answering() and fleet.health(n).armed]
-    await asyncio.gather(*(land(c) for c in live))
+    landing = [c for c in await asyncio.gather(*(land(c) for c in live)) if c is not None]
+    try:
+        await fleet.wait_sim("landing", lambda: all(c.landed() or not c.answering() for c in landing), land_timeout_s)
+    except FleetCommandError as exc:
+        log(str(exc))
+    for c in landing:
+        log(f"{c.name}: landed and disarmed" if c.landed() else f"{c.name}: did not land ({fleet.health(c.name).flight_mode})")

@@ -54,6 +54,8 @@ from sitl_peg.orchestrator.sinks import NullSink, RunSink, StatusChanged, Teleme
 from sitl_peg.orchestrator.truth import TruthReceiver, TruthSample
 from sitl_peg.sim_vehicle import PHYSICS_RATE_HZ, PHYSICS_STEP_US
 
+#: a common multiple of every stream period the vehicle sends (1 Hz, 0.5 Hz, 5 Hz, 10 Hz, 50 Hz)
+STREAM_PHASE_S = 2.0
 #: set-up and teardown never run sim time faster than this (MAVSDK commands take wall time: a 10 s sim timeout,
 #: e.g. PX4's auto-disarm after arming, must not pass between two of them)
 SETUP_SPEED_CAP = 10.0
@@ -164,8 +166,10 @@ class LockstepClock:
     GRANT and waits for each REACHED, re-sending a grant whose answer is overdue; a vehicle that does not answer
     within ``lost_after_wall_s`` is declared lost (its truth stays at the last answer) and no longer waited for."""
 
-    def __init__(self, sysids: Mapping[str, int], resend_wall_s: float = 0.25, lost_after_wall_s: float = 5.0) -> None:
+    def __init__(self, sysids: Mapping[str, int], resend_wall_s: float = 0.25, lost_after_wall_s: float = 5.0,
+                 dead: Callable[[str], str] = lambda name: "") -> None:  # fmt: skip
         self.sysids = dict(sysids)
+        self.dead = dead  # why a vehicle can no longer answer ("" while it can), e.g. its process exited
         self._by_sysid = {v: k for k, v in self.sysids.items()}
         self.resend_wall_s = resend_wall_s
         self.lost_after_wall_s = lost_after_wall_s
@@ -247,7 +251,12 @@ class LockstepClock:
             pending = {n: f for n, f in pending.items() if not f.done()}
             if not pending:
                 break
-            if time.monotonic() - started > self.lost_after_wall_s:
+            for n in list(pending):
+                why = self.dead(n)
+                if why:
+                    self.lost[n] = why
+                    del pending[n]
+            if pending and time.monotonic() - started > self.lost_after_wall_s:
                 for n in pending:
                     self.lost[n] = f"no answer to a lockstep grant for {self.lost_after_wall_s:.0f} s"
                 break
@@ -283,14 +292,20 @@ class _MavsdkControl:
     async def arm(self) -> None:
         await self.v.arm()
 
-    async def takeoff(self, altitude_m: float, timeout_s: float) -> None:
-        await self.v.takeoff(altitude_m, timeout_s=self.fleet.setup_wall_s(timeout_s))
+    async def takeoff(self, altitude_m: float) -> None:
+        await self.v.takeoff(altitude_m, wait=False)
+
+    def took_off(self, altitude_m: float) -> bool:
+        return self.v.reached_altitude(altitude_m)
 
     async def start_offboard(self, position_ned_m: Any, yaw_rad: float) -> None:
         await self.v.start_offboard(position_ned_m, yaw_rad, timeout_s=self.fleet.setup_wall_s(10.0))
 
-    async def land(self, timeout_s: float) -> None:
-        await self.v.land(timeout_s=self.fleet.setup_wall_s(timeout_s))
+    async def land(self) -> None:
+        await self.v.land(wait=False)
+
+    def landed(self) -> bool:
+        return not self.v.in_air and not self.v.armed
 
     def answering(self) -> bool:
         return self.fleet.health(self.name).alive and self.v.connected
@@ -342,6 +357,7 @@ class SitlFleet:
         self._free_task: asyncio.Task[None] | None = None
         self._watchdog: LoopWatchdog | None = None
         self._now_us = 0
+        self._stepped_setup = False  # lockstep, after health: set-up steps sim time only inside wait_sim
         self.telemetry_stale_ticks = 0
         self._last_status: dict[str, tuple[str, bool, bool, bool]] = {}
 
@@ -365,6 +381,10 @@ class SitlFleet:
             return None
         s = rx.latest
         return TruthState(self.now_s(), s.position_ned_m, s.velocity_ned_mps, s.attitude_q_wxyz, s.body_rates_radps)
+
+    def _process_gone(self, name: str) -> str:
+        procs = self.processes.processes if self.processes is not None else {}
+        return "process exited" if name in procs and not procs[name].alive() else ""
 
     def health(self, name: str) -> VehicleHealth:
         v = self.vehicles[name]
@@ -450,7 +470,8 @@ class SitlFleet:
         return self.now_s()
 
     async def restart_offboard(self, name: str, position_ned_m: Any, yaw_rad: float) -> None:
-        await asyncio.sleep(self.setup_wall_s(0.2))  # a mode change still in flight (e.g. the watchdog's HOLD) lands first
+        if self.wall_clock is not None:
+            await asyncio.sleep(self.setup_wall_s(0.2) - 10.0)  # a mode change still in flight (the watchdog's HOLD) lands first
         self.set_hold(name, PositionSetpoint(tuple(float(x) for x in position_ned_m), yaw_rad))  # type: ignore[arg-type]
         self.free_run(True)
         try:
@@ -469,11 +490,34 @@ class SitlFleet:
         self._holds[name] = setpoint
 
     def free_run(self, on: bool) -> None:
+        """Wall clock: stream the holds while set-up waits. Lockstep: run sim time while MAVSDK connects and the
+        vehicles get healthy (they sit on the ground); from then on set-up and teardown step sim time only inside
+        :meth:`wait_sim`, so every command goes out at a sim time that does not depend on how long MAVSDK took."""
+        if self.clock is not None and self._stepped_setup:
+            return
         if on and self._free_task is None:
             self._free_task = asyncio.get_running_loop().create_task(self._free_running(), name="sitl-free-run")
         elif not on and self._free_task is not None:
             self._free_task.cancel()
             self._free_task = None
+
+    async def wait_sim(self, what: str, predicate: Callable[[], bool], timeout_s: float) -> None:
+        """Until ``predicate()`` (telemetry): lockstep steps sim time tick by tick (streaming the holds) and gives up
+        after ``timeout_s`` of sim time; wall clock polls, giving up after that sim time in wall time plus a margin.
+        Fails at once when the vehicle process is gone."""
+        deadline = self.now_s() + timeout_s
+        wall_deadline = time.monotonic() + self.setup_wall_s(timeout_s)
+        while not predicate():
+            if self.now_s() > deadline or time.monotonic() > wall_deadline:
+                raise FleetCommandError(f"{what}: not done after {timeout_s:.0f} s of sim time")
+            if self.clock is not None and self._stepped_setup:
+                for name, hold in self._holds.items():
+                    if hold is not None:
+                        self.vehicles[name].send_position(hold.position_ned_m, hold.yaw_rad)
+                await self.advance_to(self.now_s() + self.tick_s, self.setup_pacer)
+                self._status_changes()
+            else:
+                await asyncio.sleep(0.02)
 
     async def _free_running(self) -> None:
         self.setup_pacer.start(self.now_s())
@@ -576,7 +620,7 @@ class SitlFleet:
             extra: dict[str, tuple[str, ...]] = {}
             truth_ports: dict[str, int | None] = dict.fromkeys(names)
             if self.clock_mode is ClockMode.LOCKSTEP:
-                self.clock = LockstepClock({n: i + 1 for i, n in enumerate(names)})
+                self.clock = LockstepClock({n: i + 1 for i, n in enumerate(names)}, dead=self._process_gone)
                 port = await self.clock.open()
                 extra = {n: ("--lockstep-port", str(port)) for n in names}
             else:
@@ -619,6 +663,12 @@ class SitlFleet:
 
         await each("connect", self, lambda c: connect(self.vehicles[c.name]), log)
         await each("health", self, lambda c: self.vehicles[c.name].wait_healthy(o.health_timeout_s), log)
+        self.free_run(False)
+        if self.clock is not None:
+            # on to the next multiple of the slowest stream period: from here every stream (1 Hz heartbeats, 0.5 Hz
+            # home, ...) has the same phase relative to the rest of the run, however long MAVSDK took to connect
+            await self.advance_to(math.ceil(self.now_s() / STREAM_PHASE_S - 1e-9) * STREAM_PHASE_S, self.setup_pacer)
+            self._stepped_setup = True
 
         async def rate(c: Any) -> None:
             for problem in await self.vehicles[c.name].set_telemetry_rate(o.telemetry_hz):
@@ -656,7 +706,10 @@ class SitlFleet:
         self._executor.shutdown(wait=False, cancel_futures=True)
 
     def stats(self) -> dict[str, dict[str, Any]]:
-        return {n: {"setpoints_sent": v.setpoints_sent} for n, v in self.vehicles.items()}
+        return {
+            n: {"setpoints_sent": v.setpoints_sent, "telemetry_stale_ticks": self.telemetry_stale_ticks}
+            for n, v in self.vehicles.items()
+        }
 
 
 def _truth_from_reached(r: wire.Reached) -> TruthState:
