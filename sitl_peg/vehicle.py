@@ -412,7 +412,7 @@ class Vehicle:
 
         def scheduled(now: float) -> int:
             """Step count the schedule asks for at wall time ``now``."""
-            n = steps0 + int((now - wall0) / dt_wall) + 1
+            n = steps0 + math.floor((now - wall0) / dt_wall) + 1
             return n if max_steps is None or n < max_steps else max_steps
 
         while not self._stop:

@@ -422,14 +422,15 @@ def run(quick: bool) -> BenchResult:
     busy0 = _busy_fraction()
     with tempfile.TemporaryDirectory(prefix="sitl-peg-bench-") as d:
         tmp = Path(d)
+        # process rows without MAVSDK first: the MAVSDK instances of the fleet rows keep threads in this process
         rows.append(_in_process(2000 if quick else 10000))
-        for n in fleet_sizes:
-            rows.append(asyncio.run(_fleet(n, window, tmp)))
-        rows.append(_paced_pymavlink(1.0, window, 50.0, "components K=1", ["--profile-components"]))
         rows.append(_paced_pymavlink(1000.0, window, 50.0, "max speed", []))
         rows.append(_lockstep(5, window / 2 if quick else window, profile=False))
         rows.append(_lockstep(25, window / 2 if quick else window, profile=False))
         rows.append(_lockstep(25, window / 2 if quick else window, profile=True))
+        rows.append(_paced_pymavlink(1.0, window, 50.0, "components K=1", ["--profile-components"]))
+        for n in fleet_sizes:
+            rows.append(asyncio.run(_fleet(n, window, tmp)))
     busy1 = _busy_fraction()
     load1 = os.getloadavg()
     busy = (busy1[0] - busy0[0]) / max(1, busy1[1] - busy0[1])
