@@ -12,7 +12,8 @@ Rows (one per configuration, all measured in one run so the ratios compare):
   cascade, commander, link input, streams (encode + send) and the loop (the rest of the process CPU:
   select/sleep, wake-ups, pacing). The accounting itself adds about 2 us per step.
 * ``max speed``: one hovering vehicle at an unreachable speed factor (1000): the real-time factor it reaches
-  is the largest speed factor it sustains alone, and its CPU per simulated second.
+  is the largest speed factor it sustains alone, and its CPU per simulated second. ``sim_s_per_cpu_s`` is the
+  real-time factor it would reach with a core to itself (on a shared machine the wall-clock figure is lower).
 * ``lockstep G``: one hovering vehicle in lockstep, granted G physics steps at a time as fast as the bench's
   clock loop can (no pacing): simulated seconds per wall second and CPU per simulated second, with the
   component split.
@@ -284,6 +285,7 @@ def _paced_pymavlink(speed_factor: float, window_s: float, setpoint_hz: float, c
         "real_time_factor": float(summary.get("real_time_factor", math.nan)),
         "cpu_per_vehicle_pct": 100.0 * cpu / wall,
         "cpu_ms_per_sim_s": 1e3 * float(summary.get("cpu_time_s", math.nan)) / sim_s,
+        "sim_s_per_cpu_s": sim_s / float(summary.get("cpu_time_s", math.nan)),
         "wakes_per_wall_s": float(summary.get("wakes", 0)) / total_wall,
         "overruns": int(summary.get("overruns", 0)),
     }
@@ -357,6 +359,7 @@ def _lockstep(grant_steps: int, window_s: float, profile: bool) -> dict[str, Any
         "real_time_factor": sim_s / wall,
         "cpu_per_vehicle_pct": 100.0 * cpu / wall,
         "cpu_ms_per_sim_s": 1e3 * cpu / sim_s,
+        "sim_s_per_cpu_s": sim_s / cpu,
         "grants_per_wall_s": grants / wall,
     }
     total_sim = float(summary.get("sim_time_s", math.nan))
@@ -445,6 +448,7 @@ def run(quick: bool) -> BenchResult:
         summary={
             "cpu_per_vehicle_pct_at_k1": one["cpu_per_vehicle_pct"],
             "max_speed_factor_alone": top["real_time_factor"],
+            "max_speed_factor_per_core": top["sim_s_per_cpu_s"],
             "lockstep_sim_s_per_wall_s_5_step_grants": ls5["real_time_factor"],
             "lockstep_sim_s_per_wall_s_25_step_grants": ls25["real_time_factor"],
             "lockstep_cpu_ms_per_sim_s_25_step_grants": ls25["cpu_ms_per_sim_s"],
@@ -452,6 +456,7 @@ def run(quick: bool) -> BenchResult:
             "setpoint_latency_p99_us": one["latency_p99_us"],
             "meets_3pct_per_vehicle_at_k1": bool(one["cpu_per_vehicle_pct"] <= 3.0),
             "meets_50x_alone": bool(top["real_time_factor"] >= 50.0),
+            "meets_50x_per_core": bool(top["sim_s_per_cpu_s"] >= 50.0),
             "machine_busy_fraction": busy,
         },
         notes=[
