@@ -149,3 +149,28 @@ def test_the_per_step_path_creates_no_numpy_arrays(monkeypatch: Any) -> None:
         assert all(not calls for calls in takeoff_calls.values()), takeoff_calls
     finally:
         v.close()
+
+
+def test_paced_run_serves_input_with_and_without_kernel_arrival_times() -> None:
+    """A PING waiting before the loop starts is answered, whether datagrams carry arrival times or not."""
+    import select as select_mod
+
+    for stamped in (True, False):
+        client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        client.bind(("127.0.0.1", 0))
+        v = Vehicle(VehicleConfig(AIRFRAME, api_port=int(client.getsockname()[1]), local_port=0, gcs_port=0, speed_factor=4.0))
+        try:
+            v._rx_stamped = stamped and v._rx_stamped
+            client.sendto(_ping(77), ("127.0.0.1", v.api_local_port))
+            stats = v.run(max_sim_time_s=0.4)
+            assert v.steps == 100 and stats.steps == 100
+            rx = m.MAVLink(None)
+            echoed = False
+            while select_mod.select([client], [], [], 0)[0]:
+                for msg in rx.parse_buffer(client.recv(65535)) or []:
+                    if msg.get_type() == "PING" and msg.seq == 77:
+                        echoed = msg.target_system == 245
+            assert echoed, f"no PING echo (stamped={stamped})"
+        finally:
+            v.close()
+            client.close()
