@@ -1,11 +1,11 @@
 # Two commands do all set-up on a fresh machine:
-#   make demo   -> builds .venv, flies the thesis 1-vs-1 match through MAVSDK (speed factor 2, about a minute),
+#   make demo   -> builds .venv, flies the thesis 1-vs-1 match through MAVSDK in lockstep, as fast as the machine allows,
 #                  writes logs/<UTC>_one_vs_one.mcap, .result.json and a Rerun .rrd
-#   make test   -> builds .venv, runs the test suite
+#   make test   -> builds .venv, lints (ruff), type-checks (mypy) and runs the test suite
 VENV ?= .venv
 PY := $(VENV)/bin/python
 MISSION ?= missions/one_vs_one.toml
-SPEED ?= 2
+SPEED ?= max
 
 .PHONY: demo test bench clean-venv
 
@@ -19,6 +19,8 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/sitl-peg run $(MISSION) --speed-factor $(SPEED) --log-dir logs/ --save-rrd
 
 test: $(VENV)/.installed
+	$(VENV)/bin/ruff check sitl_peg tests
+	$(VENV)/bin/mypy
 	$(VENV)/bin/python -m pytest -q
 
 bench: $(VENV)/.installed

@@ -302,9 +302,9 @@ class NmpcSlsqpPlanner:
         # start the slacks at the violation of the warm start so SLSQP begins feasible in them
         viol = np.full(self._row_keep.size, -np.inf)  # dropped braking rows never ask for slack
         viol[self._row_keep] = -(self._A_lin[:, :nU] @ z0[:nU] + b_lin)
-        viol = viol.reshape(N, self._rows_per_step)
-        z0[nU : nU + N] = np.maximum(np.concatenate([viol[:, :6], viol[:, 8:]], axis=1).max(axis=1), 0.0)
-        z0[nU + N :] = np.maximum(viol[:, 6:8].max(axis=1), 0.0)
+        per_step = viol.reshape(N, self._rows_per_step)
+        z0[nU : nU + N] = np.maximum(np.concatenate([per_step[:, :6], per_step[:, 8:]], axis=1).max(axis=1), 0.0)
+        z0[nU + N :] = np.maximum(per_step[:, 6:8].max(axis=1), 0.0)
         # Precondition: z = T y with T = sqrt(f_scale) * blockdiag(L^-T, (2 sqw)^-1/2 I), H = L L'. The scaled
         # objective then has an identity Hessian in y (up to the small gamma term), which is exactly SLSQP's
         # initial BFGS guess; without it SLSQP spends ~n iterations learning the badly scaled Hessian.
