@@ -21,6 +21,15 @@ class StreamSchedule:
         self._available |= set(default_rates_hz)
         self._period: dict[int, float | None] = dict(self._defaults)
         self._next: dict[int, float] = {m: 0.0 for m in self._period}
+        self._next_any = self._earliest()
+
+    def _earliest(self) -> float:
+        due = [self._next[m] for m, period in self._period.items() if period is not None]
+        return min(due) if due else math.inf
+
+    def next_due_s(self) -> float:
+        """Sim time at which the next message is due (inf when every stream is stopped)."""
+        return self._next_any
 
     def is_available(self, msgid: int) -> bool:
         return msgid in self._available
@@ -40,12 +49,18 @@ class StreamSchedule:
             self._period[msgid] = max(interval_us * 1e-6, 1e-3)  # at most 1 kHz
         else:
             return False
-        self._next[msgid] = now_s
+        period = self._period[msgid]
+        # the stream stays on its period's grid from boot (not phased to the request's arrival): the same stream
+        # comes at the same sim times whenever the request came
+        self._next[msgid] = now_s if period is None else math.ceil(now_s / period - 1e-9) * period
+        self._next_any = self._earliest()
         return True
 
     def due(self, now_s: float) -> list[int]:
         """Messages due at ``now_s``; each is rescheduled one period later (never in a burst to catch up)."""
         out: list[int] = []
+        if now_s + 1e-9 < self._next_any:
+            return out
         for msgid, period in self._period.items():
             if period is None:
                 continue
@@ -54,4 +69,5 @@ class StreamSchedule:
                 out.append(msgid)
                 nxt += period
                 self._next[msgid] = nxt if nxt > now_s else now_s + period
+        self._next_any = self._earliest()
         return out
