@@ -47,6 +47,7 @@ from sitl_peg.airframe import Airframe, AirframeError, load_airframe
 from sitl_peg.autopilot.commander import BatteryModel, Commander, add_commander_params
 from sitl_peg.autopilot.control import ControlCascade
 from sitl_peg.autopilot.params import ParamTable
+from sitl_peg.autopilot.px4_params import apply_param_entries, parse_qgc_params
 from sitl_peg.link.autopilot_link import AutopilotLink
 from sitl_peg.link.clock import ClockFlags, Grant
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
@@ -93,6 +94,8 @@ class VehicleConfig:
     local_port: int | None = None  # default 14580 + instance
     gcs_port: int | None = None  # default 14550; 0 disables the GCS link
     gcs_local_port: int | None = None  # default 18570 + instance
+    gcs_host: str = "127.0.0.1"  # where the GCS link sends (QGroundControl's host)
+    params_file: Path | None = None  # a QGroundControl .params file applied at boot, before ``params``
     truth_port: int | None = None
     lockstep_port: int | None = None  # the orchestrator's clock port on 127.0.0.1; None = paced by speed_factor
     start_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -160,6 +163,8 @@ class Vehicle:
         add_commander_params(self.params)
         self.params.set("MAV_SYS_ID", cfg.system_id)
         self.params.set("SIM_SPEED_FACTOR", min(cfg.speed_factor, 100.0))
+        if cfg.params_file is not None:
+            self._load_params_file(cfg.params_file)
         for name, value in cfg.params.items():
             if name not in self.params:
                 raise ValueError(f"--param {name}: unknown parameter")
@@ -204,7 +209,7 @@ class Vehicle:
         if gcs_port != 0:
             gcs = MavlinkEndpoint(
                 "gcs", host, 18570 + i if cfg.gcs_local_port is None else cfg.gcs_local_port,
-                ("127.0.0.1", gcs_port), cfg.system_id, 1, self.counters, rate_log,
+                (cfg.gcs_host, gcs_port), cfg.system_id, 1, self.counters, rate_log,
             )  # fmt: skip
         truth = None
         if cfg.truth_port is not None:
@@ -223,6 +228,7 @@ class Vehicle:
             truth=truth,
             counters=self.counters,
             rate_log=rate_log,
+            cascade=self.cascade,
         )
         self.clock: LockstepClockEndpoint | None = None
         self._rx_stamped = False
@@ -243,6 +249,13 @@ class Vehicle:
             self._dispatch_input = self._dispatch_input_timed  # type: ignore[method-assign]
         self._next_report_wall_s = 0.0
         self._reported_total = 0
+
+    def _load_params_file(self, path: Path) -> None:
+        """Apply a QGC .params file: known names are set, unknown ones (a real PX4 has ~1000) are skipped."""
+        res = apply_param_entries(self.params, parse_qgc_params(path), skip=("MAV_SYS_ID",))
+        log.info("%s: %d parameters set, %d unknown here skipped", path, len(res.applied), len(res.unknown))
+        for problem in res.rejected:
+            log.warning("%s: %s", path, problem)
 
     @property
     def api_local_port(self) -> int:
@@ -620,6 +633,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--local-port", type=int, help="UDP port of the API link here (default 14580+I; 0 any)")
     p.add_argument("--gcs-port", type=int, help="UDP port of the ground station (default 14550; 0 no GCS link)")
     p.add_argument("--gcs-local-port", type=int, help="UDP port of the GCS link here (default 18570+I; 0 any)")
+    p.add_argument("--gcs-host", default="127.0.0.1", help="host of the ground station the GCS link sends to")
+    p.add_argument("--params", type=Path, metavar="FILE", help="load a QGroundControl .params file at boot (before --param)")
     p.add_argument("--truth-port", type=int, help="stream the simulator truth to 127.0.0.1:PORT at 50 Hz")
     p.add_argument(
         "--lockstep-port", type=int,
@@ -658,6 +673,8 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         local_port=args.local_port,
         gcs_port=args.gcs_port,
         gcs_local_port=args.gcs_local_port,
+        gcs_host=args.gcs_host,
+        params_file=args.params,
         truth_port=args.truth_port,
         lockstep_port=args.lockstep_port,
         start_ned_m=args.start_ned,

@@ -253,11 +253,13 @@ def test_fence_upload_download_clear(rig: Rig) -> None:
     assert acks[0].type == m.MAV_MISSION_ACCEPTED and rig.v.commander.geofence.empty
 
 
-def test_mission_plans_are_unsupported_not_silent(rig: Rig) -> None:
-    acks = rig.request(m.MAVLink_mission_count_message(1, 1, 3, m.MAV_MISSION_TYPE_MISSION), "MISSION_ACK")
+def test_rally_plans_are_unsupported_not_silent_and_missions_are_served(rig: Rig) -> None:
+    acks = rig.request(m.MAVLink_mission_count_message(1, 1, 3, m.MAV_MISSION_TYPE_RALLY), "MISSION_ACK")
     assert acks[0].type == m.MAV_MISSION_UNSUPPORTED
     counts = rig.request(m.MAVLink_mission_request_list_message(1, 1, m.MAV_MISSION_TYPE_MISSION), "MISSION_COUNT")
     assert counts[0].count == 0
+    reqs = rig.request(m.MAVLink_mission_count_message(1, 1, 3, m.MAV_MISSION_TYPE_MISSION), "MISSION_REQUEST_INT")
+    assert reqs[0].seq == 0 and reqs[0].mission_type == m.MAV_MISSION_TYPE_MISSION
 
 
 def test_fence_upload_re_requests_a_lost_item(rig: Rig) -> None:

@@ -1019,7 +1019,7 @@ class Commander:
         a = (height - alt2) / (alt1 - alt2)
         return slow + a * (max(slow, fast) - slow)
 
-    def _land_setpoint(self, xy: FloatArray) -> Setpoint:
+    def _land_setpoint(self, xy: Sequence[float] | FloatArray) -> TrajectorySetpoint:
         sp = self._target_sp  # reused: its arrays are written in place every step
         _set3(sp.position_ned_m, float(xy[0]), float(xy[1]), math.nan)
         _set3(sp.velocity_ned_mps, math.nan, math.nan, self._descent_speed_mps())

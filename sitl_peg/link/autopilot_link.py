@@ -41,6 +41,15 @@ from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounte
 from sitl_peg.link.fastpack import Frame
 from sitl_peg.link.fence_mission import FenceMissionServer
 from sitl_peg.link.geo import GeoPoint, global_to_ned, ned_to_global
+from sitl_peg.link.px4_services import (
+    API_EXTRA_HZ,
+    GCS_EXTRA_HZ,
+    PARAM_ERROR_DOES_NOT_EXIST,
+    PARAM_ERROR_TYPE_MISMATCH,
+    PARAM_ERROR_VALUE_OUT_OF_RANGE,
+    Px4Extensions,
+    param_error,
+)
 from sitl_peg.link.setpoint_decode import (
     SetpointRejected,
     decode_attitude_target,
@@ -81,6 +90,7 @@ API_STREAMS_HZ: dict[int, float] = {
     MSG_ATTITUDE: 50.0,
     MSG_GLOBAL_POSITION_INT: 5.0,
     MSG_ODOMETRY: 10.0,
+    **API_EXTRA_HZ,  # GNSS, IMU, targets, ... at 1-5 Hz (sitl_peg.link.px4_streams)
 }
 GCS_STREAMS_HZ: dict[int, float] = {
     **API_STREAMS_HZ,  # a ground station needs the picture, not the control-rate streams
@@ -88,6 +98,7 @@ GCS_STREAMS_HZ: dict[int, float] = {
     MSG_ATTITUDE_QUATERNION: 0.0,
     MSG_ATTITUDE: 10.0,
     MSG_ODOMETRY: 0.0,
+    **GCS_EXTRA_HZ,  # PX4's "normal" mode rates
 }
 TRUTH_RATE_HZ = 50.0
 
@@ -112,6 +123,10 @@ CAPABILITIES = (
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reports itself as PX4 v1.15.0 release
 
 FORCE_MAGIC = 21196
+_GUIDED_MODES = frozenset({
+    FlightMode.OFFBOARD, FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.LAND, FlightMode.RETURN_TO_LAUNCH,
+    FlightMode.MISSION, FlightMode.ORBIT,
+})  # fmt: skip
 
 
 def param_to_wire(value: float, ptype: ParamType) -> float:
@@ -165,6 +180,7 @@ class AutopilotLink:
         truth: MavlinkEndpoint | None,
         counters: RejectCounters,
         rate_log: RateLimitedLog | None = None,
+        cascade: Any = None,
     ) -> None:
         self.system_id = system_id
         self.component_id = component_id
@@ -182,6 +198,12 @@ class AutopilotLink:
         self.truth = truth
         self._next_truth_s = 0.0 if truth is not None else math.inf
         self.fence = FenceMissionServer(home, self._apply_fence, on_log=lambda m: log.info("%s", m))
+        # missions, navigation commands, the joystick, the extra streams, log/FTP/shell/calibration
+        self.px4 = Px4Extensions(
+            system_id=system_id, commander=commander, params=params, home=home, fence=self.fence,
+            accel_fn=accel_fn, motors_fn=motors_fn, statustext=self.statustext, cascade=cascade,
+            on_log=lambda m: log.info("%s", m),
+        )  # fmt: skip
         self.commands_handled = 0
         self._announced = (commander.armed, commander.mode)  # state the last heartbeat told the links
         self._last_heartbeat_wall_s = -1e9
@@ -244,7 +266,7 @@ class AutopilotLink:
 
     def next_wall_due_s(self) -> float:
         """Wall time at which :meth:`poll_wall` next has work (keepalive heartbeat, fence-upload retry)."""
-        due = self.fence.next_poll_s()
+        due = min(self.fence.next_poll_s(), self.px4.missions.next_poll_s())
         if self.wall_keepalive_s is not None:
             due = min(due, self._last_heartbeat_wall_s + self.wall_keepalive_s)
         return due
@@ -260,6 +282,7 @@ class AutopilotLink:
     def statustext(self, severity: int, text: str) -> None:
         """Send a STATUSTEXT on every link (PX4 broadcasts them)."""
         data = text.encode("ascii", "replace")[:50]
+        self.px4.on_statustext(self._t_us, int(severity), text)
         for lk in self.links:
             self._queue(lk.endpoint, M.MAVLink_statustext_message(int(severity), data))
 
@@ -313,9 +336,8 @@ class AutopilotLink:
         elif kind in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"):
             if self._targeted_here(msg):
                 self._on_param(ep, msg, kind)
-        elif kind.startswith("MISSION_"):
-            if self._targeted_here(msg):
-                self.fence.handle(msg, self._wall_s, lambda out: self._queue(ep, out))
+        elif self.px4.dispatch(msg, kind, self._targeted_here, lambda out: self._queue(ep, out), self._flush, self._wall_s):
+            pass  # missions (and the geofence), MANUAL_CONTROL, LOG_*, FTP, SERIAL_CONTROL
         elif kind == "SET_MODE":
             if msg.target_system == self.system_id:
                 self._on_set_mode_msg(msg)
@@ -393,6 +415,10 @@ class AutopilotLink:
             p += [msg.param5, msg.param6, msg.param7]
         t = self._t_s
         c = self.commander
+        nav_out = self.px4.command(cmd, p, int(msg.frame) if is_int else None, t)
+        if nav_out is not None:  # takeoff, reposition, speed, orbit, mission, calibration
+            self._ack(ep, msg, cmd, nav_out.result, nav_out.reason)
+            return
 
         def need_finite(*idx: int) -> bool:
             bad = [i + 1 for i in idx if not math.isfinite(p[i])]
@@ -414,9 +440,6 @@ class AutopilotLink:
             else:
                 self.counters.invalid_value += 1
                 out = Outcome(CommandResult.DENIED, f"param1={p[0]} must be 0 or 1")
-        elif cmd == M.MAV_CMD_NAV_TAKEOFF:
-            alt = p[6] if math.isfinite(p[6]) else None
-            out = c.takeoff(t, alt, self.home.altitude_amsl_m - float(c.home_position_ned_m[2]))
         elif cmd == M.MAV_CMD_NAV_LAND:
             out = c.land(t)
         elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
@@ -527,37 +550,48 @@ class AutopilotLink:
             return
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
         name = name.rstrip("\x00")
+        peer = (msg.get_srcSystem(), msg.get_srcComponent())
         if kind == "PARAM_REQUEST_READ":
             if msg.param_index >= 0:
                 try:
                     name = table.name_at(int(msg.param_index))
                 except IndexError:
                     self.counters.invalid_value += 1
+                    self._queue(ep, param_error(peer, "", int(msg.param_index), PARAM_ERROR_DOES_NOT_EXIST))
                     return
             if name not in table:
                 self.counters.invalid_value += 1
                 self._rate_log.warn("param", f"PARAM_REQUEST_READ for unknown parameter {name!r}")
-                return  # PX4 does not answer unknown names
+                self._queue(ep, param_error(peer, name, -1, PARAM_ERROR_DOES_NOT_EXIST))  # as PX4 answers
+                return
             self._queue(ep, self._param_value(name))
             return
         # PARAM_SET
         if name not in table:
             self.counters.invalid_value += 1
             self._rate_log.warn("param", f"PARAM_SET for unknown parameter {name!r}")
+            self._queue(ep, param_error(peer, name, -1, PARAM_ERROR_DOES_NOT_EXIST))
             return
         spec = table.spec(name)
-        try:
-            wire_type = ParamType(int(msg.param_type))
-        except ValueError:
-            wire_type = spec.type
-        value = param_from_wire(float(msg.param_value), wire_type)
+        if int(msg.param_type) != spec.type.value:
+            # PX4 ignores a set of the wrong type; here the refusal is said (PARAM_ERROR) and the value echoed
+            self.counters.invalid_value += 1
+            self._rate_log.warn("param", f"PARAM_SET {name}: type {msg.param_type} is not {spec.type.name}")
+            self._queue(ep, param_error(peer, name, table.index_of(name), PARAM_ERROR_TYPE_MISMATCH))
+            self._queue(ep, self._param_value(name))
+            return
+        value = param_from_wire(float(msg.param_value), spec.type)
         try:
             table.set(name, value)
         except ValueError as exc:
+            # PX4 stores any value (ranges are ground-station metadata); this vehicle keeps its ranges (a gain
+            # or thrust limit outside them breaks the simulation), says so with PARAM_ERROR VALUE_OUT_OF_RANGE
+            # and echoes the value it kept
             self.counters.invalid_value += 1
-            self.statustext(Severity.ERROR, f"param {name}: rejected {value}")
+            self.statustext(Severity.ERROR, f"param {name}: {value} out of range, kept {table.get(name)}")
             self._rate_log.warn("param", f"PARAM_SET rejected: {exc}")
-        self._queue(ep, self._param_value(name))  # echo what is stored (unchanged on rejection), like PX4
+            self._queue(ep, param_error(peer, name, table.index_of(name), PARAM_ERROR_VALUE_OUT_OF_RANGE))
+        self._queue(ep, self._param_value(name))  # what is stored (unchanged on rejection)
 
     # ---------------------------------------------------------------------------------- telemetry
     def _build_on_request(self, msgid: int) -> list[Any] | None:
@@ -587,10 +621,12 @@ class AutopilotLink:
     def _heartbeat(self) -> Frame:
         c = self.commander
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if c.armed else 0)
-        if c.mode in (FlightMode.OFFBOARD, FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.LAND, FlightMode.RETURN_TO_LAUNCH):
+        if c.mode in _GUIDED_MODES:
             base |= M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED
-            if c.mode != FlightMode.OFFBOARD:
+            if c.mode not in (FlightMode.OFFBOARD, FlightMode.ORBIT):
                 base |= M.MAV_MODE_FLAG_AUTO_ENABLED
+        elif c.mode in (FlightMode.POSCTL, FlightMode.ALTCTL):
+            base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
         if c.failsafe_active and c.armed:
             status = M.MAV_STATE_CRITICAL
         else:
@@ -681,7 +717,7 @@ class AutopilotLink:
                 fp.FENCE_STATUS,
                 (1 if fs.breached else 0, fs.breach_count & 0xFFFF, int(fs.breach_type), int(fs.breach_time_s * 1000) & 0xFFFFFFFF, 0),
             )
-        return None
+        return self.px4.build(msgid, kin, self._t_us)  # GNSS, IMU, targets, ... (pymavlink messages)
 
     def _truth_datagram(self, kin: tuple[Vec3, Vec3, Quat, Vec3]) -> list[Frame]:
         """Exact state for the recorder: LOCAL_POSITION_NED + HIL_STATE_QUATERNION + ACTUATOR_OUTPUT_STATUS,
@@ -725,6 +761,11 @@ class AutopilotLink:
         if t_s + 1e-9 >= self._next_due_s:
             self._send_due(t_s, wall_s)
             self._next_due_s = self._earliest_due()
+        events = self.px4.service(self._t_us, self._kinematics_fn, wall_s)
+        if events:  # MISSION_ITEM_REACHED / MISSION_CURRENT go to every link, as PX4 broadcasts them
+            for lk in self.links:
+                for m in events:
+                    self._queue(lk.endpoint, m)
         if self._pending:
             self._flush()
 
@@ -761,5 +802,6 @@ class AutopilotLink:
             for lk in self.links:
                 self._queue(lk.endpoint, self._heartbeat())
         self.fence.poll(wall_s)
+        self.px4.missions.poll(wall_s)
         if self._pending:
             self._flush()

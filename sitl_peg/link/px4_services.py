@@ -62,8 +62,12 @@ RELATIVE_ALT_FRAMES = {3, 6}  # MAV_FRAME_GLOBAL_RELATIVE_ALT(_INT)
 INT32_MAX = 2**31 - 1
 MSG_FLIGHT_INFORMATION = M.MAVLINK_MSG_ID_FLIGHT_INFORMATION
 PARAM_ERROR_DOES_NOT_EXIST, PARAM_ERROR_VALUE_OUT_OF_RANGE, PARAM_ERROR_TYPE_MISMATCH = 1, 2, 7
+SERVICE_PERIOD_US = 20_000  # mission events, calibration texts and the flight log run at 50 Hz of sim time
 
-__all__ = ["API_EXTRA_HZ", "GCS_EXTRA_HZ", "Px4Extensions", "param_error"]
+__all__ = [
+    "API_EXTRA_HZ", "GCS_EXTRA_HZ", "PARAM_ERROR_DOES_NOT_EXIST", "PARAM_ERROR_TYPE_MISMATCH",
+    "PARAM_ERROR_VALUE_OUT_OF_RANGE", "Px4Extensions", "param_error",
+]  # fmt: skip
 
 
 def param_error(peer: tuple[int, int], name: str, index: int, error: int) -> Any:
@@ -82,7 +86,7 @@ class Px4Extensions:
         params: ParamTable,
         home: GeoPoint,
         fence: FenceMissionServer,
-        accel_fn: Callable[[], Sequence[float]],
+        accel_fn: Callable[[], Sequence[float] | Any],
         motors_fn: Callable[[], Sequence[float]],
         statustext: Callable[[int, str], None],
         cascade: Any = None,
@@ -103,6 +107,7 @@ class Px4Extensions:
         self.shell = Shell(commander, params, version)
         self.calibration = Calibration(statustext)
         self.manual_inputs = 0
+        self._next_service_us = 0
 
     # ----------------------------------------------------------------------------------- input
     def dispatch(self, msg: Any, kind: str, targeted_here: Callable[[Any], bool], reply: Send, flush: Callable[[], None], wall_s: float) -> bool:
@@ -219,13 +224,17 @@ class Px4Extensions:
             return M.MAVLink_flight_information_message((t_us // 1000) & 0xFFFFFFFF, boot, boot, 0, 0)
         return self.telemetry.build(msgid, kin, t_us)
 
-    def service(self, t_us: int, kin: Kinematics, wall_s: float) -> list[Any]:
-        """Once per physics step: what to send on every link now (mission events)."""
+    def service(self, t_us: int, kinematics_fn: Callable[[], Kinematics], wall_s: float) -> list[Any]:
+        """Once per physics step: what to send on every link now (mission events). Costs a comparison on most
+        steps: the work runs at SERVICE_PERIOD_US."""
+        if t_us < self._next_service_us:
+            return []
+        self._next_service_us = t_us + SERVICE_PERIOD_US
         t_s = t_us * 1e-6
         self.shell.now_s = t_s
         self.calibration.poll(t_s)
-        self.flight_log.sample(t_us, kin, self.commander)
-        self.missions.poll(wall_s)
+        if self.flight_log.due(t_us):
+            self.flight_log.sample(t_us, kinematics_fn(), self.commander)
         return self.missions.events()
 
     def on_statustext(self, t_us: int, severity: int, text: str) -> None:

@@ -114,7 +114,7 @@ class Px4Telemetry:
         params: ParamReader,
         home: GeoPoint,
         system_id: int,
-        accel_fn: Callable[[], Sequence[float]],
+        accel_fn: Callable[[], Sequence[float] | Any],
         motors_fn: Callable[[], Sequence[float]],
         cascade: Any = None,
         boot_unix_time_us: int | None = None,

@@ -101,6 +101,9 @@ class FlightLog:
         self._texts: list[tuple[int, int, str]] = []  # (t_us, MAV_SEVERITY, text)
         self._snapshot: bytes | None = None
 
+    def due(self, t_us: int) -> bool:
+        return t_us >= self._next_us
+
     def sample(self, t_us: int, kin: Kinematics, commander: Commander) -> None:
         if t_us < self._next_us:
             return
