@@ -52,6 +52,7 @@ from sitl_peg.autopilot.commander import Commander, FlightMode
 from sitl_peg.autopilot.params import ParamReader
 from sitl_peg.autopilot.sensors import GnssFix, GnssModel, ImuModel, ImuSample
 from sitl_peg.autopilot.setpoints import TrajectorySetpoint
+from sitl_peg.link.fastpack import Frame, FramePacker
 from sitl_peg.link.geo import GeoPoint, ned_to_global
 from sitl_peg.physics.floatmath import qrotate_inv, yaw_of
 from sitl_peg.rotations import GRAVITY_MPS2
@@ -98,6 +99,30 @@ _IGNORE_BITS = ((1, 2, 4), (8, 16, 32), (64, 128, 256))
 IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
 PWM_DISARMED_US, PWM_MIN_US, PWM_MAX_US = 900, 1000, 2000
 UINT16_UNKNOWN = 65535
+
+
+# precompiled packers (sitl_peg.link.fastpack): the messages above are encoded without pymavlink objects
+_P_ACTUATOR_OUTPUT_STATUS = FramePacker(M.MAVLink_actuator_output_status_message)
+_P_ALTITUDE = FramePacker(M.MAVLink_altitude_message)
+_P_ATTITUDE_TARGET = FramePacker(M.MAVLink_attitude_target_message)
+_P_ESTIMATOR_STATUS = FramePacker(M.MAVLink_estimator_status_message)
+_P_GPS_RAW_INT = FramePacker(M.MAVLink_gps_raw_int_message)
+_P_GPS_STATUS = FramePacker(M.MAVLink_gps_status_message)
+_P_HIGHRES_IMU = FramePacker(M.MAVLink_highres_imu_message)
+_P_HIL_STATE_QUATERNION = FramePacker(M.MAVLink_hil_state_quaternion_message)
+_P_ORBIT_EXECUTION_STATUS = FramePacker(M.MAVLink_orbit_execution_status_message)
+_P_POSITION_TARGET_GLOBAL_INT = FramePacker(M.MAVLink_position_target_global_int_message)
+_P_POSITION_TARGET_LOCAL_NED = FramePacker(M.MAVLink_position_target_local_ned_message)
+_P_SCALED_IMU = FramePacker(M.MAVLink_scaled_imu_message)
+_P_SCALED_PRESSURE = FramePacker(M.MAVLink_scaled_pressure_message)
+_P_SERVO_OUTPUT_RAW = FramePacker(M.MAVLink_servo_output_raw_message)
+_P_SYSTEM_TIME = FramePacker(M.MAVLink_system_time_message)
+_P_VFR_HUD = FramePacker(M.MAVLink_vfr_hud_message)
+_P_WIND_COV = FramePacker(M.MAVLink_wind_cov_message)
+
+
+def _frame(packer: FramePacker, *values: Any) -> Frame:
+    return Frame(packer, values)
 
 
 def _f(v: float) -> float:
@@ -161,7 +186,7 @@ class Px4Telemetry:
         ground = math.hypot(v[0], v[1])
         cog = round(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100) % 36000 if ground > 0.2 else UINT16_UNKNOWN
         ok = fix.fix_type >= 2
-        return M.MAVLink_gps_raw_int_message(
+        return _frame(_P_GPS_RAW_INT,
             t_us, fix.fix_type, round(lat * 1e7) if ok else 0, round(lon * 1e7) if ok else 0,
             round(alt * 1000) if ok else 0, round(fix.hdop * 100), round(fix.vdop * 100),
             min(UINT16_UNKNOWN - 1, round(ground * 100)), cog, fix.satellites,
@@ -176,12 +201,12 @@ class Px4Telemetry:
         elev = [(20 + 7 * i) % 90 for i in range(n)] + [0] * (20 - n)
         azim = [(i * 360 // max(1, n)) * 255 // 360 for i in range(n)] + [0] * (20 - n)
         snr = [40] * n + [0] * (20 - n)
-        return M.MAVLink_gps_status_message(n, prn, used, elev, azim, snr)
+        return _frame(_P_GPS_STATUS, n, prn, used, elev, azim, snr)
 
     def _highres_imu(self, kin: Kinematics, t_us: int) -> Any:
         s = self.imu_sample(kin, t_us)
         a, w, m = s.accel_frd_mps2, s.gyro_frd_radps, s.mag_frd_gauss
-        return M.MAVLink_highres_imu_message(
+        return _frame(_P_HIGHRES_IMU,
             t_us, a[0], a[1], a[2], w[0], w[1], w[2], m[0], m[1], m[2], s.pressure_pa / 100.0, 0.0,
             s.pressure_altitude_m, s.temperature_c, 0x1FFF, 0,
         )  # fmt: skip
@@ -194,21 +219,21 @@ class Px4Telemetry:
         def i16(x: float) -> int:
             return max(-32767, min(32767, round(x)))
 
-        return M.MAVLink_scaled_imu_message(
+        return _frame(_P_SCALED_IMU,
             self.boot_ms(t_us), i16(a[0] * mg), i16(a[1] * mg), i16(a[2] * mg), i16(w[0] * 1000), i16(w[1] * 1000),
             i16(w[2] * 1000), i16(m[0] * 1000), i16(m[1] * 1000), i16(m[2] * 1000), i16(s.temperature_c * 100),
         )  # fmt: skip
 
     def _scaled_pressure(self, kin: Kinematics, t_us: int) -> Any:
         s = self.imu_sample(kin, t_us)
-        return M.MAVLink_scaled_pressure_message(self.boot_ms(t_us), s.pressure_pa / 100.0, 0.0, round(s.temperature_c * 100), 0)
+        return _frame(_P_SCALED_PRESSURE, self.boot_ms(t_us), s.pressure_pa / 100.0, 0.0, round(s.temperature_c * 100), 0)
 
     def _altitude(self, kin: Kinematics, t_us: int) -> Any:
         z = float(kin[0][2])
         amsl = self.home.altitude_amsl_m - z
         home_z = float(self.commander.home_position_ned_m[2])
         ground_z = home_z  # flat ground at the height of home
-        return M.MAVLink_altitude_message(
+        return _frame(_P_ALTITUDE,
             t_us, self.imu_sample(kin, t_us).pressure_altitude_m, amsl, -z, home_z - z,
             self.home.altitude_amsl_m - ground_z, ground_z - z,
         )  # fmt: skip
@@ -219,7 +244,7 @@ class Px4Telemetry:
         hdg = round(math.degrees(yaw_of(kin[2]))) % 360
         thrust = float(getattr(self.cascade, "last_thrust_normalised", 0.0)) if self.commander.armed else 0.0
         alt = self.home.altitude_amsl_m - float(kin[0][2])
-        return M.MAVLink_vfr_hud_message(ground, ground, hdg, max(0, min(100, round(thrust * 100))), alt, -float(v[2]))
+        return _frame(_P_VFR_HUD, ground, ground, hdg, max(0, min(100, round(thrust * 100))), alt, -float(v[2]))
 
     def _attitude_target(self, kin: Kinematics, t_us: int) -> Any | None:
         c = self.cascade
@@ -227,7 +252,7 @@ class Px4Telemetry:
             return None
         q = [float(x) for x in c.last_attitude_setpoint_q_wxyz]
         r = [float(x) for x in c.last_rate_setpoint_radps]
-        return M.MAVLink_attitude_target_message(self.boot_ms(t_us), 0, q, r[0], r[1], r[2], float(c.last_thrust_normalised))
+        return _frame(_P_ATTITUDE_TARGET, self.boot_ms(t_us), 0, q, r[0], r[1], r[2], float(c.last_thrust_normalised))
 
     def _trajectory(self) -> TrajectorySetpoint | None:
         sp = self.commander.last_setpoint
@@ -250,7 +275,7 @@ class Px4Telemetry:
         if sp is None:
             return None
         p, v, a = sp.position_ned_m, sp.velocity_ned_mps, sp.acceleration_ned_mps2
-        return M.MAVLink_position_target_local_ned_message(
+        return _frame(_P_POSITION_TARGET_LOCAL_NED,
             self.boot_ms(t_us), M.MAV_FRAME_LOCAL_NED, self._type_mask(sp), _f(p[0]), _f(p[1]), _f(p[2]), _f(v[0]),
             _f(v[1]), _f(v[2]), _f(a[0]), _f(a[1]), _f(a[2]), _f(sp.yaw_rad), _f(sp.yaw_rate_radps),
         )  # fmt: skip
@@ -265,7 +290,7 @@ class Px4Telemetry:
         e = float(here[1]) if math.isnan(p[1]) else float(p[1])
         d = float(here[2]) if math.isnan(p[2]) else float(p[2])
         lat, lon, alt = ned_to_global(self.home, n, e, d)
-        return M.MAVLink_position_target_global_int_message(
+        return _frame(_P_POSITION_TARGET_GLOBAL_INT,
             self.boot_ms(t_us), M.MAV_FRAME_GLOBAL_INT, self._type_mask(sp), round(lat * 1e7), round(lon * 1e7), alt,
             _f(v[0]), _f(v[1]), _f(v[2]), _f(a[0]), _f(a[1]), _f(a[2]), _f(sp.yaw_rad), _f(sp.yaw_rate_radps),
         )  # fmt: skip
@@ -275,21 +300,21 @@ class Px4Telemetry:
         armed = self.commander.armed
         pwm = [round(PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * m) if armed else PWM_DISARMED_US for m in motors[:8]]
         pwm += [0] * (16 - len(pwm))
-        return M.MAVLink_servo_output_raw_message(t_us & 0xFFFFFFFF, 0, *pwm)
+        return _frame(_P_SERVO_OUTPUT_RAW, t_us & 0xFFFFFFFF, 0, *pwm)
 
     def _actuator_output_status(self, kin: Kinematics, t_us: int) -> Any:
         motors = [float(x) for x in self._motors_fn()][:32]
-        return M.MAVLink_actuator_output_status_message(t_us, len(motors), motors + [0.0] * (32 - len(motors)))
+        return _frame(_P_ACTUATOR_OUTPUT_STATUS, t_us, len(motors), motors + [0.0] * (32 - len(motors)))
 
     def _estimator_status(self, kin: Kinematics, t_us: int) -> Any:
-        return M.MAVLink_estimator_status_message(t_us, ESTIMATOR_FLAGS_GOOD, 0.05, 0.05, 0.05, 0.05, 0.0, 0.0, 0.05, 0.05)
+        return _frame(_P_ESTIMATOR_STATUS, t_us, ESTIMATOR_FLAGS_GOOD, 0.05, 0.05, 0.05, 0.05, 0.0, 0.0, 0.05, 0.05)
 
     def _system_time(self, kin: Kinematics, t_us: int) -> Any:
-        return M.MAVLink_system_time_message(self.boot_unix_time_us + t_us, self.boot_ms(t_us))
+        return _frame(_P_SYSTEM_TIME, self.boot_unix_time_us + t_us, self.boot_ms(t_us))
 
     def _wind_cov(self, kin: Kinematics, t_us: int) -> Any:
         alt = self.home.altitude_amsl_m - float(kin[0][2])
-        return M.MAVLink_wind_cov_message(t_us, 0.0, 0.0, 0.0, 0.01, 0.01, alt, 0.1, 0.1)
+        return _frame(_P_WIND_COV, t_us, 0.0, 0.0, 0.0, 0.01, 0.01, alt, 0.1, 0.1)
 
     def _hil_state_quaternion(self, kin: Kinematics, t_us: int) -> Any:
         p, v, q, w = kin
@@ -303,7 +328,7 @@ class Px4Telemetry:
             return max(-32767, min(32767, round(x)))
 
         speed_cm = min(65535, round(math.sqrt(sum(float(x) ** 2 for x in v)) * 100))
-        return M.MAVLink_hil_state_quaternion_message(
+        return _frame(_P_HIL_STATE_QUATERNION,
             t_us, list(qq), float(w[0]), float(w[1]), float(w[2]), round(lat * 1e7), round(lon * 1e7),
             round(alt * 1000), i16(float(v[0]) * 100), i16(float(v[1]) * 100), i16(float(v[2]) * 100),
             speed_cm, speed_cm, i16(f[0] * mg), i16(f[1] * mg), i16(f[2] * mg),
@@ -318,7 +343,7 @@ class Px4Telemetry:
             return None
         req = c.orbit.req
         lat, lon, alt = ned_to_global(self.home, req.centre_ne_m[0], req.centre_ne_m[1], req.z_ned_m)
-        return M.MAVLink_orbit_execution_status_message(t_us, req.radius_m, M.MAV_FRAME_GLOBAL, round(lat * 1e7), round(lon * 1e7), alt)
+        return _frame(_P_ORBIT_EXECUTION_STATUS, t_us, req.radius_m, M.MAV_FRAME_GLOBAL, round(lat * 1e7), round(lon * 1e7), alt)
 
     _builders: ClassVar[dict[int, Callable[[Px4Telemetry, Kinematics, int], Any | None]]] = {
         GPS_RAW_INT: _gps_raw_int, GPS_STATUS: _gps_status, HIGHRES_IMU: _highres_imu, SCALED_IMU: _scaled_imu,
