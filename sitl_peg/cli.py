@@ -1,6 +1,7 @@
 """``sitl-peg`` command line: one entry point, each subcommand owned by its layer.
 
     sitl-peg vehicle --model vehicle_models/x500.toml --instance 0 [--speed-factor K]
+    sitl-peg fleet N --model vehicle_models/x500.toml [--speed-factor K] [--gcs HOST:PORT|none]
     sitl-peg run missions/one_vs_one.toml [--speed-factor K] [--seed S] [--log-dir logs/] [--connect URL ...]
     sitl-peg replay logs/FILE.mcap [--save out.rrd]
     sitl-peg log check|summary FILE
@@ -19,6 +20,7 @@ import sys
 # subcommand -> (module, function taking argv and returning an exit code)
 _SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "vehicle": ("sitl_peg.vehicle", "main"),
+    "fleet": ("sitl_peg.fleet_launcher", "main"),
     "run": ("sitl_peg.orchestrator.cli", "main"),
     "replay": ("sitl_peg.replay.cli", "main"),
     "log": ("sitl_peg.recorder.cli", "main"),

@@ -50,6 +50,11 @@ def _parser() -> argparse.ArgumentParser:
         help="override the mission's [rates] setpoint_mode (offboard setpoint type)",
     )  # fmt: skip
     p.add_argument("--worker", default="process", choices=("process", "thread", "inline"), help="where guidance solves run")
+    p.add_argument(
+        "--gcs", default="127.0.0.1:14550", metavar="HOST:PORT|none",
+        help="where every started vehicle's GCS link sends (default 127.0.0.1:14550, like PX4 multi-instance SITL: "
+        "one QGroundControl sees the whole match); none: no GCS link",
+    )  # fmt: skip
     return p
 
 
@@ -69,6 +74,9 @@ def check_options(args: argparse.Namespace, speed_factor: float) -> None:
         if m is None or (m.group(2) is not None and not 0 < int(m.group(2)) < 65536):
             raise ValueError(f"--connect: {url!r} is not a MAVSDK connection URL (e.g. udpin://0.0.0.0:14540, "
                              "tcpout://host:5760, serial:///dev/ttyACM0:57600)")  # fmt: skip
+    from sitl_peg.fleet_launcher import parse_gcs
+
+    args.gcs_address = parse_gcs(args.gcs)
     log_dir = Path(args.log_dir).absolute()
     existing = next(p for p in (log_dir, *log_dir.parents) if p.exists())
     if not existing.is_dir():
@@ -103,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             quiet=args.quiet,
             setpoint_mode=args.setpoint_mode,
             worker_mode=args.worker,
+            gcs=args.gcs_address,
             command_line=["sitl-peg", "run", *(argv if argv is not None else sys.argv[1:])],
         )
     except MissionLoadError as exc:

@@ -61,8 +61,9 @@ class VehicleLaunch:
     params: tuple[tuple[str, float], ...] = ()
     api_port: int = 0  # where MAVSDK listens (udpin) and the vehicle sends to; 0 = pick a free one
     local_port: int = 0
-    gcs_port: int = 0
+    gcs_port: int | None = 0  # where the GCS link sends (QGC: 14550); 0 = pick a free one; None = no GCS link
     gcs_local_port: int = 0
+    gcs_host: str = "127.0.0.1"  # the ground station's host
     truth_port: int | None = 0  # None = no truth stream; 0 = pick a free one
     lockstep_port: int | None = None  # the orchestrator's clock socket port (lockstep); None = paced by speed_factor
     extra_args: tuple[str, ...] = ()
@@ -74,7 +75,7 @@ class VehicleLaunch:
             raise ValueError(f"vehicle {self.name!r}: speed_factor must be > 0, got {self.speed_factor}")
 
     def with_free_ports(self) -> VehicleLaunch:
-        want = [self.api_port, self.local_port, self.gcs_port, self.gcs_local_port]
+        want = [self.api_port, self.local_port, -1 if self.gcs_port is None else self.gcs_port, self.gcs_local_port]
         if self.truth_port is not None:
             want.append(self.truth_port)
         fresh = iter(free_udp_ports(sum(1 for p in want if p == 0)))
@@ -84,7 +85,7 @@ class VehicleLaunch:
                 **self.__dict__,
                 "api_port": chosen[0],
                 "local_port": chosen[1],
-                "gcs_port": chosen[2],
+                "gcs_port": chosen[2] if self.gcs_port is not None else None,
                 "gcs_local_port": chosen[3],
                 "truth_port": chosen[4] if self.truth_port is not None else None,
             }
@@ -106,8 +107,9 @@ class VehicleLaunch:
             "--bind", "127.0.0.1",
             "--api-port", str(self.api_port),
             "--local-port", str(self.local_port),
-            "--gcs-port", str(self.gcs_port),
+            "--gcs-port", str(0 if self.gcs_port is None else self.gcs_port),
             "--gcs-local-port", str(self.gcs_local_port),
+            "--gcs-host", self.gcs_host,
             f"--start-ned={x!r},{y!r},{z!r}",
         ]  # fmt: skip
         if self.truth_port is not None:

@@ -73,6 +73,8 @@ class RunOptions:
     #: called on every control tick with the match loop and the sim time (fault rehearsals, tests)
     tick_hook: Callable[[MatchLoop, float], None] | None = None
     sinks: tuple[RunSink, ...] = ()  # further sinks (a campaign's collector, ...)
+    #: where every started vehicle's GCS link sends (PX4 multi-instance SITL: all to 14550); None: no GCS link
+    gcs: tuple[str, int] | None = ("127.0.0.1", 14550)
 
     def check(self, mission: Mission) -> None:
         """Raise MatchError naming the first inconsistent option."""
@@ -372,7 +374,7 @@ class Run:
             output_stem=self.log_path.stem if self.log_path else "vehicle",
             connect_timeout_s=o.connect_timeout_s, health_timeout_s=o.health_timeout_s,
             telemetry_hz=m.rates.telemetry_hz, telemetry_timeout_s=o.telemetry_timeout_s,
-            loop_stall_timeout_s=o.loop_stall_timeout_s,
+            loop_stall_timeout_s=o.loop_stall_timeout_s, gcs=o.gcs,
         )  # fmt: skip
         return SitlFleet.session(m, starts0, sitl, self.sink, o.land_timeout_s)
 

@@ -327,6 +327,7 @@ class SitlOptions:
     telemetry_timeout_s: float = 1.5  # sim seconds without position telemetry = vehicle lost
     telemetry_catch_up_wall_s: float = 0.5  # lockstep: how long a tick waits for MAVSDK's telemetry of that time
     loop_stall_timeout_s: float | None = None  # wall clock mode; None = max(1.0, 1 sim-second / speed factor)
+    gcs: tuple[str, int] | None = ("127.0.0.1", 14550)  # every vehicle's GCS link sends here (None: no GCS link)
 
 
 class SitlFleet:
@@ -636,6 +637,7 @@ class SitlFleet:
                     speed_factor=o.speed_factor if math.isfinite(o.speed_factor) else 1.0,
                     start_ned_m=(float(starts_ned_m[v.name][0]), float(starts_ned_m[v.name][1]), 0.0),
                     truth_port=truth_ports[v.name], extra_args=extra.get(v.name, ()),
+                    gcs_port=o.gcs[1] if o.gcs else None, gcs_host=o.gcs[0] if o.gcs else "127.0.0.1",
                 )
                 for i, v in enumerate(mission.vehicles)
             ]  # fmt: skip
