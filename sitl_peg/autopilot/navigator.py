@@ -15,8 +15,9 @@ Return (PX4's direct return to home, RTL_TYPE 0), in phases:
 5. ``land`` at home.
 
 Orbit (MAV_CMD_DO_ORBIT): fly to the nearest point of the circle at the orbit altitude, then circle at the
-commanded speed (positive radius clockwise seen from above), the speed limited to 10 m/s and to a
-centripetal acceleration of 2 m/s^2 (PX4's orbit limits), the yaw per ORBIT_YAW_BEHAVIOUR.
+commanded speed (positive radius clockwise seen from above; reached at :data:`ORBIT_SPEED_RAMP_MPS2`), the
+speed limited to 10 m/s and to a centripetal acceleration of 2 m/s^2 (PX4's orbit limits), the yaw per
+ORBIT_YAW_BEHAVIOUR.
 
 Manual control: sticks x (forward), y (right), r (yaw right) in [-1, 1] and throttle z in [0, 1] (0.5 centre),
 each with a deadzone of :data:`STICK_DEADZONE`. Position mode: sticks command horizontal velocity in the
@@ -44,6 +45,8 @@ ORBIT_MAX_CENTRIPETAL_MPS2 = 2.0
 ORBIT_MIN_RADIUS_M = 1.0
 ORBIT_DEFAULT_SPEED_MPS = 1.0
 ON_CIRCLE_TOLERANCE_M = 1.0
+ORBIT_HANDOFF_M = 0.5  # the approach ends this close to the circle's entry point
+ORBIT_SPEED_RAMP_MPS2 = 1.0  # tangential acceleration from the approach's stop to the orbit speed
 ARRIVED_M = 0.5
 
 
@@ -261,23 +264,26 @@ class Orbit(_Auto):
             self.angle_rad = math.atan2(p[1] - req.centre_ne_m[1], p[0] - req.centre_ne_m[0])
             goal = self._yaw_goal(ctx, direction)
             self._yaw_sp = rate_limited_yaw(self._yaw_sp, goal, self.yaw_rate_max(), dt) if math.isfinite(goal) else ctx.yaw_rad
-            if self.tracker.at_end and math.dist(self.tracker.end, ctx.position) < ON_CIRCLE_TOLERANCE_M:
+            if self.tracker.at_end and math.dist(self.tracker.end, ctx.position) < ORBIT_HANDOFF_M:
                 self.phase = "circle"
                 self.angle_rad = math.atan2(self.tracker.end[1] - req.centre_ne_m[1], self.tracker.end[0] - req.centre_ne_m[0])
             else:
                 return self.tracker.write(self.sp, self._yaw_sp)
         r = abs(req.radius_m)
         v_goal = self.limited_speed_mps()
-        a = self._p("MPC_ACC_HOR")
-        self.speed_mps = min(v_goal, self.speed_mps + a * dt) if self.speed_mps < v_goal else max(v_goal, self.speed_mps - a * dt)
+        a = min(ORBIT_SPEED_RAMP_MPS2, self._p("MPC_ACC_HOR"))
+        v0 = self.speed_mps
+        self.speed_mps = min(v_goal, v0 + a * dt) if v0 < v_goal else max(v_goal, v0 - a * dt)
         v = self.speed_mps
+        a_t = (v - v0) / dt if dt > 0 else 0.0  # tangential acceleration of the ramp
         self.angle_rad = wrap_pi(self.angle_rad + direction * v / r * dt)
         c, s = math.cos(self.angle_rad), math.sin(self.angle_rad)
         cn, ce = req.centre_ne_m
         sp = self.sp
         set3(sp.position_ned_m, cn + r * c, ce + r * s, req.z_ned_m)
         set3(sp.velocity_ned_mps, -direction * v * s, direction * v * c, 0.0)
-        set3(sp.acceleration_ned_mps2, -v * v / r * c, -v * v / r * s, math.nan)
+        a_c = v * v / r
+        set3(sp.acceleration_ned_mps2, -a_c * c - direction * a_t * s, -a_c * s + direction * a_t * c, math.nan)
         goal = self._yaw_goal(ctx, direction)
         if math.isfinite(goal):
             self._yaw_sp = rate_limited_yaw(self._yaw_sp, goal, self.yaw_rate_max(), dt)

@@ -336,7 +336,7 @@ class AutopilotLink:
         elif kind in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"):
             if self._targeted_here(msg):
                 self._on_param(ep, msg, kind)
-        elif self.px4.dispatch(msg, kind, self._targeted_here, lambda out: self._queue(ep, out), self._flush, self._wall_s):
+        elif self.px4.dispatch(msg, kind, self._targeted_here, lambda out: self._queue(ep, out), self._flush, self._t_s, self._wall_s):
             pass  # missions (and the geofence), MANUAL_CONTROL, LOG_*, FTP, SERIAL_CONTROL
         elif kind == "SET_MODE":
             if msg.target_system == self.system_id:

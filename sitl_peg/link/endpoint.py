@@ -21,6 +21,7 @@ from sitl_peg.link.fastpack import Frame
 log = logging.getLogger("sitl_peg.link")
 
 MAX_DATAGRAMS_PER_POLL = 256  # bounds the work one poll can do under a flood
+MAX_DATAGRAM_BYTES = 2048  # MAVSDK's UDP receive buffer: it drops the rest of a longer datagram
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: kernel receive time (CLOCK_REALTIME) per datagram
 _TIMESPEC = struct.Struct("@qq")
 _ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size)
@@ -213,20 +214,30 @@ class MavlinkEndpoint:
 
     def send_many(self, msgs: list[Any]) -> None:
         """Several frames in one datagram (one syscall); MAVLink receivers parse frame after frame. Each item is
-        a pymavlink message or a :class:`~sitl_peg.link.fastpack.Frame`."""
+        a pymavlink message or a :class:`~sitl_peg.link.fastpack.Frame`. Frames that would make a datagram longer
+        than :data:`MAX_DATAGRAM_BYTES` go in the next one (MAVSDK reads at most that much of each datagram)."""
         if self.peer is None or not msgs:
             return
         tx = self._tx
-        parts = []
+        parts: list[bytes] = []
+        size = 0
         for msg in msgs:
             if type(msg) is Frame:  # precompiled packer, same sequence counter
-                parts.append(msg.packer.frame(tx.seq, tx.srcSystem, tx.srcComponent, msg.values))
+                frame = msg.packer.frame(tx.seq, tx.srcSystem, tx.srcComponent, msg.values)
             else:
-                parts.append(msg.pack(tx))
+                frame = msg.pack(tx)
             tx.seq = (tx.seq + 1) % 256
+            if size + len(frame) > MAX_DATAGRAM_BYTES and parts:
+                self._send_datagram(b"".join(parts), len(parts))
+                parts, size = [], 0
+            parts.append(frame)
+            size += len(frame)
+        self._send_datagram(b"".join(parts), len(parts))
+
+    def _send_datagram(self, data: bytes, frames: int) -> None:
         try:
-            self.sock.sendto(b"".join(parts), self.peer)
-            self.messages_out += len(msgs)
+            self.sock.sendto(data, self.peer)  # type: ignore[arg-type]
+            self.messages_out += frames
         except OSError as exc:
             if exc.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
                 self.counters.socket_error += 1

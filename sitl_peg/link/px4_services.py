@@ -110,7 +110,9 @@ class Px4Extensions:
         self._next_service_us = 0
 
     # ----------------------------------------------------------------------------------- input
-    def dispatch(self, msg: Any, kind: str, targeted_here: Callable[[Any], bool], reply: Send, flush: Callable[[], None], wall_s: float) -> bool:
+    def dispatch(
+        self, msg: Any, kind: str, targeted_here: Callable[[Any], bool], reply: Send, flush: Callable[[], None], t_s: float, wall_s: float
+    ) -> bool:
         """Handle ``msg`` if it belongs to one of these services (True: consumed, including wrong targets)."""
         if kind.startswith("MISSION_"):
             if targeted_here(msg):
@@ -119,7 +121,7 @@ class Px4Extensions:
         if kind == "MANUAL_CONTROL":
             if int(msg.target) in (0, self.system_id):
                 self.manual_inputs += 1
-                self.commander.manual_input(self.commander.nav.t_s, msg.x / 1000.0, msg.y / 1000.0, msg.z / 1000.0, msg.r / 1000.0)
+                self.commander.manual_input(t_s, msg.x / 1000.0, msg.y / 1000.0, msg.z / 1000.0, msg.r / 1000.0)
             else:
                 targeted_here(msg)  # counted as another vehicle's
             return True
