@@ -63,7 +63,7 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
        "Used: wait at RTL_DESCEND_ALT before landing (-1: loiter there without landing)"),
     _F("RTL_MIN_DIST", 10.0, 0.5, None, "m",
        "Used: within this horizontal distance of home the return altitude comes from RTL_CONE_ANG"),
-    _I("RTL_TYPE", 0, 0, 6, "Return type; 0 (direct to home) is the one this vehicle flies", ),
+    _I("RTL_TYPE", 0, 0, 6, "Return type (stored only: this vehicle always returns directly home, as with 0)"),
     _I("RTL_CONE_ANG", 45, 0, 90,
        "Used: half-angle of the return altitude cone around home (0: always RTL_RETURN_ALT, 90: RTL_DESCEND_ALT)",
        "deg"),
@@ -104,8 +104,8 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     _F("MPC_XY_ERR_MAX", 2.0, 0.0, 10.0, "m",
        "Used: the automatic modes' setpoint slows down as the tracking error approaches this (0 off)"),
     _I("MPC_YAW_MODE", 0, 0, 5,
-       "Used: heading in automatic modes: 0 towards waypoint, 1 towards home, 2 away from home, 3 along trajectory, "
-       "4 towards waypoint (yaw first, flown as 0), 5 fixed"),
+       "Used: heading in Mission mode: 0 towards waypoint, 1 towards home, 2 away from home, 3 along trajectory, "
+       "4 towards waypoint (yaw first, flown as 0), 5 fixed (Goto and Return always head towards their target)"),
     _F("MPC_YAWRAUTO_MAX", 60.0, 5.0, 360.0, "deg/s", "Used: yaw rate limit of the automatic modes"),
     _F("MPC_ACC_UP_MAX", 4.0, 2.0, 15.0, "m/s^2", "Maximum upwards acceleration in climb rate controlled modes (stored only)"),
     _F("MPC_ACC_DOWN_MAX", 3.0, 2.0, 15.0, "m/s^2", "Maximum downwards acceleration in climb rate controlled modes (stored only)"),

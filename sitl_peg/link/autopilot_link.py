@@ -95,7 +95,7 @@ API_STREAMS_HZ: dict[int, float] = {
 GCS_STREAMS_HZ: dict[int, float] = {
     **API_STREAMS_HZ,  # a ground station needs the picture, not the control-rate streams
     MSG_LOCAL_POSITION_NED: 5.0,
-    MSG_ATTITUDE_QUATERNION: 0.0,
+    MSG_ATTITUDE_QUATERNION: 5.0,
     MSG_ATTITUDE: 10.0,
     MSG_ODOMETRY: 0.0,
     **GCS_EXTRA_HZ,  # PX4's "normal" mode rates
