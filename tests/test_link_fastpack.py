@@ -127,6 +127,8 @@ def test_the_vehicle_streams_decode_to_its_state() -> None:
         got = {}
         for msgid in al.API_STREAMS_HZ:
             frame = v.link._build(msgid, kin)
+            if frame is None and msgid == m.MAVLINK_MSG_ID_ORBIT_EXECUTION_STATUS:
+                continue  # sent only in Orbit mode
             assert isinstance(frame, Frame)
             (msg,) = rx.parse_buffer(frame.packer.frame(1, 1, 1, frame.values))
             got[msg.get_type()] = msg

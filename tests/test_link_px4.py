@@ -242,3 +242,27 @@ def test_calibration_gyro_completes_and_accel_fails_with_a_reason(rig: Rig) -> N
     assert rig.command(m.MAV_CMD_PREFLIGHT_CALIBRATION, 0, 0, 0, 0, 1, 0, 0).result == m.MAV_RESULT_ACCEPTED
     texts = [x.text for x in _of(rig.last, "STATUSTEXT")]
     assert any(t.startswith("[cal] calibration failed: accelerometer") for t in texts)
+
+
+def test_takeoff_command_with_a_position_flies_there(rig: Rig) -> None:
+    lat, lon, _ = ned_to_global(DEFAULT_HOME, 6.0, -4.0, 0.0)
+    assert rig.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0).result == m.MAV_RESULT_ACCEPTED
+    assert rig.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), lat, lon, 488.0 + 3.0).result == m.MAV_RESULT_ACCEPTED
+    rig.pump(15.0)
+    p = rig.v.physics.state.position_ned_m
+    assert rig.v.commander.mode == FlightMode.HOLD
+    assert math.dist((p[0], p[1], p[2]), (6.0, -4.0, -3.0)) < 0.2
+
+
+def test_reposition_needs_hold_or_the_change_mode_flag(rig: Rig) -> None:
+    rig.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    rig.command(m.MAV_CMD_NAV_TAKEOFF, *[float("nan")] * 7)
+    rig.pump(6.0)
+    lat, lon, _ = ned_to_global(DEFAULT_HOME, 5.0, 0.0, 0.0)
+    rig.v.commander.mode = FlightMode.TAKEOFF  # not Hold
+    assert rig.command(m.MAV_CMD_DO_REPOSITION, -1, 0, 0, float("nan"), lat, lon, 490.0).result == m.MAV_RESULT_DENIED
+    assert rig.command(m.MAV_CMD_DO_REPOSITION, -1, 1, 0, float("nan"), lat, lon, 490.0).result == m.MAV_RESULT_ACCEPTED
+    assert rig.v.commander.mode == FlightMode.HOLD
+    rig.pump(8.0)
+    p = rig.v.physics.state.position_ned_m
+    assert math.dist((p[0], p[1], p[2]), (5.0, 0.0, -2.0)) < 0.2

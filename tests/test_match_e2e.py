@@ -385,7 +385,7 @@ def test_a_telemetry_stream_the_autopilot_refuses_is_reported_and_the_others_are
         v = MavsdkVehicle("probe", url)
         try:
             await v.connect(timeout_s=30.0)
-            problems = await v.set_telemetry_rate(10.0, streams=("position_velocity_ned", "scaled_imu"))
+            problems = await v.set_telemetry_rate(10.0, streams=("position_velocity_ned", "raw_imu"))  # no RAW_IMU here
             await asyncio.sleep(0.5)  # let the old rate drain
             v.take_position_samples()
             await asyncio.sleep(3.0)
@@ -397,5 +397,5 @@ def test_a_telemetry_stream_the_autopilot_refuses_is_reported_and_the_others_are
     with VehicleProcesses(output_dir=tmp_path / "vehicles") as fleet:
         fleet.start([launch])
         problems, rate_hz = asyncio.run(fly(fleet.processes[v0.name].launch.mavsdk_url))
-    assert len(problems) == 1 and problems[0].startswith("scaled_imu at 10 Hz not applied"), problems
+    assert len(problems) == 1 and problems[0].startswith("raw_imu at 10 Hz not applied"), problems
     assert rate_hz == pytest.approx(10.0, rel=0.15)  # speed factor 1: sim Hz = wall Hz

@@ -940,7 +940,11 @@ class Commander:
         if not self._in_air:
             return None
         if self.reposition.active:
-            return self.reposition.step(self.refresh_nav(t_s, dt_s))
+            sp = self.reposition.step(self.refresh_nav(t_s, dt_s))
+            if self.reposition.settled():  # arrived and facing the goal: a plain hold from here on
+                self._hold_sp = TrajectorySetpoint(position_ned_m=np.array(self.reposition.tracker.end), yaw_rad=sp.yaw_rad)
+                self.reposition.stop()
+            return sp
         if self._hold_sp is None:
             self._enter(FlightMode.HOLD)
         return self._hold_sp

@@ -171,6 +171,7 @@ class Reposition(_Auto):
         self.yaw_rad = math.nan
         self.speed_mps: float | None = None
         self._yaw_sp = 0.0
+        self._yaw_goal = math.nan
 
     def start(self, ctx: NavContext, target: Vec3, yaw_rad: float, speed_mps: float | None, from_point: Vec3 | None = None) -> None:
         self.active = True
@@ -184,6 +185,10 @@ class Reposition(_Auto):
     def stop(self) -> None:
         self.active = False
 
+    def settled(self) -> bool:
+        """The point is at the target and the heading at its goal (nothing left to move)."""
+        return self.tracker.at_end and self.tracker.speed_mps == 0.0 and self._yaw_goal == self._yaw_sp
+
     def step(self, ctx: NavContext) -> TrajectorySetpoint:
         p, dt = ctx.position, ctx.dt_s
         self.tracker.step(dt, p)
@@ -192,6 +197,7 @@ class Reposition(_Auto):
         else:
             dn, de = self.target[0] - p[0], self.target[1] - p[1]
             goal = math.atan2(de, dn) if math.hypot(dn, de) > 2.0 and not self.tracker.at_end else self._yaw_sp
+        self._yaw_goal = wrap_pi(goal)
         self._yaw_sp = rate_limited_yaw(self._yaw_sp, goal, self.yaw_rate_max(), dt)
         return self.tracker.write(self.sp, self._yaw_sp)
 

@@ -44,6 +44,7 @@ from sitl_peg.autopilot.mission import (
     NavItem,
     check_mission,
 )
+from sitl_peg.link.fastpack import Frame, FramePacker
 from sitl_peg.link.fence_mission import FenceMissionServer
 from sitl_peg.link.geo import GeoPoint, global_to_ned
 
@@ -57,6 +58,7 @@ RETRY_PERIOD_S = 0.5
 MAX_RETRIES = 5
 
 Send = Callable[[Any], None]
+_MISSION_CURRENT = FramePacker(M.MAVLink_mission_current_message)
 
 
 @dataclass(frozen=True)
@@ -289,7 +291,7 @@ class MissionProtocol:
             mode = 1  # MISSION_MODE_MISSION
         else:
             mode = 0 if not m.items else 2  # unknown / suspended
-        return M.MAVLink_mission_current_message(m.current_seq, len(m.items), int(m.state), mode)
+        return Frame(_MISSION_CURRENT, (m.current_seq, len(m.items), int(m.state), mode))
 
     def events(self) -> list[Any]:
         """MISSION_ITEM_REACHED for items reached since the last call, MISSION_CURRENT if it changed."""
