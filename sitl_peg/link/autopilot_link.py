@@ -761,11 +761,12 @@ class AutopilotLink:
         if t_s + 1e-9 >= self._next_due_s:
             self._send_due(t_s, wall_s)
             self._next_due_s = self._earliest_due()
-        events = self.px4.service(self._t_us, self._kinematics_fn, wall_s)
-        if events:  # MISSION_ITEM_REACHED / MISSION_CURRENT go to every link, as PX4 broadcasts them
-            for lk in self.links:
-                for m in events:
-                    self._queue(lk.endpoint, m)
+        if self._t_us >= self.px4.next_service_us:  # mission events, calibration texts, flight log (50 Hz)
+            events = self.px4.service(self._t_us, self._kinematics_fn, wall_s)
+            if events:  # MISSION_ITEM_REACHED / MISSION_CURRENT go to every link, as PX4 broadcasts them
+                for lk in self.links:
+                    for m in events:
+                        self._queue(lk.endpoint, m)
         if self._pending:
             self._flush()
 

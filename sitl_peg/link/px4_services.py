@@ -107,7 +107,7 @@ class Px4Extensions:
         self.shell = Shell(commander, params, version)
         self.calibration = Calibration(statustext)
         self.manual_inputs = 0
-        self._next_service_us = 0
+        self.next_service_us = 0
 
     # ----------------------------------------------------------------------------------- input
     def dispatch(
@@ -227,11 +227,11 @@ class Px4Extensions:
         return self.telemetry.build(msgid, kin, t_us)
 
     def service(self, t_us: int, kinematics_fn: Callable[[], Kinematics], wall_s: float) -> list[Any]:
-        """Once per physics step: what to send on every link now (mission events). Costs a comparison on most
-        steps: the work runs at SERVICE_PERIOD_US."""
-        if t_us < self._next_service_us:
+        """What to send on every link now (mission events); the link calls it once ``next_service_us`` is reached
+        (every SERVICE_PERIOD_US of sim time)."""
+        if t_us < self.next_service_us:
             return []
-        self._next_service_us = t_us + SERVICE_PERIOD_US
+        self.next_service_us = t_us + SERVICE_PERIOD_US
         t_s = t_us * 1e-6
         self.shell.now_s = t_s
         self.calibration.poll(t_s)
