@@ -5,16 +5,18 @@ Design:
 - Telemetry: the native binding's callbacks run on MAVSDK's callback thread. They only store the newest
   value as a plain tuple (atomic under the GIL; numpy arrays are built on the loop when read) and append
   it to a bounded deque the recorder drains, so there is no per-message hop into the event loop and no
-  unbounded queue (notes §8.5). Only status *changes* (mode, armed, in_air, connection) are handed to the
+  unbounded queue (the asyncio wrapper's subscription queues are unbounded). Only status *changes* (mode, armed, in_air, connection) are handed to the
   loop, to be logged and acted on.
 - Telemetry rate: requested after connecting with ``telemetry.set_rate_*`` (MAVLink SET_MESSAGE_INTERVAL),
   as real PX4 gets it; an autopilot that refuses keeps its default rate (reported, not fatal).
 - Setpoints: the sync ``set_*`` of the native plugin is non-blocking (10-60 µs), so it is called straight
-  from the event loop (notes §9); the asyncio wrapper's executor hop is avoided.
+  from the event loop; the asyncio wrapper's executor hop (~0.1 ms per call) is avoided.
 - Commands (arm, takeoff, offboard start/stop, land, params, geofence) block for up to 2-3 s under loss,
   so they run in a thread pool, with an explicit retry and overall-timeout policy. A TIMEOUT does not
-  mean "not executed" (notes §5), so every command used here is idempotent at the vehicle.
-- Flight mode is read from telemetry (the heartbeat), never from ``offboard.is_active`` (notes §8.2).
+  mean "not executed" (the ack may be the part that got lost), so every command used here is idempotent at
+  the vehicle.
+- Flight mode is read from telemetry (the heartbeat), never from ``offboard.is_active`` (which only says that
+  MAVSDK is streaming setpoints).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """``RunRecorder``: one MCAP file per run, protobuf only, written in-process from the orchestrator's loop.
 
-Design (measured facts in ``/work/shared/notes/rerun-mcap.md``):
+Design:
 
 * Foxglove schemas where one exists (``/tf`` FrameTransforms, poses, SceneUpdate lines/cubes, Log), the
   project's own ``sitl_peg.*`` messages (:mod:`sitl_peg.recorder.schemas`) for the rest, so Rerun and Foxglove
@@ -685,7 +685,7 @@ class RunRecorder:
     def game_state(
         self, t_s: float, snapshot: Mapping[str, Any], distances_m: Mapping[str, float]
     ) -> None:
-        """``/game/state``: pursuer->evader distances plus the scoreboard snapshot (task D's ``snapshot()``).
+        """``/game/state``: pursuer->evader distances plus the scoreboard snapshot (``Referee.snapshot()``).
 
         ``distances_m`` maps a pursuer name (or ``"pursuer->evader"``) to its distance to the evader."""
         if not isinstance(snapshot, Mapping):
