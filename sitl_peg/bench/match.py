@@ -30,35 +30,46 @@ import psutil
 
 from sitl_peg.bench import BenchResult
 from sitl_peg.mission import MISSIONS_DIR, load_mission
-from sitl_peg.orchestrator.sinks import EVENT_METHODS, NullSink
+from sitl_peg.orchestrator.sinks import FanoutSink
 
 SCENARIOS = {"1v1": "one_vs_one.toml", "2v1": "two_vs_one.toml", "3v1": "three_vs_one.toml"}
 
 
-class TimedSink(NullSink):
-    """Forwards every event to ``inner`` and adds up this thread's CPU time spent inside it."""
+class TimedSink(FanoutSink):
+    """A fan-out to one sink that adds up this thread's CPU time spent inside it (every event goes through
+    :meth:`_timed`)."""
 
     def __init__(self, inner: Any) -> None:
-        self.inner = inner
+        super().__init__([inner])
         self.cpu_s = 0.0
 
-    def close(self) -> None:
-        self.inner.close()
+    def on_truth(self, e: Any) -> None:
+        self._timed(super().on_truth, e)
 
+    def on_telemetry(self, e: Any) -> None:
+        self._timed(super().on_telemetry, e)
 
-def _timed(method: str) -> Any:
-    def call(self: TimedSink, e: Any) -> None:
+    def on_status(self, e: Any) -> None:
+        self._timed(super().on_status, e)
+
+    def on_setpoint(self, e: Any) -> None:
+        self._timed(super().on_setpoint, e)
+
+    def on_decision(self, e: Any) -> None:
+        self._timed(super().on_decision, e)
+
+    def on_referee(self, e: Any) -> None:
+        self._timed(super().on_referee, e)
+
+    def on_text(self, e: Any) -> None:
+        self._timed(super().on_text, e)
+
+    def _timed(self, forward: Any, e: Any) -> None:
         c0 = time.thread_time()
         try:
-            getattr(self.inner, method)(e)
+            forward(e)
         finally:
             self.cpu_s += time.thread_time() - c0
-
-    return call
-
-
-for _m in EVENT_METHODS:
-    setattr(TimedSink, _m, _timed(_m))
 
 
 def _tree_cpu() -> dict[int, tuple[str, float]]:

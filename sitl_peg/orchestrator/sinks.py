@@ -12,7 +12,7 @@ Times are sim seconds since the start of the run; frames and units as in :mod:`s
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -169,13 +169,6 @@ class NullSink:
         pass
 
 
-#: the event methods of :class:`RunSink`, one per event type
-EVENT_METHODS: tuple[str, ...] = (
-    "on_run_started", "on_truth", "on_telemetry", "on_status", "on_setpoint", "on_decision", "on_referee",
-    "on_text", "on_schedule_warning", "on_run_finished",
-)  # fmt: skip
-
-
 class CollectingSink(NullSink):
     """Keeps every event in :attr:`events` (tests, small scripts)."""
 
@@ -185,13 +178,35 @@ class CollectingSink(NullSink):
     def of(self, kind: type) -> list[Any]:
         return [e for e in self.events if isinstance(e, kind)]
 
+    def on_run_started(self, e: RunStarted) -> None:
+        self.events.append(e)
 
-def _collect(self: CollectingSink, e: Any) -> None:
-    self.events.append(e)
+    def on_truth(self, e: TruthSampled) -> None:
+        self.events.append(e)
 
+    def on_telemetry(self, e: TelemetrySampled) -> None:
+        self.events.append(e)
 
-for _m in EVENT_METHODS:
-    setattr(CollectingSink, _m, _collect)
+    def on_status(self, e: StatusChanged) -> None:
+        self.events.append(e)
+
+    def on_setpoint(self, e: SetpointSent) -> None:
+        self.events.append(e)
+
+    def on_decision(self, e: DecisionMade) -> None:
+        self.events.append(e)
+
+    def on_referee(self, e: RefereeUpdated) -> None:
+        self.events.append(e)
+
+    def on_text(self, e: TextLogged) -> None:
+        self.events.append(e)
+
+    def on_schedule_warning(self, e: ScheduleWarning) -> None:
+        self.events.append(e)
+
+    def on_run_finished(self, e: RunFinished) -> None:
+        self.events.append(e)
 
 
 class FanoutSink(NullSink):
@@ -201,17 +216,7 @@ class FanoutSink(NullSink):
         self.sinks: list[RunSink] = list(sinks)
         self.failed: dict[str, str] = {}
 
-    def _each(self, method: str, event: Any) -> None:
-        broken: list[tuple[RunSink, BaseException]] = []
-        for s in self.sinks:
-            try:
-                getattr(s, method)(event)
-            except Exception as exc:  # noqa: BLE001 - one sink must not stop the run or the others
-                broken.append((s, exc))
-        for s, error in broken:
-            self._drop(s, error, getattr(event, "t_s", 0.0))
-
-    def _drop(self, sink: RunSink, exc: BaseException, t_s: float) -> None:
+    def _failed(self, sink: RunSink, exc: BaseException, t_s: float) -> None:
         if sink not in self.sinks:
             return
         self.sinks.remove(sink)
@@ -221,8 +226,45 @@ class FanoutSink(NullSink):
         for s in list(self.sinks):
             try:
                 s.on_text(warning)
-            except Exception:  # noqa: BLE001
+            except Exception:  # noqa: BLE001 - a second failure is reported by that sink's own next event
                 pass
+
+    def _each(self, deliver: Callable[[RunSink], None], t_s: float) -> None:
+        for s in list(self.sinks):
+            try:
+                deliver(s)
+            except Exception as exc:  # noqa: BLE001 - one sink must not stop the run or the others
+                self._failed(s, exc, t_s)
+
+    def on_run_started(self, e: RunStarted) -> None:
+        self._each(lambda s: s.on_run_started(e), 0.0)
+
+    def on_truth(self, e: TruthSampled) -> None:
+        self._each(lambda s: s.on_truth(e), e.state.t_s)
+
+    def on_telemetry(self, e: TelemetrySampled) -> None:
+        self._each(lambda s: s.on_telemetry(e), e.state.t_s)
+
+    def on_status(self, e: StatusChanged) -> None:
+        self._each(lambda s: s.on_status(e), e.t_s)
+
+    def on_setpoint(self, e: SetpointSent) -> None:
+        self._each(lambda s: s.on_setpoint(e), e.t_s)
+
+    def on_decision(self, e: DecisionMade) -> None:
+        self._each(lambda s: s.on_decision(e), e.t_s)
+
+    def on_referee(self, e: RefereeUpdated) -> None:
+        self._each(lambda s: s.on_referee(e), e.update.t_s)
+
+    def on_text(self, e: TextLogged) -> None:
+        self._each(lambda s: s.on_text(e), e.t_s)
+
+    def on_schedule_warning(self, e: ScheduleWarning) -> None:
+        self._each(lambda s: s.on_schedule_warning(e), e.t_s)
+
+    def on_run_finished(self, e: RunFinished) -> None:
+        self._each(lambda s: s.on_run_finished(e), 0.0)
 
     def close(self) -> None:
         for s in list(self.sinks):
@@ -230,15 +272,3 @@ class FanoutSink(NullSink):
                 s.close()
             except Exception as exc:  # noqa: BLE001
                 self.failed[type(s).__name__] = f"close: {type(exc).__name__}: {exc}"
-
-
-def _fanout(method: str) -> Any:
-    def forward(self: FanoutSink, e: Any) -> None:
-        self._each(method, e)
-
-    forward.__name__ = method
-    return forward
-
-
-for _m in EVENT_METHODS:
-    setattr(FanoutSink, _m, _fanout(_m))
