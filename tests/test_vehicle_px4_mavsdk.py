@@ -128,7 +128,7 @@ def test_mission_plan_flies_with_progress_pause_resume_and_rtl_after(vehicle: An
             assert 5.6 < max(_speed_xy(v) for _, v, _ in samples) < 7.0  # item 1's 6 m/s, after it (+ tracking overshoot)
             for target in ((30.0, 30.0, -6.0), (0.0, 30.0, -5.0)):
                 assert min(distance(p, target) for p, _, _ in samples) < 1.2
-            assert (await mission.is_mission_finished()) is True
+            await until(mission.is_mission_finished, 10.0, "MAVSDK to report the mission finished")
             samples = await track_until(c, lambda: _disarmed(c), 90.0, "landing at home after RTL")
             assert max(-p[2] for p, _, m in samples if m == "RETURN_TO_LAUNCH") == pytest.approx(8.0, abs=0.5)
             assert math.hypot(*(await c.position_ned())[:2]) < 0.7
