@@ -337,7 +337,7 @@ def test_mission_rates_choose_the_setpoint_type_and_the_telemetry_rate(tmp_path,
 
 
 @pytest.mark.parametrize(
-    "clock, reason", [("lockstep", "no answer to a lockstep grant"), ("wall", "no telemetry")]
+    "clock, reason", [("lockstep", "process stopped"), ("wall", "no telemetry")]
 )
 def test_a_vehicle_that_stops_answering_is_detected_and_the_others_land(tmp_path, clock, reason):
     mission = _longer_game()

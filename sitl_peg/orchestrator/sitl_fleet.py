@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import psutil
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.link import clock as wire
@@ -166,7 +167,7 @@ class LockstepClock:
     GRANT and waits for each REACHED, re-sending a grant whose answer is overdue; a vehicle that does not answer
     within ``lost_after_wall_s`` is declared lost (its truth stays at the last answer) and no longer waited for."""
 
-    def __init__(self, sysids: Mapping[str, int], resend_wall_s: float = 0.25, lost_after_wall_s: float = 5.0,
+    def __init__(self, sysids: Mapping[str, int], resend_wall_s: float = 0.25, lost_after_wall_s: float = 15.0,
                  dead: Callable[[str], str] = lambda name: "") -> None:  # fmt: skip
         self.sysids = dict(sysids)
         self.dead = dead  # why a vehicle can no longer answer ("" while it can), e.g. its process exited
@@ -325,7 +326,9 @@ class SitlOptions:
     health_timeout_s: float = 60.0
     telemetry_hz: float = 50.0
     telemetry_timeout_s: float = 1.5  # sim seconds without position telemetry = vehicle lost
-    telemetry_catch_up_wall_s: float = 0.5  # lockstep: how long a tick waits for MAVSDK's telemetry of that time
+    #: lockstep: how long a tick waits for MAVSDK's telemetry of that time (a loaded machine delays MAVSDK's callback
+    #: thread; waiting keeps the guidance's view, and so the match, the same as on a quiet machine)
+    telemetry_catch_up_wall_s: float = 3.0
     loop_stall_timeout_s: float | None = None  # wall clock mode; None = max(1.0, 1 sim-second / speed factor)
     gcs: tuple[str, int] | None = ("127.0.0.1", 14550)  # every vehicle's GCS link sends here (None: no GCS link)
 
@@ -384,8 +387,18 @@ class SitlFleet:
         return TruthState(self.now_s(), s.position_ned_m, s.velocity_ned_mps, s.attitude_q_wxyz, s.body_rates_radps)
 
     def _process_gone(self, name: str) -> str:
+        """Why the vehicle process cannot answer a grant: exited, or stopped (SIGSTOP); "" while it can."""
         procs = self.processes.processes if self.processes is not None else {}
-        return "process exited" if name in procs and not procs[name].alive() else ""
+        if name not in procs:
+            return ""
+        if not procs[name].alive():
+            return "process exited"
+        try:
+            if psutil.Process(procs[name].pid).status() == psutil.STATUS_STOPPED:
+                return "process stopped"
+        except psutil.Error:
+            return "process exited"
+        return ""
 
     def health(self, name: str) -> VehicleHealth:
         v = self.vehicles[name]
