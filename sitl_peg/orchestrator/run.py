@@ -74,7 +74,10 @@ class RunOptions:
     tick_hook: Callable[[MatchLoop, float], None] | None = None
     sinks: tuple[RunSink, ...] = ()  # further sinks (a campaign's collector, ...)
     #: where every started vehicle's GCS link sends (PX4 multi-instance SITL: all to 14550); None: no GCS link
-    gcs: tuple[str, int] | None = ("127.0.0.1", 14550)
+    #: where every vehicle's GCS link sends (``sitl-peg run``: 127.0.0.1:14550, as PX4's multi-instance SITL, so one
+    #: QGC sees the whole match); None: no GCS link (the Python API's default: scripts and campaigns running many
+    #: matches at once would all talk to the same ground station with the same system ids)
+    gcs: tuple[str, int] | None = None
 
     def check(self, mission: Mission) -> None:
         """Raise MatchError naming the first inconsistent option."""

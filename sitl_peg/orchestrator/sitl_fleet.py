@@ -330,7 +330,7 @@ class SitlOptions:
     #: thread; waiting keeps the guidance's view, and so the match, the same as on a quiet machine)
     telemetry_catch_up_wall_s: float = 3.0
     loop_stall_timeout_s: float | None = None  # wall clock mode; None = max(1.0, 1 sim-second / speed factor)
-    gcs: tuple[str, int] | None = ("127.0.0.1", 14550)  # every vehicle's GCS link sends here (None: no GCS link)
+    gcs: tuple[str, int] | None = None  # every vehicle's GCS link sends here (None: no GCS link)
 
 
 class SitlFleet:
