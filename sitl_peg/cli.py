@@ -4,7 +4,9 @@
     sitl-peg run missions/one_vs_one.toml [--speed-factor K] [--seed S] [--log-dir logs/] [--connect URL ...]
     sitl-peg replay logs/FILE.mcap [--save out.rrd]
     sitl-peg log check|summary FILE
-    sitl-peg bench vehicle|guidance|match|log [--json]
+    sitl-peg bench vehicle|guidance|match|log|campaign [--json]
+    sitl-peg campaign missions/campaigns/X.toml [--resume] [--dask tcp://host:8786 | --dask local[:N]] [--workers N]
+    sitl-peg campaign report DIR [DIR ...] [--out DIR]
 
 Subcommand modules are imported lazily so ``sitl-peg vehicle`` starts fast and does not pull in
 solvers or Rerun.
@@ -22,6 +24,7 @@ _SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("sitl_peg.replay.cli", "main"),
     "log": ("sitl_peg.recorder.cli", "main"),
     "bench": ("sitl_peg.bench", "main"),
+    "campaign": ("sitl_peg.campaign.cli", "main"),
 }
 
 
