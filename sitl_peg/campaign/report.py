@@ -207,7 +207,7 @@ def _rates_figure(summary: Mapping[str, Any], multi: bool) -> bytes:
     for j, (m, label) in enumerate(metrics):
         rate = np.array([g[f"{m}_rate"] for g in groups], dtype=float)
         ci = np.array([g[f"{m}_ci95"] for g in groups], dtype=float).reshape(-1, 2)
-        err = np.vstack([np.nan_to_num(rate - ci[:, 0]), np.nan_to_num(ci[:, 1] - rate)])
+        err = np.maximum(0.0, np.vstack([np.nan_to_num(rate - ci[:, 0]), np.nan_to_num(ci[:, 1] - rate)]))
         ax.bar(x + (j - 1) * width, np.nan_to_num(rate), width, yerr=err, capsize=3, label=label)
     ax.set_xticks(x)
     ax.set_xticklabels([_label((g["mission"], g["variant"]), multi) for g in groups], rotation=20, ha="right", fontsize=8)

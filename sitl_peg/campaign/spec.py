@@ -280,7 +280,7 @@ def parse_campaign(data: Mapping[str, Any], *, source: str = "<mapping>", base_d
         path = _mission_file(file_name, base)
         if path is None:
             raise mt.fail("file", f"mission file {file_name!r} not found (relative to {base}, then {MISSIONS_DIR})")
-        label_default = _MISSING
+        label_default: Any = path.stem
         if resolve:
             try:
                 loaded_m = load_mission(path, check_guidance=False)
