@@ -19,6 +19,7 @@ AREAS = {
     "guidance": "sitl_peg.bench.guidance",
     "match": "sitl_peg.bench.match",
     "log": "sitl_peg.bench.log",
+    "campaign": "sitl_peg.bench.campaign",
 }
 
 

@@ -46,6 +46,11 @@ class Section:
     description: str = ""
     runs: list[dict[str, Any]] = field(default_factory=list)
     campaign_toml: str = ""
+    #: (mission, variant) in the campaign file's order; groups not listed follow, sorted
+    order: list[tuple[str, str]] = field(default_factory=list)
+
+    def rank(self, key: tuple[str, str]) -> tuple[int, tuple[str, str]]:
+        return (self.order.index(key) if key in self.order else len(self.order), key)
 
 
 @dataclass
@@ -76,14 +81,14 @@ def _rate(rate: float, ci: Sequence[float] | None) -> str:
 
 
 def group_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
-    head = ["mission", "variant", "matches", "games", "pursuer match wins [95 % CI]", "pursuer game wins [95 % CI]",
+    head = ["mission", "variant", "matches", "games", "starts", "pursuer match wins [95 % CI]", "pursuer game wins [95 % CI]",
             "games with a capture [95 % CI]", "time to first capture, median s", "pursuer time-point share, mean",
             "closest approach, median m", "breaches P/E", "pursuer solve p50 / p99 ms", "evader solve p50 ms",
             "pursuer fallbacks", "errors"]  # fmt: skip
     rows = []
     for g in summary.get("groups", []):
         rows.append([
-            g["mission"], g["variant"], str(g["matches"]), str(g["games"]),
+            g["mission"], g["variant"], str(g["matches"]), str(g["games"]), str(g.get("starts", "-")),
             _rate(g["pursuer_match_win_rate"], g["pursuer_match_win_ci95"]),
             _rate(g["pursuer_game_win_rate"], g["pursuer_game_win_ci95"]),
             _rate(g["capture_rate"], g["capture_ci95"]),
@@ -95,14 +100,17 @@ def group_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]
     return head, rows
 
 
-def solver_cost_table(games: Any) -> tuple[list[str], list[list[str]]]:
+def solver_cost_table(games: Any, section: Section | None = None) -> tuple[list[str], list[list[str]]]:
     """Per (mission, variant): game time, decisions and solver seconds per game, ms per decision."""
     head = ["mission", "variant", "games", "game time, median s", "pursuer decisions / game", "pursuer solver s / game, median",
             "pursuer solver s / game, total over games", "pursuer ms / decision", "evader ms / decision"]  # fmt: skip
     rows: list[list[str]] = []
     if games.empty:
         return head, rows
-    for (mission, variant), g in games.groupby(["mission", "variant"], sort=True):
+    groups = list(games.groupby(["mission", "variant"], sort=True))
+    if section is not None:
+        groups.sort(key=lambda kg: section.rank(kg[0]))
+    for (mission, variant), g in groups:
         g = g[g["game_winner"] != "void"]
         dec_p = float(g["decisions_pursuer"].sum())
         dec_e = float(g["decisions_evader"].sum())
@@ -116,10 +124,11 @@ def solver_cost_table(games: Any) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
-def _per_group_values(games: Any, column: str) -> dict[tuple[str, str], Any]:
+def _per_group_values(games: Any, column: str, s: Section | None = None) -> dict[tuple[str, str], Any]:
     if games.empty or column not in games:
         return {}
-    return {k: g[column] for k, g in games[games["game_winner"] != "void"].groupby(["mission", "variant"], sort=True)}
+    out = {k: g[column] for k, g in games[games["game_winner"] != "void"].groupby(["mission", "variant"], sort=True)}
+    return dict(sorted(out.items(), key=lambda kv: s.rank(kv[0]))) if s is not None else out
 
 
 def fleet_agreement(sections: Sequence[Section]) -> tuple[list[str], list[list[str]]] | None:
@@ -230,17 +239,17 @@ def section_figures(s: Section, summary: Mapping[str, Any], slug: str) -> list[_
     totals = {k: len(g) for k, g in played.groupby(["mission", "variant"], sort=True)}
     figs.append(_Figure(f"{slug}_ttfc", "ECDF of the time to first capture over all games (a game without a capture never "
                         "reaches the curve: the curve ends at the capture rate).",
-                        _ecdf_figure(_per_group_values(games, "time_to_first_capture_s"), "Time to first capture",
+                        _ecdf_figure(_per_group_values(games, "time_to_first_capture_s", s), "Time to first capture",
                                      "game time to the first pursuer time-point, s", multi, totals)))  # fmt: skip
     figs.append(_Figure(f"{slug}_share", "ECDF of the pursuers' share of the time-points per game.",
-                        _ecdf_figure(_per_group_values(games, "time_point_share_pursuer"), "Pursuer time-point share",
+                        _ecdf_figure(_per_group_values(games, "time_point_share_pursuer", s), "Pursuer time-point share",
                                      "share of the game's time-points", multi)))  # fmt: skip
     figs.append(_Figure(f"{slug}_closest", "ECDF of the closest approach per game (closest pursuer, referee updates at "
                         "the control rate, judged from truth).",
-                        _ecdf_figure(_per_group_values(games, "closest_approach_m"), "Closest approach", "m", multi)))  # fmt: skip
+                        _ecdf_figure(_per_group_values(games, "closest_approach_m", s), "Closest approach", "m", multi)))  # fmt: skip
     figs.append(_Figure(f"{slug}_solve", "ECDF of the pursuer's median solve time per game (wall time of decide() in its "
                         "worker, one thread per worker).",
-                        _ecdf_figure(_per_group_values(games, "solve_ms_p50_pursuer"), "Pursuer solve time (per-game p50)",
+                        _ecdf_figure(_per_group_values(games, "solve_ms_p50_pursuer", s), "Pursuer solve time (per-game p50)",
                                      "ms", multi)))  # fmt: skip
     return figs
 
@@ -286,6 +295,7 @@ def render_report(sections: Sequence[Section], out_dir: str | Path, *, title: st
     for s in sections:
         slug = _slug(s.name)
         summary = summarise(s.matches, s.games)
+        summary["groups"].sort(key=lambda g: s.rank((g["mission"], g["variant"])))
         md += [f"## {s.name}", ""]
         hb.append(f"<h2>{html.escape(s.name)}</h2>")
         for text in (s.question, s.description):
@@ -294,12 +304,14 @@ def render_report(sections: Sequence[Section], out_dir: str | Path, *, title: st
                 hb.append(f"<p>{html.escape(text)}</p>")
         n_err = int((s.matches["status"] == "error").sum()) if not s.matches.empty else 0
         seeds = sorted(int(x) for x in s.matches["seed"].unique()) if not s.matches.empty else []
-        facts = f"{len(s.matches)} matches ({n_err} failed), {len(s.games)} games, seeds {_seed_text(seeds)}."
+        facts = (f"{len(s.matches)} matches ({n_err} failed), {len(s.games)} games, seeds {_seed_text(seeds)}. "
+                 "Starts = distinct start positions (seed, set): every game of a set restarts from the set's positions, "
+                 "so games of one set are not independent draws; rates per game treat them as if they were.")  # fmt: skip
         md += [facts, ""]
         hb.append(f"<p>{html.escape(facts)}</p>")
         for head, rows, caption in (
             (*group_table(summary), "Outcomes per variant"),
-            (*solver_cost_table(s.games), "Solver cost per game"),
+            (*solver_cost_table(s.games, s), "Solver cost per game"),
         ):
             md += [f"### {caption}", "", _md_table(head, rows), ""]
             hb += [f"<h3>{html.escape(caption)}</h3>", _html_table(head, rows)]
@@ -366,7 +378,18 @@ def load_section(results_dir: str | Path) -> Section:
             question, description = str(c.get("question", "")), str(c.get("description", ""))
         except tomllib.TOMLDecodeError:
             pass
-    return Section(name, matches, games, question, description, store.runs(), text)
+    order: list[tuple[str, str]] = []
+    if text:
+        try:
+            doc = tomllib.loads(text)
+            labels = [str(m.get("name") or Path(str(m.get("file", ""))).stem) for m in doc.get("missions", [])]
+            for v in doc.get("variants", []):
+                only = v.get("missions") or labels
+                order += [(lab, str(v.get("name"))) for lab in labels if lab in only]
+            order.sort(key=lambda mv: labels.index(mv[0]) if mv[0] in labels else len(labels))
+        except (tomllib.TOMLDecodeError, AttributeError, TypeError):
+            order = []
+    return Section(name, matches, games, question, description, store.runs(), text, order)
 
 
 def build_report(dirs: Sequence[str | Path], out_dir: str | Path, *, title: str | None = None,

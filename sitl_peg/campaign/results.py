@@ -189,6 +189,7 @@ def summarise(matches: Any, games: Any) -> dict[str, Any]:
             "errors": int((m["status"] == "error").sum()),
             "aborted": int((m["status"] == "aborted").sum()),
             "games": n_game,
+            "starts": int(g[["seed", "set_index"]].drop_duplicates().shape[0]) if n_game and "set_index" in g else 0,
             "pursuer_match_win_rate": match_wins / n_match if n_match else math.nan,
             "pursuer_match_win_ci95": wilson_interval(match_wins, n_match),
             "pursuer_game_win_rate": game_wins / n_game if n_game else math.nan,
