@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -61,6 +62,8 @@ def _measure(label: str, campaign: Campaign, make: Any, out: Path) -> dict[str, 
         "match_wall_s_mean": per_match,
         "sim_s_total": float(matches["sim_duration_s"].sum()) if "sim_duration_s" in matches else float("nan"),
         "cpu_s_total": float(matches["cpu_s"].sum()) if "cpu_s" in matches else float("nan"),
+        "cpu_bound_wall_s": float(matches["cpu_s"].sum()) / ex.workers if "cpu_s" in matches else float("nan"),
+        "load_avg_1min": os.getloadavg()[0],
     }
 
 
@@ -84,6 +87,7 @@ def run(quick: bool) -> BenchResult:
         "cores": cores,
         f"{full.name}_wall_s": full_row["wall_s"],
         "aim_thesis_campaign_wall_le_300s": (full_row["wall_s"] <= 300.0) if not quick else "n/a (quick)",
+        f"{full.name}_cpu_bound_wall_s": full_row["cpu_bound_wall_s"],
         "matches_per_min_1_worker": p1["matches_per_min"],
         "matches_per_min_2_workers": p2["matches_per_min"],
         "speedup_2_vs_1": p2["matches_per_min"] / p1["matches_per_min"] if p1["matches_per_min"] else float("nan"),
@@ -99,6 +103,7 @@ def run(quick: bool) -> BenchResult:
         notes=[
             "wall_s includes the executor start-up (startup_s: spawning the pool / starting the LocalCluster)",
             "matches are deterministic per seed (fixed 20 ms compute latency), so every row flies the same matches",
-            "the machine may be shared with other jobs: compare rows of one table, not across runs",
+            "the machine may be shared with other jobs (load_avg_1min): compare rows of one table, not across runs",
+            "cpu_bound_wall_s = the matches' CPU seconds / workers: the wall time on otherwise idle cores",
         ],
     )

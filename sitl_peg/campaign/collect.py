@@ -8,7 +8,9 @@ Per game (from the referee's updates and the guidance decisions between its star
   tick, judged from truth);
 - time-points of each side and the pursuers' share, breaches of each side, the winner and why;
 - per side: decisions, fallbacks, solve time p50/p99 and total (wall seconds of ``decide()`` in the worker that
-  ran it: with one thread per worker and no more workers than cores, about its CPU time).
+  ran it, as the match loop measures it: it grows when other jobs load the machine) and, on the direct fleet, the
+  decisions' CPU time p50/p99 and total (``cpu_by_decision``, filled by the worker's timing wrapper: independent of
+  the load).
 
 Per match: the same, summed or pooled over its games; ``time_to_first_capture_s`` is the play time (game time only,
 repositioning excluded) from the first game's start to the first capture of the match.
@@ -39,10 +41,13 @@ class _Side:
     decisions: int = 0
     fallbacks: int = 0
     solve_s: list[float] = field(default_factory=list)
+    cpu_s: list[float] = field(default_factory=list)
 
-    def add(self, e: DecisionMade) -> None:
+    def add(self, e: DecisionMade, cpu_s: float | None) -> None:
         self.decisions += 1
         self.solve_s.append(float(e.solve_s))
+        if cpu_s is not None:
+            self.cpu_s.append(float(cpu_s))
         if e.decision.stats.fallback:
             self.fallbacks += 1
 
@@ -66,7 +71,9 @@ class _Game:
 class CampaignCollector(NullSink):
     """Collects one match; :meth:`game_rows` and :meth:`match_summary` read it out after the run."""
 
-    def __init__(self) -> None:
+    def __init__(self, cpu_by_decision: dict[tuple[str, float], float] | None = None) -> None:
+        #: (vehicle, observation time) -> CPU seconds of that decision, filled by the worker's timing wrapper
+        self.cpu_by_decision = cpu_by_decision if cpu_by_decision is not None else {}
         self.roles: dict[str, str] = {}
         self.games: list[_Game] = []
         self._current: _Game | None = None
@@ -82,7 +89,7 @@ class CampaignCollector(NullSink):
             return
         side = self.roles.get(e.vehicle)
         if side in g.sides:
-            g.sides[side].add(e)
+            g.sides[side].add(e, self.cpu_by_decision.pop((e.vehicle, float(e.t_s)), None))
 
     def on_referee(self, e: RefereeUpdated) -> None:
         up = e.update
@@ -147,7 +154,7 @@ class CampaignCollector(NullSink):
             }
             for side in SIDES:
                 st = g.sides[side]
-                row.update(_side_columns(side, st.decisions, st.fallbacks, st.solve_s))
+                row.update(_side_columns(side, st.decisions, st.fallbacks, st.solve_s, st.cpu_s))
             rows.append(row)
         return rows
 
@@ -182,13 +189,17 @@ class CampaignCollector(NullSink):
         }
         for side in SIDES:
             solve = [x for g in self.games for x in g.sides[side].solve_s]
+            cpu = [x for g in self.games for x in g.sides[side].cpu_s]
             out.update(_side_columns(side, sum(g.sides[side].decisions for g in self.games),
-                                     sum(g.sides[side].fallbacks for g in self.games), solve))  # fmt: skip
+                                     sum(g.sides[side].fallbacks for g in self.games), solve, cpu))  # fmt: skip
         return out
 
 
-def _side_columns(side: str, decisions: int, fallbacks: int, solve_s: list[float]) -> dict[str, Any]:
+def _side_columns(side: str, decisions: int, fallbacks: int, solve_s: list[float], cpu_s: list[float]) -> dict[str, Any]:
     return {
+        f"cpu_ms_p50_{side}": _pct(cpu_s, 50) * 1e3,
+        f"cpu_ms_p99_{side}": _pct(cpu_s, 99) * 1e3,
+        f"cpu_s_total_{side}": float(sum(cpu_s)) if cpu_s else math.nan,
         f"decisions_{side}": decisions,
         f"fallbacks_{side}": fallbacks,
         f"solve_ms_p50_{side}": _pct(solve_s, 50) * 1e3,

@@ -83,7 +83,7 @@ def _rate(rate: float, ci: Sequence[float] | None) -> str:
 def group_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
     head = ["mission", "variant", "matches", "games", "starts", "pursuer match wins [95 % CI]", "pursuer game wins [95 % CI]",
             "games with a capture [95 % CI]", "time to first capture, median s", "pursuer time-point share, mean",
-            "closest approach, median m", "breaches P/E", "pursuer solve p50 / p99 ms", "evader solve p50 ms",
+            "closest approach, median m", "breaches P/E", "pursuer solve p50 / p99 ms (wall)", "evader solve p50 ms (wall)",
             "pursuer fallbacks", "errors"]  # fmt: skip
     rows = []
     for g in summary.get("groups", []):
@@ -101,9 +101,12 @@ def group_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]
 
 
 def solver_cost_table(games: Any, section: Section | None = None) -> tuple[list[str], list[list[str]]]:
-    """Per (mission, variant): game time, decisions and solver seconds per game, ms per decision."""
-    head = ["mission", "variant", "games", "game time, median s", "pursuer decisions / game", "pursuer solver s / game, median",
-            "pursuer solver s / game, total over games", "pursuer ms / decision", "evader ms / decision"]  # fmt: skip
+    """Per (mission, variant): game time, decisions and solver CPU seconds per game, CPU and wall ms per decision
+    (CPU: ``time.process_time`` around each decision on the direct fleet; wall: as the match loop measured it)."""
+    head = ["mission", "variant", "games", "game time, median s", "pursuer decisions / game",
+            "pursuer solver CPU s / game, median", "pursuer solver CPU s, all games", "pursuer CPU ms / decision",
+            "pursuer CPU ms / decision p50 / p99 (per-game medians)", "pursuer wall ms / decision",
+            "evader CPU ms / decision"]  # fmt: skip
     rows: list[list[str]] = []
     if games.empty:
         return head, rows
@@ -114,12 +117,16 @@ def solver_cost_table(games: Any, section: Section | None = None) -> tuple[list[
         g = g[g["game_winner"] != "void"]
         dec_p = float(g["decisions_pursuer"].sum())
         dec_e = float(g["decisions_evader"].sum())
+        cpu_p = g["cpu_s_total_pursuer"] if "cpu_s_total_pursuer" in g else g["solve_s_total_pursuer"] * math.nan
+        cpu_e = g["cpu_s_total_evader"] if "cpu_s_total_evader" in g else g["solve_s_total_evader"] * math.nan
+        p50 = g["cpu_ms_p50_pursuer"].median() if "cpu_ms_p50_pursuer" in g else math.nan
+        p99 = g["cpu_ms_p99_pursuer"].median() if "cpu_ms_p99_pursuer" in g else math.nan
         rows.append([
             mission, variant, str(len(g)), _f(g["game_duration_s"].median(), 1),
-            _f(g["decisions_pursuer"].mean(), 0), _f(g["solve_s_total_pursuer"].median(), 2),
-            _f(g["solve_s_total_pursuer"].sum(), 1),
+            _f(g["decisions_pursuer"].mean(), 0), _f(cpu_p.median(), 2), _f(cpu_p.sum(min_count=1), 1),
+            _f(1e3 * cpu_p.sum(min_count=1) / dec_p if dec_p else math.nan, 1), f"{_f(p50, 1)} / {_f(p99, 1)}",
             _f(1e3 * g["solve_s_total_pursuer"].sum() / dec_p if dec_p else math.nan, 1),
-            _f(1e3 * g["solve_s_total_evader"].sum() / dec_e if dec_e else math.nan, 1),
+            _f(1e3 * cpu_e.sum(min_count=1) / dec_e if dec_e else math.nan, 1),
         ])  # fmt: skip
     return head, rows
 
@@ -247,9 +254,10 @@ def section_figures(s: Section, summary: Mapping[str, Any], slug: str) -> list[_
     figs.append(_Figure(f"{slug}_closest", "ECDF of the closest approach per game (closest pursuer, referee updates at "
                         "the control rate, judged from truth).",
                         _ecdf_figure(_per_group_values(games, "closest_approach_m", s), "Closest approach", "m", multi)))  # fmt: skip
-    figs.append(_Figure(f"{slug}_solve", "ECDF of the pursuer's median solve time per game (wall time of decide() in its "
-                        "worker, one thread per worker).",
-                        _ecdf_figure(_per_group_values(games, "solve_ms_p50_pursuer", s), "Pursuer solve time (per-game p50)",
+    solve_col = "cpu_ms_p50_pursuer" if "cpu_ms_p50_pursuer" in games and games["cpu_ms_p50_pursuer"].notna().any() else "solve_ms_p50_pursuer"
+    what = "CPU time (time.process_time around decide)" if solve_col.startswith("cpu") else "wall time of decide() in its worker"
+    figs.append(_Figure(f"{slug}_solve", f"ECDF of the pursuer's median decision time per game ({what}).",
+                        _ecdf_figure(_per_group_values(games, solve_col, s), "Pursuer decision time (per-game p50)",
                                      "ms", multi)))  # fmt: skip
     return figs
 

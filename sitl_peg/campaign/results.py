@@ -35,7 +35,7 @@ import numpy as np
 TIMING_COLUMNS: frozenset[str] = frozenset({
     "wall_duration_s", "cpu_s", "log_path", "traceback", "over_budget_pursuer", "over_budget_evader", "off_schedule",
     *(f"{stat}_{side}" for side in ("pursuer", "evader")
-      for stat in ("solve_ms_p50", "solve_ms_p99", "solve_s_total")),
+      for stat in ("solve_ms_p50", "solve_ms_p99", "solve_s_total", "cpu_ms_p50", "cpu_ms_p99", "cpu_s_total")),
 })  # fmt: skip
 
 
@@ -204,6 +204,8 @@ def summarise(matches: Any, games: Any) -> dict[str, Any]:
             "solve_ms_p50_pursuer_median": _median(ok["solve_ms_p50_pursuer"]) if n_match and "solve_ms_p50_pursuer" in ok else math.nan,
             "solve_ms_p99_pursuer_median": _median(ok["solve_ms_p99_pursuer"]) if n_match and "solve_ms_p99_pursuer" in ok else math.nan,
             "solve_ms_p50_evader_median": _median(ok["solve_ms_p50_evader"]) if n_match and "solve_ms_p50_evader" in ok else math.nan,
+            "cpu_ms_p50_pursuer_median": _median(ok["cpu_ms_p50_pursuer"]) if n_match and "cpu_ms_p50_pursuer" in ok else math.nan,
+            "cpu_ms_p99_pursuer_median": _median(ok["cpu_ms_p99_pursuer"]) if n_match and "cpu_ms_p99_pursuer" in ok else math.nan,
             "fallbacks_pursuer": int(ok["fallbacks_pursuer"].sum()) if n_match and "fallbacks_pursuer" in ok else 0,
             "wall_s_total": float(m["wall_duration_s"].sum()) if "wall_duration_s" in m else 0.0,
             "sim_s_total": float(ok["sim_duration_s"].sum()) if n_match and "sim_duration_s" in ok else 0.0,

@@ -8,6 +8,7 @@ with a record. The tables and the summary are rebuilt at the end of every invoca
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -151,6 +152,6 @@ def run_campaign(
             "fleet": campaign.fleet, "speed_factor": "max" if math.isinf(campaign.speed_factor) else campaign.speed_factor,
             "compute_latency_s": campaign.compute_latency_s, "guidance_time_budget_s": campaign.guidance_time_budget_s,
             "ran": run.ran, "errors": run.errors, "skipped": run.skipped, "interrupted": run.interrupted,
-            "software_versions": software_versions(),
+            "load_avg_1min_at_end": os.getloadavg()[0], "software_versions": software_versions(),
         })  # fmt: skip
     return run

@@ -40,6 +40,29 @@ class MatchTask:
     inject_error: str | None = None
 
 
+class CpuTimedGuidance:
+    """Wraps a guidance and records the CPU seconds (``time.process_time``) of every ``decide`` into ``cpu_s`` keyed
+    by (vehicle, t_s): with inline workers the process does nothing else meanwhile, so this is the decision's solver
+    CPU whatever else loads the machine (the wall time of ``decide`` grows with the load, this does not)."""
+
+    def __init__(self, inner: Any, name: str, cpu_s: dict[tuple[str, float], float]) -> None:
+        self.inner = inner
+        self.role = inner.role
+        self.name = name
+        self.cpu_s = cpu_s
+
+    def decide(self, t_s: float, own: Any, opponents: Any, teammate_plans: Any = ()) -> Any:
+        c0 = time.process_time()
+        decision = self.inner.decide(t_s, own, opponents, teammate_plans)
+        self.cpu_s[(self.name, float(t_s))] = time.process_time() - c0
+        return decision
+
+    def reset(self) -> None:
+        reset = getattr(self.inner, "reset", None)
+        if callable(reset):
+            reset()
+
+
 def _cpu_s() -> float:
     children = resource.getrusage(resource.RUSAGE_CHILDREN)
     return time.process_time() + children.ru_utime + children.ru_stime
@@ -71,17 +94,23 @@ def run_task(task: MatchTask) -> dict[str, Any]:
     """Fly one match; the record ``{"match_id", "match": row, "games": [rows], "error": str | None}``."""
     row = base_row(task)
     wall0, cpu0 = time.monotonic(), _cpu_s()
-    collector = CampaignCollector()
+    cpu_by_decision: dict[tuple[str, float], float] = {}
+    collector = CampaignCollector(cpu_by_decision)
     try:
         if task.inject_error is not None:
             raise RuntimeError(task.inject_error)
         mission = task.mission.with_overrides(seed=task.key.seed)
-        from sitl_peg.orchestrator.api import run_match
+        from sitl_peg.orchestrator.api import prepare, run_match
 
+        inline = task.fleet == "direct"
+        overrides = None
+        if inline:  # the decisions run in this process: time their CPU
+            mission, guidances = prepare(mission)
+            overrides = {n: CpuTimedGuidance(g, n, cpu_by_decision) for n, g in guidances.items()}
         record = task.log_dir is not None
         result = run_match(
-            mission, fleet=task.fleet, speed_factor=task.speed_factor, quiet=True, output=io.StringIO(),
-            record=record, log_dir=task.log_dir or "logs", worker_mode="inline" if task.fleet == "direct" else "process",
+            mission, guidance_overrides=overrides, fleet=task.fleet, speed_factor=task.speed_factor, quiet=True, output=io.StringIO(),
+            record=record, log_dir=task.log_dir or "logs", worker_mode="inline" if inline else "process",
             handle_signals=False, sinks=(collector,), command_line=["sitl-peg", "campaign", task.campaign, task.key.id],
         )  # fmt: skip
     except Exception as exc:  # noqa: BLE001 - a failing match is a row with its error, never the campaign's end
