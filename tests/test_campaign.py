@@ -184,6 +184,22 @@ def test_collector_time_to_first_capture_and_closest_approach() -> None:
     assert math.isclose(summary["time_to_first_capture_s"], 0.4) and summary["games_with_capture"] == 1
 
 
+def test_collector_breach_penalty_points_are_not_captures() -> None:
+    m = load_mission(QUICK).with_overrides(values={"breach.rule": "time_points_penalty", "breach.penalty_time_points": 2,
+                                                   "scoring.time_points_per_game": 20})  # fmt: skip
+    ref = m.make_referee()
+    sink = CampaignCollector()
+    sink.on_run_started(RunStarted("quick", "", {}, 0, 1.0, "direct", "lockstep", "truth", {}, [], m.scoring, m.volume,
+                                   {"pursuer": "pursuer", "evader": "evader"}))  # fmt: skip
+    sink.on_referee(RefereeUpdated(ref.start_game(0.0), ref.snapshot()))
+    outside = np.array([0.0, 0.0, -1.0])  # above z = -2: the evader is out of the hall, 5 m from the pursuer
+    up = ref.update(0.2, {"pursuer": outside + [5.0, 0.0, -3.0], "evader": outside})
+    sink.on_referee(RefereeUpdated(up, ref.snapshot()))
+    (row,) = sink.game_rows()
+    assert row["time_points_pursuer"] == 2 and row["breaches_evader"] == 1
+    assert not row["captured"] and math.isnan(row["time_to_first_capture_s"])
+
+
 # ----------------------------------------------------------------------------------------------- executors
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory):

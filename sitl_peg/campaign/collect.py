@@ -122,7 +122,8 @@ class CampaignCollector(NullSink):
         side = ev.side.value if ev.side is not None else None
         if ev.kind is ScoreEventKind.TIME_POINT and side in g.time_points:
             g.time_points[side] += 1
-            if side == Role.PURSUER.value and math.isnan(g.first_capture_s):
+            # a capture is a scored tick ("distance ..."), not a time-point awarded as a breach penalty
+            if side == Role.PURSUER.value and math.isnan(g.first_capture_s) and ev.detail.startswith("distance"):
                 g.first_capture_s = float(ev.t_s) - g.t0_s
         elif ev.kind is ScoreEventKind.GAME_POINT and g.winner is None:
             g.winner, g.reason = side, ev.detail
