@@ -270,9 +270,9 @@ def test_resume_after_a_killed_campaign(tmp_path: Path) -> None:
         proc.wait(timeout=30)
     before = {p.name: p.read_bytes() for p in store.matches_dir.glob("*.json")}
     assert 1 <= len(before) < 8
-    assert not list(store.matches_dir.glob(".*.tmp")) or True  # a half-written temporary file is never a record
-    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=300)
+    done = subprocess.run(cmd + ["--resume", "--report"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
+    assert (out / "report" / "report.html").is_file() and (out / "report" / "report.md").is_file()
     after = {p.name: p.read_bytes() for p in store.matches_dir.glob("*.json")}
     assert len(after) == 8
     assert all(after[name] == data for name, data in before.items())  # finished matches were not run again
@@ -280,6 +280,13 @@ def test_resume_after_a_killed_campaign(tmp_path: Path) -> None:
     assert sorted(matches["match_id"]) == sorted(k.id for k in load_campaign(path).keys())
     runs = store.runs()
     assert runs[-1]["skipped"] == len(before) and runs[-1]["ran"] == 8 - len(before)
+
+
+def test_cli_check_lists_the_matches(tmp_path: Path) -> None:
+    from sitl_peg.cli import main
+
+    assert main(["campaign", "check", str(_write(tmp_path, TINY))]) == 0
+    assert main(["campaign", "check", str(_write(tmp_path, TINY.replace('name = "tiny"', 'name = "a b"')))]) == 2
 
 
 def test_dask_address_parsing() -> None:

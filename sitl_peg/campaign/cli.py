@@ -2,6 +2,7 @@
 
     sitl-peg campaign FILE [--out DIR] [--resume] [--seeds report|held_back|all] [--workers N | --serial]
                            [--dask tcp://scheduler:8786 | --dask local[:N]] [--limit N] [--retry-errors] [--no-progress]
+                           [--report]
     sitl-peg campaign check FILE          validate, list the matches, run nothing
     sitl-peg campaign report DIR [DIR ...] [--out OUT] [--title TEXT]
 
@@ -35,6 +36,7 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, default=None, help="run at most N matches in this invocation")
     p.add_argument("--retry-errors", action="store_true", help="with --resume: run the failed matches again")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--report", action="store_true", help="build the report (DIR/report/) when the campaign is done")
     return p
 
 
@@ -68,7 +70,13 @@ def run_main(argv: list[str]) -> int:
         print(f"  {g['mission']:<20} {g['variant']:<24} matches {g['matches']:>3}  pursuer match wins "
               f"{_pct(g['pursuer_match_win_rate'])}  game captures {_pct(g['capture_rate'])}  "
               f"time-point share {_pct(g['time_point_share_pursuer_mean'])}")  # fmt: skip
-    print(f"report: sitl-peg campaign report {shlex.quote(str(out))}")
+    if args.report and not run.interrupted:
+        from sitl_peg.campaign.report import build_report
+
+        paths = build_report([out], out / "report", command_line=["sitl-peg", "campaign", *argv])
+        print(f"report: {paths['html']}\n        {paths['markdown']}")
+    else:
+        print(f"report: sitl-peg campaign report {shlex.quote(str(out))}")
     if run.interrupted:
         return 130
     return 1 if run.errors else 0
