@@ -76,7 +76,7 @@ def test_shipped_campaigns_are_valid() -> None:
     assert len(thesis.report_seeds) >= 30
     m = thesis.resolved[("one_vs_one", "thesis")]
     assert m.rates.compute_latency_s == 0.02
-    assert all(v.guidance.params["time_budget_s"] == 1.0 for v in m.vehicles)
+    assert all(v.guidance.params["time_budget_s"] == 10.0 for v in m.vehicles)
 
 
 def test_variants_replace_or_merge_guidance(tmp_path: Path) -> None:
@@ -85,7 +85,7 @@ def test_variants_replace_or_merge_guidance(tmp_path: Path) -> None:
     pn = c.resolved[("quick", "pn")]
     assert pn.vehicles[0].guidance.kind == "proportional_navigation"
     assert "time_budget_s" not in pn.vehicles[0].guidance.params  # PN has no budget; the evader's is set
-    assert pn.vehicles[1].guidance.params["time_budget_s"] == 1.0
+    assert pn.vehicles[1].guidance.params["time_budget_s"] == 10.0
     l2 = c.resolved[("quick", "l2")]
     assert l2.vehicles[0].guidance.params["level_k"] == 2 and l2.vehicles[0].guidance.params["horizon_steps"] == 10
     assert l2.scoring.time_points_per_game == 5
@@ -280,6 +280,27 @@ def test_resume_after_a_killed_campaign(tmp_path: Path) -> None:
     assert sorted(matches["match_id"]) == sorted(k.id for k in load_campaign(path).keys())
     runs = store.runs()
     assert runs[-1]["skipped"] == len(before) and runs[-1]["ran"] == 8 - len(before)
+
+
+def test_sigterm_stops_a_campaign_cleanly(tmp_path: Path) -> None:
+    text = TINY.replace("report = [3, 4]", "report = [1, 2, 3, 4]")
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "sitl_peg.cli", "campaign", str(_write(tmp_path, text)), "--out", str(out),
+           "--workers", "1", "--no-progress"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    store = ResultStore(out)
+    try:
+        deadline = time.monotonic() + 120
+        while not store.finished() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) in (130, 0)  # 0 only if every match had finished by then
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    run = store.runs()[-1]
+    assert run["ran"] == len(store.finished()) >= 1
+    assert (out / "matches.parquet").is_file()
 
 
 def test_cli_check_lists_the_matches(tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import math
 import shlex
+import signal
 import sys
 from pathlib import Path
 
@@ -52,6 +53,10 @@ def run_main(argv: list[str]) -> int:
         return 2
     from sitl_peg.campaign.runner import run_campaign
 
+    def _terminate(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM stops the campaign like Ctrl-C: finished matches stay, --resume goes on
+
+    signal.signal(signal.SIGTERM, _terminate)
     suffix = "" if args.seeds == "report" else f"_{args.seeds}"
     out = args.out or DEFAULT_RESULTS_DIR / f"{campaign.name}{suffix}"
     try:

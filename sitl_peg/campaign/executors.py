@@ -18,6 +18,7 @@ import logging
 import math
 import multiprocessing
 import os
+import signal
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol
@@ -41,6 +42,11 @@ def error_record(task: MatchTask, exc: BaseException | str) -> dict[str, Any]:
     if isinstance(exc, BaseException):
         row["traceback"] = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)[-6:])
     return {"match_id": task.key.id, "match": row, "games": [], "error": text}
+
+
+def _ignore_sigint() -> None:
+    """Pool workers leave Ctrl-C to the campaign, which stops them (a match is never half-recorded)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class MatchExecutor(Protocol):
@@ -79,7 +85,8 @@ class ProcessPoolExecutor:
         self._pool: cf.ProcessPoolExecutor | None = None
 
     def _new_pool(self) -> cf.ProcessPoolExecutor:
-        self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+        self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_ignore_sigint)  # fmt: skip
         return self._pool
 
     def run(self, tasks: Sequence[MatchTask]) -> Iterator[tuple[MatchTask, dict[str, Any]]]:

@@ -11,9 +11,10 @@ Schema (``*`` = required; the rest defaults as shown)::
                   fleet = "direct" | "sitl", speed_factor = "max" (direct) | seconds of sim per wall second (sitl),
                   compute_latency_s = 0.02 | "mission" (every mission's [rates] compute_latency_s; a fixed latency
                   makes a direct-fleet match deterministic per seed),
-                  guidance_time_budget_s = 1.0 | "mission" (replaces time_budget_s in every guidance that takes it:
+                  guidance_time_budget_s = 10.0 | "mission" (replaces time_budget_s in every guidance that takes it:
                   with a fixed compute latency the budget is only a wall-clock guard, and a guard that fires on a
-                  busy machine would make results depend on the executor),
+                  busy machine would make results depend on the load: at 1 s, 3-vs-1 keep-out decisions on a
+                  two-core machine loaded 7-deep hit it; the guidance's iteration limits bound the work),
                   record = "chosen" | "results" | "all" (MCAP logs: of the record_seeds' matches, none, every match),
                   record_seeds = [first report seed]
     [seeds]       report* = [s, ...] | {first = s, count = n}  (the seeds the report is built on),
@@ -46,7 +47,7 @@ FLEETS: tuple[str, ...] = ("direct", "sitl")
 RECORD_MODES: tuple[str, ...] = ("chosen", "results", "all")
 SEED_SETS: tuple[str, ...] = ("report", "held_back", "all")
 DEFAULT_COMPUTE_LATENCY_S = 0.02  # a target onboard computer: every plan takes effect 20 ms after its observation
-DEFAULT_GUIDANCE_TIME_BUDGET_S = 1.0
+DEFAULT_GUIDANCE_TIME_BUDGET_S = 10.0
 
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 _MISSING = object()
