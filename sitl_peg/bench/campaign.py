@@ -3,7 +3,9 @@
 Rows: the thesis 1-vs-1 campaign's 30 report seeds on the process pool with every core (the campaign's wall time,
 aim <= 5 min on two cores); then a subset of its seeds on 1 and 2 pool workers (matches per minute) and on a Dask
 LocalCluster of 2 worker processes (the Dask overhead against the pool, aim <= 10 %). Wall times include the
-executor's start-up (spawning the pool, starting the cluster), which is also given apart. Results only, no MCAP logs.
+executor's start-up (the pool spawns its workers on first use; the cluster's start is also given apart). On a machine
+shared with other jobs wall times move with their load: the CPU-bound columns (the matches' CPU seconds spread over
+the workers) do not. Results only, no MCAP logs.
 ``--quick``: the short quick_one_vs_one mission instead of the thesis match, 6 seeds.
 """
 
@@ -63,6 +65,7 @@ def _measure(label: str, campaign: Campaign, make: Any, out: Path) -> dict[str, 
         "sim_s_total": float(matches["sim_duration_s"].sum()) if "sim_duration_s" in matches else float("nan"),
         "cpu_s_total": float(matches["cpu_s"].sum()) if "cpu_s" in matches else float("nan"),
         "cpu_bound_wall_s": float(matches["cpu_s"].sum()) / ex.workers if "cpu_s" in matches else float("nan"),
+        "matches_per_min_cpu_bound": 60.0 * run.ran * ex.workers / float(matches["cpu_s"].sum()) if "cpu_s" in matches else float("nan"),
         "load_avg_1min": os.getloadavg()[0],
     }
 
@@ -70,7 +73,7 @@ def _measure(label: str, campaign: Campaign, make: Any, out: Path) -> dict[str, 
 def run(quick: bool) -> BenchResult:
     full = _campaign(quick)
     cores = default_workers()
-    subset_n = 6 if quick else 4
+    subset_n = 6 if quick else 8
     subset = dataclasses.replace(full, report_seeds=full.report_seeds[:subset_n])
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="sitl_peg_bench_campaign_") as tmp:
@@ -91,6 +94,8 @@ def run(quick: bool) -> BenchResult:
         "matches_per_min_1_worker": p1["matches_per_min"],
         "matches_per_min_2_workers": p2["matches_per_min"],
         "speedup_2_vs_1": p2["matches_per_min"] / p1["matches_per_min"] if p1["matches_per_min"] else float("nan"),
+        "matches_per_min_cpu_bound_1_worker": p1["matches_per_min_cpu_bound"],
+        "matches_per_min_cpu_bound_2_workers": p2["matches_per_min_cpu_bound"],
         "dask_overhead_pct": overhead,
         "dask_overhead_pct_after_startup": overhead_run,
         "aim_dask_overhead_le_10pct": overhead <= 10.0,
@@ -104,6 +109,7 @@ def run(quick: bool) -> BenchResult:
             "wall_s includes the executor start-up (startup_s: spawning the pool / starting the LocalCluster)",
             "matches are deterministic per seed (fixed 20 ms compute latency), so every row flies the same matches",
             "the machine may be shared with other jobs (load_avg_1min): compare rows of one table, not across runs",
-            "cpu_bound_wall_s = the matches' CPU seconds / workers: the wall time on otherwise idle cores",
+            "cpu_bound_wall_s = the matches' CPU seconds / workers: the wall time on otherwise idle cores "
+            "(matches_per_min_cpu_bound likewise); the pool spawns its workers on first use, so its start-up is in wall_s",
         ],
     )
