@@ -4,7 +4,8 @@ interface. Each yields ``(task, record)`` as matches finish; the record never de
 - :class:`SerialExecutor`: in the calling process, one match after the other (debugging, the SITL fleet).
 - :class:`ProcessPoolExecutor`: ``concurrent.futures`` with spawned workers (no state inherited from the caller),
   one match per worker at a time. A worker that dies (killed, out of memory) breaks the pool: the pool is rebuilt and
-  the unfinished matches are submitted again; a match that was in flight in two broken pools is recorded as an error.
+  the unfinished matches are submitted again; a match still unfinished when the pool broke ``max_broken`` times (2)
+  is recorded as an error. Workers ignore SIGINT: Ctrl-C reaches the campaign, which stops them.
 - :class:`DaskExecutor`: ``--dask tcp://host:8786`` joins a running scheduler (start its workers with
   ``--nthreads 1``: a match is CPU-bound and single-threaded), ``--dask local[:N]`` starts a ``LocalCluster`` of
   N worker processes with one thread each on loopback. An error a worker raises outside the match (it died, the task
