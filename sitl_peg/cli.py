@@ -6,7 +6,9 @@
     sitl-peg replay logs/FILE.mcap [--save out.rrd]
     sitl-peg log check|summary FILE
     sitl-peg log export FILE --format csv|parquet|ulog [--out DIR_OR_FILE] [--vehicle NAME] [--topics GLOB]
-    sitl-peg bench vehicle|guidance|match|log [--json]
+    sitl-peg bench vehicle|guidance|match|log|campaign [--json]
+    sitl-peg campaign missions/campaigns/X.toml [--resume] [--dask tcp://host:8786 | --dask local[:N]] [--workers N]
+    sitl-peg campaign report DIR [DIR ...] [--out DIR]
 
 Subcommand modules are imported lazily so ``sitl-peg vehicle`` starts fast and does not pull in
 solvers or Rerun.
@@ -25,6 +27,7 @@ _SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("sitl_peg.replay.cli", "main"),
     "log": ("sitl_peg.recorder.cli", "main"),
     "bench": ("sitl_peg.bench", "main"),
+    "campaign": ("sitl_peg.campaign.cli", "main"),
 }
 
 
