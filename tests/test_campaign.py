@@ -41,7 +41,7 @@ held_back = [90]
 [[missions]]
 name = "quick"
 file = "{QUICK}"
-overrides = {{ "scoring.time_points_per_game" = 5 }}
+overrides = {{ "scoring.time_points_per_game" = 5, "limits.game_time_limit_s" = 1.5 }}
 
 [[variants]]
 name = "l0"
@@ -164,7 +164,7 @@ def test_seed_ranges_property(first: int, count: int) -> None:
 
 # ----------------------------------------------------------------------------------------------- the collector
 def test_collector_time_to_first_capture_and_closest_approach() -> None:
-    m = load_mission(QUICK).with_overrides(values={"scoring.time_points_per_game": 4})
+    m = load_mission(QUICK).with_overrides(values={"scoring.time_points_per_game": 4, "limits.game_time_limit_s": 1.2})
     ref = m.make_referee()
     sink = CampaignCollector()
     sink.on_run_started(RunStarted("quick", "", {}, 0, 1.0, "direct", "lockstep", "truth", {}, [], m.scoring, m.volume,
