@@ -52,6 +52,7 @@ from sitl_peg.link.clock import ClockFlags, Grant
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
 from sitl_peg.link.geo import DEFAULT_HOME, GeoPoint
 from sitl_peg.link.lockstep import LockstepClockEndpoint
+from sitl_peg.link.signing import load_key
 from sitl_peg.physics import QuadrotorPhysics
 
 log = logging.getLogger("sitl_peg.vehicle")
@@ -67,7 +68,40 @@ LOCKSTEP_KEEPALIVE_WALL_S = 1.0
 MAX_DRAIN_ROUNDS = 16  # a grant reads at most this many rounds of MAVLink datagrams (each round bounded per socket)
 MAX_SPEED_FACTOR = 1000.0
 MAX_INBOX = 4096  # datagrams read but not yet acted on (paced loop)
+INPUT_SHARE = 0.3  # link input (reading, parsing, acting on MAVLink) may use at most this share of wall time
+INPUT_BURST_WALL_S = 0.02
 _MOTORS_OFF = (0.0, 0.0, 0.0, 0.0)
+_LOOPBACK_PREFIXES = ("127.", "localhost", "::1")
+
+
+class InputShare:
+    """A budget of wall time for link input: ``share`` of every wall second, at most ``burst_s`` saved up. Under a
+    flood the loop stops reading input when it is spent (the kernel holds or drops the rest), so the physics, the
+    streams and the heartbeat always get the remaining time."""
+
+    def __init__(self, share: float = INPUT_SHARE, burst_s: float = INPUT_BURST_WALL_S) -> None:
+        self.share, self.burst_s = share, burst_s
+        self.tokens_s = burst_s
+        self._t = time.monotonic()
+        self.denied = 0  # polls skipped because the budget was spent
+
+    def allow(self, now: float) -> bool:
+        self.tokens_s = min(self.burst_s, self.tokens_s + (now - self._t) * self.share)
+        self._t = now
+        if self.tokens_s > 0.0:
+            return True
+        self.denied += 1
+        return False
+
+    def spend(self, seconds: float) -> None:
+        self.tokens_s -= seconds
+
+    def wait_s(self) -> float:
+        """Wall time until input may be read again (0 when it may now)."""
+        now = time.monotonic()
+        self.tokens_s = min(self.burst_s, self.tokens_s + (now - self._t) * self.share)
+        self._t = now
+        return 0.0 if self.tokens_s > 0.0 else -self.tokens_s / self.share + 1e-4
 
 
 class _Input(NamedTuple):
@@ -89,6 +123,9 @@ class VehicleConfig:
     speed_factor: float = 1.0
     home: GeoPoint = DEFAULT_HOME
     bind_host: str = "127.0.0.1"
+    partner_host: str = "127.0.0.1"  # where the API and GCS partners are (MAVSDK, the ground station)
+    learn_peer: bool = False  # API link: the first sender of a valid frame becomes the partner, once (udpout clients)
+    signing_key: bytes | None = None  # MAVLink 2 signing on the API and GCS links: unsigned input is dropped
     api_port: int | None = None  # where MAVSDK listens; default 14540 + instance
     local_port: int | None = None  # default 14580 + instance
     gcs_port: int | None = None  # default 14550; 0 disables the GCS link
@@ -110,6 +147,8 @@ class VehicleConfig:
                 raise ValueError(f"{name} must be in 0..65535, got {v}")
         if self.api_port == 0 or self.truth_port == 0 or self.lockstep_port == 0:
             raise ValueError("api_port, truth_port and lockstep_port name the peer's port and cannot be 0")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError(f"signing_key must be 32 bytes, got {len(self.signing_key)}")
         if len(self.start_ned_m) != 3 or not all(math.isfinite(v) for v in self.start_ned_m):
             raise ValueError(f"start_ned_m must be three finite numbers, got {self.start_ned_m!r}")
 
@@ -194,17 +233,19 @@ class Vehicle:
         rate_log = RateLimitedLog(logging.getLogger("sitl_peg.link"))
         i = cfg.instance
         host = cfg.bind_host
+        self.rate_log = rate_log
+        partner = cfg.partner_host
+        api_remote = None if cfg.learn_peer else (partner, 14540 + i if cfg.api_port is None else cfg.api_port)
         api = MavlinkEndpoint(
-            "api", host, 14580 + i if cfg.local_port is None else cfg.local_port,
-            ("127.0.0.1", 14540 + i if cfg.api_port is None else cfg.api_port),
-            cfg.system_id, 1, self.counters, rate_log,
+            "api", host, 14580 + i if cfg.local_port is None else cfg.local_port, api_remote,
+            cfg.system_id, 1, self.counters, rate_log, learn_peer=cfg.learn_peer, signing_key=cfg.signing_key, link_id=0,
         )  # fmt: skip
         gcs = None
         gcs_port = 14550 if cfg.gcs_port is None else cfg.gcs_port
         if gcs_port != 0:
             gcs = MavlinkEndpoint(
                 "gcs", host, 18570 + i if cfg.gcs_local_port is None else cfg.gcs_local_port,
-                ("127.0.0.1", gcs_port), cfg.system_id, 1, self.counters, rate_log,
+                (partner, gcs_port), cfg.system_id, 1, self.counters, rate_log, signing_key=cfg.signing_key, link_id=1,
             )  # fmt: skip
         truth = None
         if cfg.truth_port is not None:
@@ -235,6 +276,7 @@ class Vehicle:
             if cfg.speed_factor < 1.0:
                 self.link.wall_keepalive_s = 1.0
         self.stats = LoopStats()
+        self.input_share = InputShare()
         self._stop = False
         if profile_components:
             self.stats.components = ComponentCpu()
@@ -368,11 +410,16 @@ class Vehicle:
         return self.stats
 
     def _handle_ready(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
+        share = self.input_share
+        t0 = time.monotonic()
+        if not share.allow(t0):
+            return
         t_s = self.t_s
         for fd in ready:
             ep = eps.get(fd)
             if ep is not None:
                 self.link.handle_input(ep, t_s, wall_s)
+        share.spend(time.monotonic() - t0)
 
     def _poll_input(self, fds: list[int], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
         """Handle MAVLink input that is waiting now, without sleeping."""
@@ -451,7 +498,7 @@ class Vehicle:
             wake = min(wake, link.next_wall_due_s(), now + MAX_SLEEP_WALL_S)
             timeout = wake - mono()
             if timeout > 0.0:
-                if stamped:
+                if stamped or self.input_share.wait_s() > 0.0:
                     time.sleep(timeout)
                 else:  # no kernel arrival times: wake on input to note when it came
                     select.select(fds, [], [], timeout)
@@ -462,8 +509,9 @@ class Vehicle:
     ) -> None:
         """Read the datagrams waiting on the MAVLink sockets into ``inbox``, each stamped with the step count
         ``scheduled`` gives for its arrival (kernel time mapped to the monotonic clock; never later than now)."""
-        if len(inbox) >= MAX_INBOX:
+        if len(inbox) >= MAX_INBOX or not self.input_share.allow(now):
             return  # a flood: leave the rest to the kernel (it drops what overflows its buffer)
+        t0 = time.monotonic()
         due_now = scheduled(now)
         to_mono = now - time.time() if stamped else 0.0
         for ep in eps.values():
@@ -473,6 +521,7 @@ class Vehicle:
                     wall = min(now, arrival + to_mono)
                     due = scheduled(wall)
                 inbox.append(_Input(due, ep, data, addr, wall))
+        self.input_share.spend(time.monotonic() - t0)
 
     def _steps_with_input(self, end_steps: int, inbox: deque[_Input]) -> None:
         """Run physics up to ``end_steps``, acting on each input at the step count it is stamped with."""
@@ -488,11 +537,15 @@ class Vehicle:
 
     def _dispatch_input(self, inbox: deque[_Input], steps: int) -> None:
         """Act on the input stamped at or before ``steps`` (the sim time it acts at is the current one)."""
+        if not inbox or inbox[0].due_steps > steps:
+            return
         link = self.link
         t_s = self.t_s
+        t0 = time.monotonic()
         while inbox and inbox[0].due_steps <= steps:
             item = inbox.popleft()
             link.handle_received(item.endpoint, item.data, item.addr, t_s, item.wall_s)
+        self.input_share.spend(time.monotonic() - t0)
 
     # ----------------------------------------------------------------------------------- lockstep
     def _run_lockstep(self, max_steps: int | None) -> None:
@@ -520,7 +573,11 @@ class Vehicle:
             if not clock.granted:
                 wake = min(wake, next_hello)
             timeout = wake - now
-            ready, _, _ = select.select(all_fds, [], [], max(0.0, timeout))
+            wait_fds = all_fds
+            if self.input_share.wait_s() > 0.0:  # input budget spent (a flood): only the clock wakes the loop
+                wait_fds = [cfd]
+                timeout = min(timeout, self.input_share.wait_s())
+            ready, _, _ = select.select(wait_fds, [], [], max(0.0, timeout))
             self.stats.wakes += 1
             now = mono()
             if ready:
@@ -615,7 +672,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--home-lat", type=float, default=DEFAULT_HOME.latitude_deg, help="home latitude, degrees")
     p.add_argument("--home-lon", type=float, default=DEFAULT_HOME.longitude_deg, help="home longitude, degrees")
     p.add_argument("--home-alt", type=float, default=DEFAULT_HOME.altitude_amsl_m, help="home altitude AMSL, metres")
-    p.add_argument("--bind", default="127.0.0.1", help="address the API and GCS sockets bind to")
+    p.add_argument("--bind", default="127.0.0.1", help="address the API and GCS sockets bind to (loopback by default)")
+    p.add_argument(
+        "--partner-host", default="127.0.0.1",
+        help="host of the API and GCS partners (MAVSDK, the ground station); only they are listened to",
+    )  # fmt: skip
+    p.add_argument(
+        "--learn-peer", action="store_true",
+        help="API link: the first sender of a valid frame becomes the partner, once (for udpout:// clients that send "
+        "first); without it the partner is --partner-host:--api-port and nobody else is listened to",
+    )  # fmt: skip
+    p.add_argument(
+        "--signing-key", type=Path, metavar="FILE",
+        help="MAVLink 2 signing: sign everything sent, drop (and count) unsigned or badly signed input; FILE holds 64 "
+        "hex digits (the key) or a passphrase (its SHA-256 is the key)",
+    )  # fmt: skip
     p.add_argument("--api-port", type=int, help="UDP port MAVSDK listens on (default 14540+I)")
     p.add_argument("--local-port", type=int, help="UDP port of the API link here (default 14580+I; 0 any)")
     p.add_argument("--gcs-port", type=int, help="UDP port of the ground station (default 14550; 0 no GCS link)")
@@ -648,12 +719,16 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> VehicleConfig:
     airframe = load_airframe(Path(args.model))
     home = GeoPoint(args.home_lat, args.home_lon, args.home_alt)
+    key = load_key(args.signing_key) if args.signing_key is not None else None
     return VehicleConfig(
         airframe=airframe,
         instance=args.instance,
         speed_factor=args.speed_factor,
         home=home,
         bind_host=args.bind,
+        partner_host=args.partner_host,
+        learn_peer=args.learn_peer,
+        signing_key=key,
         api_port=args.api_port,
         local_port=args.local_port,
         gcs_port=args.gcs_port,
@@ -677,6 +752,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (AirframeError, ValueError, OSError) as exc:
         print(f"sitl-peg vehicle: {exc}", file=sys.stderr)
         return 2
+    if not cfg.bind_host.startswith(_LOOPBACK_PREFIXES):
+        print(f"sitl-peg vehicle: warning: the MAVLink links bind to {cfg.bind_host}, not loopback: other machines can "
+              f"reach them{'' if cfg.signing_key else ' (no --signing-key: anyone on the network may send to them)'}",
+              file=sys.stderr, flush=True)  # fmt: skip
     if args.max_sim_time is not None and not (math.isfinite(args.max_sim_time) and args.max_sim_time > 0):
         print(f"sitl-peg vehicle: --max-sim-time must be > 0, got {args.max_sim_time}", file=sys.stderr)
         return 2
@@ -719,6 +798,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "wakes": stats.wakes,
         "clock": "lockstep" if vehicle.clock is not None else "paced",
         "grants": stats.grants,
+        "input_polls_deferred": vehicle.input_share.denied,
+        "warning_lines": vehicle.rate_log.lines,
         **({"components_cpu_s": stats.components.as_dict()} if stats.components is not None else {}),
         "rejects": vehicle.counters.as_dict(),
     }

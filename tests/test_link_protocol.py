@@ -140,17 +140,20 @@ def test_ping_is_echoed_to_the_requester(rig: Rig) -> None:
     assert (pings[0].time_usec, pings[0].seq, pings[0].target_system, pings[0].target_component) == (987654321, 42, 245, 190)
 
 
-def test_peer_is_relearned_from_incoming_packets(rig: Rig) -> None:
-    """udpout-style clients: the vehicle answers wherever valid MAVLink comes from."""
+def test_a_foreign_sender_never_becomes_the_peer(rig: Rig) -> None:
+    """One partner per link: a HEARTBEAT from another port is counted and dropped, and the output stays with the
+    partner (PX4 SITL's fixed port), so a later udpin client still connects."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
         other.bind(("127.0.0.1", 0))
         mav = m.MAVLink(None, srcSystem=245, srcComponent=190)
         other.sendto(m.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(mav), ("127.0.0.1", rig.v.api_local_port))
         time.sleep(0.002)
-        rig.pump(0.1)
+        got = rig.pump(0.1)
         other.setblocking(False)
-        data = other.recv(65535)
-        assert data[0] == 0xFD  # MAVLink 2 frames now go to the new peer
+        with pytest.raises(BlockingIOError):
+            other.recv(65535)
+    assert rig.v.counters.foreign_sender == 1
+    assert any(x.get_type() == "LOCAL_POSITION_NED" for x in got)  # the partner still gets everything
 
 
 # ---------------------------------------------------------------------------------------- streams

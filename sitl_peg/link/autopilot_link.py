@@ -112,6 +112,8 @@ CAPABILITIES = (
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reports itself as PX4 v1.15.0 release
 
 FORCE_MAGIC = 21196
+PARAMS_PER_STEP = 8  # PARAM_REQUEST_LIST answers per physics step (2000 per sim second at 250 Hz)
+MAX_HOME_ALT_OFFSET_M = 10000.0  # DO_SET_HOME altitude within this of the boot home
 
 
 def param_to_wire(value: float, ptype: ParamType) -> float:
@@ -130,6 +132,13 @@ def param_from_wire(raw: float, ptype: ParamType) -> int | float:
 
 def _clamp_i16(v: float) -> int:
     return int(max(-32767, min(32767, round(v))))
+
+
+def _clamp_i32(v: float) -> int:
+    """An int32 field from any float (NaN -> 0): a state moved far by bad input never makes a send fail."""
+    if math.isnan(v):
+        return 0
+    return round(max(-2147483647.0, min(2147483647.0, v)))
 
 
 _Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
@@ -193,6 +202,8 @@ class AutopilotLink:
         self._pending: dict[int, list[Any]] = {}
         self._next_due_s = self._earliest_due()
         self.setpoint_observer: Callable[[Any, float], None] | None = None  # bench hook: (msg, receive wall time)
+        #: PARAM_REQUEST_LIST in progress per link: (endpoint, next index); sent a few per physics step
+        self._param_lists: dict[int, tuple[MavlinkEndpoint, int]] = {}
 
     # ----------------------------------------------------------------------------------- plumbing
     def fds(self) -> list[int]:
@@ -213,11 +224,12 @@ class AutopilotLink:
     def _queue(self, ep: MavlinkEndpoint, msg: Any) -> None:
         self._pending.setdefault(id(ep), [ep]).append(msg)
 
-    def _flush(self) -> None:
-        """One datagram per link per step carrying every frame due (MAVSDK parses multi-frame datagrams)."""
+    def _flush(self, reply: bool = False) -> None:
+        """One datagram per link per step carrying every frame due (MAVSDK parses multi-frame datagrams); split
+        where it would exceed the datagram size. ``reply``: answers to input (the endpoint's reply budget)."""
         for entry in self._pending.values():
             ep = entry[0]
-            ep.send_many(entry[1:])
+            ep.send_many(entry[1:], reply=reply)
         self._pending.clear()
 
     def _set_time(self, t_s: float, wall_s: float) -> None:
@@ -284,6 +296,7 @@ class AutopilotLink:
     def handle_datagram(self, ep: MavlinkEndpoint, data: bytes, t_s: float, wall_s: float) -> int:
         """Act on one datagram as if it had arrived on ``ep`` (the in-process entry used by fuzzing)."""
         self._set_time(t_s, wall_s)
+        ep.new_poll()
         msgs = ep.parse_datagram(data)
         self._handle_messages(ep, msgs)
         return len(msgs)
@@ -297,7 +310,7 @@ class AutopilotLink:
                 self._rate_log.warn("handler", f"{ep.name} link: error handling {msg.get_type()}: {exc!r}")
         if msgs:
             self._next_due_s = self._earliest_due()  # SET_MESSAGE_INTERVAL may have moved a stream
-        self._flush()
+        self._flush(reply=True)
 
     def _dispatch(self, ep: MavlinkEndpoint, msg: Any) -> None:
         kind = msg.get_type()
@@ -506,6 +519,9 @@ class AutopilotLink:
         if not all(math.isfinite(v) for v in p[4:7]) or not (-90 <= p[4] <= 90 and -180 <= p[5] <= 180):
             self.counters.invalid_value += 1
             return Outcome(CommandResult.DENIED, "home lat/lon/alt invalid")
+        if abs(p[6] - self.home.altitude_amsl_m) > MAX_HOME_ALT_OFFSET_M:
+            self.counters.invalid_value += 1
+            return Outcome(CommandResult.DENIED, f"home altitude {p[6]:g} m is more than {MAX_HOME_ALT_OFFSET_M:g} m from the boot home")
         c.home_position_ned_m = np.array(global_to_ned(self.home, p[4], p[5], p[6]))
         return Outcome(CommandResult.ACCEPTED)
 
@@ -520,10 +536,8 @@ class AutopilotLink:
     def _on_param(self, ep: MavlinkEndpoint, msg: Any, kind: str) -> None:
         table = self.params
         if kind == "PARAM_REQUEST_LIST":
-            for name in table.names():
-                self._queue(ep, self._param_value(name))
-                if len(self._pending[id(ep)]) > 40:  # keep datagrams well below the MTU
-                    self._flush()
+            # streamed over the next steps (PARAMS_PER_STEP each); a repeated request restarts it, never multiplies it
+            self._param_lists[id(ep)] = (ep, 0)
             return
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
         name = name.rstrip("\x00")
@@ -581,7 +595,8 @@ class AutopilotLink:
         lat, lon, alt = ned_to_global(self.home, hn, he, hd)
         return Frame(
             fp.HOME_POSITION,
-            (round(lat * 1e7), round(lon * 1e7), round(alt * 1000), hn, he, hd, _Q_IDENTITY, 0.0, 0.0, 0.0, self._t_us),
+            (_clamp_i32(lat * 1e7), _clamp_i32(lon * 1e7), _clamp_i32(alt * 1000), hn, he, hd, _Q_IDENTITY, 0.0, 0.0, 0.0,
+             self._t_us),
         )
 
     def _heartbeat(self) -> Frame:
@@ -662,7 +677,7 @@ class AutopilotLink:
             hdg = round(math.degrees(yaw_of(q)) % 360.0 * 100) % 36000
             return Frame(
                 fp.GLOBAL_POSITION_INT,
-                (self._time_boot_ms(), round(lat * 1e7), round(lon * 1e7), round(alt * 1000), round(rel * 1000),
+                (self._time_boot_ms(), _clamp_i32(lat * 1e7), _clamp_i32(lon * 1e7), _clamp_i32(alt * 1000), _clamp_i32(rel * 1000),
                  _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), hdg),
             )  # fmt: skip
         if msgid == MSG_ODOMETRY:
@@ -699,7 +714,7 @@ class AutopilotLink:
             Frame(fp.LOCAL_POSITION_NED, (self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2])),
             Frame(
                 fp.HIL_STATE_QUATERNION,
-                (usec, q, w[0], w[1], w[2], round(lat * 1e7), round(lon * 1e7), round(alt * 1000),
+                (usec, q, w[0], w[1], w[2], _clamp_i32(lat * 1e7), _clamp_i32(lon * 1e7), _clamp_i32(alt * 1000),
                  _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), speed_cm, speed_cm,
                  _clamp_i16(f_body[0] * to_mg), _clamp_i16(f_body[1] * to_mg), _clamp_i16(f_body[2] * to_mg)),
             ),
@@ -725,8 +740,21 @@ class AutopilotLink:
         if t_s + 1e-9 >= self._next_due_s:
             self._send_due(t_s, wall_s)
             self._next_due_s = self._earliest_due()
+        if self._param_lists:
+            self._send_param_lists()
         if self._pending:
             self._flush()
+
+    def _send_param_lists(self) -> None:
+        names = self.params.names()
+        for key, (ep, i) in list(self._param_lists.items()):
+            end = min(len(names), i + PARAMS_PER_STEP)
+            for name in names[i:end]:
+                self._queue(ep, self._param_value(name))
+            if end >= len(names):
+                del self._param_lists[key]
+            else:
+                self._param_lists[key] = (ep, end)
 
     def _send_due(self, t_s: float, wall_s: float) -> None:
         st = None

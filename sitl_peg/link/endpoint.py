@@ -1,5 +1,21 @@
 """One UDP MAVLink 2 endpoint of a vehicle: a non-blocking socket, a pymavlink parser with bad-input
-accounting, and peer (re-)learning so both ``udpin://`` and ``udpout://`` MAVSDK connections work.
+accounting, one partner address, optional MAVLink 2 signing and bounded work per poll.
+
+Ownership: each link has exactly one partner endpoint, PX4 SITL's fixed remote port by default (API link to
+127.0.0.1:14540+I, GCS link to 127.0.0.1:14550; overridable). Datagrams from any other address are counted in
+``foreign_sender`` and dropped unread, so no other process can steer the link's output or command the vehicle
+through it. ``learn_peer`` (for ``udpout://`` clients, which send first from a port of their own) makes the
+first sender of a valid frame the partner, once; it is never re-targeted after that.
+
+Signing (``signing_key``): every frame sent is signed (:mod:`sitl_peg.link.signing`); only correctly signed,
+fresh frames from the partner are parsed, the rest are counted (``unsigned``, ``bad_signature``) and dropped.
+
+Flood limits: a poll reads at most ``PollBudget`` datagrams, bytes and wall time from the socket (the rest
+waits in the kernel, which drops what overflows its buffer); a datagram is parsed for at most
+``MAX_FRAMES_PER_DATAGRAM`` frames and a poll for at most ``PollBudget.max_frames`` (the rest is counted in
+``flood_dropped``). Replies to requests go through a byte budget per wall second (``REPLY_BYTES_PER_S``;
+beyond it they are dropped and counted in ``replies_dropped``); every datagram sent stays under
+``MAX_DATAGRAM_BYTES``.
 
 The endpoint knows nothing about what messages mean; :mod:`sitl_peg.link.autopilot_link` does.
 """
@@ -16,11 +32,19 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl_peg.link import signing as sg
 from sitl_peg.link.fastpack import Frame
 
 log = logging.getLogger("sitl_peg.link")
 
-MAX_DATAGRAMS_PER_POLL = 256  # bounds the work one poll can do under a flood
+MAX_DATAGRAMS_PER_POLL = 64  # bounds the work one poll can do under a flood
+MAX_BYTES_PER_POLL = 16 * 1024
+MAX_FRAMES_PER_POLL = 256
+MAX_POLL_WALL_S = 0.002
+MAX_FRAMES_PER_DATAGRAM = 64  # MAVSDK sends a few frames per datagram; a datagram packed with thousands is a flood
+MAX_DATAGRAM_BYTES = 1400  # every datagram sent fits an Ethernet MTU (and never reaches the 64 kB UDP limit)
+REPLY_BYTES_PER_S = 64 * 1024  # replies to requests (acks, parameters, mission items, pings) per wall second
+REPLY_BURST_BYTES = 16 * 1024
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: kernel receive time (CLOCK_REALTIME) per datagram
 _TIMESPEC = struct.Struct("@qq")
 _ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size)
@@ -39,6 +63,11 @@ class RejectCounters:
     socket_error: int = 0
     clock_foreign: int = 0  # lockstep clock datagram from an address other than the orchestrator's
     clock_invalid: int = 0  # lockstep clock datagram that is not a well-formed GRANT (or until_us off the step grid)
+    foreign_sender: int = 0  # datagram from an address that is not the link's partner (dropped unread)
+    unsigned: int = 0  # frame without a signature on a signing link
+    bad_signature: int = 0  # frame with a wrong signature, or a replayed/stale timestamp
+    flood_dropped: int = 0  # frames beyond the per-datagram or per-poll frame budget
+    replies_dropped: int = 0  # replies beyond the reply byte budget
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: int(getattr(self, f.name)) for f in fields(self)}
@@ -48,13 +77,22 @@ class RejectCounters:
 
 
 class RateLimitedLog:
-    """Logs a warning for a key at most once per ``period_wall_s``, summarising how many were suppressed."""
+    """Logs a warning for a key at most once per ``period_wall_s``, and at most ``global_per_s`` warnings per wall
+    second over every key together (a burst of ``global_burst``); each line says how many were suppressed, so a
+    flood of different bad inputs cannot flood the log either."""
 
-    def __init__(self, logger: logging.Logger, period_wall_s: float = 2.0) -> None:
+    def __init__(self, logger: logging.Logger, period_wall_s: float = 2.0, global_per_s: float = 1.0,
+                 global_burst: float = 10.0) -> None:  # fmt: skip
         self._log = logger
         self._period = period_wall_s
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
+        self._rate = global_per_s
+        self._burst = global_burst
+        self._tokens = global_burst
+        self._tokens_t = time.monotonic()
+        self._global_suppressed = 0
+        self.lines = 0
 
     def warn(self, key: str, message: str) -> None:
         now = time.monotonic()
@@ -62,18 +100,47 @@ class RateLimitedLog:
         if last is not None and now - last < self._period:
             self._suppressed[key] = self._suppressed.get(key, 0) + 1
             return
+        self._tokens = min(self._burst, self._tokens + (now - self._tokens_t) * self._rate)
+        self._tokens_t = now
+        if self._tokens < 1.0:
+            self._global_suppressed += 1
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return
+        self._tokens -= 1.0
         extra = self._suppressed.pop(key, 0)
+        others = self._global_suppressed
+        self._global_suppressed = 0
         self._last[key] = now
         suffix = f" (+{extra} similar suppressed)" if extra else ""
+        if others:
+            suffix += f" (+{others} warnings suppressed by the global limit)"
+        self.lines += 1
         self._log.warning("%s%s", message, suffix)
 
 
-class MavlinkEndpoint:
-    """A UDP socket bound to ``bind_host:local_port`` that sends to the current peer.
+class _ByteBucket:
+    """A token bucket of bytes per wall second."""
 
-    The peer starts as ``remote`` (PX4's fixed SITL target port) and is replaced by the source address of
-    any datagram that contains at least one valid MAVLink frame, like PX4's ``mavlink -u ... -o ...``
-    with broadcast off.
+    def __init__(self, rate_bps: float, burst: float) -> None:
+        self.rate, self.burst = rate_bps, burst
+        self.tokens = burst
+        self.t = time.monotonic()
+
+    def take(self, n: int) -> bool:
+        now = time.monotonic()
+        self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
+        self.t = now
+        if self.tokens < n:
+            return False
+        self.tokens -= n
+        return True
+
+
+class MavlinkEndpoint:
+    """A UDP socket bound to ``bind_host:local_port`` that talks to one partner (see the module docstring).
+
+    ``remote`` is the partner (PX4's fixed SITL target); with ``learn_peer`` and no ``remote`` the first sender
+    of a valid frame becomes the partner, once.
     """
 
     def __init__(
@@ -86,6 +153,10 @@ class MavlinkEndpoint:
         component_id: int,
         counters: RejectCounters,
         rate_log: RateLimitedLog | None = None,
+        *,
+        learn_peer: bool = False,
+        signing_key: bytes | None = None,
+        link_id: int = 0,
     ) -> None:
         self.name = name
         self.counters = counters
@@ -102,12 +173,19 @@ class MavlinkEndpoint:
             self.sock.close()
             raise OSError(exc.errno, f"{name} link: cannot bind UDP {bind_host}:{local_port}: {exc.strerror}") from exc
         self.peer: tuple[str, int] | None = remote
+        self.learn_peer = learn_peer and remote is None
         self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
+        self.signer = sg.Signer(signing_key, link_id) if signing_key is not None else None
+        self.verifier = sg.Verifier(signing_key) if signing_key is not None else None
         self.messages_in = 0
         self.messages_out = 0
         self._rx_timestamps = False
+        self._frames_this_poll = 0
+        self._replies = _ByteBucket(REPLY_BYTES_PER_S, REPLY_BURST_BYTES)
+        #: a link impairment (fault injection) or None; see :class:`sitl_peg.link.impair.LinkImpairment`
+        self.impairment: Any = None
 
     def enable_receive_timestamps(self) -> bool:
         """Ask the kernel to stamp each datagram with its arrival time (see :meth:`read_datagrams`)."""
@@ -139,8 +217,39 @@ class MavlinkEndpoint:
         rx.expected_length = mavlink.HEADER_LEN_V1 + 2  # pymavlink's initial state
         rx.have_prefix_error = False
 
+    def _limit_frames(self, data: bytes) -> bytes:
+        """At most MAX_FRAMES_PER_DATAGRAM frames of a datagram, and no more than the poll's frame budget."""
+        allowed = min(MAX_FRAMES_PER_DATAGRAM, MAX_FRAMES_PER_POLL - self._frames_this_poll)
+        if allowed <= 0:
+            self.counters.flood_dropped += max(1, sg.count_frames(data, 1 << 16))
+            self._rate_log.warn("flood", f"{self.name} link: frame budget of this poll spent, datagram dropped")
+            return b""
+        n = sg.count_frames(data, allowed + 1)
+        if n > allowed:
+            total = sg.count_frames(data, 1 << 16)
+            self.counters.flood_dropped += total - allowed
+            self._rate_log.warn("flood", f"{self.name} link: datagram of {total} frames, only {allowed} parsed")
+            data = sg.frames_prefix(data, allowed)
+            n = allowed
+        self._frames_this_poll += n
+        return data
+
     def parse_datagram(self, data: bytes) -> list[Any]:
-        """Valid messages in one datagram; everything else is counted and dropped. Never raises."""
+        """Valid messages in one datagram (bounded, verified when signing); everything else is counted and
+        dropped. Never raises."""
+        data = self._limit_frames(data)
+        if not data:
+            return []
+        if self.verifier is not None:
+            v = self.verifier
+            unsigned, bad = v.unsigned, v.bad_signature + v.replayed
+            data, dropped = v.filter(data)
+            if dropped:
+                self.counters.unsigned += v.unsigned - unsigned
+                self.counters.bad_signature += v.bad_signature + v.replayed - bad
+                self._rate_log.warn("signing", f"{self.name} link: dropped {dropped} unsigned or badly signed frame(s)")
+            if not data:
+                return []
         good: list[Any] = []
         try:
             parsed = self._rx.parse_buffer(data) or []
@@ -166,11 +275,15 @@ class MavlinkEndpoint:
         return good
 
     def read_datagrams(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL) -> list[tuple[bytes, tuple[str, int], float | None]]:
-        """Raw datagrams waiting on the socket (bounded), oldest first, without parsing them: (data, sender,
-        kernel arrival time in CLOCK_REALTIME seconds, or None without :meth:`enable_receive_timestamps`)."""
+        """Raw datagrams waiting on the socket (bounded in count, bytes and wall time), oldest first, without
+        parsing them: (data, sender, kernel arrival time in CLOCK_REALTIME seconds, or None without
+        :meth:`enable_receive_timestamps`). Starts a new poll's frame budget."""
         out: list[tuple[bytes, tuple[str, int], float | None]] = []
         sock = self.sock
         stamped = self._rx_timestamps
+        self.new_poll()
+        nbytes = 0
+        t_end = time.monotonic() + MAX_POLL_WALL_S
         for _ in range(max_datagrams):
             try:
                 if stamped:
@@ -190,18 +303,40 @@ class MavlinkEndpoint:
                         sec, nsec = _TIMESPEC.unpack_from(payload)
                         arrival = sec + nsec * 1e-9
             out.append((data, addr, arrival))
+            nbytes += len(data)
+            if nbytes >= MAX_BYTES_PER_POLL or time.monotonic() > t_end:
+                break
         return out
 
+    def new_poll(self) -> None:
+        """Start a new poll's frame budget (reading the socket does; so does each in-process datagram)."""
+        self._frames_this_poll = 0
+
+    def owns(self, addr: tuple[str, int]) -> bool:
+        """Whether ``addr`` is this link's partner (or may become it: ``learn_peer`` before the first frame)."""
+        peer = self.peer
+        if peer is None:
+            return self.learn_peer
+        return addr[0] == peer[0] and int(addr[1]) == peer[1]
+
     def accept(self, data: bytes, addr: tuple[str, int]) -> list[Any]:
-        """The valid messages of one datagram from ``addr``; a datagram with any valid frame makes ``addr`` the peer."""
+        """The valid messages of one datagram from ``addr``; a datagram from anyone but the partner is counted
+        and dropped unread (with ``learn_peer``, the first sender of a valid frame becomes the partner)."""
+        if not self.owns(addr):
+            self.counters.foreign_sender += 1
+            partner = f"{self.peer[0]}:{self.peer[1]}" if self.peer else "not chosen yet"
+            self._rate_log.warn("foreign", f"{self.name} link: dropped a datagram from {addr[0]}:{addr[1]} (partner {partner})")
+            return []
         msgs = self.parse_datagram(data)
         if msgs:
-            self.peer = (addr[0], int(addr[1]))
+            if self.peer is None:
+                self.peer = (addr[0], int(addr[1]))
+                self.learn_peer = False
             self.messages_in += len(msgs)
         return msgs
 
     def receive(self) -> list[Any]:
-        """Drain the socket (bounded) and return the valid messages, learning the peer address."""
+        """Drain the socket (bounded) and return the valid messages from the partner."""
         out: list[Any] = []
         for data, addr, _ in self.read_datagrams():
             out.extend(self.accept(data, addr))
@@ -211,23 +346,62 @@ class MavlinkEndpoint:
         """Encode with this vehicle's sysid/compid and the running sequence number, send to the peer."""
         self.send_many([msg])
 
-    def send_many(self, msgs: list[Any]) -> None:
-        """Several frames in one datagram (one syscall); MAVLink receivers parse frame after frame. Each item is
-        a pymavlink message or a :class:`~sitl_peg.link.fastpack.Frame`."""
+    def send_many(self, msgs: list[Any], reply: bool = False) -> None:
+        """Frames in as few datagrams as fit MAX_DATAGRAM_BYTES (one syscall each); MAVLink receivers parse frame
+        after frame. Each item is a pymavlink message or a :class:`~sitl_peg.link.fastpack.Frame`. ``reply``:
+        the frames answer requests and go through the reply byte budget (dropped and counted beyond it)."""
         if self.peer is None or not msgs:
             return
         tx = self._tx
+        signer = self.signer
         parts = []
         for msg in msgs:
             if type(msg) is Frame:  # precompiled packer, same sequence counter
-                parts.append(msg.packer.frame(tx.seq, tx.srcSystem, tx.srcComponent, msg.values))
+                frame = msg.packer.frame(tx.seq, tx.srcSystem, tx.srcComponent, msg.values)
             else:
-                parts.append(msg.pack(tx))
+                frame = msg.pack(tx)
             tx.seq = (tx.seq + 1) % 256
+            if signer is not None:
+                signed = signer.sign(frame)
+                if signed is None:
+                    continue
+                frame = signed
+            parts.append(frame)
+        if reply:
+            kept = []
+            for f in parts:
+                if self._replies.take(len(f)):
+                    kept.append(f)
+                else:
+                    self.counters.replies_dropped += 1
+            if len(kept) < len(parts):
+                self._rate_log.warn("replies", f"{self.name} link: reply budget of {REPLY_BYTES_PER_S} B/s spent, replies dropped")
+            parts = kept
+        batch: list[bytes] = []
+        size = 0
+        for f in parts:
+            if batch and size + len(f) > MAX_DATAGRAM_BYTES:
+                self._send_datagram(b"".join(batch), len(batch))
+                batch, size = [], 0
+            batch.append(f)
+            size += len(f)
+        if batch:
+            self._send_datagram(b"".join(batch), len(batch))
+
+    def _send_datagram(self, data: bytes, frames: int) -> None:
+        imp = self.impairment
+        if imp is not None and not imp.outgoing(self, data):
+            return  # dropped or delayed by the fault injection (it sends a delayed datagram itself later)
+        self.send_raw(data, frames)
+
+    def send_raw(self, data: bytes, frames: int = 1) -> None:
+        peer = self.peer
+        if peer is None:
+            return
         try:
-            self.sock.sendto(b"".join(parts), self.peer)
-            self.messages_out += len(msgs)
+            self.sock.sendto(data, peer)
+            self.messages_out += frames
         except OSError as exc:
             if exc.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
                 self.counters.socket_error += 1
-                self._rate_log.warn("send", f"{self.name} link: send to {self.peer} failed: {exc}")
+                self._rate_log.warn("send", f"{self.name} link: send to {peer} failed: {exc}")
