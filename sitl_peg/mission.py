@@ -27,6 +27,9 @@ Schema (``*`` = required; the rest defaults as shown)::
                           tolerance_m = 0, rearm_margin_m = 0.1
     [[vehicles]]          name*, role* ("pursuer" | "evader"), airframe* (file name, see below)
     [vehicles.guidance]   kind*, then the guidance's own parameters (checked by the guidance factory)
+    [[faults]]            vehicle*, kind*, at_s, duration_s, then the kind's parameters (:mod:`sitl_peg.faults`)
+    [security]            signing = false (MAVLink 2 signing of every link, with a fresh key per run),
+                          signing_key_file (a key file instead: 64 hex digits or a passphrase; relative to the mission)
 
 Airframe paths are tried relative to the mission file's folder, then the repository's ``vehicle_models/``,
 then the repository root. Exactly one evader, at least one pursuer, unique names.
@@ -54,6 +57,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg import settings as S
+from sitl_peg.faults import FaultError, FaultSpec, parse_faults
 from sitl_peg.game.match import Referee
 from sitl_peg.game.scoring import ScoringRules
 from sitl_peg.game.volume import EngagementVolume
@@ -133,6 +137,19 @@ class InitialConditions(Settings):
     max_attempts: int = setting(10000, lo=1, doc="rejection-sampling attempts before the mission is refused")
 
 
+@dataclass(frozen=True)
+class Security(Settings):
+    """Link security of a run (the orchestrator's signing relay in front of MAVSDK, signing vehicles)."""
+
+    signing: bool = setting(False, doc="MAVLink 2 signing on every vehicle link (a fresh random key per run)")
+    signing_key_file: str | None = setting(None, doc="key file (64 hex digits, or a passphrase) instead of a fresh key; "
+                                           "relative to the mission file; implies signing")  # fmt: skip
+
+    @property
+    def enabled(self) -> bool:
+        return self.signing or self.signing_key_file is not None
+
+
 class FrozenParams(Mapping[str, Any]):
     """A read-only, hashable, picklable mapping (missions travel to worker processes and Dask workers).
     Nested tables are FrozenParams too and arrays are tuples."""
@@ -198,6 +215,8 @@ class Mission:
     limits: Limits
     initial_conditions: InitialConditions
     vehicles: tuple[VehicleSpec, ...]
+    faults: tuple[FaultSpec, ...] = ()
+    security: Security = field(default_factory=Security)
     source: str = field(default="<mapping>", compare=False)
     base_dir: Path = field(default=MISSIONS_DIR, compare=False)
     source_text: str | None = field(default=None, compare=False, repr=False)  # the file as read
@@ -252,7 +271,19 @@ class Mission:
                 for v in self.vehicles
             ],
         }
+        if self.faults:
+            d["faults"] = [f.to_dict() for f in self.faults]
+        if self.security.enabled:
+            d["security"] = S.write(self.security)
         return d
+
+    def signing_key_path(self) -> Path | None:
+        """The mission's signing key file, resolved against the mission's folder (None: none given)."""
+        f = self.security.signing_key_file
+        if f is None:
+            return None
+        p = Path(f)
+        return p if p.is_absolute() else self.base_dir / p
 
     def to_toml(self) -> str:
         """TOML text that loads back to an equal mission (for logs: a run is reproducible from it)."""
@@ -444,12 +475,25 @@ def parse_mission(
         raise MissionError(source, "vehicles", f"needs exactly one evader, found {len(evaders)}")
     if len(evaders) == len(vehicles):
         raise MissionError(source, "vehicles", "needs at least one pursuer, found none")
+    faults: tuple[FaultSpec, ...] = ()
+    if "faults" in data:
+        top.seen.add("faults")
+        try:
+            faults = parse_faults(data["faults"], names)
+        except FaultError as exc:
+            raise MissionError(source, exc.field, exc.reason) from None
+    security = _settings(Security, data.get("security", {}), "security", source)
+    top.seen.add("security")
     top.done()
 
     mission = Mission(
         name=name, description=description, seed=seed, home=home, volume=volume, scoring=scoring, rates=rates,
-        limits=limits, initial_conditions=ic, vehicles=vehicles, source=source, base_dir=base, source_text=source_text,
+        limits=limits, initial_conditions=ic, vehicles=vehicles, faults=faults, security=security, source=source,
+        base_dir=base, source_text=source_text,
     )
+    key_path = mission.signing_key_path()
+    if key_path is not None and not key_path.is_file():
+        raise MissionError(source, "security.signing_key_file", f"file {str(key_path)!r} not found")
     # Every set of the match must be placeable at this seed (and the first games in "per_game" mode).
     games = 1 if ic.resample == "per_set" else scoring.set_win_games * 2 - 1
     for set_index in range(scoring.sets_per_match):

@@ -44,13 +44,15 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from sitl_peg.airframe import Airframe, AirframeError, load_airframe
-from sitl_peg.autopilot.commander import BatteryModel, Commander, add_commander_params
+from sitl_peg.autopilot.commander import BatteryModel, Commander, CommandResult, Outcome, add_commander_params
 from sitl_peg.autopilot.control import ControlCascade
-from sitl_peg.autopilot.params import ParamTable
+from sitl_peg.autopilot.params import ParamSpec, ParamTable, ParamType
+from sitl_peg.faults import VEHICLE_KINDS, FaultError, FaultSpec, VehicleFaults, parse_cli_fault
 from sitl_peg.link.autopilot_link import AutopilotLink
 from sitl_peg.link.clock import ClockFlags, Grant
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
 from sitl_peg.link.geo import DEFAULT_HOME, GeoPoint
+from sitl_peg.link.impair import LinkImpairment
 from sitl_peg.link.lockstep import LockstepClockEndpoint
 from sitl_peg.link.signing import load_key
 from sitl_peg.physics import QuadrotorPhysics
@@ -72,6 +74,12 @@ INPUT_SHARE = 0.3  # link input (reading, parsing, acting on MAVLink) may use at
 INPUT_BURST_WALL_S = 0.02
 _MOTORS_OFF = (0.0, 0.0, 0.0, 0.0)
 _LOOPBACK_PREFIXES = ("127.", "localhost", "::1")
+#: PX4's switch for MAV_CMD_INJECT_FAILURE (disabled by default, as on PX4)
+SYS_FAILURE_EN = ParamSpec("SYS_FAILURE_EN", ParamType.INT32, 0, 0, 1, "Enable failure injection (MAV_CMD_INJECT_FAILURE)")
+FAILURE_UNIT_SENSOR_GPS = 4
+FAILURE_UNIT_SYSTEM_MOTOR = 101
+FAILURE_TYPE_OK, FAILURE_TYPE_OFF, FAILURE_TYPE_WRONG, FAILURE_TYPE_SLOW = 0, 1, 4, 5
+DEGRADED_MOTOR_EFFICIENCY = 0.5  # thrust share a motor keeps after INJECT_FAILURE type SLOW or WRONG
 
 
 class InputShare:
@@ -135,6 +143,8 @@ class VehicleConfig:
     start_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start_yaw_rad: float = 0.0
     params: dict[str, float] = field(default_factory=dict)
+    faults: tuple[FaultSpec, ...] = ()  # applied by the vehicle itself (sitl_peg.faults.VEHICLE_KINDS)
+    fault_seed: int = 0  # with the instance, seeds every random draw of the faults
 
     def __post_init__(self) -> None:
         if not 0 <= self.instance <= 253:
@@ -197,6 +207,8 @@ class Vehicle:
         self.dt_s = PHYSICS_STEP_US / 1e6
         self.params = ParamTable.for_airframe(af)
         add_commander_params(self.params)
+        if SYS_FAILURE_EN.name not in self.params:
+            self.params.add(SYS_FAILURE_EN)
         self.params.set("MAV_SYS_ID", cfg.system_id)
         self.params.set("SIM_SPEED_FACTOR", min(cfg.speed_factor, 100.0))
         for name, value in cfg.params.items():
@@ -265,6 +277,11 @@ class Vehicle:
             counters=self.counters,
             rate_log=rate_log,
         )
+        self.link.failure_injector = self._inject_failure
+        self.faults: VehicleFaults | None = None
+        self._faulted = False  # physics faults to apply each step
+        if cfg.faults:
+            self._fault_state()  # built now: the link and telemetry faults are wired into the link here
         self.clock: LockstepClockEndpoint | None = None
         self._rx_stamped = False
         if cfg.lockstep_port is not None:
@@ -286,6 +303,54 @@ class Vehicle:
         self._next_report_wall_s = 0.0
         self._reported_total = 0
 
+    # ----------------------------------------------------------------------------------- faults
+    def _fault_state(self) -> VehicleFaults:
+        """The vehicle's fault state (built on first use), wired into the physics step, the link and telemetry."""
+        if self.faults is None:
+            self.faults = f = VehicleFaults(self.cfg.faults, [self.cfg.fault_seed, self.cfg.instance])
+            if f.has_link:
+                imp = LinkImpairment(f, lambda: self.t_s)
+                self.link.impairment = imp
+                for lk in self.link.links:
+                    lk.endpoint.impairment = imp
+            if f.has_gnss:
+                self.link.gnss_filter = f.gnss
+            self._faulted = f.has_physics
+        return self.faults
+
+    def _apply_faults(self) -> None:
+        assert self.faults is not None
+        wind, eff = self.faults.physics_step(self.steps * self.dt_s, self.dt_s)
+        self.physics.wind_ned_mps = wind
+        self.physics.motor_efficiency = eff
+
+    def _inject_failure(self, unit: int, failure_type: int, instance: int) -> Outcome:
+        """MAV_CMD_INJECT_FAILURE, as PX4 takes it: only with SYS_FAILURE_EN = 1; motors (instance 1..4, 0 = all:
+        OFF stops it, SLOW/WRONG leave DEGRADED_MOTOR_EFFICIENCY of its thrust, OK restores it) and GPS (OFF: no
+        position fix in the telemetry, OK restores it)."""
+        if int(self.params.get("SYS_FAILURE_EN")) != 1:
+            return Outcome(CommandResult.DENIED, "failure injection disabled (SYS_FAILURE_EN = 0)")
+        f = self._fault_state()
+        if unit == FAILURE_UNIT_SYSTEM_MOTOR:
+            if not 0 <= instance <= 4:
+                return Outcome(CommandResult.DENIED, f"motor instance {instance} is not 0..4")
+            levels = {FAILURE_TYPE_OK: 1.0, FAILURE_TYPE_OFF: 0.0, FAILURE_TYPE_SLOW: DEGRADED_MOTOR_EFFICIENCY,
+                      FAILURE_TYPE_WRONG: DEGRADED_MOTOR_EFFICIENCY}  # fmt: skip
+            if failure_type not in levels:
+                return Outcome(CommandResult.UNSUPPORTED, f"motor failure type {failure_type} not simulated")
+            for i in range(4):
+                if instance in (0, i + 1):
+                    f.injected_efficiency[i] = levels[failure_type]
+            self._faulted = True
+            log.warning("failure injected: motor %s type %d at %.3f s", instance or "all", failure_type, self.t_s)
+            return Outcome(CommandResult.ACCEPTED)
+        if unit == FAILURE_UNIT_SENSOR_GPS and failure_type in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
+            f.injected_gnss_off = failure_type == FAILURE_TYPE_OFF
+            self.link.gnss_filter = f.gnss
+            log.warning("failure injected: GPS type %d at %.3f s", failure_type, self.t_s)
+            return Outcome(CommandResult.ACCEPTED)
+        return Outcome(CommandResult.UNSUPPORTED, f"failure unit {unit} type {failure_type} not simulated")
+
     @property
     def api_local_port(self) -> int:
         return self.link.links[0].endpoint.local_port
@@ -306,6 +371,8 @@ class Vehicle:
         dt = self.dt_s
         phys = self.physics
         c = self.commander
+        if self._faulted:
+            self._apply_faults()
         p, v, q, w = phys.kinematics()
         sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
         if sp is None:
@@ -345,6 +412,8 @@ class Vehicle:
         phys, c, link = self.physics, self.commander, self.link
         for _ in range(n):
             t0 = clock()
+            if self._faulted:
+                self._apply_faults()
             p, v, q, w = phys.kinematics()
             sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
             t1 = clock()
@@ -702,6 +771,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", type=_parse_param, action="append", default=[], metavar="NAME=VALUE", help="set a parameter at boot")
     p.add_argument("--max-sim-time", type=float, help="exit after this many simulated seconds")
     p.add_argument(
+        "--fault", action="append", default=[], metavar="KIND:KEY=VALUE,...",
+        help="inject a fault (repeatable), as a mission's [[faults]] entry: e.g. link_loss:loss=0.2,direction=both, "
+        "link_latency:latency_s=0.1,jitter_s=0.05,at_s=10, link_outage:at_s=5,duration_s=2, wind:wind_ned_mps=3/0/0,"
+        "gust_mps=1, motor_degradation:motor=1,efficiency=0.6, gnss_noise:sigma_m=0.5, gnss_dropout:at_s=8,duration_s=3 "
+        "(times in sim seconds since boot; vectors a/b/c)",
+    )  # fmt: skip
+    p.add_argument("--fault-seed", type=int, default=0, help="seed of every random draw of --fault (with the instance)")
+    p.add_argument(
         "--setpoint-log", type=Path,
         help="on exit, write one JSON line per accepted SET_POSITION_TARGET_LOCAL_NED: CLOCK_MONOTONIC arrival time "
         "(kernel receive time when paced), the time the loop acted on it, and yaw (the latency benchmark encodes a "
@@ -720,7 +797,15 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
     airframe = load_airframe(Path(args.model))
     home = GeoPoint(args.home_lat, args.home_lon, args.home_alt)
     key = load_key(args.signing_key) if args.signing_key is not None else None
+    faults = []
+    for text in args.fault:
+        spec = parse_cli_fault(text)
+        if spec.kind not in VEHICLE_KINDS:
+            raise FaultError(f"--fault {text}", f"{spec.kind.value} is not applied by the vehicle (it is the orchestrator's)")
+        faults.append(spec)
     return VehicleConfig(
+        faults=tuple(faults),
+        fault_seed=args.fault_seed,
         airframe=airframe,
         instance=args.instance,
         speed_factor=args.speed_factor,
@@ -801,6 +886,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "input_polls_deferred": vehicle.input_share.denied,
         "warning_lines": vehicle.rate_log.lines,
         **({"components_cpu_s": stats.components.as_dict()} if stats.components is not None else {}),
+        **({"faults": vehicle.faults.stats()} if vehicle.faults is not None else {}),
         "rejects": vehicle.counters.as_dict(),
     }
     print(json.dumps(summary), file=sys.stderr, flush=True)

@@ -141,6 +141,7 @@ def _clamp_i32(v: float) -> int:
     return round(max(-2147483647.0, min(2147483647.0, v)))
 
 
+_POSITION_MSGS = frozenset({MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT, MSG_ODOMETRY})
 _Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
 _ZEROS4 = (0, 0, 0, 0)
 _ZEROS28 = (0.0,) * 28
@@ -204,6 +205,12 @@ class AutopilotLink:
         self.setpoint_observer: Callable[[Any, float], None] | None = None  # bench hook: (msg, receive wall time)
         #: PARAM_REQUEST_LIST in progress per link: (endpoint, next index); sent a few per physics step
         self._param_lists: dict[int, tuple[MavlinkEndpoint, int]] = {}
+        #: fault injection: link impairment of the API/GCS links (sitl_peg.link.impair), the telemetry's position
+        #: filter (t_s, p, v) -> (p, v) or None (no fix), and MAV_CMD_INJECT_FAILURE (unit, type, instance) -> Outcome
+        self.impairment: Any = None
+        self.gnss_filter: Callable[[float, Vec3, Vec3], tuple[Any, Any] | None] | None = None
+        self.failure_injector: Callable[[int, int, int], Outcome] | None = None
+        self._gnss_cache: tuple[float, Any] = (-1.0, None)
 
     # ----------------------------------------------------------------------------------- plumbing
     def fds(self) -> list[int]:
@@ -280,18 +287,34 @@ class AutopilotLink:
 
     # --------------------------------------------------------------------------------------- input
     def handle_input(self, ep: MavlinkEndpoint, t_s: float, wall_s: float) -> int:
-        """Receive everything pending on ``ep`` and act on it; returns the number of valid messages."""
+        """Receive everything pending on ``ep`` (bounded) and act on it; returns the number of valid messages."""
         self._set_time(t_s, wall_s)
-        msgs = ep.receive()
-        self._handle_messages(ep, msgs)
-        return len(msgs)
+        if self.impairment is None:
+            msgs = ep.receive()
+            self._handle_messages(ep, msgs)
+            return len(msgs)
+        n = 0
+        for data, addr, _ in ep.read_datagrams():
+            n += self._receive(ep, data, addr)
+        return n
 
     def handle_received(self, ep: MavlinkEndpoint, data: bytes, addr: tuple[str, int], t_s: float, wall_s: float) -> int:
         """Act on one datagram read earlier from ``ep``'s socket (sent by ``addr``); returns the valid messages."""
         self._set_time(t_s, wall_s)
+        return self._receive(ep, data, addr)
+
+    def _receive(self, ep: MavlinkEndpoint, data: bytes, addr: tuple[str, int]) -> int:
+        imp = self.impairment
+        if imp is not None and ep.impairment is not None and ep.owns(addr) and not imp.incoming(ep, data, addr):
+            return 0  # lost or delayed by an injected link fault
         msgs = ep.accept(data, addr)
         self._handle_messages(ep, msgs)
         return len(msgs)
+
+    def _release_impaired(self, t_s: float) -> None:
+        for ep, data, addr in self.impairment.release(t_s):
+            ep.new_poll()
+            self._handle_messages(ep, ep.accept(data, addr))
 
     def handle_datagram(self, ep: MavlinkEndpoint, data: bytes, t_s: float, wall_s: float) -> int:
         """Act on one datagram as if it had arrived on ``ep`` (the in-process entry used by fuzzing)."""
@@ -486,6 +509,14 @@ class AutopilotLink:
             return
         elif cmd == M.MAV_CMD_DO_SET_HOME:
             out = self._set_home(p)
+        elif cmd == M.MAV_CMD_INJECT_FAILURE:
+            if not need_finite(0, 1, 2):
+                return
+            if self.failure_injector is None:
+                self.counters.unsupported += 1
+                out = Outcome(CommandResult.UNSUPPORTED, "failure injection not available")
+            else:
+                out = self.failure_injector(int(p[0]), int(p[1]), int(p[2]))
         else:
             self.counters.unsupported += 1
             out = Outcome(CommandResult.UNSUPPORTED, "unknown command")
@@ -648,8 +679,25 @@ class AutopilotLink:
              int(bat.consumed_mah), -1, round(rem * 100), 0, charge, _ZEROS4, 0, 0),
         )  # fmt: skip
 
+    def _gnss(self, kin: tuple[Vec3, Vec3, Quat, Vec3]) -> tuple[Vec3, Vec3, Quat, Vec3] | None:
+        """The state as the position telemetry reports it (a GNSS fault may add noise or take the fix away); one
+        draw per sim time, shared by every position message of that instant."""
+        assert self.gnss_filter is not None
+        t, cached = self._gnss_cache
+        if t != self._t_s:
+            cached = self.gnss_filter(self._t_s, kin[0], kin[1])
+            self._gnss_cache = (self._t_s, cached)
+        if cached is None:
+            return None
+        return (cached[0], cached[1], kin[2], kin[3])
+
     def _build(self, msgid: int, kin: tuple[Vec3, Vec3, Quat, Vec3]) -> Frame | None:
         """One telemetry message from the current state (None if this vehicle cannot produce it)."""
+        if self.gnss_filter is not None and msgid in _POSITION_MSGS:
+            filtered = self._gnss(kin)
+            if filtered is None:
+                return None
+            kin = filtered
         if msgid == MSG_LOCAL_POSITION_NED:
             p, v = kin[0], kin[1]
             return Frame(fp.LOCAL_POSITION_NED, (self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2]))
@@ -726,6 +774,8 @@ class AutopilotLink:
         """Once per physics step: status texts, state-change heartbeats, the streams due per link, the truth
         stream. Costs a few comparisons on the steps where nothing is due."""
         self._set_time(t_s, wall_s)
+        if self.impairment is not None and self.impairment.pending():
+            self._release_impaired(t_s)
         c = self.commander
         if c.has_events():
             for severity, text in c.drain_events():

@@ -390,7 +390,7 @@ class MavlinkEndpoint:
 
     def _send_datagram(self, data: bytes, frames: int) -> None:
         imp = self.impairment
-        if imp is not None and not imp.outgoing(self, data):
+        if imp is not None and not imp.outgoing(self, data, frames):
             return  # dropped or delayed by the fault injection (it sends a delayed datagram itself later)
         self.send_raw(data, frames)
 

@@ -3,11 +3,16 @@
 Equations (NED inertial, FRD body, q rotates body -> NED):
 
     p' = v
-    v' = g e3 + R(q) (f_rotors + f_drag) / m + f_ext / m,   f_rotors = (0, 0, -sum k w_i^2),
-                                                           f_drag = -diag(d_u, d_v, d_w) R(q)^T v
+    v' = g e3 + R(q) (f_rotors + f_drag) / m + f_ext / m,   f_rotors = (0, 0, -sum e_i k w_i^2),
+                                                           f_drag = -diag(d_u, d_v, d_w) R(q)^T (v - v_wind)
     q' = q ⊗ (0, omega) / 2
     omega' = I^-1 (tau_rotors - omega x I omega - diag(d_p, d_q, d_r) omega + tau_ext)
     w_i' = (u_i w_max - w_i) / tau_motor,  u_i in [0, 1]
+
+``v_wind`` (:attr:`QuadrotorPhysics.wind_ned_mps`, NED m/s) is the air's velocity: drag acts on the airspeed.
+``e_i`` (:attr:`QuadrotorPhysics.motor_efficiency`) is the share of rotor i's thrust and torque that is left
+(1 healthy, 0 failed): fault injection. With no wind and healthy motors the trajectory is bit-identical to the
+model without them.
 
 Rotor torques follow PX4's quad X (see :mod:`sitl_peg.airframe`): a rotor at body (x, y) pushing up with
 thrust T gives roll torque -y T and pitch torque +x T; spin s = +1 (CCW) gives yaw torque +c w^2.
@@ -84,6 +89,10 @@ class QuadrotorPhysics:
         """Extra force in NED (wind, tether, fault injection); applied every step until changed."""
         self.external_torque_body_nm: FloatArray = np.zeros(3)
         """Extra body torque in FRD (fault injection); applied every step until changed."""
+        self.wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        """Velocity of the air (NED m/s): drag acts on the airspeed; applied every step until changed."""
+        self.motor_efficiency: list[float] = [1.0, 1.0, 1.0, 1.0]
+        """Share of each rotor's thrust and torque left (PX4 motor order; 1 healthy, 0 failed)."""
 
         af = airframe
         self._m = af.mass_kg
@@ -225,10 +234,11 @@ class QuadrotorPhysics:
         thrust_w2 = 0.0
         tx = ty = tz = 0.0
         rc, pc, yc = self._roll_coef, self._pitch_coef, self._yaw_coef
+        eff = self.motor_efficiency
         for i in range(4):
             c = u[i] * wmax
             d = rotor[i] - c
-            w2 = c * c + 2.0 * c * d * a1 + d * d * a2
+            w2 = (c * c + 2.0 * c * d * a1 + d * d * a2) * eff[i]
             rotor[i] = c + d * e
             thrust_w2 += w2
             tx += rc[i] * w2
@@ -248,14 +258,15 @@ class QuadrotorPhysics:
         f = self._derivative
         px, py, pz = self._p
         s0 = (*self._v, *self._q, *self._w)
-        k1 = f(s0, thrust, tx, ty, tz, fex, fey, fez)
+        wind = self.wind_ned_mps
+        k1 = f(s0, thrust, tx, ty, tz, fex, fey, fez, wind)
         h2 = 0.5 * dt_s
         s1 = [a + h2 * b for a, b in zip(s0, k1)]
-        k2 = f(s1, thrust, tx, ty, tz, fex, fey, fez)
+        k2 = f(s1, thrust, tx, ty, tz, fex, fey, fez, wind)
         s2 = [a + h2 * b for a, b in zip(s0, k2)]
-        k3 = f(s2, thrust, tx, ty, tz, fex, fey, fez)
+        k3 = f(s2, thrust, tx, ty, tz, fex, fey, fez, wind)
         s3 = [a + dt_s * b for a, b in zip(s0, k3)]
-        k4 = f(s3, thrust, tx, ty, tz, fex, fey, fez)
+        k4 = f(s3, thrust, tx, ty, tz, fex, fey, fez, wind)
         h6 = dt_s / 6.0
         s = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)]
         # p' = v at each stage: p += dt/6 (v0 + 2 v1 + 2 v2 + v3)
@@ -311,8 +322,10 @@ class QuadrotorPhysics:
         gx: float,
         gy: float,
         gz: float,
+        wind: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> tuple[float, ...]:
-        """d/dt of (v, q, omega) with constant rotor thrust/torques; (gx, gy, gz) = g e3 + f_ext/m."""
+        """d/dt of (v, q, omega) with constant rotor thrust/torques; (gx, gy, gz) = g e3 + f_ext/m; drag on the
+        airspeed v - wind."""
         vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = s
         du, dv, dw, im, ixx, iyy, izz, dp, dq, dr = self._body_consts
         # rotation matrix entries (q may be slightly non-unit inside RK stages; fine to first order)
@@ -322,10 +335,11 @@ class QuadrotorPhysics:
         r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz_), 2.0 * (xz + wy_)
         r10, r11, r12 = 2.0 * (xy + wz_), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx_)
         r20, r21, r22 = 2.0 * (xz - wy_), 2.0 * (yz + wx_), 1.0 - 2.0 * (xx + yy)
-        # body velocity and body force (thrust along -z, linear drag)
-        ub = r00 * vx + r10 * vy + r20 * vz
-        vb = r01 * vx + r11 * vy + r21 * vz
-        wb = r02 * vx + r12 * vy + r22 * vz
+        # body airspeed and body force (thrust along -z, linear drag)
+        ax_, ay_, az_ = vx - wind[0], vy - wind[1], vz - wind[2]
+        ub = r00 * ax_ + r10 * ay_ + r20 * az_
+        vb = r01 * ax_ + r11 * ay_ + r21 * az_
+        wb = r02 * ax_ + r12 * ay_ + r22 * az_
         fbx = -du * ub
         fby = -dv * vb
         fbz = -thrust - dw * wb
