@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,6 +74,8 @@ class SimVehicle:
         self.motors = np.zeros(4)
         self._cascade_active = False
         self.steps = 0
+        #: fault injection (sitl_peg.faults.VehicleFaults): wind and motor efficiency applied every step when set
+        self.faults: Any = None
 
     @property
     def t_s(self) -> float:
@@ -89,6 +92,8 @@ class SimVehicle:
         st = phys.state
         c = self.commander
         t = self.t_s
+        if self.faults is not None:
+            phys.wind_ned_mps, phys.motor_efficiency = self.faults.physics_step(t, dt)
         sp = c.update(t, st.position_ned_m, st.velocity_ned_mps, st.attitude_q_wxyz, phys.landed, dt)
         if sp is None:
             self.motors = np.zeros(4)

@@ -130,6 +130,8 @@ class FenceMissionServer:
         self._upload: _Upload | None = None
         self._upload_send: Send = lambda _msg: None  # replies of the upload in progress go back on its link
         self.uploads_completed = 0
+        #: the last finished upload: (peer, item count, ack result), to answer a re-sent last item whose ACK was lost
+        self._finished: tuple[tuple[int, int], int, int] | None = None
 
     # ------------------------------------------------------------------------------------ helpers
     @staticmethod
@@ -185,6 +187,7 @@ class FenceMissionServer:
             self._on_fence(Geofence())
             send(self._ack(peer, ACK_ACCEPTED, mt))
             return
+        self._finished = None
         self._upload = _Upload(peer=peer, count=count, items=[], use_int=True, last_request_s=now_s)
         self._upload_send = send
         send(self._request(self._upload, 0))
@@ -192,6 +195,11 @@ class FenceMissionServer:
     def _on_item(self, msg: Any, now_s: float, send: Send, is_int: bool) -> None:
         mt = int(msg.mission_type)
         up = self._upload
+        if up is None and mt == MISSION_TYPE_FENCE and self._finished is not None:
+            peer, count, result = self._finished
+            if self._peer(msg) == peer and int(msg.seq) == count - 1:
+                send(self._ack(peer, result, mt))  # the client re-sent the last item: its ACK was lost, say it again
+                return
         if mt != MISSION_TYPE_FENCE or up is None or self._peer(msg) != up.peer:
             return  # stray or foreign item: no transfer in progress with this peer
         seq = int(msg.seq)
@@ -227,12 +235,14 @@ class FenceMissionServer:
         try:
             fence = fence_from_items(up.items, self.home)
         except FenceItemError as exc:
+            self._finished = (up.peer, up.count, exc.ack)
             send(self._ack(up.peer, exc.ack, mt))
             self._log(f"geofence upload rejected: {exc}")
             return
         self.items = up.items
         self._on_fence(fence)
         self.uploads_completed += 1
+        self._finished = (up.peer, up.count, ACK_ACCEPTED)
         send(self._ack(up.peer, ACK_ACCEPTED, mt))
         self._log(f"geofence accepted: {len(fence.polygons)} polygon(s), {len(fence.circles)} circle(s)")
 

@@ -166,6 +166,7 @@ class AgentStats:
     fallbacks: int = 0
     late_plans: int = 0  # came into effect more than one control period after their observation
     skipped: int = 0  # control ticks with no new decision because the previous one was still being computed
+    stalled: int = 0  # control periods without a decision because of an injected guidance stall
     over_budget: int = 0  # measured solve time above the fixed compute latency the run assumed
     solve_s_total: float = 0.0  # wall seconds of every decision's computation
     solve_times_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
@@ -211,6 +212,7 @@ class Agent:
         self.hold_position_ned_m: tuple[float, float, float] | None = None
         self.guidance_enabled = False
         self.last_period = -1  # control period index of the newest decision started
+        self.stalled_until_s = -math.inf  # fault injection: no decisions before this sim time
         self.stats = AgentStats()
 
     # -- modes ------------------------------------------------------------

@@ -50,6 +50,12 @@ def _parser() -> argparse.ArgumentParser:
         help="override the mission's [rates] setpoint_mode (offboard setpoint type)",
     )  # fmt: skip
     p.add_argument("--worker", default="process", choices=("process", "thread", "inline"), help="where guidance solves run")
+    p.add_argument(
+        "--signing-key", type=Path, metavar="FILE", default=None,
+        help="MAVLink 2 signing on every vehicle link with this key (64 hex digits, or a passphrase whose SHA-256 is "
+        "the key): the vehicles drop unsigned input, a relay per vehicle signs for MAVSDK (overrides the mission's "
+        "[security]; with --connect the autopilots need the same key)",
+    )  # fmt: skip
     return p
 
 
@@ -69,6 +75,10 @@ def check_options(args: argparse.Namespace, speed_factor: float) -> None:
         if m is None or (m.group(2) is not None and not 0 < int(m.group(2)) < 65536):
             raise ValueError(f"--connect: {url!r} is not a MAVSDK connection URL (e.g. udpin://0.0.0.0:14540, "
                              "tcpout://host:5760, serial:///dev/ttyACM0:57600)")  # fmt: skip
+    if args.signing_key is not None:
+        from sitl_peg.link.signing import load_key
+
+        load_key(args.signing_key)  # SigningKeyError (a ValueError) names the file and the reason
     log_dir = Path(args.log_dir).absolute()
     existing = next(p for p in (log_dir, *log_dir.parents) if p.exists())
     if not existing.is_dir():
@@ -103,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             quiet=args.quiet,
             setpoint_mode=args.setpoint_mode,
             worker_mode=args.worker,
+            signing_key_file=args.signing_key,
             command_line=["sitl-peg", "run", *(argv if argv is not None else sys.argv[1:])],
         )
     except MissionLoadError as exc:

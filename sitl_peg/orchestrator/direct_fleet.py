@@ -74,6 +74,20 @@ def _sample(vehicle: SimVehicle) -> ObservedState:
     )
 
 
+def _faulty_sample(vehicle: SimVehicle) -> ObservedState | None:
+    """:func:`_sample` through the vehicle's GNSS faults (None: no fix)."""
+    st = vehicle.physics.state
+    got = vehicle.faults.gnss(vehicle.t_s, st.position_ned_m.tolist(), st.velocity_ned_mps.tolist())
+    if got is None:
+        return None
+    return ObservedState(
+        vehicle.t_s,
+        np.array(got[0]).astype(_F32).astype(np.float64),
+        np.array(got[1]).astype(_F32).astype(np.float64),
+        st.attitude_q_wxyz.astype(_F32).astype(np.float64),
+    )
+
+
 def _truth(vehicle: SimVehicle) -> TruthState:
     st = vehicle.physics.state
     return TruthState(
@@ -169,6 +183,33 @@ class DirectFleet:
         self.sink: RunSink = sink if sink is not None else NullSink()
         self.physics_cpu_s = 0.0  # CPU time spent stepping physics + autopilot (and sampling telemetry)
         self._last_status: dict[str, tuple[str, bool, bool]] = {}
+        self.killed: set[str] = set()  # fault injection: vehicles whose "process" was killed (no longer stepped)
+
+    # ------------------------------------------------------------------ fault injection
+    def set_faults(self, name: str, specs: Sequence[Any], entropy: Sequence[int]) -> None:
+        """The faults ``name`` applies itself (wind, motor degradation, GNSS), seeded as the vehicle process is."""
+        from sitl_peg.faults import LINK_KINDS, VehicleFaults
+
+        own = [f for f in specs if f.kind not in LINK_KINDS]
+        self.vehicles[name].faults = VehicleFaults(own, entropy)
+
+    def kill(self, name: str) -> bool:
+        """The vehicle stops (no more steps, no telemetry) and is reported dead, as a killed process would be."""
+        self.killed.add(name)
+        return True
+
+    async def inject_failure(self, name: str, unit: str, failure_type: str, instance: int) -> None:
+        """MAV_CMD_INJECT_FAILURE's effect in process: a motor OFF (0 thrust), SLOW/WRONG (half) or OK again."""
+        from sitl_peg.faults import VehicleFaults
+
+        v = self.vehicles[name]
+        if v.faults is None:
+            v.faults = VehicleFaults((), [0])
+        level = {"OK": 1.0, "OFF": 0.0, "SLOW": 0.5, "WRONG": 0.5}[failure_type]
+        if unit == "SYSTEM_MOTOR":
+            for i in range(4):
+                if instance in (0, i + 1):
+                    v.faults.injected_efficiency[i] = level
 
     # ------------------------------------------------------------------ Fleet
     def now_s(self) -> float:
@@ -183,6 +224,8 @@ class DirectFleet:
     def health(self, name: str) -> VehicleHealth:
         c = self.vehicles[name].commander
         age = self.now_s() - self._observed[name].t_s
+        if name in self.killed:
+            return VehicleHealth(False, False, c.mode.name, c.armed, c.in_air, age, "process killed")
         return VehicleHealth(True, True, c.mode.name, c.armed, c.in_air, age)
 
     def send(self, name: str, command: OffboardCommand) -> None:
@@ -244,14 +287,17 @@ class DirectFleet:
 
     def _steps_until(self, target_steps: int) -> None:
         every = self._telemetry_steps
-        vehicles = list(self.vehicles.items())
+        vehicles = [(n, v) for n, v in self.vehicles.items() if n not in self.killed]
         while self._steps < target_steps:
             for _, v in vehicles:
                 v.step()
             self._steps += 1
             if self._steps % every == 0:
                 for name, v in vehicles:
-                    obs = self._observed[name] = _sample(v)
+                    obs = _sample(v) if v.faults is None or (not v.faults.has_gnss and not v.faults.injected_gnss_off) else _faulty_sample(v)
+                    if obs is None:
+                        continue  # no fix: the telemetry keeps its last sample and ages
+                    self._observed[name] = obs
                     self.sink.on_telemetry(TelemetrySampled(name, obs))
 
     # ------------------------------------------------------------------ set-up / teardown support
@@ -291,17 +337,22 @@ class DirectFleet:
         land_timeout_s: float,
         log: Any,
         sink: RunSink | None = None,
+        vehicle_faults: Mapping[str, tuple[Sequence[Any], Sequence[int]]] | None = None,
     ) -> AsyncIterator[DirectFleet]:
-        """The fleet brought up (airborne, in OFFBOARD holding each vehicle's position) for the block, then landed."""
+        """The fleet brought up (airborne, in OFFBOARD holding each vehicle's position) for the block, then landed.
+        ``vehicle_faults``: per vehicle, the faults it applies itself and their seed entropy."""
         from sitl_peg.orchestrator.session import bring_down, bring_up
 
         fleet = cls(specs, telemetry_hz=telemetry_hz, setpoint_hz=setpoint_hz, speed_factor=speed_factor, sink=sink)
+        for name, (faults, entropy) in (vehicle_faults or {}).items():
+            if faults:
+                fleet.set_faults(name, faults, entropy)
         await bring_up(fleet, volume, home, starts_ned_m, takeoff_timeout_s, log)
         fleet.pacer.start(fleet.now_s())
         try:
             yield fleet
         finally:
-            await bring_down(fleet, land_timeout_s, set(), log)
+            await bring_down(fleet, land_timeout_s, set(fleet.killed), log)
 
 
 def _tick_s(setpoint_hz: float) -> float:

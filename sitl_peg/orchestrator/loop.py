@@ -29,7 +29,7 @@ from __future__ import annotations
 import asyncio
 import enum
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -211,6 +211,9 @@ class MatchLoop:
         self.lockstep = fleet.clock_mode is ClockMode.LOCKSTEP
         #: called on every control tick with the loop and the sim time (fault rehearsals, tests)
         self.tick_hook: Callable[[MatchLoop, float], None] | None = None
+        #: called on every control tick, in games and while repositioning, before the fault rules (a fault schedule);
+        #: an awaitable it returns is awaited before the tick goes on
+        self.fault_hook: Callable[[MatchLoop, float], Awaitable[None] | None] | None = None
 
     # ------------------------------------------------------------------ the match
     async def run(self) -> None:
@@ -243,6 +246,8 @@ class MatchLoop:
                 if exit_ is not None:
                     return exit_
             if self._k % self.ticks_per_control == 0:
+                if self.fault_hook is not None and (w := self.fault_hook(self, t)) is not None:
+                    await w
                 if self.tick_hook is not None:
                     self.tick_hook(self, t)
                 fault = self._check(t)
@@ -262,6 +267,8 @@ class MatchLoop:
         while True:
             t = self._t()
             if self._k % self.ticks_per_control == 0:
+                if self.fault_hook is not None and (w := self.fault_hook(self, t)) is not None:
+                    await w
                 fault = self._check(t)
                 if fault is not None:
                     self._record_fault(fault)
@@ -323,11 +330,16 @@ class MatchLoop:
     # ------------------------------------------------------------------ decisions
     def _due(self) -> list[Agent]:
         due = []
+        t = self._t()
         for a in self.agents.values():
             if not a.guidance_enabled:
                 continue
             period = (self._k - a.phase_ticks) // self.ticks_per_control
             if period > a.last_period and (self._k - a.phase_ticks) >= 0:
+                if t < a.stalled_until_s:  # an injected guidance stall: no new decision, the last plan flies on
+                    a.stats.stalled += 1
+                    a.last_period = period
+                    continue
                 due.append(a)
         return due
 

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, System
 from mavsdk.plugins.action import Action
+from mavsdk.plugins.failure import Failure, FailureType, FailureUnit
 from mavsdk.plugins.geofence import FenceType, Geofence, GeofenceData, Point, Polygon
 from mavsdk.plugins.offboard import (
     AccelerationNed,
@@ -143,6 +144,7 @@ class MavsdkVehicle:
         self._offboard: Offboard | None = None
         self._param: Param | None = None
         self._geofence: Geofence | None = None
+        self._failure: Failure | None = None
         self._subs: list[tuple[Any, str, Any]] = []
         # latest-value holders (written on MAVSDK's callback thread as tuples; arrays made on read)
         self._pv: PositionVelocitySample = _NO_POSITION
@@ -163,6 +165,7 @@ class MavsdkVehicle:
         self.armable = False
         self.status_texts: list[str] = []
         self.setpoints_sent = 0
+        self.retries = 0  # blocking commands re-sent after a retryable failure (TIMEOUT under loss, ...)
         #: why the vehicle cannot answer any more ("" while it can); the fleet sets it (e.g. its process exited)
         self.gone: Callable[[], str] = lambda: ""
 
@@ -183,6 +186,7 @@ class MavsdkVehicle:
         self._offboard = Offboard(raw)
         self._param = Param(raw)
         self._geofence = Geofence(raw)
+        self._failure = Failure(raw)
         self.connected = True
         self._subscribe()
 
@@ -346,14 +350,20 @@ class MavsdkVehicle:
         return time.monotonic() - self._pos_wall_s
 
     # ------------------------------------------------------------------ blocking commands
-    async def _run(self, what: str, fn: Callable[[], Any], policy: CommandPolicy | None = None) -> Any:
-        """Run a blocking MAVSDK call in the pool with retries; VehicleError names vehicle and command."""
+    async def _run(self, what: str, fn: Callable[[], Any], policy: CommandPolicy | None = None,
+                   done: Callable[[], bool] | None = None) -> Any:  # fmt: skip
+        """Run a blocking MAVSDK call in the pool with retries; VehicleError names vehicle and command. ``done``
+        (telemetry) says the command took effect although its answer was lost (a TIMEOUT does not mean "not
+        executed"): then no retry is sent and the call counts as done. Gives up at once when :attr:`gone`."""
         pol = policy or self.policy
         loop = asyncio.get_running_loop()
         deadline = time.monotonic() + pol.timeout_s
         last: BaseException | None = None
         for attempt in range(1, pol.attempts + 1):
             remaining = deadline - time.monotonic()
+            gone = self.gone()
+            if gone:
+                raise VehicleError(f"vehicle {self.name!r}: {what}: {gone}")
             if remaining <= 0:
                 break
             try:
@@ -366,7 +376,12 @@ class MavsdkVehicle:
                 result = getattr(getattr(exc, "result", None), "name", "")
                 if result not in _RETRYABLE:
                     break
+                self.retries += 1
                 await asyncio.sleep(pol.backoff_s * attempt)
+                if done is not None and done():
+                    return None
+        if done is not None and done():
+            return None
         raise VehicleError(f"vehicle {self.name!r}: {what} failed after retries: {last!r}")
 
     async def wait_until(self, what: str, predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.05) -> None:
@@ -416,12 +431,43 @@ class MavsdkVehicle:
             lat, lon, _ = ned_to_global(home, float(n), float(e), 0.0)
             points.append(Point(latitude_deg=lat, longitude_deg=lon))
         data = GeofenceData(polygons=[Polygon(points=points, fence_type=FenceType.INCLUSION)], circles=[])
-        await self._run("geofence upload", lambda: geofence.upload_geofence(data))
+        want = [(p.latitude_deg, p.longitude_deg) for p in points]
+        deadline = time.monotonic() + self.policy.timeout_s * 2
+        problem = ""
+        while True:
+            # upload, then download it back and compare: the upload's final ACK may be lost although the fence was
+            # applied (MAVSDK then reports TIMEOUT), and a retried upload is harmless (it replaces the fence)
+            try:
+                await self._run("geofence upload", lambda: geofence.upload_geofence(data),
+                                CommandPolicy(attempts=1, timeout_s=max(1.0, deadline - time.monotonic())))  # fmt: skip
+            except VehicleError as exc:
+                problem = str(exc)
+            try:
+                got = await self._run("geofence download", geofence.download_geofence,
+                                      CommandPolicy(attempts=2, timeout_s=max(1.0, deadline - time.monotonic())))  # fmt: skip
+                if _same_fence(got, want):
+                    break
+                problem = f"vehicle {self.name!r}: the geofence downloaded back differs from the one uploaded"
+            except VehicleError as exc:
+                problem = problem or str(exc)
+            self.retries += 1
+            if time.monotonic() > deadline or self.gone():
+                raise VehicleError(f"{problem} (geofence not verified)")
         await self.set_param_float("GF_MAX_VER_DIST", float(-lo[2]))
+
+    async def inject_failure(self, unit: str, failure_type: str, instance: int) -> None:
+        """MAV_CMD_INJECT_FAILURE through MAVSDK's failure plugin (``unit``/``failure_type``: FailureUnit/FailureType
+        member names, e.g. SYSTEM_MOTOR, OFF); PX4 takes it only with SYS_FAILURE_EN = 1, which is set first."""
+        failure = self._failure
+        assert failure is not None
+        await self.set_param_int("SYS_FAILURE_EN", 1)
+        u, t = FailureUnit[unit], FailureType[failure_type]
+        await self._run(f"inject failure {unit} {failure_type} {instance}", lambda: failure.inject(u, t, int(instance)))
 
     async def arm(self, timeout_s: float = 10.0) -> None:
         assert self._action is not None
-        await self._run("arm", self._action.arm)
+        if not self.armed:
+            await self._run("arm", self._action.arm, done=lambda: self.armed)
         await self.wait_until("armed telemetry", lambda: self.armed, timeout_s)
 
     async def takeoff(self, altitude_m: float, timeout_s: float = 30.0, tolerance_m: float = 0.5, wait: bool = True) -> None:
@@ -429,7 +475,7 @@ class MavsdkVehicle:
         reached (:meth:`reached_altitude`)."""
         assert self._action is not None
         await self.set_param_float("MIS_TAKEOFF_ALT", float(altitude_m))
-        await self._run("takeoff", self._action.takeoff)
+        await self._run("takeoff", self._action.takeoff, done=lambda: self.flight_mode == "TAKEOFF" or self.in_air)
         if wait:
             await self.wait_until(
                 f"takeoff to {altitude_m:.1f} m", lambda: self.reached_altitude(altitude_m, tolerance_m), timeout_s
@@ -448,7 +494,7 @@ class MavsdkVehicle:
         self.send_position(p, yaw_rad)
         await asyncio.sleep(0.3)
         self.send_position(p, yaw_rad)
-        await self._run("offboard start", self._offboard.start)
+        await self._run("offboard start", self._offboard.start, done=lambda: self.flight_mode == "OFFBOARD")
         await self.wait_until("flight mode OFFBOARD", lambda: self.flight_mode == "OFFBOARD", timeout_s)
 
     async def stop_offboard(self) -> None:
@@ -471,7 +517,8 @@ class MavsdkVehicle:
     async def land(self, timeout_s: float = 60.0, wait: bool = True) -> None:
         """Land and (if ``wait``) wait until the vehicle reports on ground and disarmed (PX4 auto-disarm)."""
         assert self._action is not None
-        await self._run("land", self._action.land, CommandPolicy(attempts=3, timeout_s=8.0))
+        await self._run("land", self._action.land, CommandPolicy(attempts=3, timeout_s=8.0),
+                        done=lambda: self.flight_mode == "LAND" or not self.armed)  # fmt: skip
         if wait:
             await self.wait_until("landing and auto-disarm", lambda: not self.in_air and not self.armed, timeout_s)
 
@@ -522,13 +569,13 @@ class MavsdkVehicle:
             except Exception:  # noqa: BLE001 - teardown: a subscription already gone is fine
                 pass
         self._subs.clear()
-        for plugin in (self._offboard, self._action, self._telemetry, self._param, self._geofence):
+        for plugin in (self._offboard, self._action, self._telemetry, self._param, self._geofence, self._failure):
             if plugin is not None:
                 try:
                     plugin.destroy()
                 except Exception:  # noqa: BLE001 - teardown: a plugin already gone is fine
                     pass
-        self._offboard = self._action = self._telemetry = self._param = self._geofence = None
+        self._offboard = self._action = self._telemetry = self._param = self._geofence = self._failure = None
         if self._mavsdk is not None:
             try:
                 self._mavsdk.destroy()
@@ -536,6 +583,16 @@ class MavsdkVehicle:
                 pass
             self._mavsdk = None
         self.connected = False
+
+
+def _same_fence(got: Any, want: Sequence[tuple[float, float]], tol_deg: float = 2e-7) -> bool:
+    """Whether a downloaded GeofenceData is one inclusion polygon with the corners ``want`` (lat, lon degrees; the
+    mission protocol carries 1e-7 degrees)."""
+    polys = list(getattr(got, "polygons", []) or [])
+    if len(polys) != 1 or list(getattr(got, "circles", []) or []):
+        return False
+    pts = [(p.latitude_deg, p.longitude_deg) for p in polys[0].points]
+    return len(pts) == len(want) and all(abs(a - c) <= tol_deg and abs(b - d) <= tol_deg for (a, b), (c, d) in zip(pts, want))
 
 
 def route_mavsdk_log(handler: Callable[[str, str], None] | None) -> None:

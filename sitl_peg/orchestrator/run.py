@@ -31,6 +31,7 @@ from sitl_peg.guidance.base import Guidance
 from sitl_peg.link.geo import GeoPoint
 from sitl_peg.mission import SETPOINT_MODES, Mission, sample_initial_positions
 from sitl_peg.orchestrator.agent import WORKER_MODES, Agent, GuidanceWorker
+from sitl_peg.orchestrator.fault_schedule import FaultSchedule
 from sitl_peg.orchestrator.fleet import ClockMode, Fleet, FleetCommandError
 from sitl_peg.orchestrator.loop import LoopSettings, MatchAborted, MatchLoop
 from sitl_peg.orchestrator.processes import FleetError
@@ -72,6 +73,8 @@ class RunOptions:
     output: Any = None  # stream for the scoreboard (default sys.stdout)
     #: called on every control tick with the match loop and the sim time (fault rehearsals, tests)
     tick_hook: Callable[[MatchLoop, float], None] | None = None
+    #: MAVLink 2 signing key file for every vehicle link (else the mission's [security]); SITL fleet only
+    signing_key_file: Path | None = None
     sinks: tuple[RunSink, ...] = ()  # further sinks (a campaign's collector, ...)
 
     def check(self, mission: Mission) -> None:
@@ -132,6 +135,8 @@ class MatchResult:
     schedule: dict[str, Any] = field(default_factory=dict)
     vehicles: dict[str, dict[str, Any]] = field(default_factory=dict)
     faults: list[dict[str, Any]] = field(default_factory=list)
+    injected_faults: list[dict[str, Any]] = field(default_factory=list)  # the mission's [[faults]] as they happened
+    signed: bool = False
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -154,6 +159,8 @@ class MatchResult:
             "real_time_factor": self.sim_duration_s / self.wall_duration_s if self.wall_duration_s > 0 else None,
             "vehicles": self.vehicles,
             "faults": self.faults,
+            "injected_faults": self.injected_faults,
+            "signed": self.signed,
         }
 
 
@@ -232,7 +239,9 @@ class Run:
                 Path(options.log_dir).mkdir(parents=True, exist_ok=True)
             except OSError as exc:
                 raise MatchError(f"--log-dir: cannot create {str(options.log_dir)!r}: {exc.strerror or exc}") from None
+        self.signing_key = self._signing_key(mission, options)
         self.referee = mission.make_referee()
+        self.fault_schedule: FaultSchedule | None = None
         self.workers: dict[str, GuidanceWorker] = {}
         self.log_path: Path | None = None
         self.scoreboard = Scoreboard(mission.name, [v.name for v in mission.vehicles], mission.roles,
@@ -245,6 +254,22 @@ class Run:
         self._main: asyncio.Task[None] | None = None
         self._stop_requests = 0
         self._stop_reason: str | None = None
+
+    @staticmethod
+    def _signing_key(mission: Mission, options: RunOptions) -> bytes | None:
+        """The run's signing key: the option's file, the mission's key file, a fresh one ([security] signing), or
+        None (no signing)."""
+        import os
+
+        from sitl_peg.link.signing import SigningKeyError, load_key
+
+        path = options.signing_key_file or mission.signing_key_path()
+        if path is None:
+            return os.urandom(32) if mission.security.signing else None
+        try:
+            return load_key(path)
+        except SigningKeyError as exc:
+            raise MatchError(f"--signing-key: {exc}") from None
 
     # ------------------------------------------------------------------ public
     def request_stop(self, reason: str = "interrupted") -> None:
@@ -358,11 +383,14 @@ class Run:
                 DirectVehicleSpec(v.name, v.airframe, (float(starts0[v.name][0]), float(starts0[v.name][1]), 0.0), i + 1)
                 for i, v in enumerate(m.vehicles)
             ]
+            fs = self.fault_schedule
             return DirectFleet.session(
                 specs, volume=m.volume, home=home, starts_ned_m=starts0, telemetry_hz=m.rates.telemetry_hz,
                 setpoint_hz=m.rates.setpoint_hz, speed_factor=o.speed_factor,
                 takeoff_timeout_s=m.limits.takeoff_timeout_s, land_timeout_s=o.land_timeout_s,
                 log=lambda text, level="info": self.sink.on_text(TextLogged(0.0, text, level)), sink=self.sink,
+                vehicle_faults={v.name: (fs.vehicle_faults(v.name), fs.fault_entropy(v.name)) for v in m.vehicles}
+                if fs is not None else None,
             )  # fmt: skip
         from sitl_peg.orchestrator.sitl_fleet import SitlFleet, SitlOptions
 
@@ -372,13 +400,22 @@ class Run:
             output_stem=self.log_path.stem if self.log_path else "vehicle",
             connect_timeout_s=o.connect_timeout_s, health_timeout_s=o.health_timeout_s,
             telemetry_hz=m.rates.telemetry_hz, telemetry_timeout_s=o.telemetry_timeout_s,
-            loop_stall_timeout_s=o.loop_stall_timeout_s,
+            loop_stall_timeout_s=o.loop_stall_timeout_s, signing_key=self.signing_key,
+            vehicle_args={v.name: self.fault_schedule.launch_args(v.name) for v in m.vehicles}
+            if self.fault_schedule is not None and o.connect is None else {},
         )  # fmt: skip
         return SitlFleet.session(m, starts0, sitl, self.sink, o.land_timeout_s)
 
     # ------------------------------------------------------------------ the match
     async def _fly(self) -> None:
         starts0 = sample_initial_positions(self.mission, 0, 0)
+        m, o = self.mission, self.options
+        if m.faults:
+            self.fault_schedule = FaultSchedule(m.faults, [v.name for v in m.vehicles], o.fleet, int(m.seed), self.sink,
+                                                external=o.connect is not None)  # fmt: skip
+        if self.signing_key is not None:
+            self._text("MAVLink 2 signing on every vehicle link" if o.fleet == "sitl" else
+                       "signing requested: the in-process fleet has no MAVLink link to sign")  # fmt: skip
         try:
             async with self._session(starts0) as fleet:
                 self.fleet = fleet
@@ -389,6 +426,8 @@ class Run:
                 self.loop = MatchLoop(fleet, agents, self.referee, self._starts, settings, self.sink)
                 if self.options.tick_hook is not None:
                     self.loop.tick_hook = self.options.tick_hook
+                if self.fault_schedule is not None:
+                    self.loop.fault_hook = self.fault_schedule.on_tick
                 try:
                     await self.loop.run()
                     self.end_reason = str(self.referee.score.snapshot().get("end_reason") or "match over")
@@ -445,6 +484,7 @@ class Run:
                 "failures": st.failures,
                 "late_plans": st.late_plans,
                 "skipped_decisions": st.skipped,
+                "stalled_decisions": st.stalled,
                 "over_budget": st.over_budget,
                 "statuses": dict(st.statuses),
                 "solve_ms_p50": _percentile(list(st.solve_times_s), 50) * 1e3,
@@ -480,6 +520,8 @@ class Run:
             schedule=schedule,
             vehicles=self._vehicle_stats(),
             faults=[f.to_dict() for f in self.loop.faults] if self.loop is not None else [],
+            injected_faults=list(self.fault_schedule.events) if self.fault_schedule is not None else [],
+            signed=self.signing_key is not None and o.fleet == "sitl",
         )
         data = result.to_json()
         self.sink.on_run_finished(RunFinished(json.loads(json.dumps(data, default=_json_default))))

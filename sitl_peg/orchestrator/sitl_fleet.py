@@ -25,7 +25,7 @@ import threading
 import time
 from collections.abc import AsyncIterator, Callable, Mapping, Sequence
 from contextlib import asynccontextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,7 @@ import numpy as np
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.link import clock as wire
 from sitl_peg.link.geo import GeoPoint
+from sitl_peg.link.relay import MavlinkRelay
 from sitl_peg.orchestrator.fleet import (
     AccelerationSetpoint,
     AttitudeSetpoint,
@@ -327,6 +328,10 @@ class SitlOptions:
     telemetry_timeout_s: float = 1.5  # sim seconds without position telemetry = vehicle lost
     telemetry_catch_up_wall_s: float = 0.5  # lockstep: how long a tick waits for MAVSDK's telemetry of that time
     loop_stall_timeout_s: float | None = None  # wall clock mode; None = max(1.0, 1 sim-second / speed factor)
+    #: MAVLink 2 signing of every vehicle link: the vehicles sign and check, a relay per vehicle signs for MAVSDK
+    signing_key: bytes | None = None
+    #: extra ``sitl-peg vehicle`` arguments per vehicle name (the faults each vehicle applies itself)
+    vehicle_args: Mapping[str, Sequence[str]] = field(default_factory=dict)
 
 
 class SitlFleet:
@@ -360,6 +365,8 @@ class SitlFleet:
         self._stepped_setup = False  # lockstep, after health: set-up steps sim time only inside wait_sim
         self.telemetry_stale_ticks = 0
         self._last_status: dict[str, tuple[str, bool, bool, bool]] = {}
+        self.relays: dict[str, MavlinkRelay] = {}  # signing relays in front of MAVSDK, per vehicle
+        self._key_dir: str | None = None
 
     # ------------------------------------------------------------------ Fleet
     def now_s(self) -> float:
@@ -629,19 +636,30 @@ class SitlFleet:
                     await rx.start()
                     self.truth_rx[name] = rx
                     truth_ports[name] = p
+            api_ports: dict[str, int] = dict.fromkeys(names, 0)
+            if o.signing_key is not None:
+                key_args = self._signing_args(o.signing_key)
+                for name, port in zip(names, free_udp_ports(len(names)), strict=True):
+                    relay = self.relays[name] = await MavlinkRelay(port, key=o.signing_key).start()
+                    api_ports[name] = relay.vehicle_side_port
+                    extra[name] = (*extra.get(name, ()), *key_args)
             launches = [
                 VehicleLaunch(
                     name=v.name, airframe_path=Path(v.airframe_path), instance=i, home_lat_deg=home.latitude_deg,
                     home_lon_deg=home.longitude_deg, home_alt_m_amsl=home.altitude_amsl_m,
                     speed_factor=o.speed_factor if math.isfinite(o.speed_factor) else 1.0,
                     start_ned_m=(float(starts_ned_m[v.name][0]), float(starts_ned_m[v.name][1]), 0.0),
-                    truth_port=truth_ports[v.name], extra_args=extra.get(v.name, ()),
+                    truth_port=truth_ports[v.name], api_port=api_ports[v.name],
+                    extra_args=(*extra.get(v.name, ()), *o.vehicle_args.get(v.name, ())),
                 )
                 for i, v in enumerate(mission.vehicles)
             ]  # fmt: skip
             self.processes = VehicleProcesses(output_dir=o.output_dir, python=sys.executable)
             self.processes.start(launches, output_stem=o.output_stem)
             urls = [self.processes.processes[n].launch.mavsdk_url for n in names]
+            for name, relay in self.relays.items():  # the vehicle's own port is its fixed partner on the relay
+                relay.vehicle_addr = ("127.0.0.1", self.processes.processes[name].launch.local_port)
+                urls[names.index(name)] = relay.mavsdk_url
             log("started vehicle processes: " + ", ".join(f"{n} pid {self.processes.processes[n].pid}" for n in names))
             if self.clock is not None:
                 for n in names:
@@ -649,6 +667,12 @@ class SitlFleet:
         else:
             urls = list(o.connect)
             log("connecting to external autopilots: " + ", ".join(f"{n} {u}" for n, u in zip(names, urls, strict=True)))
+            if o.signing_key is not None:  # the relay takes the autopilot's traffic on its URL; MAVSDK talks to the relay
+                for i, (name, url) in enumerate(zip(names, urls, strict=True)):
+                    host, port = _udpin_host_port(url)
+                    relay = MavlinkRelay(free_udp_ports(1)[0], key=o.signing_key)
+                    self.relays[name] = await relay.start_on(host, port)
+                    urls[i] = relay.mavsdk_url
         for name, url in zip(names, urls, strict=True):
             v = self.vehicles[name] = MavsdkVehicle(name, url, executor=self._executor, on_status_change=self._on_status)
             v.gone = lambda n=name: self.health(n).problem if not self.health(n).alive else ""  # type: ignore[misc]
@@ -693,9 +717,39 @@ class SitlFleet:
             if not task.done():
                 task.cancel()
 
+    def _signing_args(self, key: bytes) -> tuple[str, ...]:
+        """``--signing-key FILE`` for the vehicle processes: the key in a file only this user can read, removed
+        when the fleet closes."""
+        import os
+        import tempfile
+
+        self._key_dir = tempfile.mkdtemp(prefix="sitl-peg-key-")
+        path = Path(self._key_dir) / "signing.key"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(key.hex())
+        return ("--signing-key", str(path))
+
+    # ------------------------------------------------------------------ fault injection
+    def kill(self, name: str) -> bool:
+        """SIGKILL the vehicle's process (fault injection); False when the orchestrator does not own it."""
+        if self.processes is None or name not in self.processes.processes:
+            return False
+        self.processes.kill(name)
+        return True
+
+    async def inject_failure(self, name: str, unit: str, failure_type: str, instance: int) -> None:
+        await self.vehicles[name].inject_failure(unit, failure_type, instance)
+
     def _close(self, log: Callable[..., None]) -> None:
         for v in self.vehicles.values():
             v.close()
+        for relay in self.relays.values():
+            relay.close()
+        if self._key_dir is not None:
+            import shutil
+
+            shutil.rmtree(self._key_dir, ignore_errors=True)
         for rx in self.truth_rx.values():
             rx.close()
         if self.clock is not None:
@@ -707,9 +761,20 @@ class SitlFleet:
 
     def stats(self) -> dict[str, dict[str, Any]]:
         return {
-            n: {"setpoints_sent": v.setpoints_sent, "telemetry_stale_ticks": self.telemetry_stale_ticks}
+            n: {"setpoints_sent": v.setpoints_sent, "telemetry_stale_ticks": self.telemetry_stale_ticks,
+                "command_retries": v.retries,
+                **({"relay": self.relays[n].stats.as_dict()} if n in self.relays else {})}
             for n, v in self.vehicles.items()
-        }
+        }  # fmt: skip
+
+
+def _udpin_host_port(url: str) -> tuple[str, int]:
+    """(host, port) of a ``udpin://host:port`` URL (the only kind a signing relay can stand in for)."""
+    scheme, _, rest = url.partition("://")
+    host, _, port = rest.rpartition(":")
+    if scheme != "udpin" or not port.isdigit():
+        raise FleetCommandError(f"signing with --connect needs udpin://HOST:PORT URLs, got {url!r}")
+    return (host or "0.0.0.0"), int(port)
 
 
 def _truth_from_reached(r: wire.Reached) -> TruthState:
