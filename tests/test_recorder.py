@@ -493,7 +493,10 @@ def test_corruption_anywhere_never_crashes_the_reader(
     )  # decoding skips (and counts) damaged messages instead of raising
     for topic in log.topics():
         log.messages(topic)
-    summarize_log(bad)
+    try:
+        summarize_log(bad)
+    except LogReadError:
+        pass  # nothing readable left: a clear error, never a crash
     assert (
         report.messages <= 3 * 300 + 1
     )  # /tf, pose, state per sample + the static world->ned transform
@@ -514,3 +517,34 @@ def test_extract_refuses_attachment_names_escaping_the_directory(
         w.finish()
     assert log_main(["extract", str(evil), str(tmp_path / "out")]) == 2
     assert not (tmp_path / "escaped.txt").exists()
+
+
+@pytest.mark.parametrize("kind", ["empty", "magic_only", "header_only", "concatenated", "truncated"])
+def test_every_log_command_gives_a_non_zero_exit_and_a_message_on_a_bad_log(tmp_path, match_2v1, capsys, kind):
+    """Empty or unreadable: exit 2 everywhere; damaged (truncated, a log with another appended): exit 1 after doing
+    what the readable part allows, with the reason on stderr. Never a traceback, never exit 0."""
+    from sitl_peg.replay.cli import main as replay_main
+
+    good = match_2v1.path.read_bytes()
+    data = {
+        "empty": b"",
+        "magic_only": good[:8],
+        "header_only": good[:60],
+        "concatenated": good + good,
+        "truncated": good[: len(good) // 2],
+    }[kind]
+    bad = tmp_path / f"{kind}.mcap"
+    bad.write_bytes(data)
+    expect = 1 if kind in ("concatenated", "truncated") else 2
+    for argv in (["check", str(bad)], ["summary", str(bad)], ["extract", str(bad), str(tmp_path / "x")]):
+        capsys.readouterr()
+        rc = log_main(argv)
+        err = capsys.readouterr().err
+        assert rc == (1 if argv[0] == "check" and expect == 2 and kind != "empty" else expect), (argv, rc, err)
+        if argv[0] != "check":
+            assert str(bad) in err and "Traceback" not in err
+    capsys.readouterr()
+    assert replay_main([str(bad), "--save", str(tmp_path / "x.rrd")]) == expect
+    assert str(bad) in capsys.readouterr().err
+    if kind == "concatenated":
+        assert "after the end of the log" in check_log(bad).to_text()

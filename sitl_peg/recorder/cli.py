@@ -2,9 +2,9 @@
 ``sitl-peg log extract FILE DIR`` (the mission, airframes, result and run info stored in the log) and
 ``sitl-peg log export FILE --format csv|parquet|ulog [--out DIR_OR_FILE] [--vehicle NAME] [--topics GLOB]``.
 
-Exit codes: 0 log intact (check) / summary printed / export written; 1 log damaged (check; with ``--recover``
-the salvage was written; export: what could be read was exported); 2 usage error, not a readable MCAP file,
-not a sitl-peg log, or nothing to export.
+Exit codes: 0 log intact and the command done; 1 log damaged (check; with ``--recover`` the salvage was
+written; summary, extract and export: what could be read was used, and stderr says what is wrong); 2 usage
+error, not a readable MCAP file, not a sitl-peg log, or nothing readable in it.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import json
 import sys
 
 from sitl_peg.recorder.check import check_log, recover_log, report_dict
-from sitl_peg.recorder.reader import LogReadError, extract_run_files
+from sitl_peg.recorder.reader import LogDamaged, LogReadError, extract_run_files
 from sitl_peg.recorder.summary import format_summary, summarize_log
 
 
@@ -88,7 +88,14 @@ def main(argv: list[str]) -> int:
         if args.cmd == "export":
             return _export(args)
         if args.cmd == "extract":
-            for p in extract_run_files(args.file, args.dir):
+            try:
+                written = extract_run_files(args.file, args.dir)
+            except LogDamaged as e:
+                for p in e.written:
+                    print(p)
+                print(f"sitl-peg log extract: {e}", file=sys.stderr)
+                return 1
+            for p in written:
                 print(p)
             return 0
         summary = summarize_log(args.file)
@@ -97,6 +104,10 @@ def main(argv: list[str]) -> int:
             if args.json
             else format_summary(summary)
         )
+        if not summary.get("intact", True):
+            print(f"sitl-peg log summary: {args.file}: damaged log (sitl-peg log check says where): the figures cover "
+                  "what could be read", file=sys.stderr)  # fmt: skip
+            return 1
         return 0
     except (LogReadError, ValueError, OSError) as e:
         print(f"sitl-peg log {args.cmd}: {e}", file=sys.stderr)

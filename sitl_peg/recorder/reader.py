@@ -125,6 +125,12 @@ def scan(path: str | Path) -> LogScan:
         except Exception as e:  # noqa: BLE001  (damaged bytes can fail any record parser: stop here, keep the rest)
             result.truncated_at = last_good
             result.error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+        else:
+            end = f.tell()
+            if result.footer and end < result.file_size:  # the reader stops at the end magic: nothing may follow it
+                result.truncated_at = end
+                result.error = (f"{result.file_size - end} bytes after the end of the log (another log appended to it, "
+                                "or junk): the file is not one closed log")  # fmt: skip
     result.messages.sort(key=lambda m: m.log_time_ns)
     return result
 
@@ -317,6 +323,9 @@ def extract_run_files(path: str | Path, out_dir: str | Path) -> list[Path]:
     ``run_info.json`` (seed, speed factor, versions, command line) into ``out_dir``: what is needed to fly the run
     again. Attachment names that would escape ``out_dir`` are refused."""
     s = scan(path)
+    if not s.attachments and "run_info" not in s.metadata:
+        raise LogReadError(f"{s.path}: nothing to extract (no run files or run information readable"
+                           f"{': ' + s.error if s.error else ''})")  # fmt: skip
     root = Path(out_dir).resolve()
     root.mkdir(parents=True, exist_ok=True)
     written = []
@@ -337,4 +346,14 @@ def extract_run_files(path: str | Path, out_dir: str | Path) -> list[Path]:
     out = root / "run_info.json"
     out.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
     written.append(out)
+    if not s.intact:
+        raise LogDamaged(f"{s.path}: damaged log ({s.error or 'not closed properly'}): wrote what it still holds", written)
     return written
+
+
+class LogDamaged(LogReadError):
+    """The command did what the damaged log allowed (``written``); the message says what is wrong with it."""
+
+    def __init__(self, message: str, written: list[Path] | None = None) -> None:
+        super().__init__(message)
+        self.written = list(written or [])

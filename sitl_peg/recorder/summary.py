@@ -57,6 +57,9 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
     breaches) as a JSON-ready dict."""
     log = FlightLog(path)
     info = log.run_info
+    if not log.scan.messages and not info:
+        raise LogReadError(f"{log.path}: nothing readable (no messages, no run information"
+                           f"{': ' + log.scan.error if log.scan.error else ''})")  # fmt: skip
     span = (
         (
             log.t_s(log.scan.messages[0].log_time_ns),
@@ -145,7 +148,7 @@ def format_summary(s: dict[str, Any]) -> str:
     a, b = s["sim_time_s"]
     lines.append(
         f"mission {s['mission'] or '?'}  seed {s['seed']}  speed "
-        f"{'max' if s['speed_factor'] == math.inf else 'x' + format(s['speed_factor'], 'g')}  sim time {a:.1f}..{b:.1f} s"
+        f"{'?' if s['speed_factor'] is None else 'max' if s['speed_factor'] == math.inf else 'x' + format(s['speed_factor'], 'g')}  sim time {a:.1f}..{b:.1f} s"
         + (f"  fleet {s['fleet']}, clock {s['clock']}, judged from {s['judge']}" if s.get("fleet") else "")
     )
     if s.get("off_schedule"):

@@ -56,6 +56,9 @@ def main(argv: list[str]) -> int:
     except (LogReadError, OSError, ValueError) as e:
         print(f"sitl-peg replay: {e}", file=sys.stderr)
         return 2
+    if stats.messages == 0:
+        print(f"sitl-peg replay: {src}: nothing readable in this log (no messages)", file=sys.stderr)
+        return 2
     damaged = (
         ""
         if stats.intact_source
@@ -80,9 +83,11 @@ def main(argv: list[str]) -> int:
         for r in reports:
             print(f"view report: {r}", file=sys.stderr)
         return 0 if not reports else 1
+    if not stats.intact_source:
+        print(f"sitl-peg replay: {src}: damaged log (sitl-peg log check says where)", file=sys.stderr)
     if args.save or args.no_open:
         print(f"open it with: rerun {stats.rrd_path}")
-        return 0
+        return 0 if stats.intact_source else 1
     from sitl_peg.replay.screenshot import rerun_executable
 
     try:
