@@ -45,8 +45,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sitl-peg: unknown command {name!r}; expected one of {', '.join(_SUBCOMMANDS)}", file=sys.stderr)
         return 2
     module_name, func_name = _SUBCOMMANDS[name]
-    func = getattr(importlib.import_module(module_name), func_name)
-    return int(func(rest) or 0)
+    try:
+        func = getattr(importlib.import_module(module_name), func_name)
+        return int(func(rest) or 0)
+    except KeyboardInterrupt:  # Ctrl-C before the command installed its own handling (e.g. while importing)
+        print(f"sitl-peg {name}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

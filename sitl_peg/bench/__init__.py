@@ -20,6 +20,7 @@ AREAS = {
     "guidance": "sitl_peg.bench.guidance",
     "match": "sitl_peg.bench.match",
     "log": "sitl_peg.bench.log",
+    "faults": "sitl_peg.bench.faults",
 }
 
 

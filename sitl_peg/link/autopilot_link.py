@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -264,6 +265,8 @@ class AutopilotLink:
     def next_wall_due_s(self) -> float:
         """Wall time at which :meth:`poll_wall` next has work (keepalive heartbeat, fence-upload retry)."""
         due = self.fence.next_poll_s()
+        if self.impairment is not None and self.impairment.pending():
+            due = min(due, self.impairment.next_wall_due_s())
         if self.wall_keepalive_s is not None:
             due = min(due, self._last_heartbeat_wall_s + self.wall_keepalive_s)
         return due
@@ -311,8 +314,8 @@ class AutopilotLink:
         self._handle_messages(ep, msgs)
         return len(msgs)
 
-    def _release_impaired(self, t_s: float) -> None:
-        for ep, data, addr in self.impairment.release(t_s):
+    def _release_impaired(self, t_s: float, wall_s: float | None = None) -> None:
+        for ep, data, addr in self.impairment.release(t_s, wall_s):
             ep.new_poll()
             self._handle_messages(ep, ep.accept(data, addr))
 
@@ -833,6 +836,8 @@ class AutopilotLink:
         heartbeat (``wall_keepalive_s``: below real time, or while lockstep sim time waits, MAVSDK would drop
         the link after 3 s of wall time without one) and fence-upload retries."""
         self._wall_s = wall_s
+        if self.impairment is not None and self.impairment.pending():
+            self._release_impaired(self._t_s, time.monotonic())
         if self.wall_keepalive_s is not None and wall_s - self._last_heartbeat_wall_s >= self.wall_keepalive_s:
             self._last_heartbeat_wall_s = wall_s
             self._announced = (self.commander.armed, self.commander.mode)

@@ -65,6 +65,11 @@ class FaultSchedule:
         """The seed entropy of ``name``'s own faults (the vehicle process gets the same through --fault-seed)."""
         return [self.seed, self.vehicles.index(name)]
 
+    def downlink_faulted(self) -> frozenset[str]:
+        """Vehicles with a link fault on their downlink: a lockstep tick cannot wait for their telemetry (it may be
+        lost or late by design), so it takes what MAVSDK has delivered."""
+        return frozenset(f.vehicle for f in self.faults if f.kind in LINK_KINDS and f.direction in ("both", "downlink"))
+
     def launch_args(self, name: str) -> tuple[str, ...]:
         """``sitl-peg vehicle`` options for ``name``: its faults and their seed."""
         specs = self.vehicle_faults(name)

@@ -332,6 +332,8 @@ class SitlOptions:
     signing_key: bytes | None = None
     #: extra ``sitl-peg vehicle`` arguments per vehicle name (the faults each vehicle applies itself)
     vehicle_args: Mapping[str, Sequence[str]] = field(default_factory=dict)
+    #: lockstep: vehicles whose telemetry a tick does not wait for (an injected downlink fault loses or delays it)
+    no_catch_up: frozenset[str] = frozenset()
 
 
 class SitlFleet:
@@ -450,7 +452,7 @@ class SitlFleet:
         t_s = t_us * 1e-6
         period = 1.0 / self.options.telemetry_hz
         deadline = time.monotonic() + self.options.telemetry_catch_up_wall_s
-        live = [n for n in self.names if n not in self.clock.lost]
+        live = [n for n in self.names if n not in self.clock.lost and n not in self.options.no_catch_up]
         while True:
             if all(self.vehicles[n].vehicle_time_s >= t_s - period + 1e-6 for n in live):
                 return
