@@ -22,6 +22,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -49,7 +50,7 @@ WORKER_MODES: tuple[str, ...] = ("process", "thread", "inline")
 _WORKER_GUIDANCE: Guidance | None = None
 
 
-def _worker_init(guidance: Guidance) -> None:
+def _worker_init(guidance: Guidance, parent_pid: int | None = None) -> None:
     global _WORKER_GUIDANCE
     _WORKER_GUIDANCE = guidance
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the orchestrator owns Ctrl-C and closes the worker
@@ -58,6 +59,19 @@ def _worker_init(guidance: Guidance) -> None:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
         except OSError:
             pass
+    if parent_pid is not None:
+        if os.getppid() != parent_pid:  # the orchestrator died before the parent-death signal was armed
+            os._exit(1)
+        threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Exit as soon as the orchestrator is gone, whatever killed it (where no parent-death signal exists, or it was
+    missed): the worker holds the orchestrator's stdout, and ``| tee`` only ends when every holder is gone."""
+    while True:
+        time.sleep(0.5)
+        if os.getppid() != parent_pid:
+            os._exit(1)
 
 
 def _worker_ping() -> int:
@@ -110,7 +124,7 @@ class GuidanceWorker:
                 max_workers=1,
                 mp_context=multiprocessing.get_context("fork"),
                 initializer=_worker_init,
-                initargs=(self.guidance,),
+                initargs=(self.guidance, os.getpid()),
             )
             self.pid = pool.submit(_worker_ping).result(timeout=60)
             self._pool = pool

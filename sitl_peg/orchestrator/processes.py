@@ -20,7 +20,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -124,13 +124,20 @@ class VehicleLaunch:
         return f"udpin://127.0.0.1:{self.api_port}"
 
 
-def _set_parent_death_signal() -> None:
-    """Runs in the child between fork and exec: die with the orchestrator (Linux only, else no-op)."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
+def _parent_death_signal(parent_pid: int) -> Callable[[], None]:
+    """The child's code between fork and exec: die with the orchestrator (Linux only, else no-op), also when the
+    orchestrator died before the signal was armed."""
+
+    def arm() -> None:
+        try:
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            libc.prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+        if os.getppid() != parent_pid:
+            os._exit(1)
+
+    return arm
 
 
 @dataclass
@@ -190,7 +197,7 @@ class VehicleProcesses:
                 stdout=out if out is not None else subprocess.DEVNULL,
                 stderr=subprocess.STDOUT if out is not None else subprocess.DEVNULL,
                 start_new_session=True,
-                preexec_fn=_set_parent_death_signal if sys.platform.startswith("linux") else None,
+                preexec_fn=_parent_death_signal(os.getpid()) if sys.platform.startswith("linux") else None,
                 env={**os.environ, "PYTHONUNBUFFERED": "1"},
             )
             self.processes[launch.name] = VehicleProcess(chosen, popen, out_path, out)

@@ -135,6 +135,7 @@ class RepeatLimiter:
     def __init__(self, burst: int = 3, window_wall_s: float = 10.0, key_chars: int = 48) -> None:
         self.burst, self.window_wall_s, self.key_chars = burst, window_wall_s, key_chars
         self._seen: dict[str, tuple[float, int, int]] = {}  # key -> (window start, admitted, suppressed)
+        self._reported: dict[str, int] = {}  # key -> lines held back whose count was already said on a later line
         self._lock = threading.Lock()
 
     def admit(self, text: str) -> str | None:
@@ -148,7 +149,22 @@ class RepeatLimiter:
                 self._seen[key] = (start, admitted, suppressed + 1)
                 return None
             self._seen[key] = (start, admitted + 1, 0)
+            if suppressed:
+                self._reported[key] = self._reported.get(key, 0) + suppressed
         return text + (f" (+{suppressed} similar suppressed)" if suppressed else "")
+
+    def summary(self) -> str:
+        """One line for the end of the run: every kind of line held back, with how often it came ("" if none)."""
+        with self._lock:
+            totals = dict(self._reported)
+            for key, (_, _, suppressed) in self._seen.items():
+                if suppressed:
+                    totals[key] = totals.get(key, 0) + suppressed
+        if not totals:
+            return ""
+        parts = [f"{n} x {key!r}" for key, n in sorted(totals.items(), key=lambda kv: -kv[1])[:5]]
+        more = f" and {len(totals) - 5} more kinds" if len(totals) > 5 else ""
+        return f"{sum(totals.values())} repeated MAVSDK lines were held back: " + ", ".join(parts) + more
 
 
 # ----------------------------------------------------------------------------------------------- lockstep clock
@@ -621,6 +637,9 @@ class SitlFleet:
                 fleet.free_run(False)
                 fleet._close(log)
                 route_mavsdk_log(None)
+                held = limiter.summary()
+                if held:
+                    log(held, "warning")
 
     async def _start(self, mission: Any, starts_ned_m: Mapping[str, Any], home: GeoPoint, log: Callable[..., None]) -> None:
         o = self.options
