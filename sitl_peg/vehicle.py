@@ -446,11 +446,11 @@ class Vehicle:
         Vehicle._dispatch_input(self, inbox, steps)
         comp.link_input_s += time.thread_time() - t0
 
-    def _handle_ready_timed(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
+    def _handle_ready_timed(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float, budgeted: bool = True) -> None:
         comp = self.stats.components
         assert comp is not None
         t0 = time.thread_time()
-        Vehicle._handle_ready(self, ready, eps, wall_s)
+        Vehicle._handle_ready(self, ready, eps, wall_s, budgeted)
         comp.link_input_s += time.thread_time() - t0
 
     def stop(self) -> None:
@@ -478,10 +478,12 @@ class Vehicle:
             self.stats.cpu_time_s = time.process_time() - cpu0
         return self.stats
 
-    def _handle_ready(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
+    def _handle_ready(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float, budgeted: bool = True) -> None:
+        """Act on the input waiting on the ready sockets; ``budgeted``: only while the input share allows (the read
+        before a lockstep grant is not: a setpoint sent before the grant must act from its first step, in every run)."""
         share = self.input_share
         t0 = time.monotonic()
-        if not share.allow(t0):
+        if budgeted and not share.allow(t0):
             return
         t_s = self.t_s
         for fd in ready:
@@ -664,7 +666,7 @@ class Vehicle:
             ready, _, _ = select.select(fds, [], [], 0)
             if not ready:
                 return
-            self._handle_ready(ready, eps, time.monotonic())
+            self._handle_ready(ready, eps, time.monotonic(), budgeted=False)
 
     def _serve_grant(self, grant: Grant, max_steps: int | None, fds: list[int], eps: dict[int, MavlinkEndpoint]) -> None:
         """Run up to the granted time (never past it) and answer REACHED; a grant at or before now only re-answers."""

@@ -146,3 +146,15 @@ def test_repeated_lines_are_summarised_once_at_the_end() -> None:
     assert sum(a is not None for a in admitted) == 3
     assert r.summary().startswith("5197 repeated MAVSDK lines were held back: 5197 x 'MAVSDK: Sending message failed'")
     assert RepeatLimiter().summary() == ""
+
+
+def test_run_refuses_an_unreadable_signing_key_at_the_door(tmp_path: Any, capsys: Any) -> None:
+    from sitl_peg.orchestrator.cli import main
+
+    empty = tmp_path / "empty.key"
+    empty.write_text("")
+    for key, words in ((tmp_path / "missing.key", "cannot read"), (empty, "the file is empty")):
+        rc = main([str(MISSIONS_DIR / "quick_one_vs_one.toml"), "--signing-key", str(key), "--log-dir", str(tmp_path / "logs")])
+        err = capsys.readouterr().err
+        assert rc == 2 and words in err and "Traceback" not in err
+    assert not (tmp_path / "logs").exists()

@@ -205,9 +205,11 @@ class FenceMissionServer:
         seq = int(msg.seq)
         expected = len(up.items)
         if seq != expected:
-            if seq > expected:
+            # ahead: ask for the one missing; a repeat of the previous one: our request for the next was lost, ask again
+            if seq > expected or seq == expected - 1:
+                up.last_request_s = now_s
                 send(self._request(up, expected))
-            return  # a duplicate of an item we already have: ignore
+            return
         command = int(msg.command)
         if command not in FENCE_COMMANDS:
             self._upload = None

@@ -60,6 +60,9 @@ PositionVelocitySample = tuple[float, float, float, float, float, float, float]
 _NO_POSITION: PositionVelocitySample = (-math.inf, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
 
 # Results worth retrying: the command may simply have been lost or the vehicle was not ready yet.
+#: wall seconds the geofence may take to upload and verify (repeated transfers under heavy loss)
+GEOFENCE_BUDGET_S = 60.0
+
 _RETRYABLE = {"TIMEOUT", "BUSY", "COMMAND_DENIED", "CONNECTION_ERROR", "NO_SYSTEM", "UNKNOWN", "FAILED"}
 
 
@@ -432,27 +435,33 @@ class MavsdkVehicle:
             points.append(Point(latitude_deg=lat, longitude_deg=lon))
         data = GeofenceData(polygons=[Polygon(points=points, fence_type=FenceType.INCLUSION)], circles=[])
         want = [(p.latitude_deg, p.longitude_deg) for p in points]
-        deadline = time.monotonic() + self.policy.timeout_s * 2
+        deadline = time.monotonic() + GEOFENCE_BUDGET_S
         problem = ""
         while True:
             # upload, then download it back and compare: the upload's final ACK may be lost although the fence was
-            # applied (MAVSDK then reports TIMEOUT), and a retried upload is harmless (it replaces the fence)
+            # applied (MAVSDK then reports TIMEOUT), and a repeated upload is harmless (it replaces the fence)
             try:
                 await self._run("geofence upload", lambda: geofence.upload_geofence(data),
                                 CommandPolicy(attempts=1, timeout_s=max(1.0, deadline - time.monotonic())))  # fmt: skip
             except VehicleError as exc:
                 problem = str(exc)
-            try:
-                got = await self._run("geofence download", geofence.download_geofence,
-                                      CommandPolicy(attempts=2, timeout_s=max(1.0, deadline - time.monotonic())))  # fmt: skip
-                if _same_fence(got, want):
-                    break
-                problem = f"vehicle {self.name!r}: the geofence downloaded back differs from the one uploaded"
-            except VehicleError as exc:
-                problem = problem or str(exc)
+            verified = False
+            for _ in range(2):  # a lost download is retried before the upload is
+                try:
+                    got = await self._run("geofence download", geofence.download_geofence,
+                                          CommandPolicy(attempts=1, timeout_s=max(1.0, deadline - time.monotonic())))  # fmt: skip
+                except VehicleError as exc:
+                    problem = problem or str(exc)
+                    continue
+                verified = _same_fence(got, want)
+                if not verified:
+                    problem = f"vehicle {self.name!r}: the geofence downloaded back differs from the one uploaded"
+                break
+            if verified:
+                break
             self.retries += 1
             if time.monotonic() > deadline or self.gone():
-                raise VehicleError(f"{problem} (geofence not verified)")
+                raise VehicleError(f"{problem} (geofence not verified within {GEOFENCE_BUDGET_S:.0f} s)")
         await self.set_param_float("GF_MAX_VER_DIST", float(-lo[2]))
 
     async def inject_failure(self, unit: str, failure_type: str, instance: int) -> None:
