@@ -569,8 +569,22 @@ class MavsdkVehicle:
         self.setpoints_sent += 1
 
     # ------------------------------------------------------------------ teardown
-    def close(self) -> None:
-        """Unsubscribe and destroy the Mavsdk instance (stops MAVSDK's setpoint re-sending). Idempotent."""
+    def close(self, timeout_s: float = 3.0) -> None:
+        """Unsubscribe and destroy the Mavsdk instance (stops MAVSDK's setpoint re-sending). Idempotent. Runs in a
+        daemon thread given ``timeout_s`` wall seconds: a MAVSDK stuck inside a call never holds the exit."""
+        done = threading.Event()
+
+        def run() -> None:
+            try:
+                self._close_now()
+            finally:
+                done.set()
+
+        threading.Thread(target=run, name=f"mavsdk-close-{self.name}", daemon=True).start()
+        done.wait(timeout_s)
+        self.connected = False
+
+    def _close_now(self) -> None:
         self._on_status_change = None
         for obj, attr, handle in self._subs:
             try:

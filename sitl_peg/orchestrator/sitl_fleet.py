@@ -694,6 +694,9 @@ class SitlFleet:
                     relay = MavlinkRelay(free_udp_ports(1)[0], key=o.signing_key)
                     self.relays[name] = await relay.start_on(host, port)
                     urls[i] = relay.mavsdk_url
+                    if not host.startswith("127."):
+                        log(f"{name}: the signing relay listens on {host}:{port}, not loopback: other machines can "
+                            "reach it (only correctly signed frames pass)", "warning")  # fmt: skip
         for name, url in zip(names, urls, strict=True):
             v = self.vehicles[name] = MavsdkVehicle(name, url, executor=self._executor, on_status_change=self._on_status)
             v.gone = lambda n=name: self.health(n).problem if not self.health(n).alive else ""  # type: ignore[misc]
