@@ -253,3 +253,24 @@ def test_vehicle_keeps_flying_its_mode_under_a_junk_flood(rig: Rig) -> None:
     got = rig.pump(2.0)
     assert rig.v.commander.mode in (FlightMode.HOLD, FlightMode.TAKEOFF)
     assert sum(1 for x in got if x.get_type() == "HEARTBEAT") == 2
+
+
+def test_a_parameter_list_is_answered_while_lockstep_sim_time_waits() -> None:
+    """No grant, no physics step: the list still streams on the wall-clock duties (as MAVLink is served while sim
+    time waits)."""
+    r = Rig(lockstep_port=free_udp_port())
+    try:
+        r.c.send(m.MAVLink_param_request_list_message(1, 1))
+        time.sleep(0.005)
+        got: list[Any] = []
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end and len(got) < r.v.params.count:
+            now = time.monotonic()
+            r.v._handle_ready([r.ep.fileno()], {r.ep.fileno(): r.ep}, now)
+            r.v.link.poll_wall(now)
+            got.extend(x for x in r._recv() if x.get_type() == "PARAM_VALUE")
+            time.sleep(0.002)
+        assert r.v.steps == 0
+        assert sorted(x.param_index for x in got) == list(range(r.v.params.count))
+    finally:
+        r.close()

@@ -114,6 +114,7 @@ FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reports itself as
 
 FORCE_MAGIC = 21196
 PARAMS_PER_STEP = 8  # PARAM_REQUEST_LIST answers per physics step (2000 per sim second at 250 Hz)
+PARAM_LIST_WALL_PERIOD_S = 0.004  # ... and as often per wall second while sim time does not move
 MAX_HOME_ALT_OFFSET_M = 10000.0  # DO_SET_HOME altitude within this of the boot home
 
 
@@ -206,6 +207,7 @@ class AutopilotLink:
         self.setpoint_observer: Callable[[Any, float], None] | None = None  # bench hook: (msg, receive wall time)
         #: PARAM_REQUEST_LIST in progress per link: (endpoint, next index); sent a few per physics step
         self._param_lists: dict[int, tuple[MavlinkEndpoint, int]] = {}
+        self._param_list_wall_s = -1e9
         #: fault injection: link impairment of the API/GCS links (sitl_peg.link.impair), the telemetry's position
         #: filter (t_s, p, v) -> (p, v) or None (no fix), and MAV_CMD_INJECT_FAILURE (unit, type, instance) -> Outcome
         self.impairment: Any = None
@@ -267,6 +269,8 @@ class AutopilotLink:
         due = self.fence.next_poll_s()
         if self.impairment is not None and self.impairment.pending():
             due = min(due, self.impairment.next_wall_due_s())
+        if self._param_lists:  # a parameter list also streams while sim time waits (lockstep between grants)
+            due = min(due, self._wall_s + PARAM_LIST_WALL_PERIOD_S)
         if self.wall_keepalive_s is not None:
             due = min(due, self._last_heartbeat_wall_s + self.wall_keepalive_s)
         return due
@@ -844,5 +848,8 @@ class AutopilotLink:
             for lk in self.links:
                 self._queue(lk.endpoint, self._heartbeat())
         self.fence.poll(wall_s)
+        if self._param_lists and wall_s >= self._param_list_wall_s + PARAM_LIST_WALL_PERIOD_S:
+            self._param_list_wall_s = wall_s
+            self._send_param_lists()
         if self._pending:
             self._flush()
