@@ -21,6 +21,7 @@ orphan; 10^5 fuzzed datagrams, 0 crashes. The machine is shared: the load during
 from __future__ import annotations
 
 import asyncio
+import io
 import itertools
 import os
 import random
@@ -211,7 +212,8 @@ async def _lossy_match(loss: float, latency_s: float, speed_factor: float, seed:
             relays[i].vehicle_addr = ("127.0.0.1", procs.processes[v.name].launch.local_port)
         try:
             r = await run_match_async(m, connect=[x.mavsdk_url for x in relays], speed_factor=speed_factor, log_dir=tmp,
-                                      quiet=True, handle_signals=False, connect_timeout_s=60.0)  # fmt: skip
+                                      quiet=True, handle_signals=False, connect_timeout_s=60.0,
+                                      output=io.StringIO())  # fmt: skip
         finally:
             for x in relays:
                 x.close()

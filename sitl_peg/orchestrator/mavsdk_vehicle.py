@@ -169,6 +169,7 @@ class MavsdkVehicle:
         self.status_texts: list[str] = []
         self.setpoints_sent = 0
         self.retries = 0  # blocking commands re-sent after a retryable failure (TIMEOUT under loss, ...)
+        self.params_set: dict[str, float] = {}  # parameters this adapter set (and the vehicle confirmed)
         #: why the vehicle cannot answer any more ("" while it can); the fleet sets it (e.g. its process exited)
         self.gone: Callable[[], str] = lambda: ""
 
@@ -407,11 +408,13 @@ class MavsdkVehicle:
         param = self._param
         assert param is not None
         await self._run(f"set parameter {name}={value}", lambda: param.set_param_int(name, int(value)))
+        self.params_set[name] = int(value)
 
     async def set_param_float(self, name: str, value: float) -> None:
         param = self._param
         assert param is not None
         await self._run(f"set parameter {name}={value}", lambda: param.set_param_float(name, float(value)))
+        self.params_set[name] = float(value)
 
     async def get_param_float(self, name: str) -> float:
         param = self._param
@@ -483,7 +486,10 @@ class MavsdkVehicle:
         """Take off (vehicle climbs to MIS_TAKEOFF_ALT, set here) and, if ``wait``, wait until the altitude is
         reached (:meth:`reached_altitude`)."""
         assert self._action is not None
-        await self.set_param_float("MIS_TAKEOFF_ALT", float(altitude_m))
+        if self.params_set.get("MIS_TAKEOFF_ALT") != float(altitude_m):
+            await self.set_param_float("MIS_TAKEOFF_ALT", float(altitude_m))
+        if not self.armed and not self.in_air:  # disarmed meanwhile (PX4's pre-flight auto-disarm): arm again first
+            await self.arm()
         await self._run("takeoff", self._action.takeoff, done=lambda: self.flight_mode == "TAKEOFF" or self.in_air)
         if wait:
             await self.wait_until(

@@ -116,14 +116,18 @@ async def bring_up(
     """Parameters and geofence, arm, take off to each start altitude, hold, OFFBOARD (see the module docstring)."""
     fleet.free_run(True)
 
+    altitude = {name: max(1.0, -float(starts_ned_m[name][2])) for name in fleet.names}
+
     async def configure(c: VehicleControl) -> None:
         for name, value in MATCH_PARAMS.items():
             await c.set_param(name, value)
+        # the takeoff altitude before arming: arm and takeoff then follow at once (PX4 disarms 10 s after arming
+        # without a takeoff, and a parameter set can take seconds on a lossy link)
+        await c.set_param("MIS_TAKEOFF_ALT", altitude[c.name])
         await c.upload_geofence(volume, home)
 
     await each("parameters and geofence", fleet, configure, log)
     await each("arm", fleet, lambda c: c.arm(), log)
-    altitude = {name: max(1.0, -float(starts_ned_m[name][2])) for name in fleet.names}
     await each("takeoff command", fleet, lambda c: c.takeoff(altitude[c.name]))
     # every command is out before sim time runs on: the climbs then happen at the same sim times in every run
     await fleet.wait_sim(

@@ -298,6 +298,8 @@ class _MavsdkControl:
         self.name = vehicle.name
 
     async def set_param(self, name: str, value: float) -> None:
+        if self.v.params_set.get(name) == value:
+            return  # already set and confirmed (idempotent set-up steps)
         if isinstance(value, int):
             await self.v.set_param_int(name, value)
         else:
