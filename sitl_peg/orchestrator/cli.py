@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     except MissionLoadError as exc:
         print(f"sitl-peg run: {exc}", file=sys.stderr)
         return 2
-    if result.end_reason.startswith("interrupted"):
+    if result.end_reason.startswith(("interrupted", "cancelled")):  # cancelled: Ctrl-C before the handlers were set
         return 130
     return 1 if result.aborted else 0
 
