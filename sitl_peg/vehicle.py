@@ -25,6 +25,12 @@ Ports follow PX4 multi-instance SITL: sysid I+1, compid 1; API link bound to 145
 (MAVSDK ``udpin://:14540+I``); GCS link bound to 18570+I sending to 14550. Overrides exist so tests and
 parallel runs avoid collisions (port 0 = any free port for the local side; ``--gcs-port 0`` = no GCS link).
 ``--truth-port P`` streams the exact simulated state to 127.0.0.1:P at 50 Hz of sim time.
+
+Each link has one partner (:mod:`sitl_peg.link.endpoint`: a stranger's datagrams are counted and dropped),
+optionally MAVLink 2 signing (``--signing-key``), bounded input per poll and at most ``INPUT_SHARE`` of wall time
+for link input, so the physics, the streams and the heartbeat keep their schedule under a flood. Faults the
+vehicle applies itself (``--fault``: link loss/latency/outage, wind, motor degradation, GNSS) and
+MAV_CMD_INJECT_FAILURE (with ``SYS_FAILURE_EN``) are described in :mod:`sitl_peg.faults`.
 """
 
 from __future__ import annotations
