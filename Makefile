@@ -22,7 +22,7 @@ test: $(VENV)/.installed
 	$(VENV)/bin/python -m pytest -q
 
 bench: $(VENV)/.installed
-	for a in vehicle guidance match log; do $(VENV)/bin/sitl-peg bench $$a; done
+	for a in vehicle guidance match log faults; do $(VENV)/bin/sitl-peg bench $$a; done
 
 clean-venv:
 	rm -rf $(VENV)
