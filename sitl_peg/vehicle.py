@@ -25,6 +25,12 @@ Ports follow PX4 multi-instance SITL: sysid I+1, compid 1; API link bound to 145
 (MAVSDK ``udpin://:14540+I``); GCS link bound to 18570+I sending to 14550. Overrides exist so tests and
 parallel runs avoid collisions (port 0 = any free port for the local side; ``--gcs-port 0`` = no GCS link).
 ``--truth-port P`` streams the exact simulated state to 127.0.0.1:P at 50 Hz of sim time.
+
+Each link has one partner (:mod:`sitl_peg.link.endpoint`: a stranger's datagrams are counted and dropped),
+optionally MAVLink 2 signing (``--signing-key``), bounded input per poll and at most ``INPUT_SHARE`` of wall time
+for link input, so the physics, the streams and the heartbeat keep their schedule under a flood. Faults the
+vehicle applies itself (``--fault``: link loss/latency/outage, wind, motor degradation, GNSS) and
+MAV_CMD_INJECT_FAILURE (with ``SYS_FAILURE_EN``) are described in :mod:`sitl_peg.faults`.
 """
 
 from __future__ import annotations
@@ -44,15 +50,18 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from sitl_peg.airframe import Airframe, AirframeError, load_airframe
-from sitl_peg.autopilot.commander import BatteryModel, Commander, add_commander_params
+from sitl_peg.autopilot.commander import BatteryModel, Commander, CommandResult, Outcome, add_commander_params
 from sitl_peg.autopilot.control import ControlCascade
-from sitl_peg.autopilot.params import ParamTable
+from sitl_peg.autopilot.params import ParamSpec, ParamTable, ParamType
 from sitl_peg.autopilot.px4_params import apply_param_entries, parse_qgc_params
+from sitl_peg.faults import VEHICLE_KINDS, FaultError, FaultSpec, VehicleFaults, parse_cli_fault
 from sitl_peg.link.autopilot_link import AutopilotLink
 from sitl_peg.link.clock import ClockFlags, Grant
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
 from sitl_peg.link.geo import DEFAULT_HOME, GeoPoint
+from sitl_peg.link.impair import LinkImpairment
 from sitl_peg.link.lockstep import LockstepClockEndpoint
+from sitl_peg.link.signing import load_key
 from sitl_peg.physics import QuadrotorPhysics
 
 log = logging.getLogger("sitl_peg.vehicle")
@@ -68,7 +77,46 @@ LOCKSTEP_KEEPALIVE_WALL_S = 1.0
 MAX_DRAIN_ROUNDS = 16  # a grant reads at most this many rounds of MAVLink datagrams (each round bounded per socket)
 MAX_SPEED_FACTOR = 1000.0
 MAX_INBOX = 4096  # datagrams read but not yet acted on (paced loop)
+INPUT_SHARE = 0.3  # link input (reading, parsing, acting on MAVLink) may use at most this share of wall time
+INPUT_BURST_WALL_S = 0.02
 _MOTORS_OFF = (0.0, 0.0, 0.0, 0.0)
+_LOOPBACK_PREFIXES = ("127.", "localhost", "::1")
+#: PX4's switch for MAV_CMD_INJECT_FAILURE (disabled by default, as on PX4)
+SYS_FAILURE_EN = ParamSpec("SYS_FAILURE_EN", ParamType.INT32, 0, 0, 1, "Enable failure injection (MAV_CMD_INJECT_FAILURE)")
+FAILURE_UNIT_SENSOR_GPS = 4
+FAILURE_UNIT_SYSTEM_MOTOR = 101
+FAILURE_TYPE_OK, FAILURE_TYPE_OFF, FAILURE_TYPE_WRONG, FAILURE_TYPE_SLOW = 0, 1, 4, 5
+DEGRADED_MOTOR_EFFICIENCY = 0.5  # thrust share a motor keeps after INJECT_FAILURE type SLOW or WRONG
+
+
+class InputShare:
+    """A budget of wall time for link input: ``share`` of every wall second, at most ``burst_s`` saved up. Under a
+    flood the loop stops reading input when it is spent (the kernel holds or drops the rest), so the physics, the
+    streams and the heartbeat always get the remaining time."""
+
+    def __init__(self, share: float = INPUT_SHARE, burst_s: float = INPUT_BURST_WALL_S) -> None:
+        self.share, self.burst_s = share, burst_s
+        self.tokens_s = burst_s
+        self._t = time.monotonic()
+        self.denied = 0  # polls skipped because the budget was spent
+
+    def allow(self, now: float) -> bool:
+        self.tokens_s = min(self.burst_s, self.tokens_s + (now - self._t) * self.share)
+        self._t = now
+        if self.tokens_s > 0.0:
+            return True
+        self.denied += 1
+        return False
+
+    def spend(self, seconds: float) -> None:
+        self.tokens_s -= seconds
+
+    def wait_s(self) -> float:
+        """Wall time until input may be read again (0 when it may now)."""
+        now = time.monotonic()
+        self.tokens_s = min(self.burst_s, self.tokens_s + (now - self._t) * self.share)
+        self._t = now
+        return 0.0 if self.tokens_s > 0.0 else -self.tokens_s / self.share + 1e-4
 
 
 class _Input(NamedTuple):
@@ -90,6 +138,9 @@ class VehicleConfig:
     speed_factor: float = 1.0
     home: GeoPoint = DEFAULT_HOME
     bind_host: str = "127.0.0.1"
+    partner_host: str = "127.0.0.1"  # where the API and GCS partners are (MAVSDK, the ground station)
+    learn_peer: bool = False  # API link: the first sender of a valid frame becomes the partner, once (udpout clients)
+    signing_key: bytes | None = None  # MAVLink 2 signing on the API and GCS links: unsigned input is dropped
     api_port: int | None = None  # where MAVSDK listens; default 14540 + instance
     local_port: int | None = None  # default 14580 + instance
     gcs_port: int | None = None  # default 14550; 0 disables the GCS link
@@ -101,6 +152,8 @@ class VehicleConfig:
     start_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     start_yaw_rad: float = 0.0
     params: dict[str, float] = field(default_factory=dict)
+    faults: tuple[FaultSpec, ...] = ()  # applied by the vehicle itself (sitl_peg.faults.VEHICLE_KINDS)
+    fault_seed: int = 0  # with the instance, seeds every random draw of the faults
 
     def __post_init__(self) -> None:
         if not 0 <= self.instance <= 253:
@@ -113,6 +166,8 @@ class VehicleConfig:
                 raise ValueError(f"{name} must be in 0..65535, got {v}")
         if self.api_port == 0 or self.truth_port == 0 or self.lockstep_port == 0:
             raise ValueError("api_port, truth_port and lockstep_port name the peer's port and cannot be 0")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError(f"signing_key must be 32 bytes, got {len(self.signing_key)}")
         if len(self.start_ned_m) != 3 or not all(math.isfinite(v) for v in self.start_ned_m):
             raise ValueError(f"start_ned_m must be three finite numbers, got {self.start_ned_m!r}")
 
@@ -161,6 +216,8 @@ class Vehicle:
         self.dt_s = PHYSICS_STEP_US / 1e6
         self.params = ParamTable.for_airframe(af)
         add_commander_params(self.params)
+        if SYS_FAILURE_EN.name not in self.params:
+            self.params.add(SYS_FAILURE_EN)
         self.params.set("MAV_SYS_ID", cfg.system_id)
         self.params.set("SIM_SPEED_FACTOR", min(cfg.speed_factor, 100.0))
         if cfg.params_file is not None:
@@ -199,17 +256,19 @@ class Vehicle:
         rate_log = RateLimitedLog(logging.getLogger("sitl_peg.link"))
         i = cfg.instance
         host = cfg.bind_host
+        self.rate_log = rate_log
+        partner = cfg.partner_host
+        api_remote = None if cfg.learn_peer else (partner, 14540 + i if cfg.api_port is None else cfg.api_port)
         api = MavlinkEndpoint(
-            "api", host, 14580 + i if cfg.local_port is None else cfg.local_port,
-            ("127.0.0.1", 14540 + i if cfg.api_port is None else cfg.api_port),
-            cfg.system_id, 1, self.counters, rate_log,
+            "api", host, 14580 + i if cfg.local_port is None else cfg.local_port, api_remote,
+            cfg.system_id, 1, self.counters, rate_log, learn_peer=cfg.learn_peer, signing_key=cfg.signing_key, link_id=0,
         )  # fmt: skip
         gcs = None
         gcs_port = 14550 if cfg.gcs_port is None else cfg.gcs_port
         if gcs_port != 0:
             gcs = MavlinkEndpoint(
                 "gcs", host, 18570 + i if cfg.gcs_local_port is None else cfg.gcs_local_port,
-                (cfg.gcs_host, gcs_port), cfg.system_id, 1, self.counters, rate_log,
+                (cfg.gcs_host, gcs_port), cfg.system_id, 1, self.counters, rate_log, signing_key=cfg.signing_key, link_id=1,
             )  # fmt: skip
         truth = None
         if cfg.truth_port is not None:
@@ -230,6 +289,11 @@ class Vehicle:
             rate_log=rate_log,
             cascade=self.cascade,
         )
+        self.link.failure_injector = self._inject_failure
+        self.faults: VehicleFaults | None = None
+        self._faulted = False  # physics faults to apply each step
+        if cfg.faults:
+            self._fault_state()  # built now: the link and telemetry faults are wired into the link here
         self.clock: LockstepClockEndpoint | None = None
         self._rx_stamped = False
         if cfg.lockstep_port is not None:
@@ -241,6 +305,7 @@ class Vehicle:
             if cfg.speed_factor < 1.0:
                 self.link.wall_keepalive_s = 1.0
         self.stats = LoopStats()
+        self.input_share = InputShare()
         self._stop = False
         if profile_components:
             self.stats.components = ComponentCpu()
@@ -256,6 +321,54 @@ class Vehicle:
         log.info("%s: %d parameters set, %d unknown here skipped", path, len(res.applied), len(res.unknown))
         for problem in res.rejected:
             log.warning("%s: %s", path, problem)
+
+    # ----------------------------------------------------------------------------------- faults
+    def _fault_state(self) -> VehicleFaults:
+        """The vehicle's fault state (built on first use), wired into the physics step, the link and telemetry."""
+        if self.faults is None:
+            self.faults = f = VehicleFaults(self.cfg.faults, [self.cfg.fault_seed, self.cfg.instance])
+            if f.has_link:
+                imp = LinkImpairment(f, lambda: self.t_s)
+                self.link.impairment = imp
+                for lk in self.link.links:
+                    lk.endpoint.impairment = imp
+            if f.has_gnss:
+                self.link.gnss_filter = f.gnss
+            self._faulted = f.has_physics
+        return self.faults
+
+    def _apply_faults(self) -> None:
+        assert self.faults is not None
+        wind, eff = self.faults.physics_step(self.steps * self.dt_s, self.dt_s)
+        self.physics.wind_ned_mps = wind
+        self.physics.motor_efficiency = eff
+
+    def _inject_failure(self, unit: int, failure_type: int, instance: int) -> Outcome:
+        """MAV_CMD_INJECT_FAILURE, as PX4 takes it: only with SYS_FAILURE_EN = 1; motors (instance 1..4, 0 = all:
+        OFF stops it, SLOW/WRONG leave DEGRADED_MOTOR_EFFICIENCY of its thrust, OK restores it) and GPS (OFF: no
+        position fix in the telemetry, OK restores it)."""
+        if int(self.params.get("SYS_FAILURE_EN")) != 1:
+            return Outcome(CommandResult.DENIED, "failure injection disabled (SYS_FAILURE_EN = 0)")
+        f = self._fault_state()
+        if unit == FAILURE_UNIT_SYSTEM_MOTOR:
+            if not 0 <= instance <= 4:
+                return Outcome(CommandResult.DENIED, f"motor instance {instance} is not 0..4")
+            levels = {FAILURE_TYPE_OK: 1.0, FAILURE_TYPE_OFF: 0.0, FAILURE_TYPE_SLOW: DEGRADED_MOTOR_EFFICIENCY,
+                      FAILURE_TYPE_WRONG: DEGRADED_MOTOR_EFFICIENCY}  # fmt: skip
+            if failure_type not in levels:
+                return Outcome(CommandResult.UNSUPPORTED, f"motor failure type {failure_type} not simulated")
+            for i in range(4):
+                if instance in (0, i + 1):
+                    f.injected_efficiency[i] = levels[failure_type]
+            self._faulted = True
+            log.warning("failure injected: motor %s type %d at %.3f s", instance or "all", failure_type, self.t_s)
+            return Outcome(CommandResult.ACCEPTED)
+        if unit == FAILURE_UNIT_SENSOR_GPS and failure_type in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
+            f.injected_gnss_off = failure_type == FAILURE_TYPE_OFF
+            self.link.gnss_filter = f.gnss
+            log.warning("failure injected: GPS type %d at %.3f s", failure_type, self.t_s)
+            return Outcome(CommandResult.ACCEPTED)
+        return Outcome(CommandResult.UNSUPPORTED, f"failure unit {unit} type {failure_type} not simulated")
 
     @property
     def api_local_port(self) -> int:
@@ -277,6 +390,8 @@ class Vehicle:
         dt = self.dt_s
         phys = self.physics
         c = self.commander
+        if self._faulted:
+            self._apply_faults()
         p, v, q, w = phys.kinematics()
         sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
         if sp is None:
@@ -316,6 +431,8 @@ class Vehicle:
         phys, c, link = self.physics, self.commander, self.link
         for _ in range(n):
             t0 = clock()
+            if self._faulted:
+                self._apply_faults()
             p, v, q, w = phys.kinematics()
             sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
             t1 = clock()
@@ -348,11 +465,11 @@ class Vehicle:
         Vehicle._dispatch_input(self, inbox, steps)
         comp.link_input_s += time.thread_time() - t0
 
-    def _handle_ready_timed(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
+    def _handle_ready_timed(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float, budgeted: bool = True) -> None:
         comp = self.stats.components
         assert comp is not None
         t0 = time.thread_time()
-        Vehicle._handle_ready(self, ready, eps, wall_s)
+        Vehicle._handle_ready(self, ready, eps, wall_s, budgeted)
         comp.link_input_s += time.thread_time() - t0
 
     def stop(self) -> None:
@@ -380,12 +497,19 @@ class Vehicle:
             self.stats.cpu_time_s = time.process_time() - cpu0
         return self.stats
 
-    def _handle_ready(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
+    def _handle_ready(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float, budgeted: bool = True) -> None:
+        """Act on the input waiting on the ready sockets; ``budgeted``: only while the input share allows (the read
+        before a lockstep grant is not: a setpoint sent before the grant must act from its first step, in every run)."""
+        share = self.input_share
+        t0 = time.monotonic()
+        if budgeted and not share.allow(t0):
+            return
         t_s = self.t_s
         for fd in ready:
             ep = eps.get(fd)
             if ep is not None:
                 self.link.handle_input(ep, t_s, wall_s)
+        share.spend(time.monotonic() - t0)
 
     def _poll_input(self, fds: list[int], eps: dict[int, MavlinkEndpoint], wall_s: float) -> None:
         """Handle MAVLink input that is waiting now, without sleeping."""
@@ -464,7 +588,7 @@ class Vehicle:
             wake = min(wake, link.next_wall_due_s(), now + MAX_SLEEP_WALL_S)
             timeout = wake - mono()
             if timeout > 0.0:
-                if stamped:
+                if stamped or self.input_share.wait_s() > 0.0:
                     time.sleep(timeout)
                 else:  # no kernel arrival times: wake on input to note when it came
                     select.select(fds, [], [], timeout)
@@ -475,8 +599,9 @@ class Vehicle:
     ) -> None:
         """Read the datagrams waiting on the MAVLink sockets into ``inbox``, each stamped with the step count
         ``scheduled`` gives for its arrival (kernel time mapped to the monotonic clock; never later than now)."""
-        if len(inbox) >= MAX_INBOX:
+        if len(inbox) >= MAX_INBOX or not self.input_share.allow(now):
             return  # a flood: leave the rest to the kernel (it drops what overflows its buffer)
+        t0 = time.monotonic()
         due_now = scheduled(now)
         to_mono = now - time.time() if stamped else 0.0
         for ep in eps.values():
@@ -486,6 +611,7 @@ class Vehicle:
                     wall = min(now, arrival + to_mono)
                     due = scheduled(wall)
                 inbox.append(_Input(due, ep, data, addr, wall))
+        self.input_share.spend(time.monotonic() - t0)
 
     def _steps_with_input(self, end_steps: int, inbox: deque[_Input]) -> None:
         """Run physics up to ``end_steps``, acting on each input at the step count it is stamped with."""
@@ -501,11 +627,15 @@ class Vehicle:
 
     def _dispatch_input(self, inbox: deque[_Input], steps: int) -> None:
         """Act on the input stamped at or before ``steps`` (the sim time it acts at is the current one)."""
+        if not inbox or inbox[0].due_steps > steps:
+            return
         link = self.link
         t_s = self.t_s
+        t0 = time.monotonic()
         while inbox and inbox[0].due_steps <= steps:
             item = inbox.popleft()
             link.handle_received(item.endpoint, item.data, item.addr, t_s, item.wall_s)
+        self.input_share.spend(time.monotonic() - t0)
 
     # ----------------------------------------------------------------------------------- lockstep
     def _run_lockstep(self, max_steps: int | None) -> None:
@@ -533,7 +663,11 @@ class Vehicle:
             if not clock.granted:
                 wake = min(wake, next_hello)
             timeout = wake - now
-            ready, _, _ = select.select(all_fds, [], [], max(0.0, timeout))
+            wait_fds = all_fds
+            if self.input_share.wait_s() > 0.0:  # input budget spent (a flood): only the clock wakes the loop
+                wait_fds = [cfd]
+                timeout = min(timeout, self.input_share.wait_s())
+            ready, _, _ = select.select(wait_fds, [], [], max(0.0, timeout))
             self.stats.wakes += 1
             now = mono()
             if ready:
@@ -551,7 +685,7 @@ class Vehicle:
             ready, _, _ = select.select(fds, [], [], 0)
             if not ready:
                 return
-            self._handle_ready(ready, eps, time.monotonic())
+            self._handle_ready(ready, eps, time.monotonic(), budgeted=False)
 
     def _serve_grant(self, grant: Grant, max_steps: int | None, fds: list[int], eps: dict[int, MavlinkEndpoint]) -> None:
         """Run up to the granted time (never past it) and answer REACHED; a grant at or before now only re-answers."""
@@ -628,7 +762,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--home-lat", type=float, default=DEFAULT_HOME.latitude_deg, help="home latitude, degrees")
     p.add_argument("--home-lon", type=float, default=DEFAULT_HOME.longitude_deg, help="home longitude, degrees")
     p.add_argument("--home-alt", type=float, default=DEFAULT_HOME.altitude_amsl_m, help="home altitude AMSL, metres")
-    p.add_argument("--bind", default="127.0.0.1", help="address the API and GCS sockets bind to")
+    p.add_argument("--bind", default="127.0.0.1", help="address the API and GCS sockets bind to (loopback by default)")
+    p.add_argument(
+        "--partner-host", default="127.0.0.1",
+        help="host of the API and GCS partners (MAVSDK, the ground station); only they are listened to",
+    )  # fmt: skip
+    p.add_argument(
+        "--learn-peer", action="store_true",
+        help="API link: the first sender of a valid frame becomes the partner, once (for udpout:// clients that send "
+        "first); without it the partner is --partner-host:--api-port and nobody else is listened to",
+    )  # fmt: skip
+    p.add_argument(
+        "--signing-key", type=Path, metavar="FILE",
+        help="MAVLink 2 signing: sign everything sent, drop (and count) unsigned or badly signed input; FILE holds 64 "
+        "hex digits (the key) or a passphrase (its SHA-256 is the key)",
+    )  # fmt: skip
     p.add_argument("--api-port", type=int, help="UDP port MAVSDK listens on (default 14540+I)")
     p.add_argument("--local-port", type=int, help="UDP port of the API link here (default 14580+I; 0 any)")
     p.add_argument("--gcs-port", type=int, help="UDP port of the ground station (default 14550; 0 no GCS link)")
@@ -645,6 +793,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-yaw-deg", type=float, default=0.0, help="start heading, degrees")
     p.add_argument("--param", type=_parse_param, action="append", default=[], metavar="NAME=VALUE", help="set a parameter at boot")
     p.add_argument("--max-sim-time", type=float, help="exit after this many simulated seconds")
+    p.add_argument(
+        "--fault", action="append", default=[], metavar="KIND:KEY=VALUE,...",
+        help="inject a fault (repeatable), as a mission's [[faults]] entry: e.g. link_loss:loss=0.2,direction=both, "
+        "link_latency:latency_s=0.1,jitter_s=0.05,at_s=10, link_outage:at_s=5,duration_s=2, wind:wind_ned_mps=3/0/0,"
+        "gust_mps=1, motor_degradation:motor=1,efficiency=0.6, gnss_noise:sigma_m=0.5, gnss_dropout:at_s=8,duration_s=3 "
+        "(times in sim seconds since boot; vectors a/b/c)",
+    )  # fmt: skip
+    p.add_argument("--fault-seed", type=int, default=0, help="seed of every random draw of --fault (with the instance)")
     p.add_argument(
         "--setpoint-log", type=Path,
         help="on exit, write one JSON line per accepted SET_POSITION_TARGET_LOCAL_NED: CLOCK_MONOTONIC arrival time "
@@ -663,12 +819,24 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> VehicleConfig:
     airframe = load_airframe(Path(args.model))
     home = GeoPoint(args.home_lat, args.home_lon, args.home_alt)
+    key = load_key(args.signing_key) if args.signing_key is not None else None
+    faults = []
+    for text in args.fault:
+        spec = parse_cli_fault(text)
+        if spec.kind not in VEHICLE_KINDS:
+            raise FaultError(f"--fault {text}", f"{spec.kind.value} is not applied by the vehicle (it is the orchestrator's)")
+        faults.append(spec)
     return VehicleConfig(
+        faults=tuple(faults),
+        fault_seed=args.fault_seed,
         airframe=airframe,
         instance=args.instance,
         speed_factor=args.speed_factor,
         home=home,
         bind_host=args.bind,
+        partner_host=args.partner_host,
+        learn_peer=args.learn_peer,
+        signing_key=key,
         api_port=args.api_port,
         local_port=args.local_port,
         gcs_port=args.gcs_port,
@@ -694,6 +862,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (AirframeError, ValueError, OSError) as exc:
         print(f"sitl-peg vehicle: {exc}", file=sys.stderr)
         return 2
+    if not cfg.bind_host.startswith(_LOOPBACK_PREFIXES):
+        print(f"sitl-peg vehicle: warning: the MAVLink links bind to {cfg.bind_host}, not loopback: other machines can "
+              f"reach them{'' if cfg.signing_key else ' (no --signing-key: anyone on the network may send to them)'}",
+              file=sys.stderr, flush=True)  # fmt: skip
     if args.max_sim_time is not None and not (math.isfinite(args.max_sim_time) and args.max_sim_time > 0):
         print(f"sitl-peg vehicle: --max-sim-time must be > 0, got {args.max_sim_time}", file=sys.stderr)
         return 2
@@ -736,7 +908,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "wakes": stats.wakes,
         "clock": "lockstep" if vehicle.clock is not None else "paced",
         "grants": stats.grants,
+        "input_polls_deferred": vehicle.input_share.denied,
+        "warning_lines": vehicle.rate_log.lines,
         **({"components_cpu_s": stats.components.as_dict()} if stats.components is not None else {}),
+        **({"faults": vehicle.faults.stats()} if vehicle.faults is not None else {}),
         "rejects": vehicle.counters.as_dict(),
     }
     print(json.dumps(summary), file=sys.stderr, flush=True)

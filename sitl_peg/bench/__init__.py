@@ -21,6 +21,7 @@ AREAS = {
     "match": "sitl_peg.bench.match",
     "log": "sitl_peg.bench.log",
     "campaign": "sitl_peg.bench.campaign",
+    "faults": "sitl_peg.bench.faults",
 }
 
 

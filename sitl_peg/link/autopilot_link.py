@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -127,6 +128,9 @@ _GUIDED_MODES = frozenset({
     FlightMode.OFFBOARD, FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.LAND, FlightMode.RETURN_TO_LAUNCH,
     FlightMode.MISSION, FlightMode.ORBIT,
 })  # fmt: skip
+PARAMS_PER_STEP = 8  # PARAM_REQUEST_LIST answers per physics step (2000 per sim second at 250 Hz)
+PARAM_LIST_WALL_PERIOD_S = 0.004  # ... and as often per wall second while sim time does not move
+MAX_HOME_ALT_OFFSET_M = 10000.0  # DO_SET_HOME altitude within this of the boot home
 
 
 def param_to_wire(value: float, ptype: ParamType) -> float:
@@ -147,6 +151,14 @@ def _clamp_i16(v: float) -> int:
     return int(max(-32767, min(32767, round(v))))
 
 
+def _clamp_i32(v: float) -> int:
+    """An int32 field from any float (NaN -> 0): a state moved far by bad input never makes a send fail."""
+    if math.isnan(v):
+        return 0
+    return round(max(-2147483647.0, min(2147483647.0, v)))
+
+
+_POSITION_MSGS = frozenset({MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT, MSG_ODOMETRY})
 _Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
 _ZEROS4 = (0, 0, 0, 0)
 _ZEROS28 = (0.0,) * 28
@@ -215,6 +227,15 @@ class AutopilotLink:
         self._pending: dict[int, list[Any]] = {}
         self._next_due_s = self._earliest_due()
         self.setpoint_observer: Callable[[Any, float], None] | None = None  # bench hook: (msg, receive wall time)
+        #: PARAM_REQUEST_LIST in progress per link: (endpoint, next index); sent a few per physics step
+        self._param_lists: dict[int, tuple[MavlinkEndpoint, int]] = {}
+        self._param_list_wall_s = -1e9
+        #: fault injection: link impairment of the API/GCS links (sitl_peg.link.impair), the telemetry's position
+        #: filter (t_s, p, v) -> (p, v) or None (no fix), and MAV_CMD_INJECT_FAILURE (unit, type, instance) -> Outcome
+        self.impairment: Any = None
+        self.gnss_filter: Callable[[float, Vec3, Vec3], tuple[Any, Any] | None] | None = None
+        self.failure_injector: Callable[[int, int, int], Outcome] | None = None
+        self._gnss_cache: tuple[float, Any] = (-1.0, None)
 
     # ----------------------------------------------------------------------------------- plumbing
     def fds(self) -> list[int]:
@@ -235,11 +256,12 @@ class AutopilotLink:
     def _queue(self, ep: MavlinkEndpoint, msg: Any) -> None:
         self._pending.setdefault(id(ep), [ep]).append(msg)
 
-    def _flush(self) -> None:
-        """One datagram per link per step carrying every frame due (MAVSDK parses multi-frame datagrams)."""
+    def _flush(self, reply: bool = False) -> None:
+        """One datagram per link per step carrying every frame due (MAVSDK parses multi-frame datagrams); split
+        where it would exceed the datagram size. ``reply``: answers to input (the endpoint's reply budget)."""
         for entry in self._pending.values():
             ep = entry[0]
-            ep.send_many(entry[1:])
+            ep.send_many(entry[1:], reply=reply)
         self._pending.clear()
 
     def _set_time(self, t_s: float, wall_s: float) -> None:
@@ -267,6 +289,10 @@ class AutopilotLink:
     def next_wall_due_s(self) -> float:
         """Wall time at which :meth:`poll_wall` next has work (keepalive heartbeat, fence-upload retry)."""
         due = min(self.fence.next_poll_s(), self.px4.missions.next_poll_s())
+        if self.impairment is not None and self.impairment.pending():
+            due = min(due, self.impairment.next_wall_due_s())
+        if self._param_lists:  # a parameter list also streams while sim time waits (lockstep between grants)
+            due = min(due, self._wall_s + PARAM_LIST_WALL_PERIOD_S)
         if self.wall_keepalive_s is not None:
             due = min(due, self._last_heartbeat_wall_s + self.wall_keepalive_s)
         return due
@@ -291,22 +317,39 @@ class AutopilotLink:
 
     # --------------------------------------------------------------------------------------- input
     def handle_input(self, ep: MavlinkEndpoint, t_s: float, wall_s: float) -> int:
-        """Receive everything pending on ``ep`` and act on it; returns the number of valid messages."""
+        """Receive everything pending on ``ep`` (bounded) and act on it; returns the number of valid messages."""
         self._set_time(t_s, wall_s)
-        msgs = ep.receive()
-        self._handle_messages(ep, msgs)
-        return len(msgs)
+        if self.impairment is None:
+            msgs = ep.receive()
+            self._handle_messages(ep, msgs)
+            return len(msgs)
+        n = 0
+        for data, addr, _ in ep.read_datagrams():
+            n += self._receive(ep, data, addr)
+        return n
 
     def handle_received(self, ep: MavlinkEndpoint, data: bytes, addr: tuple[str, int], t_s: float, wall_s: float) -> int:
         """Act on one datagram read earlier from ``ep``'s socket (sent by ``addr``); returns the valid messages."""
         self._set_time(t_s, wall_s)
+        return self._receive(ep, data, addr)
+
+    def _receive(self, ep: MavlinkEndpoint, data: bytes, addr: tuple[str, int]) -> int:
+        imp = self.impairment
+        if imp is not None and ep.impairment is not None and ep.owns(addr) and not imp.incoming(ep, data, addr):
+            return 0  # lost or delayed by an injected link fault
         msgs = ep.accept(data, addr)
         self._handle_messages(ep, msgs)
         return len(msgs)
 
+    def _release_impaired(self, t_s: float, wall_s: float | None = None) -> None:
+        for ep, data, addr in self.impairment.release(t_s, wall_s):
+            ep.new_poll()
+            self._handle_messages(ep, ep.accept(data, addr))
+
     def handle_datagram(self, ep: MavlinkEndpoint, data: bytes, t_s: float, wall_s: float) -> int:
         """Act on one datagram as if it had arrived on ``ep`` (the in-process entry used by fuzzing)."""
         self._set_time(t_s, wall_s)
+        ep.new_poll()
         msgs = ep.parse_datagram(data)
         self._handle_messages(ep, msgs)
         return len(msgs)
@@ -320,7 +363,7 @@ class AutopilotLink:
                 self._rate_log.warn("handler", f"{ep.name} link: error handling {msg.get_type()}: {exc!r}")
         if msgs:
             self._next_due_s = self._earliest_due()  # SET_MESSAGE_INTERVAL may have moved a stream
-        self._flush()
+        self._flush(reply=True)
 
     def _dispatch(self, ep: MavlinkEndpoint, msg: Any) -> None:
         kind = msg.get_type()
@@ -496,6 +539,14 @@ class AutopilotLink:
             return
         elif cmd == M.MAV_CMD_DO_SET_HOME:
             out = self._set_home(p)
+        elif cmd == M.MAV_CMD_INJECT_FAILURE:
+            if not need_finite(0, 1, 2):
+                return
+            if self.failure_injector is None:
+                self.counters.unsupported += 1
+                out = Outcome(CommandResult.UNSUPPORTED, "failure injection not available")
+            else:
+                out = self.failure_injector(int(p[0]), int(p[1]), int(p[2]))
         else:
             self.counters.unsupported += 1
             out = Outcome(CommandResult.UNSUPPORTED, "unknown command")
@@ -529,6 +580,9 @@ class AutopilotLink:
         if not all(math.isfinite(v) for v in p[4:7]) or not (-90 <= p[4] <= 90 and -180 <= p[5] <= 180):
             self.counters.invalid_value += 1
             return Outcome(CommandResult.DENIED, "home lat/lon/alt invalid")
+        if abs(p[6] - self.home.altitude_amsl_m) > MAX_HOME_ALT_OFFSET_M:
+            self.counters.invalid_value += 1
+            return Outcome(CommandResult.DENIED, f"home altitude {p[6]:g} m is more than {MAX_HOME_ALT_OFFSET_M:g} m from the boot home")
         c.home_position_ned_m = np.array(global_to_ned(self.home, p[4], p[5], p[6]))
         return Outcome(CommandResult.ACCEPTED)
 
@@ -543,10 +597,8 @@ class AutopilotLink:
     def _on_param(self, ep: MavlinkEndpoint, msg: Any, kind: str) -> None:
         table = self.params
         if kind == "PARAM_REQUEST_LIST":
-            for name in table.names():
-                self._queue(ep, self._param_value(name))
-                if len(self._pending[id(ep)]) > 40:  # keep datagrams well below the MTU
-                    self._flush()
+            # streamed over the next steps (PARAMS_PER_STEP each); a repeated request restarts it, never multiplies it
+            self._param_lists[id(ep)] = (ep, 0)
             return
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
         name = name.rstrip("\x00")
@@ -615,7 +667,8 @@ class AutopilotLink:
         lat, lon, alt = ned_to_global(self.home, hn, he, hd)
         return Frame(
             fp.HOME_POSITION,
-            (round(lat * 1e7), round(lon * 1e7), round(alt * 1000), hn, he, hd, _Q_IDENTITY, 0.0, 0.0, 0.0, self._t_us),
+            (_clamp_i32(lat * 1e7), _clamp_i32(lon * 1e7), _clamp_i32(alt * 1000), hn, he, hd, _Q_IDENTITY, 0.0, 0.0, 0.0,
+             self._t_us),
         )
 
     def _heartbeat(self) -> Frame:
@@ -669,8 +722,25 @@ class AutopilotLink:
              int(bat.consumed_mah), -1, round(rem * 100), 0, charge, _ZEROS4, 0, 0),
         )  # fmt: skip
 
+    def _gnss(self, kin: tuple[Vec3, Vec3, Quat, Vec3]) -> tuple[Vec3, Vec3, Quat, Vec3] | None:
+        """The state as the position telemetry reports it (a GNSS fault may add noise or take the fix away); one
+        draw per sim time, shared by every position message of that instant."""
+        assert self.gnss_filter is not None
+        t, cached = self._gnss_cache
+        if t != self._t_s:
+            cached = self.gnss_filter(self._t_s, kin[0], kin[1])
+            self._gnss_cache = (self._t_s, cached)
+        if cached is None:
+            return None
+        return (cached[0], cached[1], kin[2], kin[3])
+
     def _build(self, msgid: int, kin: tuple[Vec3, Vec3, Quat, Vec3]) -> Frame | None:
         """One telemetry message from the current state (None if this vehicle cannot produce it)."""
+        if self.gnss_filter is not None and msgid in _POSITION_MSGS:
+            filtered = self._gnss(kin)
+            if filtered is None:
+                return None
+            kin = filtered
         if msgid == MSG_LOCAL_POSITION_NED:
             p, v = kin[0], kin[1]
             return Frame(fp.LOCAL_POSITION_NED, (self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2]))
@@ -698,7 +768,7 @@ class AutopilotLink:
             hdg = round(math.degrees(yaw_of(q)) % 360.0 * 100) % 36000
             return Frame(
                 fp.GLOBAL_POSITION_INT,
-                (self._time_boot_ms(), round(lat * 1e7), round(lon * 1e7), round(alt * 1000), round(rel * 1000),
+                (self._time_boot_ms(), _clamp_i32(lat * 1e7), _clamp_i32(lon * 1e7), _clamp_i32(alt * 1000), _clamp_i32(rel * 1000),
                  _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), hdg),
             )  # fmt: skip
         if msgid == MSG_ODOMETRY:
@@ -735,7 +805,7 @@ class AutopilotLink:
             Frame(fp.LOCAL_POSITION_NED, (self._time_boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2])),
             Frame(
                 fp.HIL_STATE_QUATERNION,
-                (usec, q, w[0], w[1], w[2], round(lat * 1e7), round(lon * 1e7), round(alt * 1000),
+                (usec, q, w[0], w[1], w[2], _clamp_i32(lat * 1e7), _clamp_i32(lon * 1e7), _clamp_i32(alt * 1000),
                  _clamp_i16(v[0] * 100), _clamp_i16(v[1] * 100), _clamp_i16(v[2] * 100), speed_cm, speed_cm,
                  _clamp_i16(f_body[0] * to_mg), _clamp_i16(f_body[1] * to_mg), _clamp_i16(f_body[2] * to_mg)),
             ),
@@ -747,6 +817,8 @@ class AutopilotLink:
         """Once per physics step: status texts, state-change heartbeats, the streams due per link, the truth
         stream. Costs a few comparisons on the steps where nothing is due."""
         self._set_time(t_s, wall_s)
+        if self.impairment is not None and self.impairment.pending():
+            self._release_impaired(t_s)
         c = self.commander
         if c.has_events():
             for severity, text in c.drain_events():
@@ -767,8 +839,21 @@ class AutopilotLink:
                 for lk in self.links:
                     for m in events:
                         self._queue(lk.endpoint, m)
+        if self._param_lists:
+            self._send_param_lists()
         if self._pending:
             self._flush()
+
+    def _send_param_lists(self) -> None:
+        names = self.params.names()
+        for key, (ep, i) in list(self._param_lists.items()):
+            end = min(len(names), i + PARAMS_PER_STEP)
+            for name in names[i:end]:
+                self._queue(ep, self._param_value(name))
+            if end >= len(names):
+                del self._param_lists[key]
+            else:
+                self._param_lists[key] = (ep, end)
 
     def _send_due(self, t_s: float, wall_s: float) -> None:
         st = None
@@ -797,6 +882,8 @@ class AutopilotLink:
         heartbeat (``wall_keepalive_s``: below real time, or while lockstep sim time waits, MAVSDK would drop
         the link after 3 s of wall time without one) and fence-upload retries."""
         self._wall_s = wall_s
+        if self.impairment is not None and self.impairment.pending():
+            self._release_impaired(self._t_s, time.monotonic())
         if self.wall_keepalive_s is not None and wall_s - self._last_heartbeat_wall_s >= self.wall_keepalive_s:
             self._last_heartbeat_wall_s = wall_s
             self._announced = (self.commander.armed, self.commander.mode)
@@ -804,5 +891,8 @@ class AutopilotLink:
                 self._queue(lk.endpoint, self._heartbeat())
         self.fence.poll(wall_s)
         self.px4.missions.poll(wall_s)
+        if self._param_lists and wall_s >= self._param_list_wall_s + PARAM_LIST_WALL_PERIOD_S:
+            self._param_list_wall_s = wall_s
+            self._send_param_lists()
         if self._pending:
             self._flush()

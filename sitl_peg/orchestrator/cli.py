@@ -55,6 +55,12 @@ def _parser() -> argparse.ArgumentParser:
         help="where every started vehicle's GCS link sends (default 127.0.0.1:14550, like PX4 multi-instance SITL: "
         "one QGroundControl sees the whole match); none: no GCS link",
     )  # fmt: skip
+    p.add_argument(
+        "--signing-key", type=Path, metavar="FILE", default=None,
+        help="MAVLink 2 signing on every vehicle link with this key (64 hex digits, or a passphrase whose SHA-256 is "
+        "the key): the vehicles drop unsigned input, a relay per vehicle signs for MAVSDK (overrides the mission's "
+        "[security]; with --connect the autopilots need the same key)",
+    )  # fmt: skip
     return p
 
 
@@ -77,6 +83,10 @@ def check_options(args: argparse.Namespace, speed_factor: float) -> None:
     from sitl_peg.fleet_launcher import parse_gcs
 
     args.gcs_address = parse_gcs(args.gcs)
+    if args.signing_key is not None:
+        from sitl_peg.link.signing import load_key
+
+        load_key(args.signing_key)  # SigningKeyError (a ValueError) names the file and the reason
     log_dir = Path(args.log_dir).absolute()
     existing = next(p for p in (log_dir, *log_dir.parents) if p.exists())
     if not existing.is_dir():
@@ -112,12 +122,13 @@ def main(argv: list[str] | None = None) -> int:
             setpoint_mode=args.setpoint_mode,
             worker_mode=args.worker,
             gcs=args.gcs_address,
+            signing_key_file=args.signing_key,
             command_line=["sitl-peg", "run", *(argv if argv is not None else sys.argv[1:])],
         )
     except MissionLoadError as exc:
         print(f"sitl-peg run: {exc}", file=sys.stderr)
         return 2
-    if result.end_reason.startswith("interrupted"):
+    if result.end_reason.startswith(("interrupted", "cancelled")):  # cancelled: Ctrl-C before the handlers were set
         return 130
     return 1 if result.aborted else 0
 

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, System
 from mavsdk.plugins.action import Action
+from mavsdk.plugins.failure import Failure, FailureType, FailureUnit
 from mavsdk.plugins.geofence import FenceType, Geofence, GeofenceData, Point, Polygon
 from mavsdk.plugins.offboard import (
     AccelerationNed,
@@ -61,6 +62,9 @@ PositionVelocitySample = tuple[float, float, float, float, float, float, float]
 _NO_POSITION: PositionVelocitySample = (-math.inf, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
 
 # Results worth retrying: the command may simply have been lost or the vehicle was not ready yet.
+#: wall seconds the geofence may take to upload and verify (repeated transfers under heavy loss)
+GEOFENCE_BUDGET_S = 60.0
+
 _RETRYABLE = {"TIMEOUT", "BUSY", "COMMAND_DENIED", "CONNECTION_ERROR", "NO_SYSTEM", "UNKNOWN", "FAILED"}
 
 
@@ -145,6 +149,7 @@ class MavsdkVehicle:
         self._offboard: Offboard | None = None
         self._param: Param | None = None
         self._geofence: Geofence | None = None
+        self._failure: Failure | None = None
         self._subs: list[tuple[Any, str, Any]] = []
         # latest-value holders (written on MAVSDK's callback thread as tuples; arrays made on read)
         self._pv: PositionVelocitySample = _NO_POSITION
@@ -165,6 +170,8 @@ class MavsdkVehicle:
         self.armable = False
         self.status_texts: list[str] = []
         self.setpoints_sent = 0
+        self.retries = 0  # blocking commands re-sent after a retryable failure (TIMEOUT under loss, ...)
+        self.params_set: dict[str, float] = {}  # parameters this adapter set (and the vehicle confirmed)
         #: why the vehicle cannot answer any more ("" while it can); the fleet sets it (e.g. its process exited)
         self.gone: Callable[[], str] = lambda: ""
 
@@ -185,6 +192,7 @@ class MavsdkVehicle:
         self._offboard = Offboard(raw)
         self._param = Param(raw)
         self._geofence = Geofence(raw)
+        self._failure = Failure(raw)
         self.connected = True
         self._subscribe()
 
@@ -348,14 +356,20 @@ class MavsdkVehicle:
         return time.monotonic() - self._pos_wall_s
 
     # ------------------------------------------------------------------ blocking commands
-    async def _run(self, what: str, fn: Callable[[], Any], policy: CommandPolicy | None = None) -> Any:
-        """Run a blocking MAVSDK call in the pool with retries; VehicleError names vehicle and command."""
+    async def _run(self, what: str, fn: Callable[[], Any], policy: CommandPolicy | None = None,
+                   done: Callable[[], bool] | None = None) -> Any:  # fmt: skip
+        """Run a blocking MAVSDK call in the pool with retries; VehicleError names vehicle and command. ``done``
+        (telemetry) says the command took effect although its answer was lost (a TIMEOUT does not mean "not
+        executed"): then no retry is sent and the call counts as done. Gives up at once when :attr:`gone`."""
         pol = policy or self.policy
         loop = asyncio.get_running_loop()
         deadline = time.monotonic() + pol.timeout_s
         last: BaseException | None = None
         for attempt in range(1, pol.attempts + 1):
             remaining = deadline - time.monotonic()
+            gone = self.gone()
+            if gone:
+                raise VehicleError(f"vehicle {self.name!r}: {what}: {gone}")
             if remaining <= 0:
                 break
             try:
@@ -368,7 +382,12 @@ class MavsdkVehicle:
                 result = getattr(getattr(exc, "result", None), "name", "")
                 if result not in _RETRYABLE:
                     break
+                self.retries += 1
                 await asyncio.sleep(pol.backoff_s * attempt)
+                if done is not None and done():
+                    return None
+        if done is not None and done():
+            return None
         raise VehicleError(f"vehicle {self.name!r}: {what} failed after retries: {last!r}")
 
     async def wait_until(self, what: str, predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.05) -> None:
@@ -391,11 +410,13 @@ class MavsdkVehicle:
         param = self._param
         assert param is not None
         await self._run(f"set parameter {name}={value}", lambda: param.set_param_int(name, int(value)))
+        self.params_set[name] = int(value)
 
     async def set_param_float(self, name: str, value: float) -> None:
         param = self._param
         assert param is not None
         await self._run(f"set parameter {name}={value}", lambda: param.set_param_float(name, float(value)))
+        self.params_set[name] = float(value)
 
     async def get_param_float(self, name: str) -> float:
         param = self._param
@@ -418,20 +439,60 @@ class MavsdkVehicle:
             lat, lon, _ = ned_to_global(home, float(n), float(e), 0.0)
             points.append(Point(latitude_deg=lat, longitude_deg=lon))
         data = GeofenceData(polygons=[Polygon(points=points, fence_type=FenceType.INCLUSION)], circles=[])
-        await self._run("geofence upload", lambda: geofence.upload_geofence(data))
+        want = [(p.latitude_deg, p.longitude_deg) for p in points]
+        deadline = time.monotonic() + GEOFENCE_BUDGET_S
+        problem = ""
+        while True:
+            # upload, then download it back and compare: the upload's final ACK may be lost although the fence was
+            # applied (MAVSDK then reports TIMEOUT), and a repeated upload is harmless (it replaces the fence)
+            try:
+                await self._run("geofence upload", lambda: geofence.upload_geofence(data),
+                                CommandPolicy(attempts=1, timeout_s=max(1.0, deadline - time.monotonic())))  # fmt: skip
+            except VehicleError as exc:
+                problem = str(exc)
+            verified = False
+            for _ in range(2):  # a lost download is retried before the upload is
+                try:
+                    got = await self._run("geofence download", geofence.download_geofence,
+                                          CommandPolicy(attempts=1, timeout_s=max(1.0, deadline - time.monotonic())))  # fmt: skip
+                except VehicleError as exc:
+                    problem = problem or str(exc)
+                    continue
+                verified = _same_fence(got, want)
+                if not verified:
+                    problem = f"vehicle {self.name!r}: the geofence downloaded back differs from the one uploaded"
+                break
+            if verified:
+                break
+            self.retries += 1
+            if time.monotonic() > deadline or self.gone():
+                raise VehicleError(f"{problem} (geofence not verified within {GEOFENCE_BUDGET_S:.0f} s)")
         await self.set_param_float("GF_MAX_VER_DIST", float(-lo[2]))
+
+    async def inject_failure(self, unit: str, failure_type: str, instance: int) -> None:
+        """MAV_CMD_INJECT_FAILURE through MAVSDK's failure plugin (``unit``/``failure_type``: FailureUnit/FailureType
+        member names, e.g. SYSTEM_MOTOR, OFF); PX4 takes it only with SYS_FAILURE_EN = 1, which is set first."""
+        failure = self._failure
+        assert failure is not None
+        await self.set_param_int("SYS_FAILURE_EN", 1)
+        u, t = FailureUnit[unit], FailureType[failure_type]
+        await self._run(f"inject failure {unit} {failure_type} {instance}", lambda: failure.inject(u, t, int(instance)))
 
     async def arm(self, timeout_s: float = 10.0) -> None:
         assert self._action is not None
-        await self._run("arm", self._action.arm)
+        if not self.armed:
+            await self._run("arm", self._action.arm, done=lambda: self.armed)
         await self.wait_until("armed telemetry", lambda: self.armed, timeout_s)
 
     async def takeoff(self, altitude_m: float, timeout_s: float = 30.0, tolerance_m: float = 0.5, wait: bool = True) -> None:
         """Take off (vehicle climbs to MIS_TAKEOFF_ALT, set here) and, if ``wait``, wait until the altitude is
         reached (:meth:`reached_altitude`)."""
         assert self._action is not None
-        await self.set_param_float("MIS_TAKEOFF_ALT", float(altitude_m))
-        await self._run("takeoff", self._action.takeoff)
+        if self.params_set.get("MIS_TAKEOFF_ALT") != float(altitude_m):
+            await self.set_param_float("MIS_TAKEOFF_ALT", float(altitude_m))
+        if not self.armed and not self.in_air:  # disarmed meanwhile (PX4's pre-flight auto-disarm): arm again first
+            await self.arm()
+        await self._run("takeoff", self._action.takeoff, done=lambda: self.flight_mode == "TAKEOFF" or self.in_air)
         if wait:
             await self.wait_until(
                 f"takeoff to {altitude_m:.1f} m", lambda: self.reached_altitude(altitude_m, tolerance_m), timeout_s
@@ -450,7 +511,7 @@ class MavsdkVehicle:
         self.send_position(p, yaw_rad)
         await asyncio.sleep(0.3)
         self.send_position(p, yaw_rad)
-        await self._run("offboard start", self._offboard.start)
+        await self._run("offboard start", self._offboard.start, done=lambda: self.flight_mode == "OFFBOARD")
         await self.wait_until("flight mode OFFBOARD", lambda: self.flight_mode == "OFFBOARD", timeout_s)
 
     async def stop_offboard(self) -> None:
@@ -473,7 +534,8 @@ class MavsdkVehicle:
     async def land(self, timeout_s: float = 60.0, wait: bool = True) -> None:
         """Land and (if ``wait``) wait until the vehicle reports on ground and disarmed (PX4 auto-disarm)."""
         assert self._action is not None
-        await self._run("land", self._action.land, CommandPolicy(attempts=3, timeout_s=8.0))
+        await self._run("land", self._action.land, CommandPolicy(attempts=3, timeout_s=8.0),
+                        done=lambda: self.flight_mode == "LAND" or not self.armed)  # fmt: skip
         if wait:
             await self.wait_until("landing and auto-disarm", lambda: not self.in_air and not self.armed, timeout_s)
 
@@ -515,8 +577,22 @@ class MavsdkVehicle:
         self.setpoints_sent += 1
 
     # ------------------------------------------------------------------ teardown
-    def close(self) -> None:
-        """Unsubscribe and destroy the Mavsdk instance (stops MAVSDK's setpoint re-sending). Idempotent."""
+    def close(self, timeout_s: float = 3.0) -> None:
+        """Unsubscribe and destroy the Mavsdk instance (stops MAVSDK's setpoint re-sending). Idempotent. Runs in a
+        daemon thread given ``timeout_s`` wall seconds: a MAVSDK stuck inside a call never holds the exit."""
+        done = threading.Event()
+
+        def run() -> None:
+            try:
+                self._close_now()
+            finally:
+                done.set()
+
+        threading.Thread(target=run, name=f"mavsdk-close-{self.name}", daemon=True).start()
+        done.wait(timeout_s)
+        self.connected = False
+
+    def _close_now(self) -> None:
         self._on_status_change = None
         for obj, attr, handle in self._subs:
             try:
@@ -524,13 +600,13 @@ class MavsdkVehicle:
             except Exception:  # noqa: BLE001 - teardown: a subscription already gone is fine
                 pass
         self._subs.clear()
-        for plugin in (self._offboard, self._action, self._telemetry, self._param, self._geofence):
+        for plugin in (self._offboard, self._action, self._telemetry, self._param, self._geofence, self._failure):
             if plugin is not None:
                 try:
                     plugin.destroy()
                 except Exception:  # noqa: BLE001 - teardown: a plugin already gone is fine
                     pass
-        self._offboard = self._action = self._telemetry = self._param = self._geofence = None
+        self._offboard = self._action = self._telemetry = self._param = self._geofence = self._failure = None
         if self._mavsdk is not None:
             try:
                 self._mavsdk.destroy()
@@ -538,6 +614,16 @@ class MavsdkVehicle:
                 pass
             self._mavsdk = None
         self.connected = False
+
+
+def _same_fence(got: Any, want: Sequence[tuple[float, float]], tol_deg: float = 2e-7) -> bool:
+    """Whether a downloaded GeofenceData is one inclusion polygon with the corners ``want`` (lat, lon degrees; the
+    mission protocol carries 1e-7 degrees)."""
+    polys = list(getattr(got, "polygons", []) or [])
+    if len(polys) != 1 or list(getattr(got, "circles", []) or []):
+        return False
+    pts = [(p.latitude_deg, p.longitude_deg) for p in polys[0].points]
+    return len(pts) == len(want) and all(abs(a - c) <= tol_deg and abs(b - d) <= tol_deg for (a, b), (c, d) in zip(pts, want))
 
 
 def route_mavsdk_log(handler: Callable[[str, str], None] | None) -> None:

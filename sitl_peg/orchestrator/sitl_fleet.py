@@ -25,7 +25,7 @@ import threading
 import time
 from collections.abc import AsyncIterator, Callable, Mapping, Sequence
 from contextlib import asynccontextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +35,7 @@ import psutil
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.link import clock as wire
 from sitl_peg.link.geo import GeoPoint
+from sitl_peg.link.relay import MavlinkRelay
 from sitl_peg.orchestrator.fleet import (
     AccelerationSetpoint,
     AttitudeSetpoint,
@@ -135,6 +136,7 @@ class RepeatLimiter:
     def __init__(self, burst: int = 3, window_wall_s: float = 10.0, key_chars: int = 48) -> None:
         self.burst, self.window_wall_s, self.key_chars = burst, window_wall_s, key_chars
         self._seen: dict[str, tuple[float, int, int]] = {}  # key -> (window start, admitted, suppressed)
+        self._reported: dict[str, int] = {}  # key -> lines held back whose count was already said on a later line
         self._lock = threading.Lock()
 
     def admit(self, text: str) -> str | None:
@@ -148,7 +150,22 @@ class RepeatLimiter:
                 self._seen[key] = (start, admitted, suppressed + 1)
                 return None
             self._seen[key] = (start, admitted + 1, 0)
+            if suppressed:
+                self._reported[key] = self._reported.get(key, 0) + suppressed
         return text + (f" (+{suppressed} similar suppressed)" if suppressed else "")
+
+    def summary(self) -> str:
+        """One line for the end of the run: every kind of line held back, with how often it came ("" if none)."""
+        with self._lock:
+            totals = dict(self._reported)
+            for key, (_, _, suppressed) in self._seen.items():
+                if suppressed:
+                    totals[key] = totals.get(key, 0) + suppressed
+        if not totals:
+            return ""
+        parts = [f"{n} x {key!r}" for key, n in sorted(totals.items(), key=lambda kv: -kv[1])[:5]]
+        more = f" and {len(totals) - 5} more kinds" if len(totals) > 5 else ""
+        return f"{sum(totals.values())} repeated MAVSDK lines were held back: " + ", ".join(parts) + more
 
 
 # ----------------------------------------------------------------------------------------------- lockstep clock
@@ -282,6 +299,8 @@ class _MavsdkControl:
         self.name = vehicle.name
 
     async def set_param(self, name: str, value: float) -> None:
+        if self.v.params_set.get(name) == value:
+            return  # already set and confirmed (idempotent set-up steps)
         if isinstance(value, int):
             await self.v.set_param_int(name, value)
         else:
@@ -331,6 +350,12 @@ class SitlOptions:
     telemetry_catch_up_wall_s: float = 3.0
     loop_stall_timeout_s: float | None = None  # wall clock mode; None = max(1.0, 1 sim-second / speed factor)
     gcs: tuple[str, int] | None = None  # every vehicle's GCS link sends here (None: no GCS link)
+    #: MAVLink 2 signing of every vehicle link: the vehicles sign and check, a relay per vehicle signs for MAVSDK
+    signing_key: bytes | None = None
+    #: extra ``sitl-peg vehicle`` arguments per vehicle name (the faults each vehicle applies itself)
+    vehicle_args: Mapping[str, Sequence[str]] = field(default_factory=dict)
+    #: lockstep: vehicles whose telemetry a tick does not wait for (an injected downlink fault loses or delays it)
+    no_catch_up: frozenset[str] = frozenset()
 
 
 class SitlFleet:
@@ -364,6 +389,8 @@ class SitlFleet:
         self._stepped_setup = False  # lockstep, after health: set-up steps sim time only inside wait_sim
         self.telemetry_stale_ticks = 0
         self._last_status: dict[str, tuple[str, bool, bool, bool]] = {}
+        self.relays: dict[str, MavlinkRelay] = {}  # signing relays in front of MAVSDK, per vehicle
+        self._key_dir: str | None = None
 
     # ------------------------------------------------------------------ Fleet
     def now_s(self) -> float:
@@ -457,7 +484,7 @@ class SitlFleet:
         t_s = t_us * 1e-6
         period = 1.0 / self.options.telemetry_hz
         deadline = time.monotonic() + self.options.telemetry_catch_up_wall_s
-        live = [n for n in self.names if n not in self.clock.lost]
+        live = [n for n in self.names if n not in self.clock.lost and n not in self.options.no_catch_up]
         while True:
             if all(self.vehicles[n].vehicle_time_s >= t_s - period + 1e-6 for n in live):
                 return
@@ -626,6 +653,9 @@ class SitlFleet:
                 fleet.free_run(False)
                 fleet._close(log)
                 route_mavsdk_log(None)
+                held = limiter.summary()
+                if held:
+                    log(held, "warning")
 
     async def _start(self, mission: Any, starts_ned_m: Mapping[str, Any], home: GeoPoint, log: Callable[..., None]) -> None:
         o = self.options
@@ -643,13 +673,21 @@ class SitlFleet:
                     await rx.start()
                     self.truth_rx[name] = rx
                     truth_ports[name] = p
+            api_ports: dict[str, int] = dict.fromkeys(names, 0)
+            if o.signing_key is not None:
+                key_args = self._signing_args(o.signing_key)
+                for name, port in zip(names, free_udp_ports(len(names)), strict=True):
+                    relay = self.relays[name] = await MavlinkRelay(port, key=o.signing_key).start()
+                    api_ports[name] = relay.vehicle_side_port
+                    extra[name] = (*extra.get(name, ()), *key_args)
             launches = [
                 VehicleLaunch(
                     name=v.name, airframe_path=Path(v.airframe_path), instance=i, home_lat_deg=home.latitude_deg,
                     home_lon_deg=home.longitude_deg, home_alt_m_amsl=home.altitude_amsl_m,
                     speed_factor=o.speed_factor if math.isfinite(o.speed_factor) else 1.0,
                     start_ned_m=(float(starts_ned_m[v.name][0]), float(starts_ned_m[v.name][1]), 0.0),
-                    truth_port=truth_ports[v.name], extra_args=extra.get(v.name, ()),
+                    truth_port=truth_ports[v.name], api_port=api_ports[v.name],
+                    extra_args=(*extra.get(v.name, ()), *o.vehicle_args.get(v.name, ())),
                     gcs_port=o.gcs[1] if o.gcs else None, gcs_host=o.gcs[0] if o.gcs else "127.0.0.1",
                 )
                 for i, v in enumerate(mission.vehicles)
@@ -657,6 +695,9 @@ class SitlFleet:
             self.processes = VehicleProcesses(output_dir=o.output_dir, python=sys.executable)
             self.processes.start(launches, output_stem=o.output_stem)
             urls = [self.processes.processes[n].launch.mavsdk_url for n in names]
+            for name, relay in self.relays.items():  # the vehicle's own port is its fixed partner on the relay
+                relay.vehicle_addr = ("127.0.0.1", self.processes.processes[name].launch.local_port)
+                urls[names.index(name)] = relay.mavsdk_url
             log("started vehicle processes: " + ", ".join(f"{n} pid {self.processes.processes[n].pid}" for n in names))
             if self.clock is not None:
                 for n in names:
@@ -664,6 +705,15 @@ class SitlFleet:
         else:
             urls = list(o.connect)
             log("connecting to external autopilots: " + ", ".join(f"{n} {u}" for n, u in zip(names, urls, strict=True)))
+            if o.signing_key is not None:  # the relay takes the autopilot's traffic on its URL; MAVSDK talks to the relay
+                for i, (name, url) in enumerate(zip(names, urls, strict=True)):
+                    host, port = _udpin_host_port(url)
+                    relay = MavlinkRelay(free_udp_ports(1)[0], key=o.signing_key)
+                    self.relays[name] = await relay.start_on(host, port)
+                    urls[i] = relay.mavsdk_url
+                    if not host.startswith("127."):
+                        log(f"{name}: the signing relay listens on {host}:{port}, not loopback: other machines can "
+                            "reach it (only correctly signed frames pass)", "warning")  # fmt: skip
         for name, url in zip(names, urls, strict=True):
             v = self.vehicles[name] = MavsdkVehicle(name, url, executor=self._executor, on_status_change=self._on_status)
             v.gone = lambda n=name: self.health(n).problem if not self.health(n).alive else ""  # type: ignore[misc]
@@ -708,9 +758,39 @@ class SitlFleet:
             if not task.done():
                 task.cancel()
 
+    def _signing_args(self, key: bytes) -> tuple[str, ...]:
+        """``--signing-key FILE`` for the vehicle processes: the key in a file only this user can read, removed
+        when the fleet closes."""
+        import os
+        import tempfile
+
+        self._key_dir = tempfile.mkdtemp(prefix="sitl-peg-key-")
+        path = Path(self._key_dir) / "signing.key"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(key.hex())
+        return ("--signing-key", str(path))
+
+    # ------------------------------------------------------------------ fault injection
+    def kill(self, name: str) -> bool:
+        """SIGKILL the vehicle's process (fault injection); False when the orchestrator does not own it."""
+        if self.processes is None or name not in self.processes.processes:
+            return False
+        self.processes.kill(name)
+        return True
+
+    async def inject_failure(self, name: str, unit: str, failure_type: str, instance: int) -> None:
+        await self.vehicles[name].inject_failure(unit, failure_type, instance)
+
     def _close(self, log: Callable[..., None]) -> None:
         for v in self.vehicles.values():
             v.close()
+        for relay in self.relays.values():
+            relay.close()
+        if self._key_dir is not None:
+            import shutil
+
+            shutil.rmtree(self._key_dir, ignore_errors=True)
         for rx in self.truth_rx.values():
             rx.close()
         if self.clock is not None:
@@ -722,9 +802,20 @@ class SitlFleet:
 
     def stats(self) -> dict[str, dict[str, Any]]:
         return {
-            n: {"setpoints_sent": v.setpoints_sent, "telemetry_stale_ticks": self.telemetry_stale_ticks}
+            n: {"setpoints_sent": v.setpoints_sent, "telemetry_stale_ticks": self.telemetry_stale_ticks,
+                "command_retries": v.retries,
+                **({"relay": self.relays[n].stats.as_dict()} if n in self.relays else {})}
             for n, v in self.vehicles.items()
-        }
+        }  # fmt: skip
+
+
+def _udpin_host_port(url: str) -> tuple[str, int]:
+    """(host, port) of a ``udpin://host:port`` URL (the only kind a signing relay can stand in for)."""
+    scheme, _, rest = url.partition("://")
+    host, _, port = rest.rpartition(":")
+    if scheme != "udpin" or not port.isdigit():
+        raise FleetCommandError(f"signing with --connect needs udpin://HOST:PORT URLs, got {url!r}")
+    return (host or "0.0.0.0"), int(port)
 
 
 def _truth_from_reached(r: wire.Reached) -> TruthState:
