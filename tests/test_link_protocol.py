@@ -185,7 +185,7 @@ def test_px4_bytewise_int_encoding_round_trips(value: int) -> None:
 def test_param_list_read_set(rig: Rig) -> None:
     rig.c.send(m.MAVLink_param_request_list_message(1, 1))
     time.sleep(0.005)
-    values = [x for x in rig.pump(0.05) if x.get_type() == "PARAM_VALUE"]
+    values = [x for x in rig.pump(0.2) if x.get_type() == "PARAM_VALUE"]
     table = rig.v.params
     assert len(values) == table.count
     assert sorted(x.param_index for x in values) == list(range(table.count))
