@@ -61,7 +61,7 @@ from sitl_peg.faults import FaultError, FaultSpec, parse_faults
 from sitl_peg.game.match import Referee
 from sitl_peg.game.scoring import ScoringRules
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.settings import Settings, SettingsError, setting
+from sitl_peg.settings import FileError, Settings, SettingsError, TableReader, setting
 from sitl_peg.vocabulary import Role
 
 FloatArray = NDArray[np.float64]
@@ -72,17 +72,10 @@ MISSIONS_DIR = REPO_ROOT / "missions"
 
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")  # used in file names and log topics
 _KEY_RE = re.compile(r"[A-Za-z0-9_-]+")
-_REQUIRED = object()
 
 
-class MissionError(ValueError):
+class MissionError(FileError):
     """A wrong mission: ``source`` (file), ``field`` (path such as ``vehicles[1].guidance.level_k``), ``reason``."""
-
-    def __init__(self, source: str, field: str, reason: str) -> None:
-        super().__init__(f"{source}: {field}: {reason}" if field else f"{source}: {reason}")
-        self.source = source
-        self.field = field
-        self.reason = reason
 
 
 # ----- the mission ---------------------------------------------------------------------------------
@@ -303,7 +296,7 @@ class Mission:
 
 
 #: keys a mission file must give although the scoring rules have (the thesis's) defaults
-_REQUIRED_SCORING = ("scoring.time_point_period_s", "scoring.capture_radius_m", "scoring.time_points_per_game")
+REQUIRED_SCORING = ("scoring.time_point_period_s", "scoring.capture_radius_m", "scoring.time_points_per_game")
 _SETTINGS_TABLES = ("home", "scoring", "rates", "limits", "initial_conditions", "breach")
 
 
@@ -326,43 +319,10 @@ def _freeze(value: Any) -> Any:
 
 
 # ----- reading -----------------------------------------------------------------------------------------
-class _Table:
-    """One TOML table being read: typed getters that name the field path, and an unknown-key check."""
+class _Table(TableReader):
+    """One mission table being read (errors are MissionError)."""
 
-    def __init__(self, data: Any, path: str, source: str) -> None:
-        if not isinstance(data, Mapping):
-            raise MissionError(source, path, f"must be a table, got {type(data).__name__}")
-        self.data, self.path, self.source = data, path, source
-        self.seen: set[str] = set()
-
-    def fail(self, key: str, reason: str) -> MissionError:
-        return MissionError(self.source, f"{self.path}.{key}" if self.path else key, reason)
-
-    def raw(self, key: str, default: Any = _REQUIRED) -> Any:
-        self.seen.add(key)
-        if key not in self.data:
-            if default is _REQUIRED:
-                raise self.fail(key, "is missing")
-            return default
-        return self.data[key]
-
-    def integer(self, key: str, default: Any = _REQUIRED, *, lo: int | None = None) -> Any:
-        v = self.raw(key, default)
-        if v is default and key not in self.data:
-            return v
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise self.fail(key, f"must be an integer, got {v!r}")
-        if lo is not None and v < lo:
-            raise self.fail(key, f"must be >= {lo}, got {v!r}")
-        return v
-
-    def string(self, key: str, default: Any = _REQUIRED, *, choices: tuple[str, ...] | None = None) -> Any:
-        v = self.raw(key, default)
-        if not isinstance(v, str):
-            raise self.fail(key, f"must be a string, got {v!r}")
-        if choices is not None and v not in choices:
-            raise self.fail(key, f"must be one of {', '.join(map(repr, choices))}, got {v!r}")
-        return v
+    error = MissionError
 
     def vec3(self, key: str) -> tuple[float, float, float]:
         v = self.raw(key)
@@ -372,16 +332,6 @@ class _Table:
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
                 raise self.fail(f"{key}[{i}]", f"must be a finite number, got {x!r}")
         return (float(v[0]), float(v[1]), float(v[2]))
-
-    def table(self, key: str, *, required: bool = True) -> _Table:
-        v = self.raw(key, _REQUIRED if required else {})
-        return _Table(v, f"{self.path}.{key}" if self.path else key, self.source)
-
-    def done(self) -> None:
-        unknown = [k for k in self.data if k not in self.seen]
-        if unknown:
-            known = ", ".join(sorted(self.seen))
-            raise self.fail(str(unknown[0]), f"unknown key (known here: {known})")
 
 
 def load_mission(path: str | Path, *, check_guidance: bool = True) -> Mission:
@@ -436,7 +386,7 @@ def parse_mission(
         raise vt.fail("max_ned_m", f"z max {hi_ned[2]} is below home (NED z is down): the box must have max z <= 0")
     volume = EngagementVolume(lo_ned, hi_ned)
 
-    for key in _REQUIRED_SCORING:
+    for key in REQUIRED_SCORING:
         if not S._lookup(data, key)[0]:
             raise MissionError(source, key, "is missing")
     scoring, used_rules = _read(ScoringRules, data, "", source)

@@ -21,7 +21,7 @@ import enum
 import math
 import types
 import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING, dataclass, fields
 from typing import Any, ClassVar, TypeVar
 
@@ -347,3 +347,72 @@ def describe(cls: type[Settings]) -> list[dict[str, Any]]:
             "unit": spec.file_unit or spec.unit, "range": f"{lo}, {hi}" if (lo or hi) else "", "doc": spec.doc,
         })  # fmt: skip
     return rows
+
+
+# ----------------------------------------------------------------------------------------------- structure
+REQUIRED: Any = object()  # the default of a key that must be given
+
+
+class FileError(ValueError):
+    """A wrong file: ``source`` (the file), ``field`` (a key path such as ``vehicles[1].guidance.level_k``),
+    ``reason``. Each kind of file has its own subclass (missions, campaigns)."""
+
+    def __init__(self, source: str, field: str, reason: str) -> None:
+        super().__init__(f"{source}: {field}: {reason}" if field else f"{source}: {reason}")
+        self.source = source
+        self.field = field
+        self.reason = reason
+
+
+class TableReader:
+    """One TOML table of a structured file (the parts that are not flat settings: names, lists of tables): typed
+    getters that name the key path, and a check for keys nobody read. ``error`` is the file kind's FileError."""
+
+    error: ClassVar[type[FileError]] = FileError
+
+    def __init__(self, data: Any, path: str, source: str) -> None:
+        if not isinstance(data, Mapping):
+            raise self.error(source, path, f"must be a table, got {type(data).__name__}")
+        self.data, self.path, self.source = data, path, source
+        self.seen: set[str] = set()
+
+    def key_path(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def fail(self, key: str, reason: str) -> FileError:
+        return self.error(self.source, self.key_path(key), reason)
+
+    def raw(self, key: str, default: Any = REQUIRED) -> Any:
+        self.seen.add(key)
+        if key not in self.data:
+            if default is REQUIRED:
+                raise self.fail(key, "is missing")
+            return default
+        return self.data[key]
+
+    def integer(self, key: str, default: Any = REQUIRED, *, lo: int | None = None) -> Any:
+        v = self.raw(key, default)
+        if v is default and key not in self.data:
+            return v
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.fail(key, f"must be an integer, got {v!r}")
+        if lo is not None and v < lo:
+            raise self.fail(key, f"must be >= {lo}, got {v!r}")
+        return v
+
+    def string(self, key: str, default: Any = REQUIRED, *, choices: Sequence[str] | None = None) -> Any:
+        v = self.raw(key, default)
+        if not isinstance(v, str):
+            raise self.fail(key, f"must be a string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise self.fail(key, f"must be one of {', '.join(map(repr, choices))}, got {v!r}")
+        return v
+
+    def table(self, key: str, default: Any = REQUIRED) -> Any:
+        """The sub-table ``key`` as a reader of the same kind."""
+        return type(self)(self.raw(key, default), self.key_path(key), self.source)
+
+    def done(self) -> None:
+        unknown = sorted(str(k) for k in set(self.data) - self.seen)
+        if unknown:
+            raise self.fail(unknown[0], f"unknown key (known here: {', '.join(sorted(self.seen))})")

@@ -34,12 +34,13 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from sitl_peg.mission import MISSIONS_DIR, REPO_ROOT, Mission, MissionError, load_mission
+from sitl_peg.settings import REQUIRED, FileError, TableReader
 from sitl_peg.vocabulary import Role
 
 CAMPAIGNS_DIR = MISSIONS_DIR / "campaigns"
@@ -50,17 +51,10 @@ DEFAULT_COMPUTE_LATENCY_S = 0.02  # a target onboard computer: every plan takes 
 DEFAULT_GUIDANCE_TIME_BUDGET_S = 10.0
 
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
-_MISSING = object()
 
 
-class CampaignError(ValueError):
+class CampaignError(FileError):
     """A wrong campaign: ``source`` (file), ``field`` (path such as ``variants[1].pursuer.level_k``), ``reason``."""
-
-    def __init__(self, source: str, field: str, reason: str) -> None:
-        super().__init__(f"{source}: {field}: {reason}" if field else f"{source}: {reason}")
-        self.source = source
-        self.field = field
-        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -140,33 +134,10 @@ class Campaign:
 
 
 # ----------------------------------------------------------------------------------------------- reading
-class _T:
-    """One table being read: typed getters naming the field path, and an unknown-key check."""
+class _T(TableReader):
+    """One campaign table being read (errors are CampaignError)."""
 
-    def __init__(self, data: Any, path: str, source: str) -> None:
-        if not isinstance(data, Mapping):
-            raise CampaignError(source, path, f"must be a table, got {type(data).__name__}")
-        self.data, self.path, self.source = data, path, source
-        self.seen: set[str] = set()
-
-    def fail(self, key: str, reason: str) -> CampaignError:
-        return CampaignError(self.source, f"{self.path}.{key}" if self.path else key, reason)
-
-    def raw(self, key: str, default: Any = _MISSING) -> Any:
-        self.seen.add(key)
-        if key not in self.data:
-            if default is _MISSING:
-                raise self.fail(key, "is missing")
-            return default
-        return self.data[key]
-
-    def string(self, key: str, default: Any = _MISSING, *, choices: Sequence[str] | None = None) -> str:
-        v = self.raw(key, default)
-        if not isinstance(v, str):
-            raise self.fail(key, f"must be a string, got {v!r}")
-        if choices is not None and v not in choices:
-            raise self.fail(key, f"must be one of {', '.join(repr(c) for c in choices)}, got {v!r}")
-        return v
+    error = CampaignError
 
     def seconds_or(self, key: str, default: Any, word: str, *, hi: float) -> float | None:
         """A number of seconds in (0, hi], or ``word`` (-> None)."""
@@ -179,24 +150,15 @@ class _T:
             raise self.fail(key, f"must be in [0, {hi}] s, got {v!r}")
         return float(v)
 
-    def table(self, key: str, default: Any = _MISSING) -> _T:
-        return _T(self.raw(key, default), f"{self.path}.{key}" if self.path else key, self.source)
 
-    def done(self) -> None:
-        extra = sorted(set(self.data) - self.seen)
-        if extra:
-            known = ", ".join(sorted(self.seen))
-            raise self.fail(extra[0], f"unknown key (known here: {known})")
-
-
-def _name(t: _T, key: str, default: Any = _MISSING) -> str:
+def _name(t: _T, key: str, default: Any = REQUIRED) -> str:
     v = t.string(key, default)
     if not _NAME_RE.fullmatch(v):
         raise t.fail(key, f"must be letters, digits, '_', '-' or '.' (it names files), got {v!r}")
     return v
 
 
-def _seed_list(t: _T, key: str, default: Any = _MISSING) -> tuple[int, ...]:
+def _seed_list(t: _T, key: str, default: Any = REQUIRED) -> tuple[int, ...]:
     v = t.raw(key, default)
     path = f"{t.path}.{key}"
     if isinstance(v, Mapping):
