@@ -609,7 +609,10 @@ def _check_guidance(mission: Mission) -> None:
         return  # guidance factory not available in this build: the orchestrator will build and report
     for i, v in enumerate(mission.vehicles):
         try:
-            build_guidance(v.guidance.kind, v.role, v.guidance.params_dict(), v.airframe, mission.volume, name=v.name)
+            build_guidance(
+                v.guidance.kind, v.role, v.guidance.params_dict(), v.airframe, mission.volume, name=v.name,
+                opponent_airframes=[o.airframe for o in mission.vehicles if o.role is not v.role],
+            )
         except (ValueError, TypeError, KeyError) as exc:
             msg = str(exc)
             head = msg.split(":", 1)[0].strip()

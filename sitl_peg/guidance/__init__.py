@@ -1,15 +1,18 @@
 """Onboard guidance: pure numerics (no I/O, no asyncio) behind the ``Guidance`` protocol of ``base``.
 
-``build_guidance(kind, role, params, airframe, volume, name)`` makes a guidance law from a mission file's
-``[guidance]`` table. Kinds live in a registry so other modules add theirs with :func:`register_guidance`;
-the built-in ``"levelk_mpc"`` is the level-k convex MPC on Clarabel (``levelk``, ``socp``). Modules listed
-in ``_PLUGIN_MODULES`` (the baselines) are imported on first use so their kinds register themselves.
+``build_guidance(kind, role, params, airframe, volume, name, opponent_airframes=...)`` makes a guidance law
+from a mission file's ``[guidance]`` table. ``opponent_airframes`` are the airframes of the vehicles of the other
+role (mission order): a law that models its opponents (``levelk_mpc``) takes their limits from them. Kinds live in
+a registry so other modules add theirs with :func:`register_guidance`; the built-in ``"levelk_mpc"`` is the
+level-k convex MPC on Clarabel (``levelk``, ``socp``). Modules listed in ``_PLUGIN_MODULES`` (the baselines) are
+imported on first use so their kinds register themselves.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Mapping
+import inspect
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import fields
 from typing import TYPE_CHECKING, Any
 
@@ -31,6 +34,8 @@ if TYPE_CHECKING:  # pragma: no cover
 GuidanceFactory = Callable[[Role, Mapping[str, Any], "Airframe | None", EngagementVolume, str], Guidance]
 
 _REGISTRY: dict[str, GuidanceFactory] = {}
+#: kinds whose factory takes the keyword ``opponent_airframes``
+_TAKES_OPPONENTS: set[str] = set()
 #: Live view of the registered kinds (``"levelk_mpc"`` plus whatever other modules registered).
 GUIDANCE_KINDS = _REGISTRY.keys()
 _PLUGIN_MODULES: tuple[str, ...] = (
@@ -44,13 +49,21 @@ _plugin_errors: dict[str, str] = {}
 
 def register_guidance(kind: str, factory: GuidanceFactory) -> None:
     """Add a guidance kind. ``factory(role, params, airframe, volume, name)`` must validate ``params`` and
-    raise :class:`GuidanceConfigError` naming a bad key. Re-registering the same factory is a no-op."""
+    raise :class:`GuidanceConfigError` naming a bad key. A factory that also declares a keyword parameter
+    ``opponent_airframes`` receives the opponents' airframes (a tuple, mission order, possibly empty).
+    Re-registering the same factory is a no-op."""
     if not isinstance(kind, str) or not kind:
         raise ValueError("kind: must be a non-empty string")
     existing = _REGISTRY.get(kind)
     if existing is not None and existing is not factory:
         raise ValueError(f"kind: guidance kind {kind!r} is already registered")
     _REGISTRY[kind] = factory
+    try:
+        takes = "opponent_airframes" in inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # a builtin or C callable without a signature
+        takes = False
+    if takes:
+        _TAKES_OPPONENTS.add(kind)
 
 
 def _load_plugins() -> None:
@@ -82,8 +95,14 @@ def build_guidance(
     airframe: Airframe | None,
     volume: EngagementVolume,
     name: str = "",
+    *,
+    opponent_airframes: Sequence[Airframe | None] = (),
 ) -> Guidance:
-    """Make the guidance law ``kind`` for one vehicle. Unknown kinds or keys raise :class:`GuidanceConfigError`."""
+    """Make the guidance law ``kind`` for one vehicle. Unknown kinds or keys raise :class:`GuidanceConfigError`.
+
+    ``opponent_airframes``: the airframes of the vehicles of the other role, in mission order (the order in which
+    ``decide`` receives the opponents). Laws that model their opponents take the opponents' limits from them;
+    without them such a law assumes opponents with its own limits unless its parameters say otherwise."""
     _load_plugins()
     factory = _REGISTRY.get(kind)
     if factory is None:
@@ -95,34 +114,64 @@ def build_guidance(
         raise GuidanceConfigError(f"role: must be a Role, got {role!r}")
     if not isinstance(params, Mapping):
         raise GuidanceConfigError(f"params: must be a mapping of parameter names to values, got {type(params).__name__}")
+    if kind in _TAKES_OPPONENTS:
+        return factory(role, params, airframe, volume, name, opponent_airframes=tuple(opponent_airframes))
     return factory(role, params, airframe, volume, name)
 
 
 _MPC_KEYS = frozenset(f.name for f in fields(MpcConfig))
 _GAME_KEYS = frozenset(f.name for f in fields(LevelKConfig))
 _LIMIT_KEYS = frozenset(f.name for f in fields(VehicleLimits))
+#: explicit opponent limits: ``opponent_<VehicleLimits field>`` (overrides what the opponents' airframes give)
+OPPONENT_PREFIX = "opponent_"
+_OPPONENT_LIMIT_KEYS = frozenset(OPPONENT_PREFIX + k for k in _LIMIT_KEYS)
+
+
+def _limits(airframe: Airframe | None, thrust_margin: float, overrides: Mapping[str, Any]) -> VehicleLimits:
+    """Limits of an airframe (default limits without one) with some fields replaced, validated again."""
+    if airframe is None:
+        return VehicleLimits(**overrides)
+    base = VehicleLimits.from_airframe(airframe, thrust_margin)
+    return VehicleLimits(**{**{f.name: getattr(base, f.name) for f in fields(VehicleLimits)}, **overrides})
 
 
 def _levelk_factory(
-    role: Role, params: Mapping[str, Any], airframe: Airframe | None, volume: EngagementVolume, name: str
+    role: Role,
+    params: Mapping[str, Any],
+    airframe: Airframe | None,
+    volume: EngagementVolume,
+    name: str,
+    opponent_airframes: Sequence[Airframe | None] = (),
 ) -> Guidance:
-    """``levelk_mpc``: keys of MpcConfig, LevelKConfig and (overrides of) VehicleLimits."""
-    unknown = sorted(set(params) - _MPC_KEYS - _GAME_KEYS - _LIMIT_KEYS)
+    """``levelk_mpc``: keys of MpcConfig, LevelKConfig, (overrides of) VehicleLimits, and ``opponent_<limit>``
+    overrides of the opponents' limits.
+
+    The opponents' limits come from ``opponent_airframes`` (with the same ``thrust_margin``), then the
+    ``opponent_*`` keys override them; with neither, the opponents are assumed to have this vehicle's limits."""
+    known_keys = _MPC_KEYS | _GAME_KEYS | _LIMIT_KEYS | _OPPONENT_LIMIT_KEYS
+    unknown = sorted(set(params) - known_keys)
     if unknown:
-        known = ", ".join(sorted(_MPC_KEYS | _GAME_KEYS | _LIMIT_KEYS))
-        raise GuidanceConfigError(f"{unknown[0]}: unknown levelk_mpc parameter (known: {known})")
+        raise GuidanceConfigError(f"{unknown[0]}: unknown levelk_mpc parameter (known: {', '.join(sorted(known_keys))})")
     try:
         mpc = MpcConfig(**{k: v for k, v in params.items() if k in _MPC_KEYS})
         game = LevelKConfig(**{k: v for k, v in params.items() if k in _GAME_KEYS})
-        overrides = {k: v for k, v in params.items() if k in _LIMIT_KEYS}
-        if airframe is not None:
-            base = VehicleLimits.from_airframe(airframe, game.thrust_margin)
-            limits = VehicleLimits(**{**{f.name: getattr(base, f.name) for f in fields(VehicleLimits)}, **overrides})
-        else:
-            limits = VehicleLimits(**overrides)
+        limits = _limits(airframe, game.thrust_margin, {k: v for k, v in params.items() if k in _LIMIT_KEYS})
     except TypeError as exc:  # e.g. a value of the wrong type reaching a comparison
         raise GuidanceConfigError(f"params: {exc}") from exc
-    return LevelKGuidance(role, mpc, game, limits, volume, name=name)
+    opp_overrides = {k[len(OPPONENT_PREFIX):]: v for k, v in params.items() if k in _OPPONENT_LIMIT_KEYS}
+    frames = [a for a in opponent_airframes if a is not None]
+    opponent_limits: tuple[VehicleLimits, ...] | None = None
+    try:
+        if frames:
+            opponent_limits = tuple(_limits(a, game.thrust_margin, opp_overrides) for a in frames)
+        elif opp_overrides:
+            own = {f.name: getattr(limits, f.name) for f in fields(VehicleLimits)}
+            opponent_limits = (VehicleLimits(**{**own, **opp_overrides}),)
+    except GuidanceConfigError as exc:  # name the key as written: opponent_<field>
+        raise GuidanceConfigError(f"{OPPONENT_PREFIX}{exc}") from None
+    except TypeError as exc:
+        raise GuidanceConfigError(f"{OPPONENT_PREFIX}limits: {exc}") from exc
+    return LevelKGuidance(role, mpc, game, limits, volume, opponent_limits=opponent_limits, name=name)
 
 
 register_guidance("levelk_mpc", _levelk_factory)

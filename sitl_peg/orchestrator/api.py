@@ -67,7 +67,8 @@ def prepare(
             raise MissionLoadError(f"vehicles[{i}].guidance: the guidance factory is unavailable ({exc})") from None
         try:
             guidances[v.name] = build_guidance(
-                v.guidance.kind, v.role, dict(v.guidance.params), v.airframe, m.volume, name=v.name
+                v.guidance.kind, v.role, dict(v.guidance.params), v.airframe, m.volume, name=v.name,
+                opponent_airframes=[o.airframe for o in m.vehicles if o.role is not v.role],
             )
         except (ValueError, TypeError, KeyError) as exc:
             raise MissionLoadError(f"{m.source}: vehicles[{i}].guidance ({v.name}): {exc}") from None
