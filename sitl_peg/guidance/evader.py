@@ -17,6 +17,7 @@ evader honest: its soft bounds carry an exact penalty far above the unit gradien
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -30,29 +31,30 @@ FloatArray = NDArray[np.float64]
 
 
 def true_objective(solution: SocpSolution, template: SocpTemplate, pursuers_ned_m: FloatArray) -> float:
-    """F(z) above for a solved evader plan, up to a constant independent of z (``r ||u_last||^2``).
-
-    Clarabel's objective is ``-sum w_k t_k + C(z)`` with C the control and penalty costs; replacing the
-    epigraph values t_k by the true smallest distances d_k gives ``F = -obj + sum_k w_k (d_k - t_k)``.
-    """
+    """F(z) above for a solved evader plan, up to a constant independent of z (``r ||u_last||^2``):
+    ``sum_k w_k min_j ||r_k - p_jk|| - C(z)`` with C the control and penalty costs the template reports."""
     P = np.asarray(pursuers_ned_m, float).reshape(-1, template.N, 3)
     d = np.min(np.linalg.norm(P - solution.positions_ned_m[1:][None], axis=2), axis=0)
-    w = template.step_weights
-    return -solution.objective + float(np.sum(w * (d - solution.epigraph)))
+    return float(np.sum(template.step_weights * d)) - solution.penalty_cost
 
 
 class EvaderPlanner:
-    """Plans for one evader facing M pursuers (templates per M, built on first use)."""
+    """Plans for one evader facing M pursuers (templates per M, built on first use).
 
-    def __init__(self, config: MpcConfig, limits: VehicleLimits, volume: EngagementVolume) -> None:
-        self.config, self.limits, self.volume = config, limits, volume
-        self._templates: dict[int, SocpTemplate] = {}
+    ``proximal``: the trust region is the proximal term of :mod:`~sitl_peg.guidance.socp` (radius = the
+    ``trust_radius_m`` of :meth:`plan`) instead of hard box rows; see there."""
 
-    def template(self, n_pursuers: int) -> SocpTemplate:
-        tpl = self._templates.get(n_pursuers)
+    def __init__(self, config: MpcConfig, limits: VehicleLimits, volume: EngagementVolume, proximal: bool = False) -> None:
+        self.config, self.limits, self.volume, self.proximal = config, limits, volume, proximal
+        self._templates: dict[tuple[int, float], SocpTemplate] = {}
+
+    def template(self, n_pursuers: int, trust_radius_m: float = 3.0) -> SocpTemplate:
+        key = (n_pursuers, float(trust_radius_m) if self.proximal else math.nan)
+        tpl = self._templates.get(key)
         if tpl is None:
-            tpl = SocpTemplate(self.config, self.limits, self.volume, mode="evade", n_targets=n_pursuers)
-            self._templates[n_pursuers] = tpl
+            radius = float(trust_radius_m) if self.proximal else None
+            tpl = SocpTemplate(self.config, self.limits, self.volume, mode="evade", n_targets=n_pursuers, proximal_radius_m=radius)
+            self._templates[key] = tpl
         return tpl
 
     def plan(
@@ -67,18 +69,21 @@ class EvaderPlanner:
         deadline_s: float | None = None,
     ) -> PlanOutcome:
         """Maximise distance to ``pursuers_ned_m`` (M, N, 3) starting from ``initial_guess_ned_m`` (N, 3), which
-        should be a dynamically feasible plan from x0 (e.g. the previous plan re-propagated, or the
-        constant-velocity rollout). Stops after ``iterations`` MM steps, when F improves by less than
-        ``tolerance`` (relative), or at the deadline. ``objective_history`` holds F after each step."""
+        should be a dynamically feasible plan from x0 (e.g. the previous plan re-propagated) for the ascent
+        guarantee (any point serves as the first linearisation). Stops after ``iterations`` MM steps, when F
+        improves by less than ``tolerance`` (relative; ``PlanOutcome.converged_early``), or at the deadline.
+        ``objective_history`` holds F after each step."""
         deadline = time.perf_counter() + self.config.time_budget_s if deadline_s is None else deadline_s
         P = np.asarray(pursuers_ned_m, float)
-        tpl = self.template(P.shape[0])
+        tpl = self.template(P.shape[0], trust_radius_m)
         rbar = np.asarray(initial_guess_ned_m, float)
         best: SocpSolution | None = None
         history: list[float] = []
         solves = ipm = 0
         t_solver = 0.0
-        for _ in range(max(1, iterations)):
+        early = False
+        n_iter = max(1, iterations)
+        for i in range(n_iter):
             remaining = deadline - time.perf_counter()
             if best is not None and remaining <= 1e-3:
                 break
@@ -101,7 +106,8 @@ class EvaderPlanner:
             best = sol
             rbar = sol.positions_ned_m[1:]
             if not improved:
+                early = i + 1 < n_iter
                 break
         if best is None:
             return PlanOutcome(sol, solves, ipm, t_solver)
-        return PlanOutcome(best, solves, ipm, t_solver, objective_history=tuple(history))
+        return PlanOutcome(best, solves, ipm, t_solver, objective_history=tuple(history), converged_early=early)

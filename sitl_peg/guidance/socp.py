@@ -10,8 +10,9 @@ layer or re-factorisation of the structure runs in the loop.
 Decision vector z (in this order): states x_k = (r_k, v_k) for k = 0..N, input nodes u_k, thrust slacks
 Gamma_k, volume slacks s_k,i (k = 1..N, one per step and axis i: a slack shared by the axes would let every
 other axis violate its walls for free up to the worst one, e.g. climb through the ceiling while braking hard
-at a side wall), speed slacks sigma_k (one per step), then the optional keep-out slacks and the evader's
-distance epigraph variables t_k.
+at a side wall), speed slacks sigma_k (one per step), then the optional keep-out slacks and, for an evader
+facing more than one pursuer, the distance epigraph variables t_k (with one pursuer the linearised distance
+enters the objective directly: no epigraph).
 
 Constraints (Clarabel form A z + s = b, s in K):
 
@@ -22,13 +23,21 @@ Constraints (Clarabel form A z + s = b, s in K):
   ``lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k`` (per axis) at k = 1 and N (:func:`braking_coefficients_s`); soft vertical
   speed; slacks >= 0; keep-out half-spaces ``m' (r_k - p_jk) >= d - s_ko,k`` for the normals m of both
   segments meeting at step k (:func:`segment_normals`, continuous-time keep-out); trust region
-  ``|r_k - rbar_k|_inf <= rho``; evader epigraph ``t_k <= n_jk' (r_k - p_jk)``;
+  ``|r_k - rbar_k|_inf <= rho`` (unless the evader's trust region is proximal, below); evader epigraph
+  ``t_k <= n_jk' (r_k - p_jk)``;
 - second-order cones: ``||u_k|| <= Gamma_k`` and ``||v_xy,k|| <= v_max + sigma_k``.
 
 Objective: thesis eq. 3.3 (``sum w_k q ||r_k - p_k||^2 + r ||Delta u_k||^2`` with ``Delta u_0 = u_0 - u_last``)
-for tracking, or ``-sum w_k q t_k + r ||Delta u||^2`` for evasion, plus ``gamma_weight sum Gamma_k`` and
-linear + quadratic slack penalties (exact penalties: large enough that slacks stay 0 whenever the hard
-problem is feasible).
+for tracking, or ``-sum w_k q t_k + r ||Delta u||^2`` for evasion (``t_k = n_k' (r_k - p_k)`` with one pursuer),
+plus ``gamma_weight sum Gamma_k`` and linear + quadratic slack penalties (exact penalties: large enough that
+slacks stay 0 whenever the hard problem is feasible).
+
+Proximal trust region (evader, ``proximal_radius_m = rho``): instead of the box rows, the objective gets
+``sum_k (mu_k / 2) ||r_k - rbar_k||^2`` with ``mu_k = w_k q / rho``, so that a free step along the distance
+gradient has length rho. It is soft, so it can never hold a plan outside a (soft) wall the way a hard box
+around a linearisation point beyond the wall does, and with one pursuer the problem has exactly the tracking
+problem's structure (a diagonal quadratic on the positions): it costs what one tracking solve costs. The
+minorize-maximize argument is unchanged (the proximal term is >= 0 and vanishes at rbar).
 """
 
 from __future__ import annotations
@@ -85,6 +94,9 @@ class SocpSolution:
     epigraph: FloatArray = field(default_factory=lambda: np.zeros(0))  # evader: t_k, k = 1..N
     #: violation of the conservative wall-braking rows (not a position outside the margin; see BRAKING_SLACK_FRACTION)
     max_braking_slack_m: float = 0.0
+    #: evader: C(z), the control, thrust-slack and soft-constraint part of the objective (up to a constant
+    #: independent of z), so that the true objective is ``sum_k w_k min_j ||r_k - p_jk|| - C(z)``
+    penalty_cost: float = math.nan
 
     @property
     def positions_ned_m(self) -> FloatArray:
@@ -129,8 +141,10 @@ class _Triplets:
 class SocpTemplate:
     """A pursuer ("track") or evader ("evade") MPC problem of fixed shape on one Clarabel solver.
 
-    ``n_targets`` opponents enter the evader's epigraph (one row per opponent and step); ``n_keepout``
-    teammates get keep-out half-spaces; ``trust_region`` adds ``|r_k - rbar_k|_inf <= rho`` rows.
+    ``n_targets`` opponents enter the evader's epigraph (one row per opponent and step; none with one opponent);
+    ``n_keepout`` teammates get keep-out half-spaces; ``trust_region`` adds ``|r_k - rbar_k|_inf <= rho`` rows
+    (always for an evader, unless ``proximal_radius_m`` makes its trust region the proximal term of the module
+    docstring; then ``solve``'s ``trust_radius_m`` is not used).
     """
 
     def __init__(
@@ -142,15 +156,21 @@ class SocpTemplate:
         n_targets: int = 1,
         n_keepout: int = 0,
         trust_region: bool = False,
+        proximal_radius_m: float | None = None,
     ) -> None:
         if mode not in ("track", "evade"):
             raise ValueError(f"mode: must be 'track' or 'evade', got {mode!r}")
         if mode == "evade" and n_targets < 1:
             raise ValueError("n_targets: an evader needs at least one opponent")
+        if proximal_radius_m is not None and (mode != "evade" or not math.isfinite(proximal_radius_m) or proximal_radius_m <= 0):
+            raise ValueError("proximal_radius_m: a finite radius > 0, for an evader only")
         self.config, self.limits, self.volume, self.mode = config, limits, volume, mode
         self.n_targets = n_targets if mode == "evade" else 0
         self.n_keepout = int(n_keepout)
-        self.trust_region = bool(trust_region or mode == "evade")
+        self.proximal_radius_m = None if proximal_radius_m is None else float(proximal_radius_m)
+        #: the evader's linearised distances go through epigraph variables only with several pursuers
+        self.epigraph = self.n_targets > 1
+        self.trust_region = bool(trust_region or (mode == "evade" and self.proximal_radius_m is None))
         self.disc = make_discretisation(config.discretisation, config.dt_s)
         self._assemble()
         self._solver: clarabel.DefaultSolver | None = None
@@ -170,7 +190,7 @@ class SocpTemplate:
         o_ss = o_sb + n_brake
         o_sk = o_ss + N
         o_t = o_sk + (N if self.n_keepout else 0)
-        n = o_t + (N if self.mode == "evade" else 0)
+        n = o_t + (N if self.epigraph else 0)
         self.n_var = n
         self._o = {"u": o_u, "g": o_g, "sv": o_sv, "sb": o_sb, "ss": o_ss, "sk": o_sk, "t": o_t}
         self._n_brake = n_brake
@@ -190,7 +210,15 @@ class SocpTemplate:
                     j = self._r_idx[k, i]
                     Pt.add(j, j, 2.0 * w[k])
         else:
-            q0[o_t : o_t + N] = -w
+            if self.epigraph:
+                q0[o_t : o_t + N] = -w
+            # proximal trust region (mu_k / 2) ||r_k - rbar_k||^2: P gets mu_k, q gets -mu_k rbar_k per solve
+            self._mu = w / self.proximal_radius_m if self.proximal_radius_m is not None else np.zeros(N)
+            if self.proximal_radius_m is not None:
+                for k in range(N):
+                    for i in range(3):
+                        j = self._r_idx[k, i]
+                        Pt.add(j, j, float(self._mu[k]))
         # r sum ||u_k - u_{k-1}||^2, u_{-1} = u_last (linear term set per solve)
         rw = cfg.r_weight
         for k in range(nu):
@@ -319,10 +347,11 @@ class SocpTemplate:
                     rr = new_row(0.0)
                     At.add(rr, self._r_idx[k, i], -1.0)
                     self._tr_rows[k, i, 1] = rr
-        # evader epigraph: t_k - n' r_k <= -n' p
-        self._ep_rows = np.zeros((self.n_targets, N), dtype=np.int64)
-        self._ep_entries = np.zeros((self.n_targets, N, 3), dtype=np.int64)
-        for j in range(self.n_targets):
+        # evader epigraph (several pursuers): t_k - n' r_k <= -n' p
+        n_ep = self.n_targets if self.epigraph else 0
+        self._ep_rows = np.zeros((n_ep, N), dtype=np.int64)
+        self._ep_entries = np.zeros((n_ep, N, 3), dtype=np.int64)
+        for j in range(n_ep):
             for k in range(N):
                 rr = new_row(0.0)
                 self._ep_rows[j, k] = rr
@@ -346,7 +375,7 @@ class SocpTemplate:
         self.n_con = row
         self._A, pos = At.to_csc((row, n))
         self._ko_data = pos[self._ko_entries] if self.n_keepout else np.zeros((0, N, 2, 3), dtype=np.int64)
-        self._ep_data = pos[self._ep_entries] if self.n_targets else np.zeros((0, N, 3), dtype=np.int64)
+        self._ep_data = pos[self._ep_entries] if self.epigraph else np.zeros((0, N, 3), dtype=np.int64)
         self._A_data = self._A.data.copy()
         self._b0 = np.asarray(b0, dtype=float)
 
@@ -406,6 +435,7 @@ class SocpTemplate:
         b[self._row_x0 : self._row_x0 + 6] = x0
         q[self._o["u"] : self._o["u"] + 3] += -2.0 * self.config.r_weight * u_last
         rbar = None if linearisation_ned_m is None else np.asarray(linearisation_ned_m, float)
+        nrm1: FloatArray | None = None  # one pursuer: the distance normals, whose linear term is in q
         if self.mode == "track":
             if reference_ned_m is None:
                 raise ValueError("reference_ned_m: a tracking problem needs the opponent's predicted positions")
@@ -416,8 +446,14 @@ class SocpTemplate:
                 raise ValueError("targets_ned_m, linearisation_ned_m: an evasion problem needs both")
             P_t = np.asarray(targets_ned_m, float).reshape(self.n_targets, N, 3)
             nrm = _unit_normals(rbar[None, :, :] - P_t, fallback=rbar[None, :, :] - self.volume.centre_ned_m)
-            A_data[self._ep_data] = -nrm
-            b[self._ep_rows] = -np.einsum("jki,jki->jk", nrm, P_t)
+            if self.epigraph:
+                A_data[self._ep_data] = -nrm
+                b[self._ep_rows] = -np.einsum("jki,jki->jk", nrm, P_t)
+            else:
+                nrm1 = nrm[0]
+                q[self._r_idx] = -self._w[:, None] * nrm1
+            if self.proximal_radius_m is not None:
+                q[self._r_idx] += -self._mu[:, None] * rbar
         if self.n_keepout:
             if keepout_plans_ned_m is None or rbar is None:
                 raise ValueError("keepout_plans_ned_m, linearisation_ned_m: keep-out needs teammates' plans and rbar")
@@ -445,7 +481,7 @@ class SocpTemplate:
             A.data = A_data.copy()
             self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._make_cones(), self._settings(key[0]))
         else:
-            if self.n_keepout or self.n_targets:  # only these write entries of A (normals)
+            if self.n_keepout or self.epigraph:  # only these write entries of A (normals)
                 self._solver.update(q=q, b=b, A=A_data)
             else:
                 self._solver.update(q=q, b=b)
@@ -471,6 +507,23 @@ class SocpTemplate:
         U = z[o["u"] : o["u"] + 3 * self.nu].reshape(self.nu, 3)
         G = z[o["g"] : o["g"] + self.nu]
         gap = float(np.max(G - np.linalg.norm(U, axis=1)))
+        epigraph = np.zeros(0)
+        penalty_cost = math.nan
+        if self.mode == "evade":
+            R = X[1:, :3]
+            if self.epigraph:
+                epigraph = z[o["t"] : o["t"] + N].copy()
+                distance_part = -float(np.sum(self._w * epigraph))
+            else:  # t_k = n_k' (r_k - p_k), the linearised distance itself
+                assert nrm1 is not None
+                epigraph = np.einsum("ki,ki->k", nrm1, R - P_t[0])
+                distance_part = -float(np.sum(self._w[:, None] * nrm1 * R))
+            prox_part = 0.0
+            if self.proximal_radius_m is not None:
+                assert rbar is not None
+                prox_part = float(np.sum(self._mu[:, None] * (0.5 * R * R - rbar * R)))
+            # C(z): control, thrust-slack and soft-constraint costs (up to a constant independent of z)
+            penalty_cost = float(sol.obj_val) - distance_part - prox_part
         return SocpSolution(
             status=status,
             ok=True,
@@ -484,7 +537,8 @@ class SocpTemplate:
             max_volume_slack_m=float(np.max(z[o["sv"] : o["sv"] + 3 * N])),
             max_speed_slack_mps=float(np.max(z[o["ss"] : o["ss"] + N])),
             max_keepout_slack_m=float(np.max(z[o["sk"] : o["sk"] + N])) if self.n_keepout else 0.0,
-            epigraph=z[o["t"] : o["t"] + N].copy() if self.mode == "evade" else np.zeros(0),
+            epigraph=epigraph,
+            penalty_cost=penalty_cost,
             max_braking_slack_m=float(np.max(z[o["sb"] : o["sb"] + self._n_brake])) if self._n_brake else 0.0,
         )
 
@@ -610,6 +664,8 @@ class PlanOutcome:
     keepout_status: str = "not_needed"
     #: smallest continuous-time separation of the plan from the teammates' plans (inf without teammates)
     min_separation_m: float = math.inf
+    #: the iterations stopped before their bound because a convergence test was met
+    converged_early: bool = False
 
     @property
     def ok(self) -> bool:
