@@ -60,8 +60,9 @@ class SolverStats:
 
     # "solved" (keep-out met or not needed), "keepout_unconverged" (stopped early, plan still keeps the
     # separation), "keepout_violated" (no iterate kept it: the least violating one is flown),
-    # "volume_violated" (no plan from this state stays inside the volume margin: the least violating is flown), or
-    # "fallback:<reason>" when the shifted previous plan or a braking command replaced the solve
+    # "volume_violated" (no plan from this state stays inside the volume margin: the least violating is flown),
+    # "keepout_and_volume_violated" (both), or "fallback:<reason>" when the shifted previous plan or a braking
+    # command replaced the solve. The safety statuses judge the flown (repaired, re-propagated) plan.
     status: str
     iterations: int = 0
     solve_time_s: float = 0.0
@@ -69,7 +70,16 @@ class SolverStats:
     level_k: int = 0
     keepout_iterations: int = 0
     relaxation_gap_mps2: float = 0.0  # max over k of Gamma_k - ||u_k|| before repair
-    solves: int = 1  # number of cone programs solved in this decision
+    solves: int = 1  # number of cone programs solved in this decision (opponent models included)
+    #: largest ``u_min - ||u_k||`` the repair of a non-tight relaxation stretched away in the flown plan (0: none)
+    thrust_repair_mps2: float = 0.0
+    #: iteration loops (minorize-maximize, keep-out) that a convergence test stopped before their bound
+    early_stops: int = 0
+    #: some linearisation was carried from the previous decision (real-time iteration) instead of a cold guess
+    warm_started: bool = False
+    #: the flown plan (after the repair) breaks the keep-out / leaves the volume margin; both can hold at once
+    keepout_violated: bool = False
+    volume_violated: bool = False
 
 
 @dataclass(frozen=True)

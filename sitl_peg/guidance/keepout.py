@@ -65,6 +65,19 @@ def min_separation_continuous_m(positions_ned_m: FloatArray, others_ned_m: Float
     return float(np.min(np.linalg.norm(a + t[..., None] * e, axis=2)))
 
 
+def plan_separation_m(positions_ned_m: FloatArray, mates_ned_m: FloatArray, separation_m: float) -> float:
+    """Continuous-time separation of a plan (K, 3) from teammates' plans (M, K, 3) on the same instants k = 0..,
+    judged from the first plan point on when the measured start (k = 0) is already closer than ``separation_m``
+    to a teammate (no plan can change where the vehicle is now)."""
+    own = np.asarray(positions_ned_m, float)
+    others = np.asarray(mates_ned_m, float)
+    if others.shape[0] == 0:
+        return float("inf")
+    if float(np.min(np.linalg.norm(others[:, 0] - own[None, 0], axis=1))) < separation_m:
+        own, others = own[1:], others[:, 1:]
+    return min_separation_continuous_m(own, others)
+
+
 def _least_violating_key(solution: SocpSolution, separation_m: float) -> tuple[float, float]:
     """Order of the least-violating choice: first the volume (leaving the hall is a lost point as surely as
     a collision, and the volume is the one constraint the plan alone controls), then the separation. Volume
@@ -104,13 +117,9 @@ def plan_with_keepout(
         return PlanOutcome(sol, solves, ipm, t_solver)
 
     def separation(s: SocpSolution) -> float:
-        own = s.positions_ned_m if starts is not None else s.positions_ned_m[1:]
-        others = np.concatenate([starts[:, None, :], mates], axis=1) if starts is not None else mates
-        # the first segment starts at the measured state, which no plan can change: judge the plan from r_1 on
-        # when the start itself is already inside the keep-out
-        if starts is not None and float(np.min(np.linalg.norm(starts - x0[None, :3], axis=1))) < separation_m:
-            own, others = own[1:], others[:, 1:]
-        return min_separation_continuous_m(own, others)
+        if starts is None:
+            return min_separation_continuous_m(s.positions_ned_m[1:], mates)
+        return plan_separation_m(s.positions_ned_m, np.concatenate([starts[:, None, :], mates], axis=1), separation_m)
 
     sep_free = separation(sol)
     if sep_free >= separation_m - SEPARATION_TOLERANCE_M:
@@ -158,4 +167,5 @@ def plan_with_keepout(
     else:
         chosen, chosen_sep, status = best, best_sep, "violated"
     out = PlanOutcome(chosen, solves, ipm, t_solver, keepout_iterations=iterations)
-    return replace(out, keepout_status=status, min_separation_m=chosen_sep)
+    early = converged and iterations < max_iterations
+    return replace(out, keepout_status=status, min_separation_m=chosen_sep, converged_early=early)
