@@ -169,17 +169,21 @@ def test_three_pursuers_keep_their_separation(seed: int) -> None:
     assert out["separation_m"].min() > separation - 0.15, out["separation_m"].min()
     # what each pursuer commands keeps the separation in continuous time from the plans it was given (the
     # keep-out bound of ``guidance.keepout``: exact here, where all plans share the grid), unless flagged.
-    # Where the thrust relaxation was not tight its repair re-propagates the plan and may move the tail a little.
+    # Where the thrust relaxation was not tight its repair re-propagates the plan and may move the tail a little:
+    # the flag judges the flown plan, so a repair that costs more than 1 cm of separation is flagged too.
+    decisions = [(d, mates) for p in pursuers for d, mates in zip(p.decisions, p.mates_seen)]
     checked = [
         (_dense_separation_m(d.plan, mates, separation), d.stats.relaxation_gap_mps2)
-        for p in pursuers
-        for d, mates in zip(p.decisions, p.mates_seen)
-        if mates and d.stats.status != "keepout_violated"
+        for d, mates in decisions
+        if mates and not d.stats.keepout_violated
     ]
-    assert len(checked) > 0.85 * sum(len(p.decisions) for p in pursuers)
+    assert len(checked) > 0.8 * len(decisions)
     tight = [sep for sep, gap in checked if gap < 1e-3]
     assert len(tight) > 0.5 * len(checked) and min(tight) >= separation - 2e-3, min(tight)
-    assert min(sep for sep, _ in checked) >= separation - 0.1
+    assert min(sep for sep, _ in checked) >= separation - 0.01
+    for d, mates in decisions:  # a flag without the least-violating fallback: the thrust repair moved the plan
+        if d.stats.keepout_violated and d.stats.fallback is None:
+            assert d.stats.thrust_repair_mps2 > 0.0 and d.stats.status == "keepout_violated"
     assert sum(d.stats.keepout_iterations for p in pursuers for d in p.decisions) > 0  # the constraint was active
     assert out["distance_m"].min() < np.linalg.norm(starts[0] - evader0)  # and they still close in
 

@@ -148,12 +148,16 @@ def test_plan_is_consistent_with_the_model_and_starts_at_the_measured_state() ->
 def test_predicted_opponents_are_reported() -> None:
     p = _pursuer(level_k=1)
     d = p.decide(0.0, _state([0, 0, -8]), [_state([8, 2, -8], [1, 0, 0])], [])
-    # level 1: the evader's best response to this pursuer at constant velocity, then the pursuer's plan
-    assert len(d.predicted_opponents) == 1 and d.stats.level_k == 1 and d.stats.solves == 2
+    # level 1: the evader's best response to this pursuer at constant velocity (a cold start: up to
+    # prediction_iterations steps on the model grid), then the pursuer's plan
+    assert len(d.predicted_opponents) == 1 and d.stats.level_k == 1
+    assert 2 <= d.stats.solves <= 1 + p.game.prediction_iterations and not d.stats.warm_started
     pred = d.predicted_opponents[0].positions_ned_m
     np.testing.assert_allclose(pred[0], [8, 2, -8])
     cv_end = np.array([8, 2, -8]) + p.mpc.horizon_steps * p.mpc.dt_s * np.array([1, 0, 0])
     assert np.linalg.norm(pred[-1]) > np.linalg.norm(cv_end)  # it flees the pursuer hovering at the origin
+    d = p.decide(0.1, _state([0.1, 0, -8]), [_state([8.1, 2, -8], [1, 0, 0])], [])
+    assert d.stats.solves == 2 and d.stats.warm_started  # then one step per decision from the carried model
     e = _evader(level_k=1)
     d = e.decide(0.0, _state([8, 2, -8]), [_state([0, 0, -8]), _state([-5, 5, -8])], [])
     assert len(d.predicted_opponents) == 2 and d.stats.level_k == 1

@@ -2,22 +2,36 @@
 
 Pursuer (Algorithm 1), decentralised for N pursuers vs one evader, keep-out from teammates' last broadcast
 plans at every level:
-  level 0: predict the evader at constant velocity and plan against it;
-  level l = 1..k: predict the evader's best response (:class:`EvaderPlanner`) to this pursuer's level l-1
-  plan together with the teammates' plans, then plan against that prediction. The algorithm needs a first
-  U_p* before any optimisation; we take the level-0 assumption, this pursuer at constant velocity, so the
-  evader predicted at level 1 is exactly what a level-0 evader does and level l best-responds to level
-  l-1 (the usual level-k hierarchy). Level k costs 2k cone programs (k >= 1), level 0 one.
-Evader (Algorithm 2), the mirror: level 0 plans against constant-velocity pursuers; level l predicts each
-pursuer's tracking response to the evader's level l-1 plan (level 0: the evader at constant velocity, what
-a level-0 pursuer assumes), from that pursuer's observed state and without the pursuers' mutual keep-out,
-then re-plans against all of them.
+  level 0: predict the evader at constant velocity (clamped to the hall) and plan against it;
+  level l = 1..k: model the evader's best response (:class:`EvaderPlanner`) to this pursuer's level l-1 plan
+  together with the teammates' plans, then plan against that model. The algorithm needs a first U_p* before
+  any optimisation: the pursuer's previous plan carried forward (constant velocity on a cold start), see
+  :meth:`LevelKGuidance._self_model`.
+Evader (Algorithm 2), the mirror: level 0 plans against constant-velocity pursuers; level l models each
+pursuer's tracking response to the evader's level l-1 plan (level 0: the evader at constant velocity, what a
+level-0 pursuer assumes), from that pursuer's observed state, with that pursuer's limits and without the
+pursuers' mutual keep-out. With ``evader_hedge`` (default) the flown plan maximises the distance to the worst of
+the pursuer models of *every* level 0..k: the evader does not know which level the pursuers think at, and a
+best response to one model alone runs past pursuers that do not behave as modelled.
 
-Measured in seeded point-mass games (pursuer 8 m/s, evader 6 m/s, 10 s, 12 start pairs): a level-1
-pursuer kept a 10 % smaller mean distance to a re-planning level-0 evader than a level-0 pursuer and was
-closer in 10 of 12 games. The mirror does not hold for the evader: a level-1 evader kept a 12-17 % *smaller*
-mean distance than a level-0 one against level-0 and level-1 pursuers. Its one-shot best response exploits
-pursuer plans that the real pursuers revise every control period; level 0 is the better evader default.
+Opponent models (:mod:`~sitl_peg.guidance.prediction`) run on a grid of ``model_step_ratio`` own steps per
+step over the same horizon and carry their linearisation from one decision to the next (real-time iteration:
+one minorize-maximize step per decision, ``warm_iterations``); only the flown plan is solved on the own grid. A
+level-1 decision costs one own-grid program plus one model of about a quarter of its cost; level k adds
+``2k - 1`` models (pursuer) or ``k`` per pursuer plus ``k - 1`` (evader). The opponents' limits come from
+their airframes (``build_guidance``'s ``opponent_airframes``) or the ``opponent_*`` parameters.
+
+The evader maximises the sum of its (unsquared) distances, where thesis eq. 3.3 uses one quadratic J for both
+sides. Measured with the old evader in 8 seeded thesis 1-vs-1 point-mass games (20 s each): maximising the squared
+distance let the pursuer take 23 time-points instead of 5 (no tracking lag) and 13 instead of 0 (0.15 s lag).
+The gradient of the squared distance shrinks with the distance, so the squared evader cares least about the
+pursuer exactly when it is close. The pursuer keeps the thesis's quadratic tracking cost.
+
+Measured in seeded thesis 1-vs-1 point-mass games (shipped ``one_vs_one`` parameters and airframes, 12 start
+pairs, 20 s): the level-1 pursuer kept a mean distance of 4.7 m to the level-1 evader, the level-0 pursuer 9.1 m
+and the level-2 pursuer 8.3 m; the level-1 evader (hedged) kept the pursuer further away than the level-0
+evader (0 vs 2 time-points against the level-1 pursuer, median closest approach 2.7 m vs 2.4 m), and the
+unhedged level-2 evader was caught in most time-points (837 of 2400): level k > 1 is available, not better.
 
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``.
@@ -27,17 +41,23 @@ holds in continuous time for the plans as ``Plan.sample`` interpolates them):
   ``status = "solved"`` (or ``"solved_inaccurate"``): no keep-out needed, or the iterations converged;
   ``status = "keepout_unconverged"``: the iteration bound (or the time guard) stopped them, the plan returned
   is the last iterate that keeps the separation (safe, maybe suboptimal);
-  ``status = "keepout_violated"``, ``fallback = "keepout_least_violating"``: no iterate kept the separation
-  (physically infeasible against the teammates' broadcast plans, or cut short); the plan returned is the one
-  farthest from them (among the iterates that leave the volume margin least);
-  ``status = "volume_violated"``: the plan leaves the volume margin (soft-volume slack above
-  ``VOLUME_SLACK_TOLERANCE_M``) because no plan from this state can stay inside it; it is the least violating
-  one (per axis: a side-wall violation never excuses a vertical one). The first keep-out iteration always runs, however late, so a starved machine never
-  silently flies the colliding unconstrained plan. Failure is never garbage: invalid inputs
-(non-finite state, implausible speed, far outside the volume) and failed solves give a flagged fallback,
-the previous plan shifted and re-propagated from the measured state, else a braking command.
-Constant-velocity predictions are clamped to the engagement volume: the opponent cannot leave it without
-losing the game, so a prediction through the wall is not sound.
+  ``status = "keepout_violated"``: the flown plan misses the separation by more than ``SEPARATION_TOLERANCE_M``;
+  with ``fallback = "keepout_least_violating"`` because no iterate kept it (physically infeasible against the
+  teammates' broadcast plans, or cut short: the plan returned is the one farthest from them among the iterates
+  that leave the volume margin least), without a fallback because the thrust repair moved the plan;
+  ``status = "volume_violated"``: the flown plan leaves the volume margin by more than ``VOLUME_SLACK_TOLERANCE_M``
+  (the soft-volume slack is non-zero only when no plan from this state can stay inside it; it is the least
+  violating one, per axis: a side-wall violation never excuses a vertical one);
+  ``status = "keepout_and_volume_violated"``: both. The flags ``keepout_violated`` and ``volume_violated`` say the
+  same. These statuses judge the plan that is flown and broadcast, after :func:`tighten_thrust` repaired a
+  non-tight relaxation (``thrust_repair_mps2``) and the plan was re-propagated.
+The first keep-out iteration always runs, however late, so a starved machine never silently flies the colliding
+unconstrained plan. Failure is never garbage: invalid inputs (non-finite state, implausible speed, far outside
+the volume) and failed solves give a flagged fallback, the previous plan shifted and re-propagated from the
+measured state, else a braking command. Constant-velocity predictions are clamped to the engagement volume:
+the opponent cannot leave it without losing the game, so a prediction through the wall is not sound; the
+linearisation of an evader model starts inside the volume margin (never from a path through a wall) and its
+trust region is soft (proximal), so a model is never held beyond a soft wall by a hard trust region.
 """
 
 from __future__ import annotations
@@ -59,7 +79,10 @@ from sitl_peg.guidance.base import (
     SolverStats,
 )
 from sitl_peg.guidance.evader import EvaderPlanner
+from sitl_peg.guidance.keepout import SEPARATION_TOLERANCE_M, plan_separation_m
+from sitl_peg.guidance.prediction import ModelGrid, ModelMemory, clipped_constant_velocity
 from sitl_peg.guidance.problem import (
+    GRAVITY_NED_MPS2,
     YAW_MODES,
     GuidanceConfigError,
     MpcConfig,
@@ -75,39 +98,54 @@ from sitl_peg.guidance.socp import PlanOutcome, SocpSolution
 
 FloatArray = NDArray[np.float64]
 
-#: a plan whose positions leave the volume margin by more than this (soft-volume slack, metres) is flagged
-#: ``status = "volume_violated"``: the exact-penalty slack is non-zero only when no plan can stay inside
+#: a flown plan that leaves the volume margin by more than this (metres) is flagged ``volume_violated`` (the
+#: exact-penalty slack is non-zero only when no plan can stay inside); one that misses the keep-out separation by
+#: more than ``keepout.SEPARATION_TOLERANCE_M`` (1 mm, the keep-out iterations' own test) ``keepout_violated``
 VOLUME_SLACK_TOLERANCE_M = 0.01
 
 
 class _SolveTally:
-    """Adds up the cone programs of one decision (solves, interior-point iterations, solve time)."""
+    """Adds up the cone programs of one decision (solves, interior-point iterations, solve time), the iteration
+    loops a convergence test stopped early, and the warm starts used."""
 
     def __init__(self) -> None:
         self.solves, self.iterations, self.solve_time_s = 0, 0, 0.0
+        self.early_stops = 0
+        self.warm_starts = 0
 
     def count(self, out: PlanOutcome) -> PlanOutcome:
         self.solves += out.solves
         self.iterations += out.ipm_iterations
         self.solve_time_s += out.solve_time_s
+        self.early_stops += int(out.converged_early)
         return out
-
-    def totals(self) -> tuple[int, int, float]:
-        return self.solves, self.iterations, self.solve_time_s
 
 
 @dataclass(frozen=True)
 class LevelKConfig:
-    """Game-level tuning of the level-k law (the MPC itself is :class:`MpcConfig`)."""
+    """Game-level tuning of the level-k law (the MPC itself is :class:`MpcConfig`).
+
+    ``trust_region_m``: the keep-out iterations' box trust region. ``proximal_radius_m``: the free step of the
+    evader's minorize-maximize iterations (their proximal trust region, :mod:`~sitl_peg.guidance.socp`).
+    ``evader_iterations`` / ``prediction_iterations``: minorize-maximize steps of the evader's own plan / of an
+    evader model on a cold start (no usable memory), each stopped early when the true objective improves by
+    less than ``evader_tolerance`` (relative). ``warm_iterations``: the steps per decision when the linearisation
+    is carried from the previous decision (real-time iteration). ``model_step_ratio``: own steps per step of the
+    opponent models' coarser grid (:mod:`~sitl_peg.guidance.prediction`; 1 = the own grid).
+    """
 
     level_k: int = 1
     keepout_separation_m: float = 2.0
     keepout_max_iterations: int = 4
     keepout_tolerance_m: float = 0.1
     trust_region_m: float = 3.0
+    proximal_radius_m: float = 6.0
     evader_iterations: int = 3
-    prediction_iterations: int = 1
+    prediction_iterations: int = 3
     evader_tolerance: float = 1e-3
+    model_step_ratio: int = 4
+    warm_iterations: int = 1
+    evader_hedge: bool = True
     yaw_mode: str = "velocity"
     fixed_yaw_rad: float = 0.0
     thrust_margin: float = 0.85
@@ -132,9 +170,12 @@ class LevelKConfig:
         integer("keepout_max_iterations", 1, 50)
         integer("evader_iterations", 1, 50)
         integer("prediction_iterations", 1, 50)
+        integer("model_step_ratio", 1, 20)
+        integer("warm_iterations", 1, 50)
         number("keepout_separation_m", 0.0, positive=False)
         number("keepout_tolerance_m", 0.0)
         number("trust_region_m", 0.0)
+        number("proximal_radius_m", 0.0)
         number("evader_tolerance", 0.0, positive=False)
         number("fixed_yaw_rad", -1e9, positive=False)
         number("max_plausible_speed_mps", 0.0)
@@ -143,6 +184,8 @@ class LevelKConfig:
         number("thrust_margin", 0.0)
         if self.thrust_margin > 1.0:
             raise GuidanceConfigError(f"thrust_margin: must be in (0, 1], got {self.thrust_margin!r}")
+        if not isinstance(self.evader_hedge, bool):
+            raise GuidanceConfigError(f"evader_hedge: must be true or false, got {self.evader_hedge!r}")
         if self.yaw_mode not in YAW_MODES:
             raise GuidanceConfigError(f"yaw_mode: must be one of {YAW_MODES}, got {self.yaw_mode!r}")
 
@@ -164,9 +207,11 @@ def _finite_state(s: PointMassState) -> bool:
 class LevelKGuidance:
     """Level-k convex-MPC guidance for one vehicle (pursuer or evader). Implements ``Guidance``.
 
-    ``opponent_limits`` models what the opponent can do (defaults to this vehicle's own limits).
-    Memory: the last plan (for the shifted-plan fallback and warm linearisation) and the last applied input
-    (for ``Delta u_0``).
+    ``opponent_limits`` models what the opponents can do: one VehicleLimits, or one per opponent in the order
+    ``decide`` receives them (the mission's order); defaults to this vehicle's own limits.
+    Memory: the last plan (for the shifted-plan fallback and the warm linearisation of the evader's own MM
+    iterations), the last applied input (for ``Delta u_0``) and the opponent models of the last decision, one
+    per level (:class:`~sitl_peg.guidance.prediction.ModelMemory`, the real-time iteration).
     """
 
     def __init__(
@@ -176,16 +221,33 @@ class LevelKGuidance:
         game: LevelKConfig,
         limits: VehicleLimits,
         volume: EngagementVolume,
-        opponent_limits: VehicleLimits | None = None,
+        opponent_limits: VehicleLimits | Sequence[VehicleLimits] | None = None,
         name: str = "",
     ) -> None:
         self.role, self.mpc, self.game, self.limits, self.volume, self.name = role, mpc, game, limits, volume, name
-        self.opponent_limits = opponent_limits or limits
+        if opponent_limits is None:
+            opp: tuple[VehicleLimits, ...] = (limits,)
+        elif isinstance(opponent_limits, VehicleLimits):
+            opp = (opponent_limits,)
+        else:
+            opp = tuple(opponent_limits) or (limits,)
+        self.opponent_limits = opp
         self.disc = make_discretisation(mpc.discretisation, mpc.dt_s)
-        self._own_pursuer = PursuerPlanner(mpc, limits, volume) if role is Role.PURSUER else None
-        self._own_evader = EvaderPlanner(mpc, limits, volume) if role is Role.EVADER else None
-        self._opp_pursuer = PursuerPlanner(mpc, self.opponent_limits, volume) if role is Role.EVADER else None
-        self._opp_evader = EvaderPlanner(mpc, self.opponent_limits, volume) if role is Role.PURSUER else None
+        self.grid = ModelGrid.for_config(mpc, game.model_step_ratio)
+        model_cfg = self.grid.config
+        if role is Role.PURSUER:
+            self._own_pursuer: PursuerPlanner | None = PursuerPlanner(mpc, limits, volume)
+            self._own_model_pursuer: PursuerPlanner | None = PursuerPlanner(model_cfg, limits, volume)
+            self._opp_evader: EvaderPlanner | None = EvaderPlanner(model_cfg, opp[0], volume, proximal=True)
+            self._own_evader: EvaderPlanner | None = None
+            self._own_model_evader: EvaderPlanner | None = None
+        else:
+            self._own_pursuer = self._own_model_pursuer = self._opp_evader = None
+            self._own_evader = EvaderPlanner(mpc, limits, volume, proximal=True)
+            self._own_model_evader = EvaderPlanner(model_cfg, limits, volume, proximal=True)
+        self._opp_pursuers: dict[VehicleLimits, PursuerPlanner] = {}
+        self._model_cfg = model_cfg
+        self._memory = ModelMemory(self.grid)
         self.reset()
 
     def reset(self) -> None:
@@ -195,12 +257,22 @@ class LevelKGuidance:
         self._last_u = hover_input()
         self._last_yaw = 0.0
         self._last_position = self.volume.centre_ned_m
+        self._memory.clear()
 
     # ------------------------------------------------------------------ helpers
-    def _sample_plans(self, plans: Sequence[Plan], t_s: float) -> FloatArray:
-        """Teammates' broadcast plans at this vehicle's k = 0..N, (M, N+1, 3), as ``Plan.sample`` interpolates
-        them (linear between their points, clamped at their ends), vectorised over the grid."""
-        N = self.mpc.horizon_steps
+    def _opp_pursuer(self, j: int, n_pursuers: int) -> PursuerPlanner:
+        """The model planner of pursuer j (its limits by mission order when one per opponent is known)."""
+        opp = self.opponent_limits
+        lim = opp[j] if len(opp) == n_pursuers else opp[0]
+        planner = self._opp_pursuers.get(lim)
+        if planner is None:
+            planner = self._opp_pursuers[lim] = PursuerPlanner(self._model_cfg, lim, self.volume)
+        return planner
+
+    def _sample_plans(self, plans: Sequence[Plan], times_s: FloatArray) -> FloatArray:
+        """Teammates' broadcast plans at ``times_s`` (K,), (M, K, 3), as ``Plan.sample`` interpolates them (linear
+        between their points, clamped at their ends), vectorised over the instants."""
+        times = np.asarray(times_s, float)
         out = []
         for plan in plans:
             # a malformed broadcast (bad dt, wrong shapes, NaN) is ignored rather than trusted
@@ -212,7 +284,7 @@ class LevelKGuidance:
                 n = int(plan.horizon_steps)
                 if n < 1 or P.shape != (n + 1, 3):
                     continue
-                tau = np.clip((t_s + self.mpc.dt_s * np.arange(N + 1) - t0) / dt, 0.0, float(n))
+                tau = np.clip((times - t0) / dt, 0.0, float(n))
                 k = np.minimum(tau.astype(np.int64), n - 1)
                 a = (tau - k)[:, None]
                 pts = (1.0 - a) * P[k] + a * P[k + 1]
@@ -220,22 +292,33 @@ class LevelKGuidance:
                 continue
             if np.all(np.isfinite(pts)):
                 out.append(pts)
-        return np.array(out).reshape(len(out), N + 1, 3)
+        return np.array(out).reshape(len(out), times.size, 3)
 
-    def _plan_from(self, t_s: float, x0: FloatArray, sol: SocpSolution) -> tuple[Plan, float]:
-        """Repair a non-tight relaxation (stretch ``||u_k|| < u_min``), re-propagate from x0, make a Plan."""
-        U, _ = tighten_thrust(sol.inputs, self.limits)
+    def _own_times_s(self, t_s: float) -> FloatArray:
+        return t_s + self.mpc.dt_s * np.arange(self.mpc.horizon_steps + 1)
+
+    def _margin_box(self) -> tuple[FloatArray, FloatArray]:
+        """The volume shrunk by the planning margin (an axis narrower than twice the margin: its centre plane)."""
+        m = self.mpc.volume_margin_m
+        lo, hi = self.volume.lower + m, self.volume.upper - m
+        centre = self.volume.centre_ned_m
+        return np.where(lo < hi, lo, centre), np.where(lo < hi, hi, centre)
+
+    def _plan_from(self, t_s: float, x0: FloatArray, sol: SocpSolution) -> tuple[Plan, FloatArray, float]:
+        """Repair a non-tight relaxation (stretch ``||u_k|| < u_min``), re-propagate from x0, make a Plan.
+        Returns the plan, the repaired input nodes and the largest repaired shortfall (m/s^2, 0 when tight)."""
+        U, shortfall = tighten_thrust(sol.inputs, self.limits)
         X = self.disc.propagate(x0, U)
         N = self.mpc.horizon_steps
         plan = Plan(t_s, self.mpc.dt_s, X[:, :3].copy(), X[:, 3:].copy(), U[:N].copy())
-        return plan, sol.relaxation_gap_mps2
+        return plan, U, shortfall
 
-    def _prediction_plan(self, t_s: float, first: FloatArray, positions: FloatArray) -> Plan:
-        """An opponent prediction (positions at k = 1..N) as a Plan; velocities by finite differences."""
-        P = np.vstack([first[None], positions])
-        V = np.gradient(P, self.mpc.dt_s, axis=0)
-        A = np.diff(V, axis=0) / self.mpc.dt_s
-        return Plan(t_s, self.mpc.dt_s, P, V, A - np.array([0.0, 0.0, 9.80665]))
+    def _cv_plan(self, t_s: float, opponent: PointMassState) -> Plan:
+        """The level-0 prediction (constant velocity, clamped to the volume) as a Plan on the own grid."""
+        N, dt = self.mpc.horizon_steps, self.mpc.dt_s
+        P = constant_velocity_prediction(opponent, N, dt, self.volume)
+        V = np.gradient(P, dt, axis=0)
+        return Plan(t_s, dt, P, V, np.tile(hover_input(), (N, 1)))
 
     def _fallback(self, t_s: float, own: PointMassState, reason: str, t_start: float, opponents: Sequence[PointMassState]) -> GuidanceDecision:
         """Previous plan shifted to now and re-propagated from the measured state, else braking."""
@@ -287,7 +370,7 @@ class LevelKGuidance:
         )
         decision = make_decision(plan, stats, self.limits, yaw, predictions)
         self._last_yaw = yaw
-        self._last_u = decision.acceleration_ned_mps2 - np.array([0.0, 0.0, 9.80665])
+        self._last_u = decision.acceleration_ned_mps2 - GRAVITY_NED_MPS2
         if np.all(np.isfinite(plan.positions_ned_m[0])):
             self._last_position = plan.positions_ned_m[0].copy()
         self._last_plan = plan if keep_plan else None
@@ -319,52 +402,87 @@ class LevelKGuidance:
         if not valid_opps:
             return self._fallback(t_s, own, "no_valid_opponent", t_start, ())
         x0 = np.concatenate([np.asarray(own.position_ned_m, float), np.asarray(own.velocity_ned_mps, float)])
+        tally = _SolveTally()
+        mates_all = np.zeros((0, self.mpc.horizon_steps + 1, 3))
         if self.role is Role.PURSUER:
             # one evader in the game; if several are reported, chase the nearest
             target = min(valid_opps, key=lambda o: float(np.linalg.norm(o.position_ned_m - x0[:3])))
-            result = self._decide_pursuer(t_s, x0, target, teammate_plans, deadline)
+            if self.game.keepout_separation_m > 0.0 and teammate_plans:
+                mates_all = self._sample_plans(teammate_plans, self._own_times_s(t_s))
+            final, predictions, level = self._decide_pursuer(t_s, x0, target, teammate_plans, mates_all, deadline, tally)
         else:
-            result = self._decide_evader(t_s, x0, valid_opps, deadline)
-        final, predictions, level, totals = result
+            final, predictions, level = self._decide_evader(t_s, x0, valid_opps, deadline, tally)
         if final is None or not final.ok:
             return self._fallback(t_s, own, final.solution.status if final is not None else "no_solution", t_start, valid_opps)
-        plan, gap = self._plan_from(t_s, x0, final.solution)
-        status, fallback = final.solution.status, None
-        if final.keepout_status == "violated":
-            status, fallback = "keepout_violated", "keepout_least_violating"
-        elif final.solution.max_volume_slack_m > VOLUME_SLACK_TOLERANCE_M:
+        plan, U_full, repaired = self._plan_from(t_s, x0, final.solution)
+        # the status judges the plan that is flown and broadcast (after the thrust repair), not the solver's
+        volume_bad = self._volume_excess_m(plan) > VOLUME_SLACK_TOLERANCE_M
+        keepout_bad = False
+        if mates_all.shape[0]:
+            sep = plan_separation_m(plan.positions_ned_m, mates_all, self.game.keepout_separation_m)
+            keepout_bad = sep < self.game.keepout_separation_m - SEPARATION_TOLERANCE_M
+        status = final.solution.status
+        if keepout_bad and volume_bad:
+            status = "keepout_and_volume_violated"
+        elif keepout_bad:
+            status = "keepout_violated"  # no iterate kept it (least violating flown), or the repair broke it
+        elif volume_bad:
             status = "volume_violated"  # no plan stays inside the margin from this state: the least violating one
-        elif final.keepout_status == "unconverged":
+        elif final.keepout_status in ("unconverged", "violated"):
             status = "keepout_unconverged"  # safe (separation kept) but the iterations stopped early
         stats = SolverStats(
             status=status,
-            iterations=totals[1],
+            iterations=tally.iterations,
             solve_time_s=time.perf_counter() - t_start,
-            fallback=fallback,
+            fallback="keepout_least_violating" if final.keepout_status == "violated" and keepout_bad else None,
             level_k=level,
             keepout_iterations=final.keepout_iterations,
-            relaxation_gap_mps2=gap,
-            solves=totals[0],
+            relaxation_gap_mps2=final.solution.relaxation_gap_mps2,
+            solves=tally.solves,
+            thrust_repair_mps2=repaired,
+            early_stops=tally.early_stops,
+            warm_started=tally.warm_starts > 0,
+            keepout_violated=keepout_bad,
+            volume_violated=volume_bad,
         )
-        U_full, _ = tighten_thrust(final.solution.inputs, self.limits)
         decision = self._finish(t_s, plan, stats, predictions, valid_opps)
         self._last_inputs = U_full
         return decision
 
+    def _volume_excess_m(self, plan: Plan) -> float:
+        """How far the plan's states k = 1..N leave the volume shrunk by the planning margin (0 inside)."""
+        lo, hi = self._margin_box()
+        R = plan.positions_ned_m[1:]
+        return float(max(0.0, np.max(lo - R), np.max(R - hi)))
+
+    def _cold_guess(self, state: FloatArray, times_s: FloatArray) -> FloatArray:
+        """Cold linearisation point: the constant-velocity path clipped to the volume margin (inside the hall)."""
+        return clipped_constant_velocity(state[:3], state[3:], times_s, self.volume, self.mpc.volume_margin_m)
+
+    def _evader_model_guess(self, level: int, t_s: float, state: FloatArray, tally: _SolveTally) -> tuple[FloatArray, int]:
+        """Linearisation of an evader model: the last decision's model of this level carried forward (warm, one
+        MM step: ``warm_iterations``), else the cold guess (``prediction_iterations``)."""
+        warm = self._memory.warm_start(level, t_s, state, self.volume, self.mpc.volume_margin_m)
+        if warm is not None:
+            tally.warm_starts += 1
+            return warm, self.game.warm_iterations
+        return self._cold_guess(state, self.grid.times_s(0.0)[1:]), self.game.prediction_iterations
+
     def _decide_pursuer(
-        self, t_s: float, x0: FloatArray, evader: PointMassState, teammate_plans: Sequence[Plan], deadline: float
-    ) -> tuple[PlanOutcome | None, list[Plan], int, tuple[int, int, float]]:
-        own_planner, opp_planner = self._own_pursuer, self._opp_evader
-        assert own_planner is not None and opp_planner is not None
-        N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
-        mates_all = self._sample_plans(teammate_plans, t_s)
+        self,
+        t_s: float,
+        x0: FloatArray,
+        evader: PointMassState,
+        teammate_plans: Sequence[Plan],
+        mates_all: FloatArray,
+        deadline: float,
+        tally: _SolveTally,
+    ) -> tuple[PlanOutcome | None, list[Plan], int]:
+        own_planner, own_model, evader_model = self._own_pursuer, self._own_model_pursuer, self._opp_evader
+        assert own_planner is not None and own_model is not None and evader_model is not None
+        g = self.game
         mates, mates_start = mates_all[:, 1:], mates_all[:, 0]
         e_x0 = np.concatenate([evader.position_ned_m, evader.velocity_ned_mps])
-        e_cv = constant_velocity_prediction(evader, N, dt, self.volume)[1:]
-        # hover rollouts (constant velocity, unclamped) are dynamically feasible: MM starts and level-0 guesses
-        hover = np.tile(hover_input(), (self.mpc.n_input_nodes, 1))
-        e_rollout = self.disc.propagate(e_x0, hover)[1:, :3]
-        tally = _SolveTally()
         count = tally.count
 
         def own_plan(reference: FloatArray, until: float = deadline) -> PlanOutcome:
@@ -376,101 +494,148 @@ class LevelKGuidance:
             )
 
         best: PlanOutcome | None = None
-        best_pred, level = e_cv, 0
-        # Algorithm 1 with U_p* initialised by the level-0 assumption (this pursuer at constant velocity):
-        # the predicted evader at level 1 is then exactly a level-0 evader, and each level best-responds to
-        # the level below.
-        p_guess = self.disc.propagate(x0, hover)[1:, :3]
-        e_guess = e_rollout
-        for lvl in range(1, g.level_k + 1):
-            if time.perf_counter() > deadline - 2e-3:
-                break
-            pursuers = np.concatenate([p_guess[None], mates], axis=0)
-            br = count(
-                opp_planner.plan(
-                    e_x0, hover_input(), pursuers, e_guess, g.prediction_iterations, g.trust_region_m,
-                    g.evader_tolerance, deadline,
+        prediction: Plan | None = None
+        level = 0
+        if g.level_k >= 1:
+            # Algorithm 1 with U_p* initialised by the level-0 assumption (this pursuer at constant velocity):
+            # the evader model at level 1 is what a level-0 evader does, and each level best-responds to the one
+            # below. The models run on the coarse grid; only the last, flown plan runs on the own grid.
+            tc = self.grid.times_s(t_s)
+            mates_c = self._sample_plans(teammate_plans, tc[1:]) if mates_all.shape[0] else np.zeros((0, self.grid.steps, 3))
+            p_model = self._self_model(t_s, x0)
+            e_model: SocpSolution | None = None
+            reached = 0
+            for lvl in range(1, g.level_k + 1):
+                if time.perf_counter() > deadline - 2e-3:
+                    break
+                guess, iters = self._evader_model_guess(lvl, t_s, e_x0, tally)
+                pursuers = np.concatenate([p_model[None], mates_c], axis=0)
+                br = count(
+                    evader_model.plan(e_x0, hover_input(), pursuers, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline)
                 )
-            )
-            if not br.ok:
-                break
-            cand = own_plan(br.solution.positions_ned_m[1:])
-            if not cand.ok:
-                break
-            best, best_pred, level = cand, br.solution.positions_ned_m[1:], lvl
-            p_guess, e_guess = cand.solution.positions_ned_m[1:], best_pred
+                if not br.ok:
+                    break
+                self._memory.store(lvl, t_s, br.solution.inputs)
+                e_model, reached = br.solution, lvl
+                if lvl < g.level_k:  # this pursuer's response to it: what the next level's evader answers
+                    resp = count(own_model.plan(x0, self._last_u, br.solution.positions_ned_m[1:], deadline_s=deadline))
+                    if not resp.ok:
+                        break
+                    p_model = resp.solution.positions_ned_m[1:]
+            if e_model is not None:
+                prediction = self.grid.plan(t_s, e_model.states, e_model.inputs, self.volume)
+                cand = own_plan(prediction.positions_ned_m[1:])
+                if cand.ok:
+                    best, level = cand, reached
         if best is None:  # level 0 asked for, or no higher level completed in the budget
-            best, best_pred, level = own_plan(e_cv, self._rescue_deadline(deadline)), e_cv, 0
-        pred_plan = self._prediction_plan(t_s, np.asarray(evader.position_ned_m, float), best_pred)
-        return best, [pred_plan], level, tally.totals()
+            prediction = self._cv_plan(t_s, evader)
+            best, level = own_plan(prediction.positions_ned_m[1:], self._rescue_deadline(deadline)), 0
+        assert prediction is not None
+        return best, [prediction], level
 
     def _decide_evader(
-        self, t_s: float, x0: FloatArray, pursuers: Sequence[PointMassState], deadline: float
-    ) -> tuple[PlanOutcome | None, list[Plan], int, tuple[int, int, float]]:
-        own_planner, opp_planner = self._own_evader, self._opp_pursuer
-        assert own_planner is not None and opp_planner is not None
-        N, dt, g = self.mpc.horizon_steps, self.mpc.dt_s, self.game
-        guess = self._initial_guess(t_s, x0)
-        tally = _SolveTally()
+        self, t_s: float, x0: FloatArray, pursuers: Sequence[PointMassState], deadline: float, tally: _SolveTally
+    ) -> tuple[PlanOutcome | None, list[Plan], int]:
+        own_planner, own_model = self._own_evader, self._own_model_evader
+        assert own_planner is not None and own_model is not None
+        g = self.game
         count = tally.count
-
-        best: PlanOutcome | None = None
+        M = len(pursuers)
         level = 0
-        preds = np.array([constant_velocity_prediction(p, N, dt, self.volume)[1:] for p in pursuers])
-        # Algorithm 2 with U_e* initialised by the level-0 assumption (this evader at constant velocity,
-        # clamped to the hall as the pursuers' level-0 prediction is): the predicted pursuers at level 1 are
-        # exactly level-0 pursuers.
-        e_assumed = constant_velocity_prediction(PointMassState(x0[:3], x0[3:]), N, dt, self.volume)[1:]
-        for lvl in range(1, g.level_k + 1):
-            if time.perf_counter() > deadline - 2e-3:
-                break
-            responses = []
-            for p in pursuers:
-                p_x0 = np.concatenate([p.position_ned_m, p.velocity_ned_mps])
-                out = count(opp_planner.plan(p_x0, hover_input(), e_assumed, deadline_s=deadline))
-                if not out.ok:
+        responses: list[SocpSolution] = []
+        all_levels: list[list[SocpSolution]] = []
+        if g.level_k >= 1:
+            # Algorithm 2 with U_e* initialised by the level-0 assumption (this evader at constant velocity,
+            # clamped to the hall as the pursuers' level-0 prediction is): the pursuer models at level 1 are
+            # exactly level-0 pursuers. Models on the coarse grid, the flown plan on the own grid.
+            e_model = self._self_model(t_s, x0)
+            for lvl in range(1, g.level_k + 1):
+                if time.perf_counter() > deadline - 2e-3:
                     break
-                responses.append(out.solution.positions_ned_m[1:])
-            if len(responses) != len(pursuers):
-                break
-            targets = np.array(responses)
-            iters = g.evader_iterations if lvl == g.level_k else g.prediction_iterations
-            cand = count(
-                own_planner.plan(x0, self._last_u, targets, guess, iters, g.trust_region_m, g.evader_tolerance, deadline)
-            )
-            if not cand.ok:
-                break
-            best, preds_used, level = cand, targets, lvl
-            e_assumed = guess = cand.solution.positions_ned_m[1:]
-        if best is None:  # level 0 asked for, or no higher level completed in the budget
+                outs = []
+                for j, p in enumerate(pursuers):
+                    p_x0 = np.concatenate([p.position_ned_m, p.velocity_ned_mps])
+                    out = count(self._opp_pursuer(j, M).plan(p_x0, hover_input(), e_model, deadline_s=deadline))
+                    if not out.ok:
+                        break
+                    outs.append(out.solution)
+                if len(outs) != M:
+                    break
+                responses, level = outs, lvl
+                all_levels.append(outs)
+                if lvl < g.level_k:  # this evader's answer to them: what the next level's pursuers respond to
+                    targets_c = np.array([r.positions_ned_m[1:] for r in outs])
+                    guess, iters = self._evader_model_guess(lvl, t_s, x0, tally)
+                    em = count(own_model.plan(x0, self._last_u, targets_c, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline))
+                    if not em.ok:
+                        break
+                    self._memory.store(lvl, t_s, em.solution.inputs)
+                    e_model = em.solution.positions_ned_m[1:]
+        guess, warm = self._initial_guess(t_s, x0)
+        if warm:
+            tally.warm_starts += 1
+        iters = g.warm_iterations if warm else g.evader_iterations
+        best: PlanOutcome | None = None
+        pred_plans: list[Plan] = []
+        if level >= 1:
+            pred_plans = [self.grid.plan(t_s, r.states, r.inputs, self.volume) for r in responses]
+            targets = np.array([pp.positions_ned_m[1:] for pp in pred_plans])
+            if g.evader_hedge:  # the worst of the pursuer models of every level 0..k, not only level k
+                lower = [self.grid.plan(t_s, r.states, r.inputs, self.volume).positions_ned_m[1:] for rs in all_levels[:-1] for r in rs]
+                cv = [self._cv_plan(t_s, p).positions_ned_m[1:] for p in pursuers]
+                targets = np.concatenate([targets, np.array(lower + cv).reshape(-1, self.mpc.horizon_steps, 3)])
+            best = count(own_planner.plan(x0, self._last_u, targets, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline))
+        if best is None or not best.ok:  # level 0 asked for, or no higher level completed in the budget
+            pred_plans = [self._cv_plan(t_s, p) for p in pursuers]
+            targets = np.array([pp.positions_ned_m[1:] for pp in pred_plans])
             best = count(
                 own_planner.plan(
-                    x0, self._last_u, preds, guess, g.evader_iterations, g.trust_region_m, g.evader_tolerance,
+                    x0, self._last_u, targets, guess, iters, g.proximal_radius_m, g.evader_tolerance,
                     self._rescue_deadline(deadline),
                 )
             )
-            preds_used = preds
-        pred_plans = [
-            self._prediction_plan(t_s, np.asarray(p.position_ned_m, float), preds_used[j]) for j, p in enumerate(pursuers)
-        ]
-        return best, pred_plans, level, tally.totals()
+            level = 0
+        return best, pred_plans, level
+
+    def _self_model(self, t_s: float, x0: FloatArray) -> FloatArray:
+        """What this vehicle's opponent models assume it does at level 0, on the model grid (steps, 3).
+
+        Pursuer: its previous plan carried forward (inputs shifted to now, re-propagated from the measured state,
+        the last input held past the old horizon), else constant velocity. A best response to a pursuer assumed
+        to hold its velocity learns to dash past it, and a pursuer planning against that trails a target that
+        simply flies on (measured: 2.2 m behind a constant-velocity target for 10 s, never capturing). Evader:
+        constant velocity (clamped to the hall), what level-0 pursuers assume; the carried plan measured worse
+        (the pursuer took 2 time-points instead of 0 in 12 thesis games, median closest approach 1.6 m instead of 2.7 m).
+        """
+        cv = constant_velocity_prediction(PointMassState(x0[:3], x0[3:]), self.grid.steps, self.grid.dt_s, self.volume)[1:]
+        if self.role is Role.EVADER or self._last_plan is None or self._last_inputs is None:
+            return cv
+        shift = round((t_s - self._last_plan.t0_s) / self.mpc.dt_s)
+        if not 0 <= shift < self.mpc.horizon_steps:
+            return cv
+        n_fine = self.grid.steps * self.grid.ratio
+        tail = self._last_inputs[shift:]
+        extra = n_fine + (self.mpc.n_input_nodes - self.mpc.horizon_steps) - tail.shape[0]
+        U = np.vstack([tail, np.repeat(tail[-1:], max(0, extra), axis=0)])
+        X = self.disc.propagate(x0, U)
+        return np.asarray(np.clip(X[self.grid.ratio :: self.grid.ratio, :3][: self.grid.steps], self.volume.lower, self.volume.upper))
 
     def _rescue_deadline(self, deadline: float) -> float:
         """The level-0 plan is the last resort before a fallback: if higher levels used up the budget it still
         gets a quarter of the budget (a short overrun beats flying a stale plan)."""
         return max(deadline, time.perf_counter() + 0.25 * self.mpc.time_budget_s)
 
-    def _initial_guess(self, t_s: float, x0: FloatArray) -> FloatArray:
-        """A dynamically feasible start for the evader's MM iterations: the previous inputs shifted and
-        re-propagated from x0, else the hover (constant-velocity) rollout."""
+    def _initial_guess(self, t_s: float, x0: FloatArray) -> tuple[FloatArray, bool]:
+        """A start for the evader's own MM iterations and whether it is warm: the previous inputs shifted and
+        re-propagated from x0 (dynamically feasible, so the first step already ascends), else the cold guess."""
         nu = self.mpc.n_input_nodes
-        U = np.tile(hover_input(), (nu, 1))
         if self._last_plan is not None and self._last_inputs is not None:
             shift = round((t_s - self._last_plan.t0_s) / self.mpc.dt_s)
             if 0 <= shift < self.mpc.horizon_steps:
                 tail = self._last_inputs[shift:]
                 U = np.vstack([tail, np.repeat(tail[-1:], nu - tail.shape[0], axis=0)])
-        return self.disc.propagate(x0, U)[1:, :3]
+                return self.disc.propagate(x0, U)[1:, :3], True
+        return self._cold_guess(x0, self.mpc.dt_s * np.arange(1, self.mpc.horizon_steps + 1)), False
 
 
 def with_overrides(limits: VehicleLimits, overrides: dict[str, float]) -> VehicleLimits:
