@@ -389,16 +389,26 @@ def test_cvxpy_reference_and_native_clarabel_socp_agree(discretisation: str) -> 
 
 # ------------------------------------------------------------------------------------------ benchmark smoke
 def test_bench_guidance_quick_produces_a_complete_table() -> None:
-    from sitl_peg.bench.guidance import run
+    from sitl_peg.bench.guidance import LEVELS, SHIPPED_MISSIONS, run
 
     res = run(quick=True)
     assert res.area == "guidance"
-    assert [r["N"] for r in res.rows] == [10, 20, 40, 80]
+    # the headline: every shipped mission, pursuer and evader, every level, against one program of the same shape
+    assert [(r["mission"], r["role"], r["k"]) for r in res.rows] == [
+        (m, role, k) for m in SHIPPED_MISSIONS for role in ("pursuer", "evader") for k in LEVELS
+    ]
     for r in res.rows:
-        for key in ("ours_ms", "ours_p99_ms", "ours_cpu_ms", "cvxpy_ms", "qp_clarabel_ms"):
+        for key in ("dec_ms", "dec_p99_ms", "one_ms", "ratio", "programs"):
             assert math.isfinite(r[key]) and r[key] > 0, key
-        assert r["ours_it"] >= 1 and r["reps"] >= 10
-    assert math.isfinite(res.rows[0]["nmpc_ms"])
+        assert r["programs"] >= 1 and r["n"] >= 10 and r["statuses"]
+        assert r["nontight"] >= 0 and r["repaired"] >= 0 and r["cut"] >= 0
+    for m in SHIPPED_MISSIONS:
+        assert res.summary[f"{m}_games_time_points"] > 0
+    for n in (10, 20, 40, 80):
+        for key in ("ours_ms", "ours_cpu_ms", "cvxpy_ms"):
+            assert math.isfinite(res.summary[f"solve_n{n}_{key}"]) and res.summary[f"solve_n{n}_{key}"] > 0
+        assert res.summary[f"solve_n{n}_ours_it"] >= 1
+    assert math.isfinite(res.summary["solve_n10_nmpc_ms"])
     for k in (0, 1, 2):
         for mode in ("free", "keepout"):
             assert math.isfinite(res.summary[f"levelk_k{k}_{mode}_median_ms"])

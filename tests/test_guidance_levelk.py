@@ -283,8 +283,9 @@ def test_guidance_survives_pickling_with_its_memory() -> None:
     copy = pickle.loads(pickle.dumps(g))
     a = g.decide(0.1, own, [opp], [])
     b = copy.decide(0.1, own, [opp], [])
-    np.testing.assert_allclose(a.acceleration_ned_mps2, b.acceleration_ned_mps2, atol=1e-8)
-    # the rebuilt solver takes its own numerical path to the same optimum: equal within solver tolerance
+    # the rebuilt solver takes its own numerical path to the same optimum: equal within solver tolerance (the
+    # opponent model is solved to 1e-5, and the flown plan tracks it)
+    np.testing.assert_allclose(a.acceleration_ned_mps2, b.acceleration_ned_mps2, atol=1e-5)
     np.testing.assert_allclose(a.plan.positions_ned_m, b.plan.positions_ned_m, atol=1e-5)
 
 

@@ -1,25 +1,35 @@
-"""``sitl-peg bench guidance``: per-solve cost of the pursuer MPC and of its baselines, and of whole level-k
-decisions, measured in one run so the ratio columns compare like with like.
+"""``sitl-peg bench guidance``: what a guidance decision costs in the shipped missions, in units of one cone
+program of the same shape measured in the same run, plus the per-solve comparison of the pursuer MPC with its
+baselines.
 
-Table (one row per horizon N in {10, 20, 40, 80}), all on the *same* seeded random problem data
-(pursuer and evader inside a 60 x 60 x 18 m hall at up to ~0.6 x their speed limits):
+Shipped missions (the headline table, one row per mission, role and level k = 0, 1, 2): ``missions/one_vs_one.toml``,
+``two_vs_one.toml`` and ``three_vs_one.toml`` loaded with :func:`sitl_peg.mission.load_mission`, so each row flies
+that mission's hall, airframes (own and opponents') and guidance parameters, with only ``level_k`` replaced.
+The states are held out: seeded point-mass games of the shipped guidance (every vehicle at its shipped level,
+exact double integrator at the control period, start positions drawn as the mission draws them, seeds the
+tests do not use) are recorded first; then each measured law replays one vehicle's recorded states in order, with
+the opponents' and teammates' recorded states and broadcast plans, so its memory is warm as in flight. After
+every decision the same law solves one program of its flown plan's shape from the same state
+(:meth:`~sitl_peg.guidance.levelk.LevelKGuidance.reference_program`); ``ratio`` is the median decision time over
+the median of those programs. Columns: ``dec_ms``/``dec_p99_ms`` process CPU time of a decision (median, 99th
+percentile; CPU time is less disturbed than wall time by other load on a shared machine), ``dec_wall_ms`` its wall
+median, ``one_ms`` the reference program's CPU median, ``programs`` the median (``programs_mean`` the mean) number
+of cone programs per decision (opponent models on their coarser grid count as one each), ``aim`` whether the ratio
+meets 1.5 (k = 1) or 2.5 (k = 2), ``nontight`` decisions whose relaxation was not tight (``Gamma_k > ||u_k||``
+by > 1e-3 m/s^2), ``repaired`` decisions whose flown plan needed the thrust repair (a shortfall above 1e-6 m/s^2;
+smaller ones are the solver's tolerance), ``early`` iteration loops
+stopped by a convergence test, ``warm`` the fraction of decisions with a carried linearisation, ``cut`` decisions
+that the time budget cut below the asked level, ``statuses`` the status counts. The summary gives the recorded
+games' outcome (pursuer time-points within the capture radius, closest approach) and the machine load.
 
-- ``ours``: C1's :class:`~sitl_peg.guidance.socp.SocpTemplate` on Clarabel's native API, the update path
-  (the template is built and solved once before timing; every timed call writes q and b and re-solves);
-- ``cvxpy``: the same SOCP in CVXPY with Clarabel (:mod:`sitl_peg.guidance.cvxpy_reference`), parametrised
-  (DPP) so canonicalisation is cached; wall time of ``Problem.solve``;
-- ``qp_<backend>``: the QP variant (:mod:`sitl_peg.guidance.qp_mpc`) through qpsolvers, per backend;
-- ``nmpc``: the SLSQP nonlinear MPC (:mod:`sitl_peg.guidance.nmpc`) from a hover start (no warm start, as
-  every problem is a fresh random state), its repetitions capped by a time budget per N.
-
-``*_ms`` are medians of wall time, ``*_p99_ms`` 99th percentiles (with few repetitions that is the
-maximum), ``*_cpu_ms`` medians of this process's CPU time (less disturbed by other load on a shared
-machine), ``*_it`` median iterations (-1 where a backend does not report them), ``a/ours`` the ratio of
-medians.
-
-Summary: the same numbers for N = 20 against the aims (SOCP <= 2 ms median and >= 3x faster than CVXPY)
-and the time of one pursuer's full ``levelk_mpc`` decision (k = 0, 1, 2, with and without keep-out from
-two teammates) measured inside seeded 3-vs-1 point-mass games (so the law's memory is warm as in flight).
+Per-solve table (notes and ``solve_*`` summary keys; horizon N in {10, 20, 40, 80}, the same seeded random problem
+data inside a 60 x 60 x 18 m hall at up to ~0.6 x the default limits): ``ours`` C1's
+:class:`~sitl_peg.guidance.socp.SocpTemplate` on Clarabel's native update path; ``cvxpy`` the same SOCP in CVXPY
+with Clarabel (:mod:`sitl_peg.guidance.cvxpy_reference`, parametrised so canonicalisation is cached);
+``qp_<backend>`` the QP variant (:mod:`sitl_peg.guidance.qp_mpc`) through qpsolvers per backend; ``nmpc`` the
+SLSQP nonlinear MPC (:mod:`sitl_peg.guidance.nmpc`) from a hover start. Beside it, as before, one pursuer's full
+``levelk_mpc`` decision (k = 0, 1, 2, with and without keep-out from two teammates) inside seeded 3-vs-1
+point-mass games in that hall with default limits (``levelk_k{K}_{free|keepout}_*``).
 """
 
 from __future__ import annotations
@@ -36,15 +46,26 @@ import numpy as np
 
 from sitl_peg.bench import BenchResult
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.guidance import PointMassState, Role, build_guidance
+from sitl_peg.guidance import Plan, PointMassState, Role, build_guidance
+from sitl_peg.guidance.levelk import LevelKGuidance
 from sitl_peg.guidance.nmpc import NmpcSlsqpPlanner
 from sitl_peg.guidance.problem import GRAVITY_NED_MPS2, MpcConfig, VehicleLimits
 from sitl_peg.guidance.qp_mpc import QpMpcPlanner, available_qp_solvers
 from sitl_peg.guidance.socp import SocpTemplate
+from sitl_peg.mission import MISSIONS_DIR, Mission, VehicleSpec, load_mission, sample_initial_positions
 
 VOLUME = EngagementVolume((-30.0, -30.0, -20.0), (30.0, 30.0, -2.0))
 HORIZONS = (10, 20, 40, 80)
 SEED = 2026
+SHIPPED_MISSIONS = ("one_vs_one", "two_vs_one", "three_vs_one")
+LEVELS = (0, 1, 2)
+#: ratio of a whole decision to one program of the same shape that the design aims at, per level
+RATIO_AIMS = {1: 1.5, 2: 2.5}
+#: a thrust repair counts in the table above this shortfall (below it the solver's tolerance left ||u|| a hair
+#: under u_min; the decision's stats report every repair)
+REPAIR_REPORT_MPS2 = 1e-6
+#: seeds of the recorded games (set indices of the mission's start-position draw): not used by the tests
+RECORD_SETS = (1000, 1001, 1002)
 
 
 def _problem(rng: np.random.Generator, N: int, dt: float, lim: VehicleLimits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -262,12 +283,165 @@ def _levelk_timings(quick: bool, summary: dict[str, Any]) -> None:
                 summary[f"{key}_keepout_iterations"] = float(np.median(ko_iters)) if ko_iters else math.nan
 
 
+def build_for_mission(mission: Mission, vehicle: VehicleSpec, **overrides: Any) -> Any:
+    """A vehicle's shipped guidance, as the orchestrator builds it (own and opponents' airframes), with some
+    parameters replaced."""
+    return build_guidance(
+        vehicle.guidance.kind,
+        vehicle.role,
+        {**vehicle.guidance.params_dict(), **overrides},
+        vehicle.airframe,
+        mission.volume,
+        name=vehicle.name,
+        opponent_airframes=[o.airframe for o in mission.vehicles if o.role is not vehicle.role],
+    )
+
+
+Tick = tuple[float, dict[str, PointMassState], dict[str, Plan]]
+
+
+def record_games(mission: Mission, sets: tuple[int, ...], steps: int, capture_radius_m: float) -> tuple[list[list[Tick]], dict[str, float]]:
+    """Seeded point-mass games of the shipped guidance: per game the states at every control period and the
+    plans broadcast in the period before (what teammates see). Returns the games and their outcome."""
+    dt = 1.0 / mission.rates.control_hz
+    names = [v.name for v in mission.vehicles]
+    evader = mission.evader.name
+    pursuers = [v.name for v in mission.pursuers]
+    games: list[list[Tick]] = []
+    points = 0
+    closest = math.inf
+    for set_index in sets:
+        start = sample_initial_positions(mission, set_index)
+        laws = {v.name: build_for_mission(mission, v) for v in mission.vehicles}
+        P = {n: np.array(start[n], float) for n in names}
+        V = {n: np.zeros(3) for n in names}
+        plans: dict[str, Plan] = {}
+        ticks: list[Tick] = []
+        for step in range(steps):
+            t = step * dt
+            states = {n: PointMassState(P[n].copy(), V[n].copy()) for n in names}
+            ticks.append((t, states, dict(plans)))
+            new_plans: dict[str, Plan] = {}
+            for n in names:
+                if n == evader:
+                    d = laws[n].decide(t, states[n], [states[p] for p in pursuers], [])
+                else:
+                    d = laws[n].decide(t, states[n], [states[evader]], [plans[p] for p in pursuers if p != n and p in plans])
+                a = d.acceleration_ned_mps2
+                P[n], V[n] = P[n] + V[n] * dt + 0.5 * a * dt * dt, V[n] + a * dt
+                new_plans[n] = d.plan
+            plans = new_plans
+            dist = min(float(np.linalg.norm(P[p] - P[evader])) for p in pursuers)
+            closest = min(closest, dist)
+            points += int(dist < capture_radius_m)
+        games.append(ticks)
+    return games, {"pursuer_time_points": float(points), "time_points": float(len(sets) * steps), "closest_m": closest}
+
+
+def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: list[list[Tick]]) -> dict[str, Any]:
+    """One vehicle's law at ``level`` deciding on the recorded states, timed against one program of the same shape."""
+    law = build_for_mission(mission, vehicle, level_k=level)
+    assert isinstance(law, LevelKGuidance)
+    evader = mission.evader.name
+    pursuers = [v.name for v in mission.pursuers]
+    cpu, wall, one, programs = [], [], [], []
+    nontight = repaired = early = warm = cut = 0
+    statuses: dict[str, int] = {}
+    for ticks in games:
+        law.reset()
+        for i, (t, states, plans) in enumerate(ticks):
+            own = states[vehicle.name]
+            if vehicle.role is Role.EVADER:
+                opps, mates = [states[p] for p in pursuers], []
+            else:
+                opps, mates = [states[evader]], [plans[p] for p in pursuers if p != vehicle.name and p in plans]
+            c0, w0 = time.process_time(), time.perf_counter()
+            d = law.decide(t, own, opps, mates)
+            dc, dw = time.process_time() - c0, time.perf_counter() - w0
+            c1 = time.process_time()
+            ref = law.reference_program(own, opps)
+            dr = time.process_time() - c1
+            if i == 0:  # the first decision of a game builds templates and starts cold
+                continue
+            st = d.stats
+            cpu.append(dc)
+            wall.append(dw)
+            if ref.ok:
+                one.append(dr)
+            programs.append(st.solves)
+            nontight += int(st.relaxation_gap_mps2 > 1e-3)
+            repaired += int(st.thrust_repair_mps2 > REPAIR_REPORT_MPS2)
+            early += st.early_stops
+            warm += int(st.warm_started)
+            cut += int(st.fallback is None and st.level_k < level)
+            statuses[st.status] = statuses.get(st.status, 0) + 1
+    med, p99 = _stats_ms(cpu)
+    one_med = _stats_ms(one)[0]
+    ratio = med / one_med if one_med > 0 else math.nan
+    row: dict[str, Any] = {
+        "mission": mission.name,
+        "role": vehicle.role.value,
+        "k": level,
+        "dec_ms": med,
+        "dec_p99_ms": p99,
+        "dec_wall_ms": _stats_ms(wall)[0],
+        "one_ms": one_med,
+        "ratio": ratio,
+        "aim": ("yes" if ratio <= RATIO_AIMS[level] else "NO") if level in RATIO_AIMS else "-",
+        "programs": float(np.median(programs)) if programs else math.nan,
+        "programs_mean": float(np.mean(programs)) if programs else math.nan,
+        "nontight": nontight,
+        "repaired": repaired,
+        "early": early,
+        "warm": warm / max(1, len(programs)),
+        "cut": cut,
+        "n": len(programs),
+        "statuses": ",".join(f"{k}={v}" for k, v in sorted(statuses.items())),
+    }
+    return row
+
+
+def shipped_missions_table(quick: bool, summary: dict[str, Any], notes: list[str]) -> list[dict[str, Any]]:
+    """The headline rows: every shipped mission, pursuer (the first) and evader, at levels 0, 1, 2."""
+    rows: list[dict[str, Any]] = []
+    for name in SHIPPED_MISSIONS:
+        mission = load_mission(MISSIONS_DIR / f"{name}.toml")
+        sets = RECORD_SETS[:1] if quick else (RECORD_SETS if name == "one_vs_one" else RECORD_SETS[:2])
+        steps = 40 if quick else 150
+        _progress(f"{name}: recording {len(sets)} point-mass games of {steps} steps")
+        games, outcome = record_games(mission, sets, steps, mission.scoring.capture_radius_m)
+        for key, value in outcome.items():
+            summary[f"{name}_games_{key}"] = value
+        for vehicle in (mission.pursuers[0], mission.evader):
+            for level in LEVELS:
+                _progress(f"{name}: {vehicle.role.value} at k={level}")
+                rows.append(replay_decisions(mission, vehicle, level, games))
+    misses = [f"{r['mission']} {r['role']} k={r['k']} ({r['ratio']:.2f})" for r in rows if r["aim"] == "NO"]
+    summary["aim_decision_ratios_met"] = not misses
+    if misses:
+        notes.append("decision/program ratio above the aim: " + "; ".join(misses))
+    return rows
+
+
 def run(quick: bool) -> BenchResult:
     lim = VehicleLimits()
     notes: list[str] = []
-    rows = _solve_table(quick, lim, notes)
-    summary: dict[str, Any] = {"qp_backends_available": ",".join(available_qp_solvers())}
-    r20 = next(r for r in rows if r["N"] == 20)
+    summary: dict[str, Any] = {}
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
+    rows = shipped_missions_table(quick, summary, notes)
+    solve_rows = _solve_table(quick, lim, notes)
+    summary["qp_backends_available"] = ",".join(available_qp_solvers())
+    for r in solve_rows:
+        for key in ("ours_ms", "ours_cpu_ms", "ours_it", "cvxpy_ms", "cvxpy/ours", "qp_best/ours", "nmpc_ms"):
+            if key in r:
+                summary[f"solve_n{r['N']}_{key}"] = r[key]
+        notes.append(
+            f"solve N={r['N']}: ours {r['ours_ms']:.2f} ms (p99 {r['ours_p99_ms']:.2f}, {r['ours_it']:.0f} it)"
+            + (f", cvxpy {r['cvxpy_ms']:.2f} ms ({r['cvxpy/ours']:.1f}x)" if "cvxpy_ms" in r else "")
+            + "".join(f", qp_{b} {r[f'qp_{b}_ms']:.2f} ms" for b in ("clarabel", "osqp", "highs") if f"qp_{b}_ms" in r)
+            + (f", nmpc {r['nmpc_ms']:.1f} ms" if math.isfinite(r.get("nmpc_ms", math.nan)) else "")
+        )
+    r20 = next(r for r in solve_rows if r["N"] == 20)
     summary["socp_n20_median_ms"] = r20["ours_ms"]
     summary["socp_n20_cpu_median_ms"] = r20["ours_cpu_ms"]
     summary["aim_socp_n20_le_2ms"] = bool(r20["ours_ms"] <= 2.0)
@@ -276,12 +450,15 @@ def run(quick: bool) -> BenchResult:
         summary["cvxpy_over_ours_cpu_n20"] = r20["cvxpy/ours_cpu"]
         summary["aim_3x_faster_than_cvxpy"] = bool(r20["cvxpy/ours"] >= 3.0)
     _levelk_timings(quick, summary)
-    summary["aim_level2_decision_le_10ms"] = bool(summary["levelk_k2_free_median_ms"] <= 10.0)
-    summary["aim_level2_decision_cpu_le_10ms"] = bool(summary["levelk_k2_free_cpu_median_ms"] <= 10.0)
-    notes.append("times are wall clock on a shared machine: compare within this table, not across runs")
+    summary["load_average_1min"] = max(load_before, os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan)
+    notes.append(
+        "decision times are process CPU time on a shared machine (load average above): compare the ratio column,"
+        " measured decision by decision against one program of the same shape in this run"
+    )
+    notes.append("solve table times are wall clock on a shared machine: compare within this table, not across runs")
     return BenchResult(
         area="guidance",
-        title="guidance: per-solve time (ms) of the pursuer MPC, N = horizon steps (dt 0.1 s)",
+        title="guidance: decision cost in the shipped missions (ms, and x one cone program of the same shape)",
         rows=rows,
         summary=summary,
         notes=notes,

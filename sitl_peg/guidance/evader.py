@@ -72,7 +72,7 @@ class EvaderPlanner:
         should be a dynamically feasible plan from x0 (e.g. the previous plan re-propagated) for the ascent
         guarantee (any point serves as the first linearisation). Stops after ``iterations`` MM steps, when F
         improves by less than ``tolerance`` (relative; ``PlanOutcome.converged_early``), or at the deadline.
-        ``objective_history`` holds F after each step."""
+        ``objective_history`` holds F after each step (empty for a single step, which needs no test)."""
         deadline = time.perf_counter() + self.config.time_budget_s if deadline_s is None else deadline_s
         P = np.asarray(pursuers_ned_m, float)
         tpl = self.template(P.shape[0], trust_radius_m)
@@ -100,10 +100,12 @@ class EvaderPlanner:
             t_solver += sol.solve_time_s
             if not sol.ok:
                 break
+            best = sol
+            if n_iter == 1:  # one step (a warm real-time iteration): no test to run, no history kept
+                break
             f = true_objective(sol, tpl, P)
             improved = not history or f - history[-1] > tolerance * max(1.0, abs(history[-1]))
             history.append(f)
-            best = sol
             rbar = sol.positions_ned_m[1:]
             if not improved:
                 early = i + 1 < n_iter

@@ -80,7 +80,7 @@ from sitl_peg.guidance.base import (
 )
 from sitl_peg.guidance.evader import EvaderPlanner
 from sitl_peg.guidance.keepout import SEPARATION_TOLERANCE_M, plan_separation_m
-from sitl_peg.guidance.prediction import ModelGrid, ModelMemory, clipped_constant_velocity
+from sitl_peg.guidance.prediction import ModelGrid, ModelMemory, clipped_constant_velocity, margin_box
 from sitl_peg.guidance.problem import (
     GRAVITY_NED_MPS2,
     YAW_MODES,
@@ -131,7 +131,8 @@ class LevelKConfig:
     evader model on a cold start (no usable memory), each stopped early when the true objective improves by
     less than ``evader_tolerance`` (relative). ``warm_iterations``: the steps per decision when the linearisation
     is carried from the previous decision (real-time iteration). ``model_step_ratio``: own steps per step of the
-    opponent models' coarser grid (:mod:`~sitl_peg.guidance.prediction`; 1 = the own grid).
+    opponent models' coarser grid (:mod:`~sitl_peg.guidance.prediction`; 1 = the own grid), ``model_tolerance``
+    their solver tolerance.
     """
 
     level_k: int = 1
@@ -143,7 +144,8 @@ class LevelKConfig:
     evader_iterations: int = 3
     prediction_iterations: int = 3
     evader_tolerance: float = 1e-3
-    model_step_ratio: int = 4
+    model_step_ratio: int = 5
+    model_tolerance: float = 1e-5
     warm_iterations: int = 1
     evader_hedge: bool = True
     yaw_mode: str = "velocity"
@@ -176,6 +178,9 @@ class LevelKConfig:
         number("keepout_tolerance_m", 0.0)
         number("trust_region_m", 0.0)
         number("proximal_radius_m", 0.0)
+        number("model_tolerance", 0.0)
+        if self.model_tolerance > 1e-3:
+            raise GuidanceConfigError(f"model_tolerance: must be <= 1e-3, got {self.model_tolerance!r}")
         number("evader_tolerance", 0.0, positive=False)
         number("fixed_yaw_rad", -1e9, positive=False)
         number("max_plausible_speed_mps", 0.0)
@@ -233,7 +238,7 @@ class LevelKGuidance:
             opp = tuple(opponent_limits) or (limits,)
         self.opponent_limits = opp
         self.disc = make_discretisation(mpc.discretisation, mpc.dt_s)
-        self.grid = ModelGrid.for_config(mpc, game.model_step_ratio)
+        self.grid = ModelGrid.for_config(mpc, game.model_step_ratio, game.model_tolerance)
         model_cfg = self.grid.config
         if role is Role.PURSUER:
             self._own_pursuer: PursuerPlanner | None = PursuerPlanner(mpc, limits, volume)
@@ -247,6 +252,7 @@ class LevelKGuidance:
             self._own_model_evader = EvaderPlanner(model_cfg, limits, volume, proximal=True)
         self._opp_pursuers: dict[VehicleLimits, PursuerPlanner] = {}
         self._model_cfg = model_cfg
+        self._margin_lo, self._margin_hi = margin_box(volume, mpc.volume_margin_m)
         self._memory = ModelMemory(self.grid)
         self.reset()
 
@@ -296,13 +302,6 @@ class LevelKGuidance:
 
     def _own_times_s(self, t_s: float) -> FloatArray:
         return t_s + self.mpc.dt_s * np.arange(self.mpc.horizon_steps + 1)
-
-    def _margin_box(self) -> tuple[FloatArray, FloatArray]:
-        """The volume shrunk by the planning margin (an axis narrower than twice the margin: its centre plane)."""
-        m = self.mpc.volume_margin_m
-        lo, hi = self.volume.lower + m, self.volume.upper - m
-        centre = self.volume.centre_ned_m
-        return np.where(lo < hi, lo, centre), np.where(lo < hi, hi, centre)
 
     def _plan_from(self, t_s: float, x0: FloatArray, sol: SocpSolution) -> tuple[Plan, FloatArray, float]:
         """Repair a non-tight relaxation (stretch ``||u_k|| < u_min``), re-propagate from x0, make a Plan.
@@ -449,9 +448,28 @@ class LevelKGuidance:
         self._last_inputs = U_full
         return decision
 
+    def reference_program(self, own: PointMassState, opponents: Sequence[PointMassState]) -> SocpSolution:
+        """One cone program of the shape of the flown plan's program, solved from this state against the
+        constant-velocity predictions (the level-0 problem), without touching the law's memory: the unit in which
+        benchmarks state what a whole decision costs. Pursuer: the tracking program without keep-out rows.
+        Evader: the evasion program with as many targets as its flown plan has at ``level_k`` (with the hedge,
+        one per pursuer and level 0..k), linearised at its constant-velocity path."""
+        N, dt = self.mpc.horizon_steps, self.mpc.dt_s
+        x0 = np.concatenate([np.asarray(own.position_ned_m, float), np.asarray(own.velocity_ned_mps, float)])
+        preds = np.array([constant_velocity_prediction(o, N, dt, self.volume)[1:] for o in opponents])
+        if self.role is Role.PURSUER:
+            assert self._own_pursuer is not None
+            return self._own_pursuer.reference_template.solve(x0, self._last_u, reference_ned_m=preds[0])
+        assert self._own_evader is not None
+        copies = self.game.level_k + 1 if (self.game.evader_hedge and self.game.level_k >= 1) else 1
+        targets = np.concatenate([preds] * copies)
+        tpl = self._own_evader.template(targets.shape[0], self.game.proximal_radius_m)
+        guess = self._cold_guess(x0, dt * np.arange(1, N + 1))
+        return tpl.solve(x0, self._last_u, targets_ned_m=targets, linearisation_ned_m=guess)
+
     def _volume_excess_m(self, plan: Plan) -> float:
         """How far the plan's states k = 1..N leave the volume shrunk by the planning margin (0 inside)."""
-        lo, hi = self._margin_box()
+        lo, hi = self._margin_lo, self._margin_hi
         R = plan.positions_ned_m[1:]
         return float(max(0.0, np.max(lo - R), np.max(R - hi)))
 

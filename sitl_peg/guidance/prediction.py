@@ -8,8 +8,9 @@ linear between nodes for the two-node schemes), so :meth:`ModelGrid.sample` give
 grid's instants exactly, not by interpolating positions. The weights are scaled so that the coarse objective
 approximates the same time integral: per-step weights (tracking, Gamma, slack penalties) by ``ratio``, the
 input-change weight by ``1 / ratio`` (an input changing smoothly changes ``ratio`` times as much per coarse
-step). A cone program's cost grows linearly with its number of steps, so a model at ``ratio = 4`` costs about a
-quarter of the flown plan's program.
+step). A cone program's cost grows linearly with its number of steps, so a model at ``ratio = 5`` costs about a
+fifth of the flown plan's program plus a fixed part. The models are solved to a looser tolerance than the flown
+plan (1e-5 instead of 1e-8: measured, 3 fewer interior-point iterations and positions within 2 cm).
 
 Real-time iteration: the opponent models that need a linearisation (the evader's distance objective) start from
 the previous decision's model of the same level, its inputs re-timed to this decision and re-propagated from the
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,14 +42,16 @@ class ModelGrid:
 
     own: MpcConfig
     ratio: int
+    #: the models' solver tolerance (``MpcConfig.solver_tolerance``); None keeps the own one
+    tolerance: float | None = None
 
     @classmethod
-    def for_config(cls, own: MpcConfig, ratio: int) -> ModelGrid:
+    def for_config(cls, own: MpcConfig, ratio: int, tolerance: float | None = None) -> ModelGrid:
         """The grid at ``ratio`` own steps per model step, reduced if that would leave fewer than 2 steps."""
         r = max(1, int(ratio))
         while r > 1 and math.ceil(own.horizon_steps / r) < 2:
             r -= 1
-        return cls(own, r)
+        return cls(own, r, tolerance)
 
     @property
     def steps(self) -> int:
@@ -61,6 +65,8 @@ class ModelGrid:
     def config(self) -> MpcConfig:
         """The model's MPC tuning: the own tuning on the coarse grid, weights scaled as the module says."""
         c, r = self.own, float(self.ratio)
+        if self.tolerance is not None:
+            c = replace(c, solver_tolerance=max(c.solver_tolerance, self.tolerance))
         if self.ratio == 1:
             return c
         return replace(
@@ -80,24 +86,29 @@ class ModelGrid:
         """Instants of the model's states k = 0..steps."""
         return t0_s + self.dt_s * np.arange(self.steps + 1)
 
+    @cached_property
+    def _sampling(self) -> tuple[NDArray[np.int64], FloatArray]:
+        """For each own instant k = 0..N: the model step j it falls in and the time tau since that step's start."""
+        k = np.arange(self.own.horizon_steps + 1)
+        j = np.minimum(k // self.ratio, self.steps - 1)
+        return j, ((k - j * self.ratio) * self.own.dt_s)[:, None]
+
     def sample(self, states: FloatArray, inputs: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """A model solution (states (steps+1, 6), input nodes) at the own grid's instants k = 0..N: positions and
         velocities (N+1, 3) and the specific thrust (N, 3) at each own step's start, exact for the model's hold."""
         X = np.asarray(states, float)
         U = np.asarray(inputs, float)
-        n_fine, ratio, dt = self.own.horizon_steps, self.ratio, self.own.dt_s
-        k = np.arange(n_fine + 1)
-        j = np.minimum(k // ratio, self.steps - 1)
-        tau = ((k - j * ratio) * dt)[:, None]
+        j, tau = self._sampling
         a0 = U[j] + GRAVITY_NED_MPS2
+        r = X[j, :3] + X[j, 3:] * tau + 0.5 * a0 * tau**2
+        v = X[j, 3:] + a0 * tau
+        u = U[j]
         if U.shape[0] > self.steps:  # two-node schemes: the input is linear between nodes
             slope = (U[j + 1] - U[j]) / self.dt_s
-        else:
-            slope = np.zeros_like(a0)
-        r = X[j, :3] + X[j, 3:] * tau + 0.5 * a0 * tau**2 + slope * tau**3 / 6.0
-        v = X[j, 3:] + a0 * tau + 0.5 * slope * tau**2
-        u = U[j] + slope * tau
-        return r, v, u[:n_fine]
+            r = r + slope * tau**3 / 6.0
+            v = v + 0.5 * slope * tau**2
+            u = u + slope * tau
+        return r, v, u[: self.own.horizon_steps]
 
     def plan(self, t0_s: float, states: FloatArray, inputs: FloatArray, volume: EngagementVolume | None = None) -> Plan:
         """The model as a Plan on the own grid (positions clipped to the volume: an opponent cannot leave it
@@ -108,15 +119,20 @@ class ModelGrid:
         return Plan(t0_s, self.own.dt_s, r, v, u)
 
 
+def margin_box(volume: EngagementVolume, margin_m: float) -> tuple[FloatArray, FloatArray]:
+    """The volume shrunk by ``margin_m`` (an axis narrower than twice the margin: its centre plane), as the SOCP
+    templates build their soft walls."""
+    lo, hi = volume.lower + margin_m, volume.upper - margin_m
+    centre = volume.centre_ned_m
+    return np.where(lo < hi, lo, centre), np.where(lo < hi, hi, centre)
+
+
 def clipped_constant_velocity(
     position_ned_m: FloatArray, velocity_ned_mps: FloatArray, times_s: FloatArray, volume: EngagementVolume, margin_m: float
 ) -> FloatArray:
     """Positions at ``times_s`` (from now = 0) of a vehicle holding its velocity, clipped to the volume shrunk by
-    ``margin_m`` (per axis, the centre plane where the margin exceeds half the box): a cold linearisation point
-    and trust-region centre that lies inside the hall."""
-    lo, hi = volume.lower + margin_m, volume.upper - margin_m
-    centre = volume.centre_ned_m
-    lo, hi = np.where(lo < hi, lo, centre), np.where(lo < hi, hi, centre)
+    ``margin_m`` (:func:`margin_box`): a cold linearisation point and trust-region centre inside the hall."""
+    lo, hi = margin_box(volume, margin_m)
     t = np.asarray(times_s, float)[:, None]
     p = np.asarray(position_ned_m, float)[None] + t * np.asarray(velocity_ned_mps, float)[None]
     return np.asarray(np.clip(p, lo, hi), dtype=np.float64)
@@ -157,8 +173,6 @@ class ModelMemory:
         mid = age + self.grid.dt_s * (np.arange(n_nodes) + 0.5)
         idx = np.minimum(np.floor(mid / self.grid.dt_s).astype(np.int64), n_nodes - 1)
         X = self._disc.propagate(np.asarray(state, float), U_prev[idx])
-        lo, hi = volume.lower + margin_m, volume.upper - margin_m
-        centre = volume.centre_ned_m
-        lo, hi = np.where(lo < hi, lo, centre), np.where(lo < hi, hi, centre)
+        lo, hi = margin_box(volume, margin_m)
         out = np.asarray(np.clip(X[1:, :3], lo, hi), dtype=np.float64)
         return out if np.all(np.isfinite(out)) else None

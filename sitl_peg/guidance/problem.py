@@ -132,6 +132,9 @@ class MpcConfig:
     (:func:`sitl_peg.guidance.socp.braking_coefficients_s`), at k = 1 and k = N: the next state and the last
     planned state can still stop inside the margin, also beyond the horizon, which a short horizon (N = 10,
     1 s) otherwise does not see; being proportional to speed it also absorbs tracking lag. 0 turns it off.
+    ``solver_tolerance``: Clarabel's feasibility and duality-gap tolerances (absolute and relative; its default
+    1e-8). The level-k law's opponent models, which are not flown, use a looser one
+    (``LevelKConfig.model_tolerance``).
     """
 
     horizon_steps: int = 20
@@ -149,6 +152,7 @@ class MpcConfig:
     max_solver_iterations: int = 60
     terminal_weight: float = 1.0
     wall_braking_fraction: float = 0.8
+    solver_tolerance: float = 1e-8
 
     def __post_init__(self) -> None:
         _require(
@@ -172,6 +176,8 @@ class MpcConfig:
             f"must be an integer >= 5, got {self.max_solver_iterations!r}",
         )
         _finite_positive("terminal_weight", self.terminal_weight)
+        _finite_positive("solver_tolerance", self.solver_tolerance)
+        _require(self.solver_tolerance <= 1e-3, "solver_tolerance", f"must be <= 1e-3, got {self.solver_tolerance}")
         _finite_nonnegative("wall_braking_fraction", self.wall_braking_fraction)
         _require(self.wall_braking_fraction <= 1.0, "wall_braking_fraction", f"must be in [0, 1], got {self.wall_braking_fraction}")
         _require(

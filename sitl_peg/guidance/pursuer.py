@@ -24,6 +24,11 @@ class PursuerPlanner:
         self._free = SocpTemplate(config, limits, volume, mode="track")
         self._keepout: dict[int, SocpTemplate] = {}
 
+    @property
+    def reference_template(self) -> SocpTemplate:
+        """The tracking program without keep-out (the first program of every plan)."""
+        return self._free
+
     def _keepout_template(self, n_teammates: int) -> SocpTemplate:
         tpl = self._keepout.get(n_teammates)
         if tpl is None:

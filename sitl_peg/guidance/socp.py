@@ -401,6 +401,10 @@ class SocpTemplate:
         s.max_iter = self.config.max_solver_iterations
         s.time_limit = max(1e-4, float(time_limit_s))
         s.iterative_refinement_enable = refine
+        tol = self.config.solver_tolerance
+        if tol != 1e-8:  # Clarabel's defaults are 1e-8
+            s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = tol
+            s.tol_ktratio = max(tol, 1e-6)
         return s
 
     def solve(
@@ -445,7 +449,12 @@ class SocpTemplate:
             if targets_ned_m is None or rbar is None:
                 raise ValueError("targets_ned_m, linearisation_ned_m: an evasion problem needs both")
             P_t = np.asarray(targets_ned_m, float).reshape(self.n_targets, N, 3)
-            nrm = _unit_normals(rbar[None, :, :] - P_t, fallback=rbar[None, :, :] - self.volume.centre_ned_m)
+            diff = rbar[None, :, :] - P_t
+            dist = np.sqrt(np.einsum("jki,jki->jk", diff, diff))[..., None]
+            if np.all(dist > 1e-9):
+                nrm = diff / dist
+            else:  # a pursuer on the linearisation point: any unit vector keeps the minorant valid
+                nrm = _unit_normals(diff, fallback=rbar[None, :, :] - self.volume.centre_ned_m)
             if self.epigraph:
                 A_data[self._ep_data] = -nrm
                 b[self._ep_rows] = -np.einsum("jki,jki->jk", nrm, P_t)
@@ -472,7 +481,8 @@ class SocpTemplate:
             b[self._tr_rows[:, :, 0]] = rbar + trust_radius_m
             b[self._tr_rows[:, :, 1]] = -rbar + trust_radius_m
         budget = self.config.time_budget_s if time_limit_s is None else time_limit_s
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(b)) and np.all(np.isfinite(A_data))):
+        writes_a = bool(self.n_keepout or self.epigraph)  # only these write entries of A (normals)
+        if not (np.isfinite(q).all() and np.isfinite(b).all() and (not writes_a or np.isfinite(A_data).all())):
             return self._failed("invalid_input")
         t_start = time.perf_counter()
         key = (_guard_time_limit_s(budget), False)
@@ -481,7 +491,7 @@ class SocpTemplate:
             A.data = A_data.copy()
             self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._make_cones(), self._settings(key[0]))
         else:
-            if self.n_keepout or self.epigraph:  # only these write entries of A (normals)
+            if writes_a:
                 self._solver.update(q=q, b=b, A=A_data)
             else:
                 self._solver.update(q=q, b=b)
@@ -499,7 +509,7 @@ class SocpTemplate:
                 status = _STATUS_NAMES.get(sol.status, str(sol.status))
         wall = time.perf_counter() - t_start
         z = np.asarray(sol.x, dtype=float)
-        ok = status in ACCEPTED_STATUSES and z.shape == (self.n_var,) and bool(np.all(np.isfinite(z)))
+        ok = status in ACCEPTED_STATUSES and z.shape == (self.n_var,) and bool(np.isfinite(z).all())
         if not ok:
             return self._failed(status, int(sol.iterations), wall)
         o = self._o
