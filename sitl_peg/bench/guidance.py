@@ -355,12 +355,19 @@ def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: 
                 opps, mates = [states[p] for p in pursuers], []
             else:
                 opps, mates = [states[evader]], [plans[p] for p in pursuers if p != vehicle.name and p in plans]
+            # the reference program right before the decision on even ticks and right after it on odd ones, so
+            # that neither gets the other's warm caches systematically
+            if i % 2 == 0:
+                c1 = time.process_time()
+                ref = law.reference_program(own, opps)
+                dr = time.process_time() - c1
             c0, w0 = time.process_time(), time.perf_counter()
             d = law.decide(t, own, opps, mates)
             dc, dw = time.process_time() - c0, time.perf_counter() - w0
-            c1 = time.process_time()
-            ref = law.reference_program(own, opps)
-            dr = time.process_time() - c1
+            if i % 2 == 1:
+                c1 = time.process_time()
+                ref = law.reference_program(own, opps)
+                dr = time.process_time() - c1
             if i == 0:  # the first decision of a game builds templates and starts cold
                 continue
             st = d.stats

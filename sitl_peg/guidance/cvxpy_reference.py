@@ -95,7 +95,7 @@ class CvxpyPursuerSocp:
         # wall braking (socp): lo - s_k <= r_k + c v_k <= hi + s_k on the axes whose coefficient is > 0
         c = braking_coefficients_s(lim, cfg.wall_braking_fraction)
         # only at the SOCP's braking steps (k = 1 and k = N)
-        ks = list(braking_steps(N))
+        ks = list(braking_steps(N, cfg.wall_braking_every_step))
         xs = [k + 1 for k in ks]
         sb = cp.Variable((len(ks), 3), nonneg=True)  # braking-row slacks, cheaper than position slacks (socp)
         for i in range(3):

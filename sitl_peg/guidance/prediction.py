@@ -69,6 +69,7 @@ class ModelGrid:
             c = replace(c, solver_tolerance=max(c.solver_tolerance, self.tolerance))
         if self.ratio == 1:
             return c
+        c = replace(c, wall_braking_every_step=True)  # a wall can be passed between two coarse steps
         return replace(
             c,
             horizon_steps=self.steps,

@@ -132,6 +132,8 @@ class MpcConfig:
     (:func:`sitl_peg.guidance.socp.braking_coefficients_s`), at k = 1 and k = N: the next state and the last
     planned state can still stop inside the margin, also beyond the horizon, which a short horizon (N = 10,
     1 s) otherwise does not see; being proportional to speed it also absorbs tracking lag. 0 turns it off.
+    ``wall_braking_every_step`` puts the wall-braking rows at every step instead (the level-k law's opponent models
+    do: on their coarse grid a vehicle arriving fast at a wall can pass the margin between two steps).
     ``solver_tolerance``: Clarabel's feasibility and duality-gap tolerances (absolute and relative; its default
     1e-8). The level-k law's opponent models, which are not flown, use a looser one
     (``LevelKConfig.model_tolerance``).
@@ -152,6 +154,7 @@ class MpcConfig:
     max_solver_iterations: int = 60
     terminal_weight: float = 1.0
     wall_braking_fraction: float = 0.8
+    wall_braking_every_step: bool = False
     solver_tolerance: float = 1e-8
 
     def __post_init__(self) -> None:
@@ -176,6 +179,7 @@ class MpcConfig:
             f"must be an integer >= 5, got {self.max_solver_iterations!r}",
         )
         _finite_positive("terminal_weight", self.terminal_weight)
+        _require(isinstance(self.wall_braking_every_step, bool), "wall_braking_every_step", f"must be true or false, got {self.wall_braking_every_step!r}")
         _finite_positive("solver_tolerance", self.solver_tolerance)
         _require(self.solver_tolerance <= 1e-3, "solver_tolerance", f"must be <= 1e-3, got {self.solver_tolerance}")
         _finite_nonnegative("wall_braking_fraction", self.wall_braking_fraction)

@@ -213,7 +213,7 @@ class QpMpcPlanner:
         rhs.append(np.tile(-lo, N))
         # soft wall braking (as the SOCP): r_k,i + c v_k,i - s_k <= hi_i and -(r_k,i + c v_k,i) - s_k <= -lo_i
         c_brake = braking_coefficients_s(lim, cfg.wall_braking_fraction)
-        brake_step_mask = np.repeat(np.isin(np.arange(N), braking_steps(N)).astype(float), 3)
+        brake_step_mask = np.repeat(np.isin(np.arange(N), braking_steps(N, cfg.wall_braking_every_step)).astype(float), 3)
         Sel_v = sp.kron(sp.eye(N, N + 1, k=1), sp.hstack([sp.csc_matrix((3, 3)), sp.eye(3)]))  # (3N, nx)
         for side, sign in ((0, 1.0), (1, -1.0)):
             ci = np.tile(c_brake[side], N) * brake_step_mask  # only at the SOCP's braking steps

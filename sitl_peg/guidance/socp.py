@@ -185,7 +185,7 @@ class SocpTemplate:
         o_u = nx
         o_g = o_u + 3 * nu
         o_sv = o_g + nu
-        n_brake = 3 * len(braking_steps(N))
+        n_brake = 3 * len(braking_steps(N, cfg.wall_braking_every_step))
         o_sb = o_sv + 3 * N  # volume slacks: s_{k,i} at o_sv + 3 k + i; then the wall-braking slacks
         o_ss = o_sb + n_brake
         o_sk = o_ss + N
@@ -311,7 +311,7 @@ class SocpTemplate:
         # wall braking (viability): lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k per axis, c = v_max / (2 a),
         # at the steps of braking_steps (k = 1 and N); b and the coefficients are fixed (braking_coefficients_s)
         c_brake = braking_coefficients_s(lim, cfg.wall_braking_fraction)
-        for kb, k in enumerate(braking_steps(N)):
+        for kb, k in enumerate(braking_steps(N, cfg.wall_braking_every_step)):
             for i in range(3):
                 if c_brake[0, i] > 0.0:
                     rr = new_row(float(hi[i]))
@@ -577,14 +577,17 @@ def _guard_time_limit_s(limit_s: float) -> float:
     return float(2.0 ** math.ceil(math.log2(max(1e-4, float(limit_s)) * 1e3)) * 1e-3)
 
 
-def braking_steps(horizon_steps: int) -> tuple[int, ...]:
-    """Indices (0-based into the plan steps k = 1..N) that carry the wall-braking rows: k = 1 and k = N.
+def braking_steps(horizon_steps: int, every_step: bool = False) -> tuple[int, ...]:
+    """Indices (0-based into the plan steps k = 1..N) that carry the wall-braking rows: k = 1 and k = N (every
+    step with ``every_step``, ``MpcConfig.wall_braking_every_step``).
 
     k = 1: the next state can still stop inside the margin (proportional to speed, so it also absorbs tracking
     lag); k = N: the last planned state can, which covers what lies beyond the horizon. In between the exact
     dynamics and the volume rows keep the plan inside. Rows at every step gave the same wall clearance in the
     closed-loop tests at ~35 % more solve time (more rows and ~1.5 more interior-point iterations).
     """
+    if every_step:
+        return tuple(range(int(horizon_steps)))
     return tuple(sorted({0, int(horizon_steps) - 1}))
 
 
