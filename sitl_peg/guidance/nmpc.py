@@ -195,7 +195,7 @@ class NmpcSlsqpPlanner:
         self._rows_per_step = 8 + len(self._brake)
         # the SOCP carries the braking rows only at its braking steps (k = 1 and k = N): keep the same rows here
         keep = np.ones((N, self._rows_per_step), dtype=bool)
-        keep[:, 8:] = np.isin(np.arange(N), braking_steps(N, cfg.wall_braking_every_step))[:, None]
+        keep[:, 8:] = np.isin(np.arange(N), braking_steps(N, self.config.wall_braking_every_step))[:, None]
         self._row_keep = keep.reshape(-1)
         self._A_lin = np.asarray(rows)[self._row_keep]
 
