@@ -21,7 +21,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sitl_peg.guidance import GuidanceConfigError, LevelKGuidance, Plan, PointMassState, Role, build_guidance
+from sitl_peg.guidance import (
+    GuidanceConfigError,
+    LevelKGuidance,
+    Plan,
+    PointMassState,
+    build_guidance,
+)
 from sitl_peg.guidance.keepout import SEPARATION_TOLERANCE_M, plan_separation_m
 from sitl_peg.guidance.levelk import VOLUME_SLACK_TOLERANCE_M
 from sitl_peg.guidance.problem import GRAVITY_MPS2, GRAVITY_NED_MPS2

@@ -52,7 +52,13 @@ from sitl_peg.guidance.nmpc import NmpcSlsqpPlanner
 from sitl_peg.guidance.problem import GRAVITY_NED_MPS2, MpcConfig, VehicleLimits
 from sitl_peg.guidance.qp_mpc import QpMpcPlanner, available_qp_solvers
 from sitl_peg.guidance.socp import SocpTemplate
-from sitl_peg.mission import MISSIONS_DIR, Mission, VehicleSpec, load_mission, sample_initial_positions
+from sitl_peg.mission import (
+    MISSIONS_DIR,
+    Mission,
+    VehicleSpec,
+    load_mission,
+    sample_initial_positions,
+)
 
 VOLUME = EngagementVolume((-30.0, -30.0, -20.0), (30.0, 30.0, -2.0))
 HORIZONS = (10, 20, 40, 80)

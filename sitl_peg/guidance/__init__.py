@@ -14,7 +14,7 @@ import importlib
 import inspect
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import fields
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import (
@@ -115,7 +115,8 @@ def build_guidance(
     if not isinstance(params, Mapping):
         raise GuidanceConfigError(f"params: must be a mapping of parameter names to values, got {type(params).__name__}")
     if kind in _TAKES_OPPONENTS:
-        return factory(role, params, airframe, volume, name, opponent_airframes=tuple(opponent_airframes))
+        takes_opponents = cast(Callable[..., Guidance], factory)
+        return takes_opponents(role, params, airframe, volume, name, opponent_airframes=tuple(opponent_airframes))
     return factory(role, params, airframe, volume, name)
 
 

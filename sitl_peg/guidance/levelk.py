@@ -80,7 +80,12 @@ from sitl_peg.guidance.base import (
 )
 from sitl_peg.guidance.evader import EvaderPlanner
 from sitl_peg.guidance.keepout import SEPARATION_TOLERANCE_M, plan_separation_m
-from sitl_peg.guidance.prediction import ModelGrid, ModelMemory, clipped_constant_velocity, margin_box
+from sitl_peg.guidance.prediction import (
+    ModelGrid,
+    ModelMemory,
+    clipped_constant_velocity,
+    margin_box,
+)
 from sitl_peg.guidance.problem import (
     GRAVITY_NED_MPS2,
     YAW_MODES,
@@ -301,7 +306,7 @@ class LevelKGuidance:
         return np.array(out).reshape(len(out), times.size, 3)
 
     def _own_times_s(self, t_s: float) -> FloatArray:
-        return t_s + self.mpc.dt_s * np.arange(self.mpc.horizon_steps + 1)
+        return t_s + self.mpc.dt_s * np.arange(self.mpc.horizon_steps + 1, dtype=np.float64)
 
     def _plan_from(self, t_s: float, x0: FloatArray, sol: SocpSolution) -> tuple[Plan, FloatArray, float]:
         """Repair a non-tight relaxation (stretch ``||u_k|| < u_min``), re-propagate from x0, make a Plan.
@@ -464,7 +469,7 @@ class LevelKGuidance:
         copies = self.game.level_k + 1 if (self.game.evader_hedge and self.game.level_k >= 1) else 1
         targets = np.concatenate([preds] * copies)
         tpl = self._own_evader.template(targets.shape[0], self.game.proximal_radius_m)
-        guess = self._cold_guess(x0, dt * np.arange(1, N + 1))
+        guess = self._cold_guess(x0, dt * np.arange(1, N + 1, dtype=np.float64))
         return tpl.solve(x0, self._last_u, targets_ned_m=targets, linearisation_ned_m=guess)
 
     def _volume_excess_m(self, plan: Plan) -> float:
@@ -653,7 +658,7 @@ class LevelKGuidance:
                 tail = self._last_inputs[shift:]
                 U = np.vstack([tail, np.repeat(tail[-1:], nu - tail.shape[0], axis=0)])
                 return self.disc.propagate(x0, U)[1:, :3], True
-        return self._cold_guess(x0, self.mpc.dt_s * np.arange(1, self.mpc.horizon_steps + 1)), False
+        return self._cold_guess(x0, self.mpc.dt_s * np.arange(1, self.mpc.horizon_steps + 1, dtype=np.float64)), False
 
 
 def with_overrides(limits: VehicleLimits, overrides: dict[str, float]) -> VehicleLimits:

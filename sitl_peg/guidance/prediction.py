@@ -85,7 +85,7 @@ class ModelGrid:
 
     def times_s(self, t0_s: float) -> FloatArray:
         """Instants of the model's states k = 0..steps."""
-        return t0_s + self.dt_s * np.arange(self.steps + 1)
+        return t0_s + self.dt_s * np.arange(self.steps + 1, dtype=np.float64)
 
     @cached_property
     def _sampling(self) -> tuple[NDArray[np.int64], FloatArray]:
