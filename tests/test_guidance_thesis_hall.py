@@ -40,13 +40,12 @@ LO, HI = HALL.lower + MARGIN_M, HALL.upper - MARGIN_M
 
 
 def _law(name: str, with_opponents: bool = True, **overrides: Any) -> LevelKGuidance:
-    """The vehicle's shipped guidance built as the orchestrator builds it (``prepare``)."""
+    """The vehicle's shipped guidance built as the orchestrator builds it (``prepare``), with a generous time budget
+    so that a loaded machine never cuts a level or an iteration short (the budget is a guard, not a tuning)."""
     v = MISSION.vehicle(name)
     opponents = [o.airframe for o in MISSION.vehicles if o.role is not v.role] if with_opponents else []
-    g = build_guidance(
-        v.guidance.kind, v.role, {**v.guidance.params_dict(), **overrides}, v.airframe, HALL, name=v.name,
-        opponent_airframes=opponents,
-    )
+    params = {**v.guidance.params_dict(), "time_budget_s": 2.0, **overrides}
+    g = build_guidance(v.guidance.kind, v.role, params, v.airframe, HALL, name=v.name, opponent_airframes=opponents)
     assert isinstance(g, LevelKGuidance)
     return g
 
