@@ -252,15 +252,20 @@ def test_property_pursuer_decisions_are_always_sane(own_p, own_v, opp_p, opp_v, 
     d = _PURSUER.decide(t, _state(own_p, own_v), [_state(opp_p, opp_v)], [mate_plan])
     _assert_sane(d, _PURSUER)
     if d.stats.fallback is None:
-        assert d.stats.status in ("solved", "solved_inaccurate", "keepout_unconverged", "volume_violated")
+        assert d.stats.status in (
+            "solved", "solved_inaccurate", "keepout_unconverged", "volume_violated", "keepout_violated",
+            "keepout_and_volume_violated",
+        )
+        if d.stats.keepout_violated:  # without the least-violating fallback only the thrust repair breaks it
+            assert d.stats.thrust_repair_mps2 > 0.0
         inside = VOL.contains(np.array(own_p), margin_m=3.0) and np.linalg.norm(own_v[:2]) < 4 and abs(own_v[2]) < 1.0
         if inside:  # a vehicle that can stop in time keeps its whole plan in the hall, unflagged
             assert max(VOL.breach_depth_m(p) for p in d.plan.positions_ned_m) < 1e-3
-            assert d.stats.status != "volume_violated"
-        if d.stats.status != "volume_violated":
-            # unflagged plans stay inside the 0.5 m margin; 5 cm allow for the thrust repair of a non-tight
-            # relaxation (tighten_thrust + re-propagation), measured up to 3 cm at the end of a braked climb
-            assert all(VOL.contains(p, margin_m=0.5 - 0.05) for p in d.plan.positions_ned_m[1:])
+            assert not d.stats.volume_violated
+        if not d.stats.volume_violated:
+            # unflagged plans stay inside the 0.5 m margin (within the 1 cm flag tolerance): the flag judges the
+            # flown plan, after the thrust repair of a non-tight relaxation and its re-propagation
+            assert all(VOL.contains(p, margin_m=0.5 - 0.01 - 1e-9) for p in d.plan.positions_ned_m[1:])
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -284,3 +284,35 @@ def test_keepout_with_its_deadline_already_passed_still_runs_one_iteration() -> 
     assert out.ok and out.keepout_iterations == 1
     assert out.keepout_status == "unconverged"
     assert min_separation_continuous_m(out.solution.positions_ned_m[1:], mate) >= 2.0 - 1e-3
+
+
+def test_keepout_warm_started_from_the_carried_plan_skips_the_free_plan() -> None:
+    """Real-time iteration of the keep-out: started about the previous (converged, safe) plan, the iterations need
+    neither the plan that ignores the teammate nor more steps than the cold sequence, and the answer keeps clear."""
+    planner = PursuerPlanner(CFG, LIM, VOL)
+    N = CFG.horizon_steps
+    x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
+    target = np.tile([10.0, 0.0, -8.0], (N, 1))
+    mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    cold = planner.plan(x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=10)
+    assert cold.keepout_status == "converged" and not cold.warm_started
+    warm = planner.plan(x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=10,
+                        warm_start_ned_m=cold.solution.positions_ned_m[1:])
+    assert warm.warm_started and warm.keepout_status == "converged" and warm.solves == warm.keepout_iterations
+    assert warm.solves < cold.solves and warm.min_separation_m >= 2.0 - 1e-3
+
+
+def test_keepout_warm_start_that_finds_no_safe_plan_falls_back_to_the_cold_sequence() -> None:
+    """A carried plan straight through the teammate (the free plan) inside a 0.1 m trust region gives no safe
+    iterate in one step: the cold sequence (free plan, then iterations from it) runs after it, and says so."""
+    planner = PursuerPlanner(CFG, LIM, VOL)
+    N = CFG.horizon_steps
+    x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
+    target = np.tile([10.0, 0.0, -8.0], (N, 1))
+    mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    through = planner.plan(x0, hover_input(), target).solution.positions_ned_m[1:]
+    out = planner.plan(x0, hover_input(), target, mate, 2.0, trust_radius_m=0.1, keepout_max_iterations=1,
+                       warm_start_ned_m=through)
+    assert out.warm_started and out.solves == 3 and out.keepout_iterations == 2  # warm step, free plan, one cold step
+    assert out.keepout_status in ("violated", "unconverged")
+    assert out.min_separation_m == pytest.approx(min_separation_continuous_m(out.solution.positions_ned_m[1:], mate))

@@ -28,6 +28,7 @@ The thesis writes the constraint with a shape matrix H (``||H (r - p)|| >= 1``);
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import replace
 
@@ -98,6 +99,7 @@ def plan_with_keepout(
     tolerance_m: float,
     deadline_s: float,
     teammates_start_ned_m: FloatArray | None = None,
+    warm_start_ned_m: FloatArray | None = None,
 ) -> PlanOutcome:
     """Pursuer plan tracking ``reference_ned_m`` (N, 3) that keeps ``separation_m`` from teammates (M, N, 3) at
     k = 1..N (``teammates_start_ned_m`` (M, 3) at k = 0, for the first segment) in continuous time.
@@ -107,65 +109,102 @@ def plan_with_keepout(
     iterate until the positions move less than ``tolerance_m`` with no keep-out slack ("converged"), or
     ``max_iterations`` or the ``deadline_s`` guard (``time.perf_counter`` clock, checked from the second
     iteration on) stop it ("unconverged" if the returned plan keeps the separation, "violated" if not).
+
+    ``warm_start_ned_m`` (N, 3), the previous decision's plan carried forward while the keep-out was active
+    (real-time iteration): the iterations start about it, without the plan that ignores the teammates. If none of
+    them keeps the separation, the cold sequence above runs after them (within the same guard).
     """
     budget = free.config.time_budget_s
     mates = np.asarray(teammates_ned_m, float)
     starts = None if teammates_start_ned_m is None else np.asarray(teammates_start_ned_m, float)
-    sol = free.solve(x0, u_last, reference_ned_m=reference_ned_m, time_limit_s=max(budget, deadline_s - time.perf_counter()))
-    solves, ipm, t_solver = 1, sol.iterations, sol.solve_time_s
-    if not sol.ok or mates.shape[0] == 0:
-        return PlanOutcome(sol, solves, ipm, t_solver)
+    solves = ipm = 0
+    t_solver = 0.0
 
     def separation(s: SocpSolution) -> float:
         if starts is None:
             return min_separation_continuous_m(s.positions_ned_m[1:], mates)
         return plan_separation_m(s.positions_ned_m, np.concatenate([starts[:, None, :], mates], axis=1), separation_m)
 
+    def iterate(rbar: FloatArray, best: SocpSolution | None, best_sep: float, first: bool) -> tuple[
+        tuple[SocpSolution, float] | None, SocpSolution | None, float, int, bool
+    ]:
+        """Successive convexification from ``rbar``: (last safe iterate, least violating, its separation,
+        iterations, converged)."""
+        nonlocal solves, ipm, t_solver
+        last_safe: tuple[SocpSolution, float] | None = None
+        iterations = 0
+        converged = False
+        for _ in range(max_iterations):
+            remaining = deadline_s - time.perf_counter()
+            if (iterations >= 1 or not first) and remaining <= 1e-3:
+                break  # the guard: the first keep-out iteration always runs
+            nxt = constrained.solve(
+                x0,
+                u_last,
+                reference_ned_m=reference_ned_m,
+                linearisation_ned_m=rbar,
+                keepout_plans_ned_m=mates,
+                keepout_separation_m=separation_m,
+                trust_radius_m=trust_radius_m,
+                time_limit_s=max(remaining, budget if iterations == 0 and first else 1e-3),
+                keepout_start_ned_m=starts,
+            )
+            solves += 1
+            ipm += nxt.iterations
+            t_solver += nxt.solve_time_s
+            if not nxt.ok:
+                break
+            iterations += 1
+            sep = separation(nxt)
+            if sep >= separation_m - SEPARATION_TOLERANCE_M:
+                last_safe = (nxt, sep)
+            if best is None or _least_violating_key(nxt, sep) > _least_violating_key(best, best_sep):
+                best, best_sep = nxt, sep
+            step = float(np.max(np.abs(nxt.positions_ned_m[1:] - rbar)))
+            rbar = nxt.positions_ned_m[1:]
+            if step < tolerance_m and nxt.max_keepout_slack_m <= SEPARATION_TOLERANCE_M:
+                converged = last_safe is not None and last_safe[0] is nxt
+                break
+        return last_safe, best, best_sep, iterations, converged
+
+    def outcome(last_safe: tuple[SocpSolution, float] | None, best: SocpSolution, best_sep: float, iterations: int,
+                converged: bool, warm: bool) -> PlanOutcome:
+        if last_safe is not None:
+            chosen, chosen_sep = last_safe
+            status = "converged" if converged else "unconverged"
+        else:
+            chosen, chosen_sep, status = best, best_sep, "violated"
+        out = PlanOutcome(chosen, solves, ipm, t_solver, keepout_iterations=iterations)
+        early = converged and iterations < max_iterations
+        return replace(out, keepout_status=status, min_separation_m=chosen_sep, converged_early=early, warm_started=warm)
+
+    warm_iterations = 0
+    warm_best: SocpSolution | None = None
+    warm_sep = -math.inf
+    warm = warm_start_ned_m is not None and mates.shape[0] > 0
+    if warm:
+        assert warm_start_ned_m is not None
+        last_safe, warm_best, warm_sep, warm_iterations, converged = iterate(
+            np.asarray(warm_start_ned_m, float), None, -math.inf, first=True
+        )
+        if last_safe is not None and warm_best is not None:
+            return outcome(last_safe, warm_best, warm_sep, warm_iterations, converged, warm=True)
+        # no safe iterate from the carried plan: the cold sequence (its failed steps stay counted)
+
+    sol = free.solve(x0, u_last, reference_ned_m=reference_ned_m, time_limit_s=max(budget, deadline_s - time.perf_counter()))
+    solves += 1
+    ipm += sol.iterations
+    t_solver += sol.solve_time_s
+    if not sol.ok or mates.shape[0] == 0:
+        if sol.ok or warm_best is None:
+            return PlanOutcome(sol, solves, ipm, t_solver, keepout_iterations=warm_iterations, warm_started=warm)
+        return outcome(None, warm_best, warm_sep, warm_iterations, False, warm=True)
     sep_free = separation(sol)
     if sep_free >= separation_m - SEPARATION_TOLERANCE_M:
-        return PlanOutcome(sol, solves, ipm, t_solver, min_separation_m=sep_free)
-    best: SocpSolution = sol
-    best_sep = sep_free
-    last_safe: tuple[SocpSolution, float] | None = None
-    iterations = 0
-    converged = False
-    rbar = sol.positions_ned_m[1:]
-    for _ in range(max_iterations):
-        remaining = deadline_s - time.perf_counter()
-        if iterations >= 1 and remaining <= 1e-3:
-            break  # the guard: the first keep-out iteration always runs
-        nxt = constrained.solve(
-            x0,
-            u_last,
-            reference_ned_m=reference_ned_m,
-            linearisation_ned_m=rbar,
-            keepout_plans_ned_m=mates,
-            keepout_separation_m=separation_m,
-            trust_radius_m=trust_radius_m,
-            time_limit_s=max(remaining, budget if iterations == 0 else 1e-3),
-            keepout_start_ned_m=starts,
-        )
-        solves += 1
-        ipm += nxt.iterations
-        t_solver += nxt.solve_time_s
-        if not nxt.ok:
-            break
-        iterations += 1
-        sep = separation(nxt)
-        if sep >= separation_m - SEPARATION_TOLERANCE_M:
-            last_safe = (nxt, sep)
-        if _least_violating_key(nxt, sep) > _least_violating_key(best, best_sep):
-            best, best_sep = nxt, sep
-        step = float(np.max(np.abs(nxt.positions_ned_m[1:] - rbar)))
-        rbar = nxt.positions_ned_m[1:]
-        if step < tolerance_m and nxt.max_keepout_slack_m <= SEPARATION_TOLERANCE_M:
-            converged = last_safe is not None and last_safe[0] is nxt
-            break
-    if last_safe is not None:
-        chosen, chosen_sep = last_safe
-        status = "converged" if converged else "unconverged"
-    else:
-        chosen, chosen_sep, status = best, best_sep, "violated"
-    out = PlanOutcome(chosen, solves, ipm, t_solver, keepout_iterations=iterations)
-    early = converged and iterations < max_iterations
-    return replace(out, keepout_status=status, min_separation_m=chosen_sep, converged_early=early)
+        return PlanOutcome(sol, solves, ipm, t_solver, keepout_iterations=warm_iterations, min_separation_m=sep_free, warm_started=warm)
+    best, best_sep = sol, sep_free
+    if warm_best is not None and _least_violating_key(warm_best, warm_sep) > _least_violating_key(best, best_sep):
+        best, best_sep = warm_best, warm_sep
+    last_safe, best_it, best_sep, iterations, converged = iterate(sol.positions_ned_m[1:], best, best_sep, first=not warm)
+    assert best_it is not None
+    return outcome(last_safe, best_it, best_sep, warm_iterations + iterations, converged, warm=warm)

@@ -123,6 +123,7 @@ class _SolveTally:
         self.iterations += out.ipm_iterations
         self.solve_time_s += out.solve_time_s
         self.early_stops += int(out.converged_early)
+        self.warm_starts += int(out.warm_started)
         return out
 
 
@@ -269,6 +270,7 @@ class LevelKGuidance:
         self._last_yaw = 0.0
         self._last_position = self.volume.centre_ned_m
         self._memory.clear()
+        self._keepout_active = False  # the last plan needed the keep-out: start its iterations from that plan
 
     # ------------------------------------------------------------------ helpers
     def _opp_pursuer(self, j: int, n_pursuers: int) -> PursuerPlanner:
@@ -422,9 +424,16 @@ class LevelKGuidance:
         # the status judges the plan that is flown and broadcast (after the thrust repair), not the solver's
         volume_bad = self._volume_excess_m(plan) > VOLUME_SLACK_TOLERANCE_M
         keepout_bad = False
+        self._keepout_active = False
         if mates_all.shape[0]:
             sep = plan_separation_m(plan.positions_ned_m, mates_all, self.game.keepout_separation_m)
             keepout_bad = sep < self.game.keepout_separation_m - SEPARATION_TOLERANCE_M
+            # the next decision starts its keep-out iterations from this plan while the keep-out binds (a plan that
+            # needed it and touches the separation, within the iterations' tolerance)
+            self._keepout_active = (
+                final.keepout_status != "not_needed"
+                and sep < self.game.keepout_separation_m + self.game.keepout_tolerance_m
+            )
         status = final.solution.status
         if keepout_bad and volume_bad:
             status = "keepout_and_volume_violated"
@@ -508,11 +517,16 @@ class LevelKGuidance:
         e_x0 = np.concatenate([evader.position_ned_m, evader.velocity_ned_mps])
         count = tally.count
 
+        warm_keepout = None
+        if self._keepout_active and mates.shape[0]:
+            carried, is_warm = self._initial_guess(t_s, x0)
+            warm_keepout = carried if is_warm else None
+
         def own_plan(reference: FloatArray, until: float = deadline) -> PlanOutcome:
             return count(
                 own_planner.plan(
                     x0, self._last_u, reference, mates, g.keepout_separation_m, g.trust_region_m,
-                    g.keepout_max_iterations, g.keepout_tolerance_m, until, mates_start,
+                    g.keepout_max_iterations, g.keepout_tolerance_m, until, mates_start, warm_keepout,
                 )
             )
 

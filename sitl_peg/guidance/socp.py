@@ -679,6 +679,8 @@ class PlanOutcome:
     min_separation_m: float = math.inf
     #: the iterations stopped before their bound because a convergence test was met
     converged_early: bool = False
+    #: the iterations started from the previous decision's plan (real-time iteration)
+    warm_started: bool = False
 
     @property
     def ok(self) -> bool:
