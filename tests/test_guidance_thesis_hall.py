@@ -236,14 +236,21 @@ def _pursuer_time_points(evader_params: dict[str, Any], sets: range, steps: int)
     return points
 
 
-@pytest.mark.parametrize("level", [1, 2])
-def test_unhedged_evader_runs_past_the_pursuer_and_the_hedged_one_does_not(level: int) -> None:
+@pytest.mark.parametrize("level, hedge", [(1, "mean"), (1, "worst"), (2, "worst")])
+def test_unhedged_evader_runs_past_the_pursuer_and_the_hedged_one_does_not(level: int, hedge: str) -> None:
     """An evader best-responding only to its level-k model of the pursuer (level 1: a pursuer chasing its
-    constant-velocity self; level 2: one chasing its level-1 self) dashes past the real pursuer. Hedged over the
-    models of every level 0..k it keeps clear (2 games of 8 s; see ``levelk`` for the 12-game figures)."""
-    unhedged = _pursuer_time_points({"level_k": level, "evader_hedge": False}, range(2), 80)
-    hedged = _pursuer_time_points({"level_k": level}, range(2), 80)
+    constant-velocity self; level 2: one chasing its level-1 self) dashes past the real pursuer. Weighing the models
+    of every level 0..k it keeps clear (2 games of 8 s; see ``levelk`` for the 24-game figures)."""
+    unhedged = _pursuer_time_points({"level_k": level, "evader_hedge": "none"}, range(2), 80)
+    hedged = _pursuer_time_points({"level_k": level, "evader_hedge": hedge}, range(2), 80)
     assert unhedged > 10 and hedged < unhedged / 3, (unhedged, hedged)
+
+
+def test_shipped_level1_evader_hedges_with_the_mean_distance() -> None:
+    g = _law("evader")
+    assert g.game.level_k == 1 and g.game.evader_hedge == "mean"
+    with pytest.raises(GuidanceConfigError, match="evader_hedge"):
+        _law("evader", evader_hedge="maybe")
 
 
 # ------------------------------------------------------------------ the speed-up's structure (counted, not timed)

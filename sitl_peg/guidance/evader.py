@@ -32,9 +32,10 @@ FloatArray = NDArray[np.float64]
 
 def true_objective(solution: SocpSolution, template: SocpTemplate, pursuers_ned_m: FloatArray) -> float:
     """F(z) above for a solved evader plan, up to a constant independent of z (``r ||u_last||^2``):
-    ``sum_k w_k min_j ||r_k - p_jk|| - C(z)`` with C the control and penalty costs the template reports."""
-    P = np.asarray(pursuers_ned_m, float).reshape(-1, template.N, 3)
-    d = np.min(np.linalg.norm(P - solution.positions_ned_m[1:][None], axis=2), axis=0)
+    ``sum_k w_k min_j ||r_k - p_jk|| - C(z)`` with C the control and penalty costs the template reports (with
+    hypotheses per pursuer, (M, H, N, 3), the distance to pursuer j is the mean over its hypotheses)."""
+    P = np.asarray(pursuers_ned_m, float).reshape(template.n_targets, -1, template.N, 3)
+    d = np.min(np.mean(np.linalg.norm(P - solution.positions_ned_m[1:][None, None], axis=3), axis=1), axis=0)
     return float(np.sum(template.step_weights * d)) - solution.penalty_cost
 
 

@@ -107,6 +107,9 @@ FloatArray = NDArray[np.float64]
 #: exact-penalty slack is non-zero only when no plan can stay inside); one that misses the keep-out separation by
 #: more than ``keepout.SEPARATION_TOLERANCE_M`` (1 mm, the keep-out iterations' own test) ``keepout_violated``
 VOLUME_SLACK_TOLERANCE_M = 0.01
+#: how a level-k evader weighs its pursuer models of levels 0..k: only level k ("none"), the worst of them
+#: ("worst"), or the mean distance over them ("mean")
+EVADER_HEDGES: tuple[str, ...] = ("none", "worst", "mean")
 
 
 class _SolveTally:
@@ -153,7 +156,7 @@ class LevelKConfig:
     model_step_ratio: int = 5
     model_tolerance: float = 1e-5
     warm_iterations: int = 1
-    evader_hedge: bool = True
+    evader_hedge: str = "mean"
     yaw_mode: str = "velocity"
     fixed_yaw_rad: float = 0.0
     thrust_margin: float = 0.85
@@ -195,8 +198,8 @@ class LevelKConfig:
         number("thrust_margin", 0.0)
         if self.thrust_margin > 1.0:
             raise GuidanceConfigError(f"thrust_margin: must be in (0, 1], got {self.thrust_margin!r}")
-        if not isinstance(self.evader_hedge, bool):
-            raise GuidanceConfigError(f"evader_hedge: must be true or false, got {self.evader_hedge!r}")
+        if self.evader_hedge not in EVADER_HEDGES:
+            raise GuidanceConfigError(f"evader_hedge: must be one of {EVADER_HEDGES}, got {self.evader_hedge!r}")
         if self.yaw_mode not in YAW_MODES:
             raise GuidanceConfigError(f"yaw_mode: must be one of {YAW_MODES}, got {self.yaw_mode!r}")
 
@@ -475,8 +478,10 @@ class LevelKGuidance:
             assert self._own_pursuer is not None
             return self._own_pursuer.reference_template.solve(x0, self._last_u, reference_ned_m=preds[0])
         assert self._own_evader is not None
-        copies = self.game.level_k + 1 if (self.game.evader_hedge and self.game.level_k >= 1) else 1
-        targets = np.concatenate([preds] * copies)
+        copies = self.game.level_k + 1 if (self.game.evader_hedge != "none" and self.game.level_k >= 1) else 1
+        targets = np.stack([preds] * copies, axis=1)  # (M, hypotheses, N, 3)
+        if self.game.evader_hedge == "worst":
+            targets = targets.reshape(-1, N, 3)
         tpl = self._own_evader.template(targets.shape[0], self.game.proximal_radius_m)
         guess = self._cold_guess(x0, dt * np.arange(1, N + 1, dtype=np.float64))
         return tpl.solve(x0, self._last_u, targets_ned_m=targets, linearisation_ned_m=guess)
@@ -617,10 +622,11 @@ class LevelKGuidance:
         if level >= 1:
             pred_plans = [self.grid.plan(t_s, r.states, r.inputs, self.volume) for r in responses]
             targets = np.array([pp.positions_ned_m[1:] for pp in pred_plans])
-            if g.evader_hedge:  # the worst of the pursuer models of every level 0..k, not only level k
-                lower = [self.grid.plan(t_s, r.states, r.inputs, self.volume).positions_ned_m[1:] for rs in all_levels[:-1] for r in rs]
-                cv = [self._cv_plan(t_s, p).positions_ned_m[1:] for p in pursuers]
-                targets = np.concatenate([targets, np.array(lower + cv).reshape(-1, self.mpc.horizon_steps, 3)])
+            if g.evader_hedge != "none":  # the pursuer models of every level 0..k, not only level k
+                per_level = [[self.grid.plan(t_s, r.states, r.inputs, self.volume).positions_ned_m[1:] for r in rs] for rs in all_levels[:-1]]
+                per_level.append([self._cv_plan(t_s, p).positions_ned_m[1:] for p in pursuers])
+                hyp = np.concatenate([targets[:, None], np.array(per_level).transpose(1, 0, 2, 3)], axis=1)  # (M, k+1, N, 3)
+                targets = hyp if g.evader_hedge == "mean" else hyp.reshape(-1, self.mpc.horizon_steps, 3)
             best = count(own_planner.plan(x0, self._last_u, targets, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline))
         if best is None or not best.ok:  # level 0 asked for, or no higher level completed in the budget
             pred_plans = [self._cv_plan(t_s, p) for p in pursuers]

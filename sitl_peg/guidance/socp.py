@@ -423,7 +423,8 @@ class SocpTemplate:
         """Solve for the measured state ``x0`` (6,) and the last applied input ``u_last`` (3,).
 
         track: ``reference_ned_m`` (N, 3) is the opponent's predicted position at k = 1..N.
-        evade: ``targets_ned_m`` (n_targets, N, 3) are the pursuers' predicted positions.
+        evade: ``targets_ned_m`` (n_targets, N, 3) are the pursuers' predicted positions, or (n_targets, H, N, 3)
+        H hypotheses per pursuer whose distances the objective averages (``min_j mean_h ||r_k - p_jhk||``).
         ``linearisation_ned_m`` (N, 3) is rbar: the previous iterate about which the distance (evader) and
         keep-out normals are taken and around which the trust region is centred.
         ``keepout_plans_ned_m`` (n_keepout, N, 3) are teammates' broadcast positions at k = 1..N and
@@ -440,6 +441,7 @@ class SocpTemplate:
         q[self._o["u"] : self._o["u"] + 3] += -2.0 * self.config.r_weight * u_last
         rbar = None if linearisation_ned_m is None else np.asarray(linearisation_ned_m, float)
         nrm1: FloatArray | None = None  # one pursuer: the distance normals, whose linear term is in q
+        const1: FloatArray | None = None
         if self.mode == "track":
             if reference_ned_m is None:
                 raise ValueError("reference_ned_m: a tracking problem needs the opponent's predicted positions")
@@ -448,18 +450,23 @@ class SocpTemplate:
         else:
             if targets_ned_m is None or rbar is None:
                 raise ValueError("targets_ned_m, linearisation_ned_m: an evasion problem needs both")
-            P_t = np.asarray(targets_ned_m, float).reshape(self.n_targets, N, 3)
-            diff = rbar[None, :, :] - P_t
-            dist = np.sqrt(np.einsum("jki,jki->jk", diff, diff))[..., None]
+            # (n_targets, H, N, 3): H hypotheses per pursuer, whose distances are averaged
+            P_t = np.asarray(targets_ned_m, float).reshape(self.n_targets, -1, N, 3)
+            diff = rbar[None, None, :, :] - P_t
+            dist = np.sqrt(np.einsum("jhki,jhki->jhk", diff, diff))[..., None]
             if np.all(dist > 1e-9):
                 nrm = diff / dist
             else:  # a pursuer on the linearisation point: any unit vector keeps the minorant valid
-                nrm = _unit_normals(diff, fallback=rbar[None, :, :] - self.volume.centre_ned_m)
+                nrm = _unit_normals(diff, fallback=rbar[None, None, :, :] - self.volume.centre_ned_m)
+            # the mean over hypotheses of n' (r - p) is g' r + c with g the mean normal
+            grad = nrm.mean(axis=1)  # (n_targets, N, 3)
+            const = -np.einsum("jhki,jhki->jk", nrm, P_t) / P_t.shape[1]
             if self.epigraph:
-                A_data[self._ep_data] = -nrm
-                b[self._ep_rows] = -np.einsum("jki,jki->jk", nrm, P_t)
+                A_data[self._ep_data] = -grad
+                b[self._ep_rows] = const
             else:
-                nrm1 = nrm[0]
+                nrm1 = grad[0]
+                const1 = const[0]
                 q[self._r_idx] = -self._w[:, None] * nrm1
             if self.proximal_radius_m is not None:
                 q[self._r_idx] += -self._mu[:, None] * rbar
@@ -524,9 +531,9 @@ class SocpTemplate:
             if self.epigraph:
                 epigraph = z[o["t"] : o["t"] + N].copy()
                 distance_part = -float(np.sum(self._w * epigraph))
-            else:  # t_k = n_k' (r_k - p_k), the linearised distance itself
-                assert nrm1 is not None
-                epigraph = np.einsum("ki,ki->k", nrm1, R - P_t[0])
+            else:  # t_k = g_k' r_k + c_k, the linearised (mean) distance itself
+                assert nrm1 is not None and const1 is not None
+                epigraph = np.einsum("ki,ki->k", nrm1, R) + const1
                 distance_part = -float(np.sum(self._w[:, None] * nrm1 * R))
             prox_part = 0.0
             if self.proximal_radius_m is not None:
