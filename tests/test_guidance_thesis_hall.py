@@ -218,12 +218,13 @@ def test_property_safety_flags_describe_the_flown_plan(own_p, own_v, opp_p, opp_
 
 
 # ------------------------------------------------------------------ 5. the evader's hedge
-def _pursuer_time_points(evader_params: dict[str, Any], sets: range, steps: int) -> int:
-    """Point-mass games of the shipped pursuer against the evader with some parameters replaced."""
-    points = 0
+def _game_outcome(pursuer_params: dict[str, Any], evader_params: dict[str, Any], sets: range, steps: int) -> tuple[int, float]:
+    """Point-mass games (exact double integrator at the control period) of the shipped laws with some parameters
+    replaced: the pursuer's time-points (within the capture radius) and the mean distance."""
+    points, total = 0, 0.0
     for s in sets:
         start = sample_initial_positions(MISSION, s)
-        p_law, e_law = _law("pursuer"), _law("evader", **evader_params)
+        p_law, e_law = _law("pursuer", **pursuer_params), _law("evader", **evader_params)
         P, E = np.array(start["pursuer"], float), np.array(start["evader"], float)
         vp, ve = np.zeros(3), np.zeros(3)
         for k in range(steps):
@@ -232,8 +233,22 @@ def _pursuer_time_points(evader_params: dict[str, Any], sets: range, steps: int)
             ae = e_law.decide(0.1 * k, se, [sp]).acceleration_ned_mps2
             P, vp = P + 0.1 * vp + 0.005 * ap, vp + 0.1 * ap
             E, ve = E + 0.1 * ve + 0.005 * ae, ve + 0.1 * ae
-            points += int(np.linalg.norm(P - E) < MISSION.scoring.capture_radius_m)
-    return points
+            d = float(np.linalg.norm(P - E))
+            points += int(d < MISSION.scoring.capture_radius_m)
+            total += d
+    return points, total / (len(sets) * steps)
+
+
+def _pursuer_time_points(evader_params: dict[str, Any], sets: range, steps: int) -> int:
+    return _game_outcome({}, evader_params, sets, steps)[0]
+
+
+def test_level1_pursuer_stays_closer_than_level0_to_the_shipped_evader() -> None:
+    """The capture statistics of the level-k hierarchy in the thesis hall (24 games of 20 s: mean distance 5.1 m at
+    level 1, 8.4 m at level 0), here in 3 games of 10 s."""
+    _, level0 = _game_outcome({"level_k": 0}, {}, range(3), 100)
+    _, level1 = _game_outcome({"level_k": 1}, {}, range(3), 100)
+    assert level1 < 0.85 * level0, (level1, level0)
 
 
 @pytest.mark.parametrize("level, hedge", [(1, "mean"), (1, "worst"), (2, "worst")])

@@ -10,9 +10,12 @@ Every norm is convex, so about the previous plan rbar, ``||r_k - p_j,k|| >= n_jk
 linear minorants (the min of them through an epigraph variable) gives a concave surrogate G(z | rbar) with
 ``G <= F`` everywhere and ``G(rbar | rbar) = F(rbar)``. Maximising G over the convex feasible set (an SOCP on
 the same template as the pursuer) therefore never decreases F once rbar is itself a feasible plan:
-``F(z+) >= G(z+ | rbar) >= G(rbar | rbar) = F(rbar)``. The trust region ``|r_k - rbar_k| <= rho`` keeps each
-step where the linearisation is informative; it contains rbar, so the argument holds. The volume keeps the
-evader honest: its soft bounds carry an exact penalty far above the unit gradient of the distance.
+``F(z+) >= G(z+ | rbar) >= G(rbar | rbar) = F(rbar)``. The trust region keeps each step where the linearisation
+is informative: the box ``|r_k - rbar_k| <= rho`` contains rbar, and the proximal term ``(mu_k / 2) ||r_k -
+rbar_k||^2`` (``proximal=True``, see :mod:`~sitl_peg.guidance.socp`) is >= 0 and vanishes at rbar, so the
+argument holds for both. The volume keeps the evader honest: its soft bounds carry an exact penalty far above
+the unit gradient of the distance. With several hypotheses per pursuer (targets (M, H, N, 3)) the distance to
+pursuer j is the mean over them, a mean of convex norms, minorized by the mean of their linearisations.
 """
 
 from __future__ import annotations

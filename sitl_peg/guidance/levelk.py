@@ -10,28 +10,36 @@ plans at every level:
 Evader (Algorithm 2), the mirror: level 0 plans against constant-velocity pursuers; level l models each
 pursuer's tracking response to the evader's level l-1 plan (level 0: the evader at constant velocity, what a
 level-0 pursuer assumes), from that pursuer's observed state, with that pursuer's limits and without the
-pursuers' mutual keep-out. With ``evader_hedge`` (default) the flown plan maximises the distance to the worst of
-the pursuer models of *every* level 0..k: the evader does not know which level the pursuers think at, and a
-best response to one model alone runs past pursuers that do not behave as modelled.
+pursuers' mutual keep-out. ``evader_hedge`` says how the flown plan weighs the pursuer models of levels 0..k
+(the evader does not know at which level the pursuers think): ``"mean"`` (default) maximises the mean distance
+over them, ``"worst"`` the smallest, ``"none"`` uses level k alone, whose best response runs past pursuers that do
+not behave as modelled.
 
 Opponent models (:mod:`~sitl_peg.guidance.prediction`) run on a grid of ``model_step_ratio`` own steps per
 step over the same horizon and carry their linearisation from one decision to the next (real-time iteration:
 one minorize-maximize step per decision, ``warm_iterations``); only the flown plan is solved on the own grid. A
 level-1 decision costs one own-grid program plus one model of about a quarter of its cost; level k adds
-``2k - 1`` models (pursuer) or ``k`` per pursuer plus ``k - 1`` (evader). The opponents' limits come from
-their airframes (``build_guidance``'s ``opponent_airframes``) or the ``opponent_*`` parameters.
+``2k - 1`` models (pursuer) or ``k`` per pursuer plus ``k - 1`` (evader). While the keep-out binds, a pursuer
+starts its keep-out iterations from its carried plan (:func:`~sitl_peg.guidance.keepout.plan_with_keepout`). The
+opponents' limits come from their airframes (``build_guidance``'s ``opponent_airframes``) or the ``opponent_*``
+parameters.
 
 The evader maximises the sum of its (unsquared) distances, where thesis eq. 3.3 uses one quadratic J for both
-sides. Measured with the old evader in 8 seeded thesis 1-vs-1 point-mass games (20 s each): maximising the squared
-distance let the pursuer take 23 time-points instead of 5 (no tracking lag) and 13 instead of 0 (0.15 s lag).
-The gradient of the squared distance shrinks with the distance, so the squared evader cares least about the
-pursuer exactly when it is close. The pursuer keeps the thesis's quadratic tracking cost.
+sides. The gradient of the squared distance shrinks with the distance, so an evader maximising it cares least
+about a pursuer exactly when it is close. Measured (24 thesis games as below, against the level-1 pursuer): the
+squared objective gave away 9 time-points (4 with a proximal radius scaled down by the gradient's size, 0.6 m)
+against 2, at a similar mean distance (5.5 / 5.2 m against 5.1 m); with the previous box-trust-region evader the
+gap was wider (8 games: 23 time-points against 5 without tracking lag, 13 against 0 with 0.15 s of lag). The
+pursuer keeps the thesis's quadratic tracking cost.
 
-Measured in seeded thesis 1-vs-1 point-mass games (shipped ``one_vs_one`` parameters and airframes, 12 start
-pairs, 20 s): the level-1 pursuer kept a mean distance of 4.7 m to the level-1 evader, the level-0 pursuer 9.1 m
-and the level-2 pursuer 8.3 m; the level-1 evader (hedged) kept the pursuer further away than the level-0
-evader (0 vs 2 time-points against the level-1 pursuer, median closest approach 2.7 m vs 2.4 m), and the
-unhedged level-2 evader was caught in most time-points (837 of 2400): level k > 1 is available, not better.
+Measured in 24 seeded thesis 1-vs-1 point-mass games (``missions/one_vs_one.toml``: its hall, airframes and
+guidance parameters, start positions as the mission draws them for sets 12-35, 20 s each, no tracking lag; a
+time-point is a control period with the pursuer within the 1 m capture radius), the other side flying its
+shipped level-1 law: pursuer level 0 / 1 / 2 took 0 / 2 / 2 time-points at a mean distance of 8.4 / 5.1 / 7.1 m;
+evader level 0 / 1 (mean hedge) / 1 (worst hedge) / 2 (mean hedge) gave away 0 / 2 / 220 / 798 time-points
+(median closest approach 2.5 / 1.6 / 1.0 / 0.5 m). Level 1 is the better pursuer; for the evader level 0 is as
+good as the hedged level 1 or a little better, and level 2 is worse in every variant measured (12 games, sets
+0-11: unhedged 1736 of 2400 time-points, worst hedge 178).
 
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``.
