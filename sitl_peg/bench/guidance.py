@@ -13,7 +13,7 @@ every decision the same law solves one program of its flown plan's shape from th
 (:meth:`~sitl_peg.guidance.levelk.LevelKGuidance.reference_program`); ``ratio`` is the median decision time over
 the median of those programs. Columns: ``dec_ms``/``dec_p99_ms`` process CPU time of a decision (median, 99th
 percentile; CPU time is less disturbed than wall time by other load on a shared machine), ``dec_wall_ms`` its wall
-median, ``one_ms`` the reference program's CPU median, ``programs`` the median (``programs_mean`` the mean) number
+median, ``dec_mean_ms`` its mean (what a vehicle's guidance costs per period on average), ``one_ms`` the reference program's CPU median, ``programs`` the median (``programs_mean`` the mean) number
 of cone programs per decision (opponent models on their coarser grid count as one each), ``aim`` whether the ratio
 meets 1.5 (k = 1) or 2.5 (k = 2), ``nontight`` decisions whose relaxation was not tight (``Gamma_k > ||u_k||``
 by > 1e-3 m/s^2), ``repaired`` decisions whose flown plan needed the thrust repair (a shortfall above 1e-6 m/s^2;
@@ -398,6 +398,7 @@ def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: 
         "dec_ms": med,
         "dec_p99_ms": p99,
         "dec_wall_ms": _stats_ms(wall)[0],
+        "dec_mean_ms": float(np.mean(cpu)) * 1e3 if cpu else math.nan,
         "one_ms": one_med,
         "ratio": ratio,
         "aim": ("yes" if ratio <= RATIO_AIMS[level] else "NO") if level in RATIO_AIMS else "-",
