@@ -270,7 +270,7 @@ class LevelKGuidance:
         self._opp_pursuers: dict[VehicleLimits, PursuerPlanner] = {}
         self._model_cfg = model_cfg
         self._margin_lo, self._margin_hi = margin_box(volume, mpc.volume_margin_m)
-        self._memory = ModelMemory(self.grid)
+        self._memory = ModelMemory(self.grid, self._margin_lo, self._margin_hi)
         self.reset()
 
     def reset(self) -> None:
@@ -507,7 +507,7 @@ class LevelKGuidance:
     def _evader_model_guess(self, level: int, t_s: float, state: FloatArray, tally: _SolveTally) -> tuple[FloatArray, int]:
         """Linearisation of an evader model: the last decision's model of this level carried forward (warm, one
         MM step: ``warm_iterations``), else the cold guess (``prediction_iterations``)."""
-        warm = self._memory.warm_start(level, t_s, state, self.volume, self.mpc.volume_margin_m)
+        warm = self._memory.warm_start(level, t_s, state)
         if warm is not None:
             tally.warm_starts += 1
             return warm, self.game.warm_iterations

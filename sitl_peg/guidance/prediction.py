@@ -140,10 +140,12 @@ def clipped_constant_velocity(
 
 
 class ModelMemory:
-    """The previous decision's opponent models (input nodes on the model grid), one per level, for warm starts."""
+    """The previous decision's opponent models (input nodes on the model grid), one per level, for warm starts.
+    Linearisation points are clipped to the box ``lo_ned_m .. hi_ned_m`` (the volume margin, :func:`margin_box`)."""
 
-    def __init__(self, grid: ModelGrid) -> None:
+    def __init__(self, grid: ModelGrid, lo_ned_m: FloatArray, hi_ned_m: FloatArray) -> None:
         self.grid = grid
+        self._lo, self._hi = np.asarray(lo_ned_m, float), np.asarray(hi_ned_m, float)
         self._disc = make_discretisation(grid.own.discretisation, grid.dt_s)
         self._models: dict[int, tuple[float, FloatArray]] = {}
 
@@ -155,12 +157,10 @@ class ModelMemory:
         if np.all(np.isfinite(U)):
             self._models[level] = (float(t0_s), U.copy())
 
-    def warm_start(
-        self, level: int, t0_s: float, state: FloatArray, volume: EngagementVolume, margin_m: float
-    ) -> FloatArray | None:
+    def warm_start(self, level: int, t0_s: float, state: FloatArray) -> FloatArray | None:
         """The stored model of ``level`` re-timed to ``t0_s`` and re-propagated from ``state`` (6,): positions
-        (steps, 3) at k = 1..steps, clipped to the volume margin; None if there is none or it is older than the
-        horizon (or from the future: a reset clock)."""
+        (steps, 3) at k = 1..steps, clipped to the box; None if there is none or it is older than the horizon (or
+        from the future: a reset clock)."""
         entry = self._models.get(level)
         if entry is None:
             return None
@@ -174,6 +174,5 @@ class ModelMemory:
         mid = age + self.grid.dt_s * (np.arange(n_nodes) + 0.5)
         idx = np.minimum(np.floor(mid / self.grid.dt_s).astype(np.int64), n_nodes - 1)
         X = self._disc.propagate(np.asarray(state, float), U_prev[idx])
-        lo, hi = margin_box(volume, margin_m)
-        out = np.asarray(np.clip(X[1:, :3], lo, hi), dtype=np.float64)
+        out = np.asarray(np.clip(X[1:, :3], self._lo, self._hi), dtype=np.float64)
         return out if np.all(np.isfinite(out)) else None

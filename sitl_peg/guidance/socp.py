@@ -194,6 +194,11 @@ class SocpTemplate:
         self.n_var = n
         self._o = {"u": o_u, "g": o_g, "sv": o_sv, "sb": o_sb, "ss": o_ss, "sk": o_sk, "t": o_t}
         self._n_brake = n_brake
+        # the slack blocks that are present, as offsets into z[o_sv:o_t] (for one reduction per solve)
+        blocks = [("sv", o_sv), ("sb", o_sb), ("ss", o_ss)] + ([("sk", o_sk)] if self.n_keepout else [])
+        blocks = [(name, off) for name, off in blocks if name != "sb" or n_brake]
+        self._slack_starts = np.array([off - o_sv for _, off in blocks], dtype=np.int64)
+        self._slack_block = {name: i for i, (name, _) in enumerate(blocks)}
         ks = np.arange(1, N + 1)  # steps with a free state
         self._r_idx = (6 * ks[:, None] + np.arange(3)[None, :])  # (N, 3) indices of r_1..r_N
 
@@ -378,6 +383,12 @@ class SocpTemplate:
         self._ep_data = pos[self._ep_entries] if self.epigraph else np.zeros((0, N, 3), dtype=np.int64)
         self._A_data = self._A.data.copy()
         self._b0 = np.asarray(b0, dtype=float)
+        # the rows of b that a solve writes (the rest keep their assembled values): updated in place, by index
+        written = [np.arange(self._row_x0, self._row_x0 + 6), self._ep_rows.ravel(), self._ko_rows.ravel()]
+        if self.trust_region:
+            written.append(self._tr_rows.ravel())
+        self._b_rows = np.unique(np.concatenate(written)).astype(np.int64)
+        self._b_rows_clarabel = self._b_rows.astype(np.uint64)
 
     def _make_cones(self) -> list[object]:
         make = {"zero": clarabel.ZeroConeT, "nonneg": clarabel.NonnegativeConeT, "soc": clarabel.SecondOrderConeT}
@@ -498,10 +509,11 @@ class SocpTemplate:
             A.data = A_data.copy()
             self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._make_cones(), self._settings(key[0]))
         else:
+            b_rows = (self._b_rows_clarabel, b[self._b_rows])  # a partial update costs a third of a full one
             if writes_a:
-                self._solver.update(q=q, b=b, A=A_data)
+                self._solver.update(q=q, b=b_rows, A=A_data)
             else:
-                self._solver.update(q=q, b=b)
+                self._solver.update(q=q, b=b_rows)
             if key != self._settings_key:
                 self._solver.update(settings=self._settings(key[0]))
         self._settings_key = key
@@ -523,7 +535,9 @@ class SocpTemplate:
         X = z[: 6 * (N + 1)].reshape(N + 1, 6)
         U = z[o["u"] : o["u"] + 3 * self.nu].reshape(self.nu, 3)
         G = z[o["g"] : o["g"] + self.nu]
-        gap = float(np.max(G - np.linalg.norm(U, axis=1)))
+        gap = float(np.max(G - np.sqrt(np.einsum("ki,ki->k", U, U))))
+        # the largest slack of each kind in one reduction: volume, braking, speed, keep-out blocks are contiguous
+        slack_max = np.maximum.reduceat(z[o["sv"] : o["t"]], self._slack_starts)
         epigraph = np.zeros(0)
         penalty_cost = math.nan
         if self.mode == "evade":
@@ -551,12 +565,12 @@ class SocpTemplate:
             solve_time_s=wall,
             objective=float(sol.obj_val),
             relaxation_gap_mps2=max(0.0, gap),
-            max_volume_slack_m=float(np.max(z[o["sv"] : o["sv"] + 3 * N])),
-            max_speed_slack_mps=float(np.max(z[o["ss"] : o["ss"] + N])),
-            max_keepout_slack_m=float(np.max(z[o["sk"] : o["sk"] + N])) if self.n_keepout else 0.0,
+            max_volume_slack_m=float(slack_max[0]),
+            max_speed_slack_mps=float(slack_max[self._slack_block["ss"]]),
+            max_keepout_slack_m=float(slack_max[self._slack_block["sk"]]) if self.n_keepout else 0.0,
             epigraph=epigraph,
             penalty_cost=penalty_cost,
-            max_braking_slack_m=float(np.max(z[o["sb"] : o["sb"] + self._n_brake])) if self._n_brake else 0.0,
+            max_braking_slack_m=float(slack_max[self._slack_block["sb"]]) if self._n_brake else 0.0,
         )
 
     def _failed(self, status: str, iterations: int = 0, wall: float = 0.0) -> SocpSolution:
