@@ -8,9 +8,13 @@ linear between nodes for the two-node schemes), so :meth:`ModelGrid.sample` give
 grid's instants exactly, not by interpolating positions. The weights are scaled so that the coarse objective
 approximates the same time integral: per-step weights (tracking, Gamma, slack penalties) by ``ratio``, the
 input-change weight by ``1 / ratio`` (an input changing smoothly changes ``ratio`` times as much per coarse
-step). A cone program's cost grows linearly with its number of steps, so a model at ``ratio = 5`` costs about a
-fifth of the flown plan's program plus a fixed part. The models are solved to a looser tolerance than the flown
-plan (1e-5 instead of 1e-8: measured, 3 fewer interior-point iterations and positions within 2 cm).
+step). The wall-braking rows sit at every model step: a model arriving fast at a wall could otherwise pass the
+margin between two steps (measured up to 0.5 m at 0.5 s steps; 0.1 m with the rows). A cone program's cost grows
+linearly with its number of steps, so a model at ``ratio = 5`` (4 steps of 0.5 s for N = 20) costs about a fifth
+of the flown plan's program plus a fixed part: measured 0.3 ms against 1.4 ms. The models are solved to a looser
+tolerance than the flown plan (1e-5 instead of 1e-8: measured, 3 fewer interior-point iterations and positions
+within 2 cm). ``ratio = 7`` (3 steps of 0.7 s) measured the same outcomes in 24 thesis games and 2 % less
+decision time.
 
 Real-time iteration: the opponent models that need a linearisation (the evader's distance objective) start from
 the previous decision's model of the same level, its inputs re-timed to this decision and re-propagated from the
