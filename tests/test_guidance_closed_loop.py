@@ -181,7 +181,7 @@ def test_three_pursuers_keep_their_separation(seed: int) -> None:
     tight = [sep for sep, gap in checked if gap < 1e-3]
     assert len(tight) > 0.5 * len(checked) and min(tight) >= separation - 2e-3, min(tight)
     assert min(sep for sep, _ in checked) >= separation - 0.01
-    for d, mates in decisions:  # a flag without the least-violating fallback: the thrust repair moved the plan
+    for d, _ in decisions:  # a flag without the least-violating fallback: the thrust repair moved the plan
         if d.stats.keepout_violated and d.stats.fallback is None:
             assert d.stats.thrust_repair_mps2 > 0.0 and d.stats.status == "keepout_violated"
     assert sum(d.stats.keepout_iterations for p in pursuers for d in p.decisions) > 0  # the constraint was active
