@@ -71,12 +71,15 @@ class EvaderPlanner:
         trust_radius_m: float = 3.0,
         tolerance: float = 1e-3,
         deadline_s: float | None = None,
+        step_tolerance_m: float = 0.0,
     ) -> PlanOutcome:
         """Maximise distance to ``pursuers_ned_m`` (M, N, 3) starting from ``initial_guess_ned_m`` (N, 3), which
         should be a dynamically feasible plan from x0 (e.g. the previous plan re-propagated) for the ascent
-        guarantee (any point serves as the first linearisation). Stops after ``iterations`` MM steps, when F
-        improves by less than ``tolerance`` (relative; ``PlanOutcome.converged_early``), or at the deadline.
-        ``objective_history`` holds F after each step (empty for a single step, which needs no test)."""
+        guarantee (any point serves as the first linearisation). Stops after ``iterations`` MM steps, when a step
+        moves no position by more than ``step_tolerance_m`` from its linearisation point (a fixed point of the
+        iteration: one solve suffices when the previous plan carried forward is already one), when F improves by
+        less than ``tolerance`` (relative), either of which ``PlanOutcome.converged_early`` reports, or at the
+        deadline. ``objective_history`` holds F after each step (empty for a single step, which needs no test)."""
         deadline = time.perf_counter() + self.config.time_budget_s if deadline_s is None else deadline_s
         P = np.asarray(pursuers_ned_m, float)
         tpl = self.template(P.shape[0], trust_radius_m)
@@ -107,11 +110,12 @@ class EvaderPlanner:
             best = sol
             if n_iter == 1:  # one step (a warm real-time iteration): no test to run, no history kept
                 break
+            step = float(np.max(np.abs(sol.positions_ned_m[1:] - rbar)))
             f = true_objective(sol, tpl, P)
             improved = not history or f - history[-1] > tolerance * max(1.0, abs(history[-1]))
             history.append(f)
             rbar = sol.positions_ned_m[1:]
-            if not improved:
+            if step < step_tolerance_m or not improved:
                 early = i + 1 < n_iter
                 break
         if best is None:

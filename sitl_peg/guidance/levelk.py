@@ -144,10 +144,11 @@ class LevelKConfig:
 
     ``trust_region_m``: the keep-out iterations' box trust region. ``proximal_radius_m``: the free step of the
     evader's minorize-maximize iterations (their proximal trust region, :mod:`~sitl_peg.guidance.socp`).
-    ``evader_iterations`` / ``prediction_iterations``: minorize-maximize steps of the evader's own plan / of an
-    evader model on a cold start (no usable memory), each stopped early when the true objective improves by
-    less than ``evader_tolerance`` (relative). ``warm_iterations``: the steps per decision when the linearisation
-    is carried from the previous decision (real-time iteration). ``model_step_ratio``: own steps per step of the
+    ``evader_iterations`` / ``prediction_iterations``: at most this many minorize-maximize steps for the evader's
+    own plan / for an evader model on a cold start (no usable memory); ``warm_iterations`` for either when its
+    linearisation is carried from the previous decision (real-time iteration). Each loop stops early when a step
+    moves no position by more than ``evader_step_tolerance_m`` from its linearisation point or the true objective
+    improves by less than ``evader_tolerance`` (relative). ``model_step_ratio``: own steps per step of the
     opponent models' coarser grid (:mod:`~sitl_peg.guidance.prediction`; 1 = the own grid), ``model_tolerance``
     their solver tolerance.
     """
@@ -161,6 +162,7 @@ class LevelKConfig:
     evader_iterations: int = 3
     prediction_iterations: int = 3
     evader_tolerance: float = 1e-3
+    evader_step_tolerance_m: float = 0.05
     model_step_ratio: int = 5
     model_tolerance: float = 1e-5
     warm_iterations: int = 1
@@ -199,6 +201,7 @@ class LevelKConfig:
         if self.model_tolerance > 1e-3:
             raise GuidanceConfigError(f"model_tolerance: must be <= 1e-3, got {self.model_tolerance!r}")
         number("evader_tolerance", 0.0, positive=False)
+        number("evader_step_tolerance_m", 0.0, positive=False)
         number("fixed_yaw_rad", -1e9, positive=False)
         number("max_plausible_speed_mps", 0.0)
         number("max_plausible_breach_m", 0.0)
@@ -561,7 +564,10 @@ class LevelKGuidance:
                 guess, iters = self._evader_model_guess(lvl, t_s, e_x0, tally)
                 pursuers = np.concatenate([p_model[None], mates_c], axis=0)
                 br = count(
-                    evader_model.plan(e_x0, hover_input(), pursuers, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline)
+                    evader_model.plan(
+                        e_x0, hover_input(), pursuers, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline,
+                        g.evader_step_tolerance_m,
+                    )
                 )
                 if not br.ok:
                     break
@@ -616,7 +622,10 @@ class LevelKGuidance:
                 if lvl < g.level_k:  # this evader's answer to them: what the next level's pursuers respond to
                     targets_c = np.array([r.positions_ned_m[1:] for r in outs])
                     guess, iters = self._evader_model_guess(lvl, t_s, x0, tally)
-                    em = count(own_model.plan(x0, self._last_u, targets_c, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline))
+                    em = count(own_model.plan(
+                        x0, self._last_u, targets_c, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline,
+                        g.evader_step_tolerance_m,
+                    ))
                     if not em.ok:
                         break
                     self._memory.store(lvl, t_s, em.solution.inputs)
@@ -635,14 +644,16 @@ class LevelKGuidance:
                 per_level.append([self._cv_plan(t_s, p).positions_ned_m[1:] for p in pursuers])
                 hyp = np.concatenate([targets[:, None], np.array(per_level).transpose(1, 0, 2, 3)], axis=1)  # (M, k+1, N, 3)
                 targets = hyp if g.evader_hedge == "mean" else hyp.reshape(-1, self.mpc.horizon_steps, 3)
-            best = count(own_planner.plan(x0, self._last_u, targets, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline))
+            best = count(own_planner.plan(
+                x0, self._last_u, targets, guess, iters, g.proximal_radius_m, g.evader_tolerance, deadline, g.evader_step_tolerance_m,
+            ))
         if best is None or not best.ok:  # level 0 asked for, or no higher level completed in the budget
             pred_plans = [self._cv_plan(t_s, p) for p in pursuers]
             targets = np.array([pp.positions_ned_m[1:] for pp in pred_plans])
             best = count(
                 own_planner.plan(
                     x0, self._last_u, targets, guess, iters, g.proximal_radius_m, g.evader_tolerance,
-                    self._rescue_deadline(deadline),
+                    self._rescue_deadline(deadline), g.evader_step_tolerance_m,
                 )
             )
             level = 0
