@@ -148,12 +148,16 @@ def test_plan_is_consistent_with_the_model_and_starts_at_the_measured_state() ->
 def test_predicted_opponents_are_reported() -> None:
     p = _pursuer(level_k=1)
     d = p.decide(0.0, _state([0, 0, -8]), [_state([8, 2, -8], [1, 0, 0])], [])
-    # level 1: the evader's best response to this pursuer at constant velocity, then the pursuer's plan
-    assert len(d.predicted_opponents) == 1 and d.stats.level_k == 1 and d.stats.solves == 2
+    # level 1: the evader's best response to this pursuer at constant velocity (a cold start: up to
+    # prediction_iterations steps on the model grid), then the pursuer's plan
+    assert len(d.predicted_opponents) == 1 and d.stats.level_k == 1
+    assert 2 <= d.stats.solves <= 1 + p.game.prediction_iterations and not d.stats.warm_started
     pred = d.predicted_opponents[0].positions_ned_m
     np.testing.assert_allclose(pred[0], [8, 2, -8])
     cv_end = np.array([8, 2, -8]) + p.mpc.horizon_steps * p.mpc.dt_s * np.array([1, 0, 0])
     assert np.linalg.norm(pred[-1]) > np.linalg.norm(cv_end)  # it flees the pursuer hovering at the origin
+    d = p.decide(0.1, _state([0.1, 0, -8]), [_state([8.1, 2, -8], [1, 0, 0])], [])
+    assert d.stats.solves == 2 and d.stats.warm_started  # then one step per decision from the carried model
     e = _evader(level_k=1)
     d = e.decide(0.0, _state([8, 2, -8]), [_state([0, 0, -8]), _state([-5, 5, -8])], [])
     assert len(d.predicted_opponents) == 2 and d.stats.level_k == 1
@@ -248,15 +252,20 @@ def test_property_pursuer_decisions_are_always_sane(own_p, own_v, opp_p, opp_v, 
     d = _PURSUER.decide(t, _state(own_p, own_v), [_state(opp_p, opp_v)], [mate_plan])
     _assert_sane(d, _PURSUER)
     if d.stats.fallback is None:
-        assert d.stats.status in ("solved", "solved_inaccurate", "keepout_unconverged", "volume_violated")
+        assert d.stats.status in (
+            "solved", "solved_inaccurate", "keepout_unconverged", "volume_violated", "keepout_violated",
+            "keepout_and_volume_violated",
+        )
+        if d.stats.keepout_violated:  # without the least-violating fallback only the thrust repair breaks it
+            assert d.stats.thrust_repair_mps2 > 0.0
         inside = VOL.contains(np.array(own_p), margin_m=3.0) and np.linalg.norm(own_v[:2]) < 4 and abs(own_v[2]) < 1.0
         if inside:  # a vehicle that can stop in time keeps its whole plan in the hall, unflagged
             assert max(VOL.breach_depth_m(p) for p in d.plan.positions_ned_m) < 1e-3
-            assert d.stats.status != "volume_violated"
-        if d.stats.status != "volume_violated":
-            # unflagged plans stay inside the 0.5 m margin; 5 cm allow for the thrust repair of a non-tight
-            # relaxation (tighten_thrust + re-propagation), measured up to 3 cm at the end of a braked climb
-            assert all(VOL.contains(p, margin_m=0.5 - 0.05) for p in d.plan.positions_ned_m[1:])
+            assert not d.stats.volume_violated
+        if not d.stats.volume_violated:
+            # unflagged plans stay inside the 0.5 m margin (within the 1 cm flag tolerance): the flag judges the
+            # flown plan, after the thrust repair of a non-tight relaxation and its re-propagation
+            assert all(VOL.contains(p, margin_m=0.5 - 0.01 - 1e-9) for p in d.plan.positions_ned_m[1:])
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -279,8 +288,9 @@ def test_guidance_survives_pickling_with_its_memory() -> None:
     copy = pickle.loads(pickle.dumps(g))
     a = g.decide(0.1, own, [opp], [])
     b = copy.decide(0.1, own, [opp], [])
-    np.testing.assert_allclose(a.acceleration_ned_mps2, b.acceleration_ned_mps2, atol=1e-8)
-    # the rebuilt solver takes its own numerical path to the same optimum: equal within solver tolerance
+    # the rebuilt solver takes its own numerical path to the same optimum: equal within solver tolerance (the
+    # opponent model is solved to 1e-5, and the flown plan tracks it)
+    np.testing.assert_allclose(a.acceleration_ned_mps2, b.acceleration_ned_mps2, atol=1e-5)
     np.testing.assert_allclose(a.plan.positions_ned_m, b.plan.positions_ned_m, atol=1e-5)
 
 

@@ -24,6 +24,11 @@ class PursuerPlanner:
         self._free = SocpTemplate(config, limits, volume, mode="track")
         self._keepout: dict[int, SocpTemplate] = {}
 
+    @property
+    def reference_template(self) -> SocpTemplate:
+        """The tracking program without keep-out (the first program of every plan)."""
+        return self._free
+
     def _keepout_template(self, n_teammates: int) -> SocpTemplate:
         tpl = self._keepout.get(n_teammates)
         if tpl is None:
@@ -43,9 +48,11 @@ class PursuerPlanner:
         keepout_tolerance_m: float = 0.05,
         deadline_s: float | None = None,
         teammates_start_ned_m: FloatArray | None = None,
+        warm_start_ned_m: FloatArray | None = None,
     ) -> PlanOutcome:
         """Track ``evader_ned_m`` (N, 3); with teammates (M, N, 3) at k = 1..N and ``separation_m > 0`` keep clear
-        of them in continuous time (``teammates_start_ned_m`` (M, 3): their positions at k = 0; see ``keepout``)."""
+        of them in continuous time (``teammates_start_ned_m`` (M, 3): their positions at k = 0; see ``keepout``,
+        also for ``warm_start_ned_m``, the previous plan carried forward)."""
         deadline = time.perf_counter() + self.config.time_budget_s if deadline_s is None else deadline_s
         mates = np.zeros((0, self.config.horizon_steps, 3)) if teammates_ned_m is None else np.asarray(teammates_ned_m, float)
         if separation_m <= 0.0 or mates.shape[0] == 0:
@@ -67,4 +74,5 @@ class PursuerPlanner:
             keepout_tolerance_m,
             deadline,
             teammates_start_ned_m,
+            warm_start_ned_m,
         )

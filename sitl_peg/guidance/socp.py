@@ -10,8 +10,9 @@ layer or re-factorisation of the structure runs in the loop.
 Decision vector z (in this order): states x_k = (r_k, v_k) for k = 0..N, input nodes u_k, thrust slacks
 Gamma_k, volume slacks s_k,i (k = 1..N, one per step and axis i: a slack shared by the axes would let every
 other axis violate its walls for free up to the worst one, e.g. climb through the ceiling while braking hard
-at a side wall), speed slacks sigma_k (one per step), then the optional keep-out slacks and the evader's
-distance epigraph variables t_k.
+at a side wall), speed slacks sigma_k (one per step), then the optional keep-out slacks and, for an evader
+facing more than one pursuer, the distance epigraph variables t_k (with one pursuer the linearised distance
+enters the objective directly: no epigraph).
 
 Constraints (Clarabel form A z + s = b, s in K):
 
@@ -22,13 +23,21 @@ Constraints (Clarabel form A z + s = b, s in K):
   ``lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k`` (per axis) at k = 1 and N (:func:`braking_coefficients_s`); soft vertical
   speed; slacks >= 0; keep-out half-spaces ``m' (r_k - p_jk) >= d - s_ko,k`` for the normals m of both
   segments meeting at step k (:func:`segment_normals`, continuous-time keep-out); trust region
-  ``|r_k - rbar_k|_inf <= rho``; evader epigraph ``t_k <= n_jk' (r_k - p_jk)``;
+  ``|r_k - rbar_k|_inf <= rho`` (unless the evader's trust region is proximal, below); evader epigraph
+  ``t_k <= n_jk' (r_k - p_jk)``;
 - second-order cones: ``||u_k|| <= Gamma_k`` and ``||v_xy,k|| <= v_max + sigma_k``.
 
 Objective: thesis eq. 3.3 (``sum w_k q ||r_k - p_k||^2 + r ||Delta u_k||^2`` with ``Delta u_0 = u_0 - u_last``)
-for tracking, or ``-sum w_k q t_k + r ||Delta u||^2`` for evasion, plus ``gamma_weight sum Gamma_k`` and
-linear + quadratic slack penalties (exact penalties: large enough that slacks stay 0 whenever the hard
-problem is feasible).
+for tracking, or ``-sum w_k q t_k + r ||Delta u||^2`` for evasion (``t_k = n_k' (r_k - p_k)`` with one pursuer),
+plus ``gamma_weight sum Gamma_k`` and linear + quadratic slack penalties (exact penalties: large enough that
+slacks stay 0 whenever the hard problem is feasible).
+
+Proximal trust region (evader, ``proximal_radius_m = rho``): instead of the box rows, the objective gets
+``sum_k (mu_k / 2) ||r_k - rbar_k||^2`` with ``mu_k = w_k q / rho``, so that a free step along the distance
+gradient has length rho. It is soft, so it can never hold a plan outside a (soft) wall the way a hard box
+around a linearisation point beyond the wall does, and with one pursuer the problem has exactly the tracking
+problem's structure (a diagonal quadratic on the positions): it costs what one tracking solve costs. The
+minorize-maximize argument is unchanged (the proximal term is >= 0 and vanishes at rbar).
 """
 
 from __future__ import annotations
@@ -85,6 +94,9 @@ class SocpSolution:
     epigraph: FloatArray = field(default_factory=lambda: np.zeros(0))  # evader: t_k, k = 1..N
     #: violation of the conservative wall-braking rows (not a position outside the margin; see BRAKING_SLACK_FRACTION)
     max_braking_slack_m: float = 0.0
+    #: evader: C(z), the control, thrust-slack and soft-constraint part of the objective (up to a constant
+    #: independent of z), so that the true objective is ``sum_k w_k min_j ||r_k - p_jk|| - C(z)``
+    penalty_cost: float = math.nan
 
     @property
     def positions_ned_m(self) -> FloatArray:
@@ -129,8 +141,10 @@ class _Triplets:
 class SocpTemplate:
     """A pursuer ("track") or evader ("evade") MPC problem of fixed shape on one Clarabel solver.
 
-    ``n_targets`` opponents enter the evader's epigraph (one row per opponent and step); ``n_keepout``
-    teammates get keep-out half-spaces; ``trust_region`` adds ``|r_k - rbar_k|_inf <= rho`` rows.
+    ``n_targets`` opponents enter the evader's epigraph (one row per opponent and step; none with one opponent);
+    ``n_keepout`` teammates get keep-out half-spaces; ``trust_region`` adds ``|r_k - rbar_k|_inf <= rho`` rows
+    (always for an evader, unless ``proximal_radius_m`` makes its trust region the proximal term of the module
+    docstring; then ``solve``'s ``trust_radius_m`` is not used).
     """
 
     def __init__(
@@ -142,15 +156,21 @@ class SocpTemplate:
         n_targets: int = 1,
         n_keepout: int = 0,
         trust_region: bool = False,
+        proximal_radius_m: float | None = None,
     ) -> None:
         if mode not in ("track", "evade"):
             raise ValueError(f"mode: must be 'track' or 'evade', got {mode!r}")
         if mode == "evade" and n_targets < 1:
             raise ValueError("n_targets: an evader needs at least one opponent")
+        if proximal_radius_m is not None and (mode != "evade" or not math.isfinite(proximal_radius_m) or proximal_radius_m <= 0):
+            raise ValueError("proximal_radius_m: a finite radius > 0, for an evader only")
         self.config, self.limits, self.volume, self.mode = config, limits, volume, mode
         self.n_targets = n_targets if mode == "evade" else 0
         self.n_keepout = int(n_keepout)
-        self.trust_region = bool(trust_region or mode == "evade")
+        self.proximal_radius_m = None if proximal_radius_m is None else float(proximal_radius_m)
+        #: the evader's linearised distances go through epigraph variables only with several pursuers
+        self.epigraph = self.n_targets > 1
+        self.trust_region = bool(trust_region or (mode == "evade" and self.proximal_radius_m is None))
         self.disc = make_discretisation(config.discretisation, config.dt_s)
         self._assemble()
         self._solver: clarabel.DefaultSolver | None = None
@@ -165,15 +185,20 @@ class SocpTemplate:
         o_u = nx
         o_g = o_u + 3 * nu
         o_sv = o_g + nu
-        n_brake = 3 * len(braking_steps(N))
+        n_brake = 3 * len(braking_steps(N, cfg.wall_braking_every_step))
         o_sb = o_sv + 3 * N  # volume slacks: s_{k,i} at o_sv + 3 k + i; then the wall-braking slacks
         o_ss = o_sb + n_brake
         o_sk = o_ss + N
         o_t = o_sk + (N if self.n_keepout else 0)
-        n = o_t + (N if self.mode == "evade" else 0)
+        n = o_t + (N if self.epigraph else 0)
         self.n_var = n
         self._o = {"u": o_u, "g": o_g, "sv": o_sv, "sb": o_sb, "ss": o_ss, "sk": o_sk, "t": o_t}
         self._n_brake = n_brake
+        # the slack blocks that are present, as offsets into z[o_sv:o_t] (for one reduction per solve)
+        blocks = [("sv", o_sv), ("sb", o_sb), ("ss", o_ss)] + ([("sk", o_sk)] if self.n_keepout else [])
+        blocks = [(name, off) for name, off in blocks if name != "sb" or n_brake]
+        self._slack_starts = np.array([off - o_sv for _, off in blocks], dtype=np.int64)
+        self._slack_block = {name: i for i, (name, _) in enumerate(blocks)}
         ks = np.arange(1, N + 1)  # steps with a free state
         self._r_idx = (6 * ks[:, None] + np.arange(3)[None, :])  # (N, 3) indices of r_1..r_N
 
@@ -190,7 +215,15 @@ class SocpTemplate:
                     j = self._r_idx[k, i]
                     Pt.add(j, j, 2.0 * w[k])
         else:
-            q0[o_t : o_t + N] = -w
+            if self.epigraph:
+                q0[o_t : o_t + N] = -w
+            # proximal trust region (mu_k / 2) ||r_k - rbar_k||^2: P gets mu_k, q gets -mu_k rbar_k per solve
+            self._mu = w / self.proximal_radius_m if self.proximal_radius_m is not None else np.zeros(N)
+            if self.proximal_radius_m is not None:
+                for k in range(N):
+                    for i in range(3):
+                        j = self._r_idx[k, i]
+                        Pt.add(j, j, float(self._mu[k]))
         # r sum ||u_k - u_{k-1}||^2, u_{-1} = u_last (linear term set per solve)
         rw = cfg.r_weight
         for k in range(nu):
@@ -283,7 +316,7 @@ class SocpTemplate:
         # wall braking (viability): lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k per axis, c = v_max / (2 a),
         # at the steps of braking_steps (k = 1 and N); b and the coefficients are fixed (braking_coefficients_s)
         c_brake = braking_coefficients_s(lim, cfg.wall_braking_fraction)
-        for kb, k in enumerate(braking_steps(N)):
+        for kb, k in enumerate(braking_steps(N, cfg.wall_braking_every_step)):
             for i in range(3):
                 if c_brake[0, i] > 0.0:
                     rr = new_row(float(hi[i]))
@@ -319,10 +352,11 @@ class SocpTemplate:
                     rr = new_row(0.0)
                     At.add(rr, self._r_idx[k, i], -1.0)
                     self._tr_rows[k, i, 1] = rr
-        # evader epigraph: t_k - n' r_k <= -n' p
-        self._ep_rows = np.zeros((self.n_targets, N), dtype=np.int64)
-        self._ep_entries = np.zeros((self.n_targets, N, 3), dtype=np.int64)
-        for j in range(self.n_targets):
+        # evader epigraph (several pursuers): t_k - n' r_k <= -n' p
+        n_ep = self.n_targets if self.epigraph else 0
+        self._ep_rows = np.zeros((n_ep, N), dtype=np.int64)
+        self._ep_entries = np.zeros((n_ep, N, 3), dtype=np.int64)
+        for j in range(n_ep):
             for k in range(N):
                 rr = new_row(0.0)
                 self._ep_rows[j, k] = rr
@@ -346,9 +380,15 @@ class SocpTemplate:
         self.n_con = row
         self._A, pos = At.to_csc((row, n))
         self._ko_data = pos[self._ko_entries] if self.n_keepout else np.zeros((0, N, 2, 3), dtype=np.int64)
-        self._ep_data = pos[self._ep_entries] if self.n_targets else np.zeros((0, N, 3), dtype=np.int64)
+        self._ep_data = pos[self._ep_entries] if self.epigraph else np.zeros((0, N, 3), dtype=np.int64)
         self._A_data = self._A.data.copy()
         self._b0 = np.asarray(b0, dtype=float)
+        # the rows of b that a solve writes (the rest keep their assembled values): updated in place, by index
+        written = [np.arange(self._row_x0, self._row_x0 + 6), self._ep_rows.ravel(), self._ko_rows.ravel()]
+        if self.trust_region:
+            written.append(self._tr_rows.ravel())
+        self._b_rows = np.unique(np.concatenate(written)).astype(np.int64)
+        self._b_rows_clarabel = self._b_rows.astype(np.uint64)
 
     def _make_cones(self) -> list[object]:
         make = {"zero": clarabel.ZeroConeT, "nonneg": clarabel.NonnegativeConeT, "soc": clarabel.SecondOrderConeT}
@@ -372,6 +412,10 @@ class SocpTemplate:
         s.max_iter = self.config.max_solver_iterations
         s.time_limit = max(1e-4, float(time_limit_s))
         s.iterative_refinement_enable = refine
+        tol = self.config.solver_tolerance
+        if tol != 1e-8:  # Clarabel's defaults are 1e-8
+            s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = tol
+            s.tol_ktratio = max(tol, 1e-6)
         return s
 
     def solve(
@@ -390,7 +434,8 @@ class SocpTemplate:
         """Solve for the measured state ``x0`` (6,) and the last applied input ``u_last`` (3,).
 
         track: ``reference_ned_m`` (N, 3) is the opponent's predicted position at k = 1..N.
-        evade: ``targets_ned_m`` (n_targets, N, 3) are the pursuers' predicted positions.
+        evade: ``targets_ned_m`` (n_targets, N, 3) are the pursuers' predicted positions, or (n_targets, H, N, 3)
+        H hypotheses per pursuer whose distances the objective averages (``min_j mean_h ||r_k - p_jhk||``).
         ``linearisation_ned_m`` (N, 3) is rbar: the previous iterate about which the distance (evader) and
         keep-out normals are taken and around which the trust region is centred.
         ``keepout_plans_ned_m`` (n_keepout, N, 3) are teammates' broadcast positions at k = 1..N and
@@ -406,6 +451,8 @@ class SocpTemplate:
         b[self._row_x0 : self._row_x0 + 6] = x0
         q[self._o["u"] : self._o["u"] + 3] += -2.0 * self.config.r_weight * u_last
         rbar = None if linearisation_ned_m is None else np.asarray(linearisation_ned_m, float)
+        nrm1: FloatArray | None = None  # one pursuer: the distance normals, whose linear term is in q
+        const1: FloatArray | None = None
         if self.mode == "track":
             if reference_ned_m is None:
                 raise ValueError("reference_ned_m: a tracking problem needs the opponent's predicted positions")
@@ -414,10 +461,26 @@ class SocpTemplate:
         else:
             if targets_ned_m is None or rbar is None:
                 raise ValueError("targets_ned_m, linearisation_ned_m: an evasion problem needs both")
-            P_t = np.asarray(targets_ned_m, float).reshape(self.n_targets, N, 3)
-            nrm = _unit_normals(rbar[None, :, :] - P_t, fallback=rbar[None, :, :] - self.volume.centre_ned_m)
-            A_data[self._ep_data] = -nrm
-            b[self._ep_rows] = -np.einsum("jki,jki->jk", nrm, P_t)
+            # (n_targets, H, N, 3): H hypotheses per pursuer, whose distances are averaged
+            P_t = np.asarray(targets_ned_m, float).reshape(self.n_targets, -1, N, 3)
+            diff = rbar[None, None, :, :] - P_t
+            dist = np.sqrt(np.einsum("jhki,jhki->jhk", diff, diff))[..., None]
+            if np.all(dist > 1e-9):
+                nrm = diff / dist
+            else:  # a pursuer on the linearisation point: any unit vector keeps the minorant valid
+                nrm = _unit_normals(diff, fallback=rbar[None, None, :, :] - self.volume.centre_ned_m)
+            # the mean over hypotheses of n' (r - p) is g' r + c with g the mean normal
+            grad = nrm.mean(axis=1)  # (n_targets, N, 3)
+            const = -np.einsum("jhki,jhki->jk", nrm, P_t) / P_t.shape[1]
+            if self.epigraph:
+                A_data[self._ep_data] = -grad
+                b[self._ep_rows] = const
+            else:
+                nrm1 = grad[0]
+                const1 = const[0]
+                q[self._r_idx] = -self._w[:, None] * nrm1
+            if self.proximal_radius_m is not None:
+                q[self._r_idx] += -self._mu[:, None] * rbar
         if self.n_keepout:
             if keepout_plans_ned_m is None or rbar is None:
                 raise ValueError("keepout_plans_ned_m, linearisation_ned_m: keep-out needs teammates' plans and rbar")
@@ -436,7 +499,8 @@ class SocpTemplate:
             b[self._tr_rows[:, :, 0]] = rbar + trust_radius_m
             b[self._tr_rows[:, :, 1]] = -rbar + trust_radius_m
         budget = self.config.time_budget_s if time_limit_s is None else time_limit_s
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(b)) and np.all(np.isfinite(A_data))):
+        writes_a = bool(self.n_keepout or self.epigraph)  # only these write entries of A (normals)
+        if not (np.isfinite(q).all() and np.isfinite(b).all() and (not writes_a or np.isfinite(A_data).all())):
             return self._failed("invalid_input")
         t_start = time.perf_counter()
         key = (_guard_time_limit_s(budget), False)
@@ -445,10 +509,11 @@ class SocpTemplate:
             A.data = A_data.copy()
             self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._make_cones(), self._settings(key[0]))
         else:
-            if self.n_keepout or self.n_targets:  # only these write entries of A (normals)
-                self._solver.update(q=q, b=b, A=A_data)
+            b_rows = (self._b_rows_clarabel, b[self._b_rows])  # a partial update costs a third of a full one
+            if writes_a:
+                self._solver.update(q=q, b=b_rows, A=A_data)
             else:
-                self._solver.update(q=q, b=b)
+                self._solver.update(q=q, b=b_rows)
             if key != self._settings_key:
                 self._solver.update(settings=self._settings(key[0]))
         self._settings_key = key
@@ -463,14 +528,33 @@ class SocpTemplate:
                 status = _STATUS_NAMES.get(sol.status, str(sol.status))
         wall = time.perf_counter() - t_start
         z = np.asarray(sol.x, dtype=float)
-        ok = status in ACCEPTED_STATUSES and z.shape == (self.n_var,) and bool(np.all(np.isfinite(z)))
+        ok = status in ACCEPTED_STATUSES and z.shape == (self.n_var,) and bool(np.isfinite(z).all())
         if not ok:
             return self._failed(status, int(sol.iterations), wall)
         o = self._o
         X = z[: 6 * (N + 1)].reshape(N + 1, 6)
         U = z[o["u"] : o["u"] + 3 * self.nu].reshape(self.nu, 3)
         G = z[o["g"] : o["g"] + self.nu]
-        gap = float(np.max(G - np.linalg.norm(U, axis=1)))
+        gap = float(np.max(G - np.sqrt(np.einsum("ki,ki->k", U, U))))
+        # the largest slack of each kind in one reduction: volume, braking, speed, keep-out blocks are contiguous
+        slack_max = np.maximum.reduceat(z[o["sv"] : o["t"]], self._slack_starts)
+        epigraph = np.zeros(0)
+        penalty_cost = math.nan
+        if self.mode == "evade":
+            R = X[1:, :3]
+            if self.epigraph:
+                epigraph = z[o["t"] : o["t"] + N].copy()
+                distance_part = -float(np.sum(self._w * epigraph))
+            else:  # t_k = g_k' r_k + c_k, the linearised (mean) distance itself
+                assert nrm1 is not None and const1 is not None
+                epigraph = np.einsum("ki,ki->k", nrm1, R) + const1
+                distance_part = -float(np.sum(self._w[:, None] * nrm1 * R))
+            prox_part = 0.0
+            if self.proximal_radius_m is not None:
+                assert rbar is not None
+                prox_part = float(np.sum(self._mu[:, None] * (0.5 * R * R - rbar * R)))
+            # C(z): control, thrust-slack and soft-constraint costs (up to a constant independent of z)
+            penalty_cost = float(sol.obj_val) - distance_part - prox_part
         return SocpSolution(
             status=status,
             ok=True,
@@ -481,11 +565,12 @@ class SocpTemplate:
             solve_time_s=wall,
             objective=float(sol.obj_val),
             relaxation_gap_mps2=max(0.0, gap),
-            max_volume_slack_m=float(np.max(z[o["sv"] : o["sv"] + 3 * N])),
-            max_speed_slack_mps=float(np.max(z[o["ss"] : o["ss"] + N])),
-            max_keepout_slack_m=float(np.max(z[o["sk"] : o["sk"] + N])) if self.n_keepout else 0.0,
-            epigraph=z[o["t"] : o["t"] + N].copy() if self.mode == "evade" else np.zeros(0),
-            max_braking_slack_m=float(np.max(z[o["sb"] : o["sb"] + self._n_brake])) if self._n_brake else 0.0,
+            max_volume_slack_m=float(slack_max[0]),
+            max_speed_slack_mps=float(slack_max[self._slack_block["ss"]]),
+            max_keepout_slack_m=float(slack_max[self._slack_block["sk"]]) if self.n_keepout else 0.0,
+            epigraph=epigraph,
+            penalty_cost=penalty_cost,
+            max_braking_slack_m=float(slack_max[self._slack_block["sb"]]) if self._n_brake else 0.0,
         )
 
     def _failed(self, status: str, iterations: int = 0, wall: float = 0.0) -> SocpSolution:
@@ -513,14 +598,17 @@ def _guard_time_limit_s(limit_s: float) -> float:
     return float(2.0 ** math.ceil(math.log2(max(1e-4, float(limit_s)) * 1e3)) * 1e-3)
 
 
-def braking_steps(horizon_steps: int) -> tuple[int, ...]:
-    """Indices (0-based into the plan steps k = 1..N) that carry the wall-braking rows: k = 1 and k = N.
+def braking_steps(horizon_steps: int, every_step: bool = False) -> tuple[int, ...]:
+    """Indices (0-based into the plan steps k = 1..N) that carry the wall-braking rows: k = 1 and k = N (every
+    step with ``every_step``, ``MpcConfig.wall_braking_every_step``).
 
     k = 1: the next state can still stop inside the margin (proportional to speed, so it also absorbs tracking
     lag); k = N: the last planned state can, which covers what lies beyond the horizon. In between the exact
     dynamics and the volume rows keep the plan inside. Rows at every step gave the same wall clearance in the
     closed-loop tests at ~35 % more solve time (more rows and ~1.5 more interior-point iterations).
     """
+    if every_step:
+        return tuple(range(int(horizon_steps)))
     return tuple(sorted({0, int(horizon_steps) - 1}))
 
 
@@ -610,6 +698,10 @@ class PlanOutcome:
     keepout_status: str = "not_needed"
     #: smallest continuous-time separation of the plan from the teammates' plans (inf without teammates)
     min_separation_m: float = math.inf
+    #: the iterations stopped before their bound because a convergence test was met
+    converged_early: bool = False
+    #: the iterations started from the previous decision's plan (real-time iteration)
+    warm_started: bool = False
 
     @property
     def ok(self) -> bool:
