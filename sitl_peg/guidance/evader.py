@@ -21,12 +21,12 @@ pursuer j is the mean over them, a mean of convex norms, minorized by the mean o
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance import budget as budget_clock
 from sitl_peg.guidance.problem import MpcConfig, VehicleLimits
 from sitl_peg.guidance.socp import PlanOutcome, SocpSolution, SocpTemplate
 
@@ -80,7 +80,7 @@ class EvaderPlanner:
         iteration: one solve suffices when the previous plan carried forward is already one), when F improves by
         less than ``tolerance`` (relative), either of which ``PlanOutcome.converged_early`` reports, or at the
         deadline. ``objective_history`` holds F after each step (empty for a single step, which needs no test)."""
-        deadline = time.perf_counter() + self.config.time_budget_s if deadline_s is None else deadline_s
+        deadline = budget_clock.now_s() + self.config.time_budget_s if deadline_s is None else deadline_s
         P = np.asarray(pursuers_ned_m, float)
         tpl = self.template(P.shape[0], trust_radius_m)
         rbar = np.asarray(initial_guess_ned_m, float)
@@ -91,7 +91,7 @@ class EvaderPlanner:
         early = False
         n_iter = max(1, iterations)
         for i in range(n_iter):
-            remaining = deadline - time.perf_counter()
+            remaining = deadline - budget_clock.now_s()
             if best is not None and remaining <= 1e-3:
                 break
             sol = tpl.solve(

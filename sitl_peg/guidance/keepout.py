@@ -29,12 +29,12 @@ The thesis writes the constraint with a shape matrix H (``||H (r - p)|| >= 1``);
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
 
+from sitl_peg.guidance import budget as budget_clock
 from sitl_peg.guidance.socp import PlanOutcome, SocpSolution, SocpTemplate
 
 FloatArray = NDArray[np.float64]
@@ -107,7 +107,7 @@ def plan_with_keepout(
     First the plan without keep-out; if it already keeps the separation it is the answer (0 keep-out
     iterations, ``keepout_status = "not_needed"``). Otherwise successive convexification about the last
     iterate until the positions move less than ``tolerance_m`` with no keep-out slack ("converged"), or
-    ``max_iterations`` or the ``deadline_s`` guard (``time.perf_counter`` clock, checked from the second
+    ``max_iterations`` or the ``deadline_s`` guard (on the :mod:`~sitl_peg.guidance.budget` clock, checked from the second
     iteration on) stop it ("unconverged" if the returned plan keeps the separation, "violated" if not).
 
     ``warm_start_ned_m`` (N, 3), the previous decision's plan carried forward while the keep-out was active
@@ -135,7 +135,7 @@ def plan_with_keepout(
         iterations = 0
         converged = False
         for _ in range(max_iterations):
-            remaining = deadline_s - time.perf_counter()
+            remaining = deadline_s - budget_clock.now_s()
             if (iterations >= 1 or not first) and remaining <= 1e-3:
                 break  # the guard: the first keep-out iteration always runs
             nxt = constrained.solve(
@@ -191,7 +191,7 @@ def plan_with_keepout(
             return outcome(last_safe, warm_best, warm_sep, warm_iterations, converged, warm=True)
         # no safe iterate from the carried plan: the cold sequence (its failed steps stay counted)
 
-    sol = free.solve(x0, u_last, reference_ned_m=reference_ned_m, time_limit_s=max(budget, deadline_s - time.perf_counter()))
+    sol = free.solve(x0, u_last, reference_ned_m=reference_ned_m, time_limit_s=max(budget, deadline_s - budget_clock.now_s()))
     solves += 1
     ipm += sol.iterations
     t_solver += sol.solve_time_s

@@ -79,6 +79,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance import budget as budget_clock
 from sitl_peg.guidance.base import (
     GuidanceDecision,
     Plan,
@@ -405,7 +406,7 @@ class LevelKGuidance:
         teammate_plans: Sequence[Plan] = (),
     ) -> GuidanceDecision:
         t_start = time.perf_counter()
-        deadline = t_start + self.mpc.time_budget_s
+        deadline = budget_clock.now_s() + self.mpc.time_budget_s
         if not math.isfinite(t_s):
             return self._fallback(0.0 if self._last_plan is None else self._last_plan.t0_s, own, "invalid_time", t_start, ())
         if not _finite_state(own):
@@ -559,7 +560,7 @@ class LevelKGuidance:
             e_model: SocpSolution | None = None
             reached = 0
             for lvl in range(1, g.level_k + 1):
-                if time.perf_counter() > deadline - 2e-3:
+                if budget_clock.now_s() > deadline - 2e-3:
                     break
                 guess, iters = self._evader_model_guess(lvl, t_s, e_x0, tally)
                 pursuers = np.concatenate([p_model[None], mates_c], axis=0)
@@ -606,7 +607,7 @@ class LevelKGuidance:
             # exactly level-0 pursuers. Models on the coarse grid, the flown plan on the own grid.
             e_model = self._self_model(t_s, x0)
             for lvl in range(1, g.level_k + 1):
-                if time.perf_counter() > deadline - 2e-3:
+                if budget_clock.now_s() > deadline - 2e-3:
                     break
                 outs = []
                 for j, p in enumerate(pursuers):
@@ -685,7 +686,7 @@ class LevelKGuidance:
     def _rescue_deadline(self, deadline: float) -> float:
         """The level-0 plan is the last resort before a fallback: if higher levels used up the budget it still
         gets a quarter of the budget (a short overrun beats flying a stale plan)."""
-        return max(deadline, time.perf_counter() + 0.25 * self.mpc.time_budget_s)
+        return max(deadline, budget_clock.now_s() + 0.25 * self.mpc.time_budget_s)
 
     def _initial_guess(self, t_s: float, x0: FloatArray) -> tuple[FloatArray, bool]:
         """A start for the evader's own MM iterations and whether it is warm: the previous inputs shifted and

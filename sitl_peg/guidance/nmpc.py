@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance import budget as budget_clock
 from sitl_peg.guidance.base import Role
 from sitl_peg.guidance.baselines import (
     _LIMIT_KEYS,
@@ -313,11 +314,11 @@ class NmpcSlsqpPlanner:
         T_inv = self._precondition_inv / math.sqrt(f_scale)
         A_lin_y = self._A_lin @ T
         limit = self.time_limit_s if time_limit_s is None else time_limit_s
-        deadline = math.inf if limit is None else t_start + float(limit)
+        deadline = math.inf if limit is None else budget_clock.now_s() + float(limit)
         timed_out = [False]
 
         def stop_at_deadline(intermediate_result: Any) -> None:
-            if time.perf_counter() > deadline:
+            if budget_clock.now_s() > deadline:
                 timed_out[0] = True
                 raise StopIteration
         # rows scaled to O(1) so SLSQP's least-squares subproblem is well conditioned

@@ -3,12 +3,11 @@ keeping clear of teammates (Problem 3). One cone-program template per problem sh
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance import budget as budget_clock
 from sitl_peg.guidance.keepout import plan_with_keepout
 from sitl_peg.guidance.problem import MpcConfig, VehicleLimits
 from sitl_peg.guidance.socp import PlanOutcome, SocpTemplate
@@ -53,12 +52,12 @@ class PursuerPlanner:
         """Track ``evader_ned_m`` (N, 3); with teammates (M, N, 3) at k = 1..N and ``separation_m > 0`` keep clear
         of them in continuous time (``teammates_start_ned_m`` (M, 3): their positions at k = 0; see ``keepout``,
         also for ``warm_start_ned_m``, the previous plan carried forward)."""
-        deadline = time.perf_counter() + self.config.time_budget_s if deadline_s is None else deadline_s
+        deadline = budget_clock.now_s() + self.config.time_budget_s if deadline_s is None else deadline_s
         mates = np.zeros((0, self.config.horizon_steps, 3)) if teammates_ned_m is None else np.asarray(teammates_ned_m, float)
         if separation_m <= 0.0 or mates.shape[0] == 0:
             sol = self._free.solve(
                 x0, u_last, reference_ned_m=evader_ned_m,
-                time_limit_s=max(self.config.time_budget_s, deadline - time.perf_counter()),
+                time_limit_s=max(self.config.time_budget_s, deadline - budget_clock.now_s()),
             )
             return PlanOutcome(sol, 1, sol.iterations, sol.solve_time_s)
         return plan_with_keepout(

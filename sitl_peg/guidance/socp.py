@@ -52,6 +52,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.guidance import budget as budget_clock
 from sitl_peg.guidance.problem import MpcConfig, VehicleLimits, make_discretisation
 from sitl_peg.rotations import GRAVITY_MPS2
 
@@ -503,7 +504,8 @@ class SocpTemplate:
         if not (np.isfinite(q).all() and np.isfinite(b).all() and (not writes_a or np.isfinite(A_data).all())):
             return self._failed("invalid_input")
         t_start = time.perf_counter()
-        key = (_guard_time_limit_s(budget), False)
+        t_budget = budget_clock.now_s()
+        key = (_guard_time_limit_s(budget_clock.solver_time_limit_s(budget)), False)
         if self._solver is None:
             A = self._A.copy()
             A.data = A_data.copy()
@@ -520,10 +522,11 @@ class SocpTemplate:
         sol = self._solver.solve()
         status = _STATUS_NAMES.get(sol.status, str(sol.status))
         if status in _RETRY_STATUSES:
-            remaining = budget - (time.perf_counter() - t_start)
+            remaining = budget - (budget_clock.now_s() - t_budget)
             if remaining > 1e-4:
-                self._settings_key = (remaining, True)
-                self._solver.update(settings=self._settings(remaining, refine=True))
+                limit = budget_clock.solver_time_limit_s(remaining)
+                self._settings_key = (limit, True)
+                self._solver.update(settings=self._settings(limit, refine=True))
                 sol = self._solver.solve()
                 status = _STATUS_NAMES.get(sol.status, str(sol.status))
         wall = time.perf_counter() - t_start

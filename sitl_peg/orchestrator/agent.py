@@ -31,7 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sitl_peg.guidance import budget
 from sitl_peg.guidance.base import Guidance, GuidanceDecision, Plan, PointMassState
+from sitl_peg.guidance.budget import BudgetClock, budget_clock
 from sitl_peg.mission import SETPOINT_MODES
 from sitl_peg.orchestrator.fleet import (
     AccelerationSetpoint,
@@ -79,18 +81,21 @@ def _worker_ping() -> int:
 
 
 def _timed_decide(
-    guidance: Guidance, t_s: float, own: PointMassState, opponents: Sequence[PointMassState], plans: Sequence[Plan]
+    guidance: Guidance, clock: BudgetClock, t_s: float, own: PointMassState, opponents: Sequence[PointMassState],
+    plans: Sequence[Plan],
 ) -> tuple[GuidanceDecision, float]:
-    t0 = time.perf_counter()
-    decision = guidance.decide(t_s, own, opponents, plans)
-    return decision, time.perf_counter() - t0
+    """``guidance.decide`` with its time budget on ``clock``: (decision, seconds it took on that clock)."""
+    with budget_clock(clock):
+        t0 = budget.now_s()
+        decision = guidance.decide(t_s, own, opponents, plans)
+        return decision, budget.now_s() - t0
 
 
 def _worker_decide(
-    t_s: float, own: PointMassState, opponents: Sequence[PointMassState], teammate_plans: Sequence[Plan]
+    clock: BudgetClock, t_s: float, own: PointMassState, opponents: Sequence[PointMassState], teammate_plans: Sequence[Plan]
 ) -> tuple[GuidanceDecision, float]:
     assert _WORKER_GUIDANCE is not None, "guidance worker not initialised"
-    return _timed_decide(_WORKER_GUIDANCE, t_s, own, opponents, teammate_plans)
+    return _timed_decide(_WORKER_GUIDANCE, clock, t_s, own, opponents, teammate_plans)
 
 
 def _reset(guidance: Guidance | None) -> None:
@@ -104,12 +109,15 @@ def _worker_reset() -> None:
 
 
 class GuidanceWorker:
-    """Hosts one Guidance object in its own process, a thread, or inline, and runs ``decide`` there."""
+    """Hosts one Guidance object in its own process, a thread, or inline, and runs ``decide`` there, with the
+    decision's time budget on ``clock`` (:mod:`sitl_peg.guidance.budget`: wall time when the vehicles fly in real
+    time, the deciding thread's CPU time when the simulation waits for the decision)."""
 
-    def __init__(self, guidance: Guidance, mode: str = "process") -> None:
+    def __init__(self, guidance: Guidance, mode: str = "process", clock: BudgetClock = BudgetClock.WALL) -> None:
         if mode not in WORKER_MODES:
             raise ValueError(f"worker mode must be one of {', '.join(WORKER_MODES)}, got {mode!r}")
         self.mode = mode
+        self.clock = clock
         self.guidance = guidance
         self._pool: Executor | None = None
         self.pid: int | None = None
@@ -135,16 +143,16 @@ class GuidanceWorker:
     async def decide(
         self, t_s: float, own: PointMassState, opponents: Sequence[PointMassState], teammate_plans: Sequence[Plan]
     ) -> tuple[GuidanceDecision, float]:
-        """(decision, solve wall seconds measured where it ran)."""
+        """(decision, solve seconds on the budget clock, measured where it ran)."""
         if self.mode == "inline":
-            return _timed_decide(self.guidance, t_s, own, tuple(opponents), tuple(teammate_plans))
+            return _timed_decide(self.guidance, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
         assert self._pool is not None, "GuidanceWorker.start() first"
         loop = asyncio.get_running_loop()
         if self.mode == "process":
-            fut = self._pool.submit(_worker_decide, t_s, own, tuple(opponents), tuple(teammate_plans))
+            fut = self._pool.submit(_worker_decide, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
             return await asyncio.wrap_future(fut, loop=loop)
         return await loop.run_in_executor(
-            self._pool, _timed_decide, self.guidance, t_s, own, tuple(opponents), tuple(teammate_plans)
+            self._pool, _timed_decide, self.guidance, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans)
         )
 
     async def reset(self) -> None:
@@ -182,7 +190,7 @@ class AgentStats:
     skipped: int = 0  # control ticks with no new decision because the previous one was still being computed
     stalled: int = 0  # control periods without a decision because of an injected guidance stall
     over_budget: int = 0  # measured solve time above the fixed compute latency the run assumed
-    solve_s_total: float = 0.0  # wall seconds of every decision's computation
+    solve_s_total: float = 0.0  # seconds of every decision's computation on the budget clock (CPU in lockstep)
     solve_times_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
     latencies_s: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
     statuses: dict[str, int] = field(default_factory=dict)

@@ -51,6 +51,11 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--worker", default="process", choices=("process", "thread", "inline"), help="where guidance solves run")
     p.add_argument(
+        "--budget-clock", default=None, choices=("cpu", "wall"),
+        help="the clock guidance time budgets run on: cpu (the deciding thread's CPU time, so a busy machine cannot "
+        "cut a decision short; the default in lockstep) or wall (the default on the wall clock)",
+    )  # fmt: skip
+    p.add_argument(
         "--gcs", default="127.0.0.1:14550", metavar="HOST:PORT|none",
         help="where every started vehicle's GCS link sends (default 127.0.0.1:14550, like PX4 multi-instance SITL: "
         "one QGroundControl sees the whole match); none: no GCS link",
@@ -121,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             quiet=args.quiet,
             setpoint_mode=args.setpoint_mode,
             worker_mode=args.worker,
+            budget_clock=args.budget_clock,
             gcs=args.gcs_address,
             signing_key_file=args.signing_key,
             command_line=["sitl-peg", "run", *(argv if argv is not None else sys.argv[1:])],

@@ -28,6 +28,7 @@ import numpy as np
 from sitl_peg import __version__
 from sitl_peg.game.match import RefereePhase, Reposition
 from sitl_peg.guidance.base import Guidance
+from sitl_peg.guidance.budget import BudgetClock
 from sitl_peg.link.geo import GeoPoint
 from sitl_peg.mission import SETPOINT_MODES, Mission, sample_initial_positions
 from sitl_peg.orchestrator.agent import WORKER_MODES, Agent, GuidanceWorker
@@ -61,6 +62,9 @@ class RunOptions:
     save_rrd: bool = False
     quiet: bool = False
     worker_mode: str = "process"
+    #: the clock guidance time budgets run on: "cpu" (the deciding thread's CPU time: a loaded machine cannot change
+    #: a decision) or "wall"; None: cpu in lockstep, wall on the wall clock (sitl_peg.guidance.budget)
+    budget_clock: str | None = None
     setpoint_mode: str | None = None  # None = the mission's [rates] setpoint_mode
     reposition_tolerance_m: float = 0.6
     reposition_timeout_s: float | None = None  # sim seconds per reposition; None = the mission's limit
@@ -76,7 +80,6 @@ class RunOptions:
     #: MAVLink 2 signing key file for every vehicle link (else the mission's [security]); SITL fleet only
     signing_key_file: Path | None = None
     sinks: tuple[RunSink, ...] = ()  # further sinks (a campaign's collector, ...)
-    #: where every started vehicle's GCS link sends (PX4 multi-instance SITL: all to 14550); None: no GCS link
     #: where every vehicle's GCS link sends (``sitl-peg run``: 127.0.0.1:14550, as PX4's multi-instance SITL, so one
     #: QGC sees the whole match); None: no GCS link (the Python API's default: scripts and campaigns running many
     #: matches at once would all talk to the same ground station with the same system ids)
@@ -92,6 +95,8 @@ class RunOptions:
             raise MatchError(f"speed factor must be > 0 (or max), got {self.speed_factor!r}")
         if self.worker_mode not in WORKER_MODES:
             raise MatchError(f"worker mode must be one of {', '.join(WORKER_MODES)}, got {self.worker_mode!r}")
+        if self.budget_clock is not None and self.budget_clock not in (c.value for c in BudgetClock):
+            raise MatchError(f"budget clock must be one of {', '.join(c.value for c in BudgetClock)}, got {self.budget_clock!r}")
         if self.setpoint_mode is not None and self.setpoint_mode not in SETPOINT_MODES:
             raise MatchError(f"setpoint_mode must be one of {', '.join(SETPOINT_MODES)}, got {self.setpoint_mode!r}")
         if self.connect is not None:
@@ -115,6 +120,11 @@ class RunOptions:
             return ClockMode(self.clock)
         return ClockMode.WALL if self.connect is not None else ClockMode.LOCKSTEP
 
+    def budget_clock_mode(self) -> BudgetClock:
+        if self.budget_clock is not None:
+            return BudgetClock(self.budget_clock)
+        return BudgetClock.CPU if self.clock_mode() is ClockMode.LOCKSTEP else BudgetClock.WALL
+
 
 @dataclass
 class MatchResult:
@@ -133,6 +143,7 @@ class MatchResult:
     wall_duration_s: float
     fleet: str = "sitl"
     clock: str = "lockstep"
+    budget_clock: str = "cpu"  # the clock guidance time budgets ran on
     judge: str = "truth"
     speed_factor: float = 1.0
     seed: int = 0
@@ -152,6 +163,7 @@ class MatchResult:
             "aborted": self.aborted,
             "fleet": self.fleet,
             "clock": self.clock,
+            "budget_clock": self.budget_clock,
             "judge": self.judge,
             "speed_factor": "max" if math.isinf(self.speed_factor) else self.speed_factor,
             "off_schedule": self.off_schedule,
@@ -239,6 +251,7 @@ class Run:
         self.options = options
         self.command_line = list(command_line) or list(sys.argv)
         self.clock = options.clock_mode()
+        self.budget_clock = options.budget_clock_mode()
         if options.record:
             try:
                 Path(options.log_dir).mkdir(parents=True, exist_ok=True)
@@ -318,7 +331,7 @@ class Run:
     # ------------------------------------------------------------------ set-up
     def _start_workers(self) -> None:
         for v in self.mission.vehicles:
-            worker = GuidanceWorker(self.guidances[v.name], mode=self.options.worker_mode)
+            worker = GuidanceWorker(self.guidances[v.name], mode=self.options.worker_mode, clock=self.budget_clock)
             worker.start()
             self.workers[v.name] = worker
 
@@ -519,6 +532,7 @@ class Run:
             wall_duration_s=wall_s,
             fleet=o.fleet,
             clock=self.clock.value,
+            budget_clock=self.budget_clock.value,
             judge="telemetry" if o.connect else "truth",
             speed_factor=o.speed_factor,
             seed=int(self.mission.seed),
