@@ -336,8 +336,18 @@ class _Table(TableReader):
 
 def load_mission(path: str | Path, *, check_guidance: bool = True) -> Mission:
     """Read and validate a mission file. ``check_guidance`` also builds every vehicle's guidance through
-    ``sitl_peg.guidance.build_guidance`` (when available) so that bad guidance parameters are reported here."""
+    ``sitl_peg.guidance.build_guidance`` (when available) so that bad guidance parameters are reported here.
+
+    A variant mission names its base with ``[mission] based_on = "file.toml"`` (relative to the variant's folder)
+    and holds only its own ``[mission]`` keys (name, description, seed replace the base's) and an ``[overrides]``
+    table of field paths, as :meth:`Mission.with_overrides` takes them (``"vehicles[1].airframe" = "..."``).
+    Such a mission keeps no ``source_text``: logs store the whole resolved mission."""
     p = Path(path)
+    data, base_dir, text = _read_mission_data(p, ())
+    return parse_mission(data, source=str(p), base_dir=base_dir, check_guidance=check_guidance, source_text=text)
+
+
+def _read_toml(p: Path) -> tuple[dict[str, Any], str]:
     source = str(p)
     try:
         text = p.read_text(encoding="utf-8")
@@ -346,11 +356,43 @@ def load_mission(path: str | Path, *, check_guidance: bool = True) -> Mission:
     except (OSError, UnicodeDecodeError) as exc:
         raise MissionError(source, "", f"cannot read mission file ({exc})") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as exc:
         raise MissionError(source, "", f"not valid TOML ({exc})") from None
-    return parse_mission(data, source=source, base_dir=p.resolve().parent, check_guidance=check_guidance,
-                         source_text=text)
+
+
+def _read_mission_data(p: Path, chain: tuple[Path, ...]) -> tuple[dict[str, Any], Path, str | None]:
+    """(TOML data with every ``based_on`` resolved, the folder its paths are relative to, the file's text if it
+    stands alone)."""
+    source = str(p)
+    data, text = _read_toml(p)
+    head = data.get("mission")
+    based_on = head.get("based_on") if isinstance(head, dict) else None
+    if based_on is None:
+        return data, p.resolve().parent, text
+    assert isinstance(head, dict)
+    if not isinstance(based_on, str) or not based_on:
+        raise MissionError(source, "mission.based_on", f"must be a mission file name, got {based_on!r}")
+    extra = sorted(set(data) - {"mission", "overrides"})
+    if extra:
+        raise MissionError(source, extra[0], "a mission based_on another holds only [mission] and [overrides]")
+    base_path = (p.resolve().parent / based_on).resolve()
+    if base_path in chain or base_path == p.resolve():
+        raise MissionError(source, "mission.based_on", f"{based_on!r} leads back to itself")
+    try:
+        base, base_dir, _ = _read_mission_data(base_path, (*chain, p.resolve()))
+    except MissionError as exc:
+        raise MissionError(source, "mission.based_on", f"{based_on!r}: {exc}") from None
+    merged = dict(base)
+    merged["mission"] = {**base.get("mission", {}), **{k: v for k, v in head.items() if k != "based_on"}}
+    overrides = data.get("overrides", {})
+    if not isinstance(overrides, dict):
+        raise MissionError(source, "overrides", "must be a table of field paths")
+    for field_path, value in overrides.items():
+        if field_path.split(".")[0].split("[")[0] == "mission":
+            raise MissionError(source, f"overrides.{field_path}", "set [mission] keys in the [mission] table")
+        _set_path(merged, field_path, value, source)
+    return merged, base_dir, None
 
 
 def parse_mission(
