@@ -22,6 +22,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from sitl_peg.vehicle import parse_param
+
 DEFAULT_GCS = ("127.0.0.1", 14550)
 READY_TIMEOUT_WALL_S = 30.0
 
@@ -42,16 +44,6 @@ def parse_gcs(text: str) -> tuple[str, int] | None:
     return host, p
 
 
-def _parse_param(text: str) -> tuple[str, float]:
-    name, sep, value = text.partition("=")
-    if not sep or not name:
-        raise argparse.ArgumentTypeError(f"--param needs NAME=VALUE, got {text!r}")
-    try:
-        return name.strip().upper(), float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--param {name}: value {value!r} is not a number") from None
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sitl-peg fleet", description="N standalone PX4-like vehicles (PX4 multi-instance SITL ports).")
     p.add_argument("count", type=int, help="number of vehicles N (instances 0..N-1)")
@@ -62,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--api-port-base", type=int, default=14540, help="MAVSDK port of instance 0 (instance i: base+i)")
     p.add_argument("--local-port-base", type=int, default=14580, help="API link port of instance 0 (i: base+i)")
     p.add_argument("--gcs-local-port-base", type=int, default=18570, help="GCS link port of instance 0 (i: base+i)")
-    p.add_argument("--param", type=_parse_param, action="append", default=[], metavar="NAME=VALUE", help="a parameter for every vehicle")
+    p.add_argument("--param", type=parse_param, action="append", default=[], metavar="NAME=VALUE", help="a parameter for every vehicle")
     p.add_argument("--params", type=Path, metavar="FILE", help="a QGroundControl .params file for every vehicle")
     p.add_argument("--log-dir", type=Path, help="where each vehicle's output goes (default: a temporary directory)")
     return p

@@ -744,7 +744,8 @@ def _parse_start(text: str) -> tuple[float, float, float]:
     return vals  # type: ignore[return-value]
 
 
-def _parse_param(text: str) -> tuple[str, float]:
+def parse_param(text: str) -> tuple[str, float]:
+    """``--param NAME=VALUE`` (argparse type): the upper-case name and the value as a number."""
     name, sep, value = text.partition("=")
     if not sep or not name:
         raise argparse.ArgumentTypeError(f"--param needs NAME=VALUE, got {text!r}")
@@ -791,7 +792,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--start-ned", type=_parse_start, default=(0.0, 0.0, 0.0), help="start position x,y,z (NED m from home)")
     p.add_argument("--start-yaw-deg", type=float, default=0.0, help="start heading, degrees")
-    p.add_argument("--param", type=_parse_param, action="append", default=[], metavar="NAME=VALUE", help="set a parameter at boot")
+    p.add_argument("--param", type=parse_param, action="append", default=[], metavar="NAME=VALUE", help="set a parameter at boot")
     p.add_argument("--max-sim-time", type=float, help="exit after this many simulated seconds")
     p.add_argument(
         "--fault", action="append", default=[], metavar="KIND:KEY=VALUE,...",

@@ -1,5 +1,6 @@
-"""Regression tests in the thesis hall (``missions/one_vs_one.toml``: NED box [-10, -10, -12] .. [10, 10, -2] m, x500
-pursuer, agile evader, the shipped guidance parameters), one group per defect of the level-k law:
+"""Regression tests in the thesis hall (``missions/one_vs_one_agile_evader.toml``: the thesis mission's NED box
+[-10, -10, -12] .. [10, 10, -2] m, x500 pursuer, agile evader, the shipped guidance parameters), one group per defect
+of the level-k law:
 
 1. the level-1 pursuer's evader model fleeing towards a wall stays inside the hall's margin (it used to start from
    an unclamped hover rollout inside a hard +-3 m trust region and end 2 m beyond the wall);
@@ -33,7 +34,7 @@ from sitl_peg.guidance.levelk import VOLUME_SLACK_TOLERANCE_M
 from sitl_peg.guidance.problem import GRAVITY_MPS2, GRAVITY_NED_MPS2
 from sitl_peg.mission import load_mission, sample_initial_positions
 
-MISSION = load_mission("missions/one_vs_one.toml")
+MISSION = load_mission("missions/one_vs_one_agile_evader.toml")
 HALL = MISSION.volume
 MARGIN_M = 0.5  # the shipped MpcConfig.volume_margin_m
 LO, HI = HALL.lower + MARGIN_M, HALL.upper - MARGIN_M

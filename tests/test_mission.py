@@ -26,7 +26,8 @@ from sitl_peg.mission import (
     sample_initial_positions,
 )
 
-SHIPPED = ["one_vs_one", "two_vs_one", "three_vs_one", "quick_one_vs_one"]
+THESIS = ["one_vs_one", "two_vs_one", "three_vs_one"]
+SHIPPED = [*THESIS, "quick_one_vs_one", *(f"{n}_agile_evader" for n in THESIS)]
 ONE = MISSIONS_DIR / "one_vs_one.toml"
 MISSIONS = {
     n: load_mission(MISSIONS_DIR / f"{n}.toml", check_guidance=False) for n in ("one_vs_one", "two_vs_one", "three_vs_one")
@@ -63,6 +64,50 @@ def test_shipped_missions_load_and_round_trip(name: str) -> None:
     assert again == m
 
 
+@pytest.mark.parametrize("name", THESIS)
+def test_thesis_missions_fly_one_airframe_class_and_their_variants_the_agile_evader(name: str) -> None:
+    base = load_mission(MISSIONS_DIR / f"{name}.toml", check_guidance=False)
+    variant = load_mission(MISSIONS_DIR / f"{name}_agile_evader.toml", check_guidance=False)
+    assert {v.airframe.name for v in base.vehicles} == {"x500"}
+    assert [v.airframe.name for v in variant.vehicles if v.role is Role.EVADER] == ["agile_evader"]
+    assert variant.source_text is None  # logs store the resolved mission
+    same = variant.with_overrides(values={f"vehicles[{len(base.vehicles) - 1}].airframe": "x500.toml"})
+    assert (same.volume, same.scoring, same.seed) == (base.volume, base.scoring, base.seed)
+    assert [v.guidance for v in same.vehicles] == [v.guidance for v in base.vehicles]
+
+
+def _variant(tmp_path: Path, text: str, name: str = "variant.toml") -> Path:
+    (tmp_path / "base.toml").write_text(ONE.read_text())
+    f = tmp_path / name
+    f.write_text(text)
+    return f
+
+
+def test_a_variant_mission_sets_its_own_mission_keys_and_field_paths(tmp_path: Path) -> None:
+    f = _variant(tmp_path, '[mission]\nbased_on = "base.toml"\nname = "v"\nseed = 5\n'
+                           '[overrides]\n"scoring.time_points_per_game" = 90\n"vehicles[0].guidance.level_k" = 0\n')
+    m = load_mission(f)
+    assert (m.name, m.seed, m.scoring.time_points_per_game, m.vehicles[0].guidance.params["level_k"]) == ("v", 5, 90, 0)
+    assert m.description == load_mission(ONE).description
+
+
+@pytest.mark.parametrize(
+    "text, field, reason",
+    [
+        ('[mission]\nbased_on = "missing.toml"\nname = "v"\n', "mission.based_on", "not found"),
+        ('[mission]\nbased_on = "variant.toml"\nname = "v"\n', "mission.based_on", "leads back to itself"),
+        ('[mission]\nbased_on = "base.toml"\nname = "v"\n[scoring]\ncapture_radius_m = 2.0\n', "scoring", "only [mission] and [overrides]"),
+        ('[mission]\nbased_on = "base.toml"\nname = "v"\n[overrides]\n"mission.seed" = 3\n', "overrides.mission.seed", "[mission] table"),
+        ('[mission]\nbased_on = "base.toml"\nname = "v"\n[overrides]\n"vehicles[9].airframe" = "x.toml"\n', "vehicles[9].airframe", "out of range"),
+        ('[mission]\nbased_on = 3\nname = "v"\n', "mission.based_on", "mission file name"),
+    ],
+)
+def test_a_wrong_variant_mission_names_the_field(tmp_path: Path, text: str, field: str, reason: str) -> None:
+    with pytest.raises(MissionError) as ei:
+        load_mission(_variant(tmp_path, text))
+    assert ei.value.field == field and reason in ei.value.reason, ei.value
+
+
 def test_thesis_mission_has_thesis_rules() -> None:
     m = load_mission(ONE)
     r = m.scoring
@@ -71,7 +116,7 @@ def test_thesis_mission_has_thesis_rules() -> None:
     )
     assert r.capture_radius_m == 1.0
     assert m.volume.size_m.tolist() == [20.0, 20.0, 10.0]
-    assert [v.airframe_path.name for v in m.vehicles] == ["x500.toml", "agile_evader.toml"]
+    assert [v.airframe_path.name for v in m.vehicles] == ["x500.toml", "x500.toml"]  # one vehicle model, as the thesis
 
 
 def test_multi_pursuer_missions_keep_starts_apart_beyond_keepout() -> None:
@@ -211,10 +256,10 @@ def test_airframe_files_missing_or_broken(tmp_path: Path) -> None:
 def test_airframe_relative_to_mission_file_first(tmp_path: Path) -> None:
     frame = (MISSIONS_DIR.parent / "vehicle_models" / "x500.toml").read_text()
     (tmp_path / "x500.toml").write_text(frame)
-    (tmp_path / "m.toml").write_text(ONE.read_text())
+    (tmp_path / "m.toml").write_text((MISSIONS_DIR / "quick_one_vs_one.toml").read_text())
     m = load_mission(tmp_path / "m.toml", check_guidance=False)
     assert m.vehicles[0].airframe_path == (tmp_path / "x500.toml").resolve()
-    assert m.vehicles[1].airframe_path.parent.name == "vehicle_models"
+    assert m.vehicles[1].airframe_path == (MISSIONS_DIR.parent / "vehicle_models" / "agile_evader.toml").resolve()
 
 
 def test_guidance_parameters_checked_by_the_factory_at_load(tmp_path: Path) -> None:
