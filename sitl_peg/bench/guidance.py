@@ -3,7 +3,7 @@ program of the same shape measured in the same run, plus the per-solve compariso
 baselines.
 
 Shipped missions (the headline table, one row per mission, role and level k = 0, 1, 2): ``missions/one_vs_one.toml``,
-``two_vs_one.toml`` and ``three_vs_one.toml`` loaded with :func:`sitl_peg.mission.load_mission`, so each row flies
+``one_vs_one_agile_evader.toml``, ``two_vs_one.toml`` and ``three_vs_one.toml`` loaded with :func:`sitl_peg.mission.load_mission`, so each row flies
 that mission's hall, airframes (own and opponents') and guidance parameters, with only ``level_k`` replaced.
 The states are held out: seeded point-mass games of the shipped guidance (every vehicle at its shipped level,
 exact double integrator at the control period, start positions drawn as the mission draws them, seeds the
@@ -63,7 +63,7 @@ from sitl_peg.mission import (
 VOLUME = EngagementVolume((-30.0, -30.0, -20.0), (30.0, 30.0, -2.0))
 HORIZONS = (10, 20, 40, 80)
 SEED = 2026
-SHIPPED_MISSIONS = ("one_vs_one", "two_vs_one", "three_vs_one")
+SHIPPED_MISSIONS = ("one_vs_one", "one_vs_one_agile_evader", "two_vs_one", "three_vs_one")
 LEVELS = (0, 1, 2)
 #: ratio of a whole decision to one program of the same shape that the design aims at, per level
 RATIO_AIMS = {1: 1.5, 2: 2.5}

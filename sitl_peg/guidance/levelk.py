@@ -32,9 +32,9 @@ against 2, at a similar mean distance (5.5 / 5.2 m against 5.1 m); with the prev
 gap was wider (8 games: 23 time-points against 5 without tracking lag, 13 against 0 with 0.15 s of lag). The
 pursuer keeps the thesis's quadratic tracking cost.
 
-Measured in 24 seeded thesis 1-vs-1 point-mass games (``missions/one_vs_one.toml``: its hall, airframes and
-guidance parameters, start positions as the mission draws them for sets 12-35, 20 s each, no tracking lag; a
-time-point is a control period with the pursuer within the 1 m capture radius), the other side flying its
+Measured in 24 seeded thesis 1-vs-1 point-mass games (``missions/one_vs_one_agile_evader.toml``: the thesis
+hall, the x500 pursuer against the agile evader, the shipped guidance parameters, start positions as the mission
+draws them for sets 12-35, 20 s each, no tracking lag; a time-point is a control period with the pursuer within the 1 m capture radius), the other side flying its
 shipped level-1 law: pursuer level 0 / 1 / 2 took 0 / 2 / 2 time-points at a mean distance of 8.4 / 5.1 / 7.1 m;
 evader level 0 / 1 (mean hedge) / 1 (worst hedge) / 2 (mean hedge) gave away 0 / 2 / 220 / 798 time-points
 (median closest approach 2.5 / 1.6 / 1.0 / 0.5 m). Level 1 is the better pursuer; for the evader level 0 is as
