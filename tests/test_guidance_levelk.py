@@ -15,13 +15,16 @@ from sitl_peg.airframe import load_airframe
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance import (
     GUIDANCE_KINDS,
+    DecisionStatus,
     GuidanceConfigError,
     GuidanceDecision,
     LevelKGuidance,
     Plan,
     PointMassState,
     Role,
+    SolverStats,
     build_guidance,
+    decision_kind,
     register_guidance,
 )
 from sitl_peg.guidance.problem import GRAVITY_NED_MPS2, check_plan, make_discretisation
@@ -314,3 +317,18 @@ def test_decision_flags_a_keepout_it_could_not_meet_and_reports_success_when_it_
     times = np.linspace(0.0, 2.0, 401)
     sep = min(float(np.linalg.norm(d.plan.sample(t)[0] - mate.sample(t)[0])) for t in times)
     assert sep >= 2.0 - 1e-3
+
+
+@pytest.mark.parametrize(
+    "status, kind",
+    [
+        ("solved", DecisionStatus.SOLVED),
+        ("keepout_and_volume_violated", DecisionStatus.KEEPOUT_AND_VOLUME_VIOLATED),
+        ("fallback:time_limit", DecisionStatus.FALLBACK),
+        ("solved_inaccurate", DecisionStatus.OTHER),
+    ],
+)
+def test_logged_statuses_stay_strings_and_map_to_one_enum(status: str, kind: DecisionStatus) -> None:
+    assert decision_kind(status) is kind and SolverStats(status=status).kind() is kind
+    assert DecisionStatus.VOLUME_VIOLATED == "volume_violated" and f"{DecisionStatus.SOLVED}" == "solved"
+    assert kind.violates_safety == status.endswith("_violated")

@@ -18,12 +18,14 @@ from typing import TYPE_CHECKING, Any, cast
 
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import (
+    DecisionStatus,
     Guidance,
     GuidanceDecision,
     Plan,
     PointMassState,
     Role,
     SolverStats,
+    decision_kind,
 )
 from sitl_peg.guidance.levelk import LevelKConfig, LevelKGuidance
 from sitl_peg.guidance.problem import GuidanceConfigError, MpcConfig, VehicleLimits
@@ -179,6 +181,7 @@ register_guidance("levelk_mpc", _levelk_factory)
 
 __all__ = [
     "GUIDANCE_KINDS",
+    "DecisionStatus",
     "Guidance",
     "GuidanceConfigError",
     "GuidanceDecision",
@@ -193,5 +196,6 @@ __all__ = [
     "VehicleLimits",
     "available_kinds",
     "build_guidance",
+    "decision_kind",
     "register_guidance",
 ]

@@ -8,6 +8,7 @@ translational model is ``v_dot = u + g e3`` (gravity down, so hover is u = -g e3
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -54,15 +55,48 @@ class Plan:
         return pos, vel, acc
 
 
+class DecisionStatus(enum.StrEnum):
+    """What one guidance decision's flown plan is; the values are the strings logged and shown.
+
+    Solver outcomes other than these (e.g. ``"solved_inaccurate"``, ``"max_iterations"`` of a baseline) pass
+    through as the solver names them; :meth:`SolverStats.kind` maps every status to one of these members."""
+
+    SOLVED = "solved"  # keep-out met or not needed, every planned position inside the volume margin
+    KEEPOUT_UNCONVERGED = "keepout_unconverged"  # iterations stopped early; the plan still keeps the separation
+    KEEPOUT_VIOLATED = "keepout_violated"  # no iterate kept the separation: the least violating one is flown
+    VOLUME_VIOLATED = "volume_violated"  # no plan from this state stays inside the margin: the least violating one
+    KEEPOUT_AND_VOLUME_VIOLATED = "keepout_and_volume_violated"
+    FALLBACK = "fallback"  # logged as "fallback:<reason>": the shifted previous plan or a braking command flown
+    OTHER = "other"  # a solver's own status (kind() only)
+
+    @property
+    def violates_safety(self) -> bool:
+        return self in (DecisionStatus.KEEPOUT_VIOLATED, DecisionStatus.VOLUME_VIOLATED,
+                        DecisionStatus.KEEPOUT_AND_VOLUME_VIOLATED)  # fmt: skip
+
+
+def fallback_status(reason: str) -> str:
+    """The logged status of a fallback for ``reason`` (``"fallback:<reason>"``)."""
+    prefix = f"{DecisionStatus.FALLBACK.value}:"
+    return reason if reason.startswith(prefix) else prefix + reason
+
+
+def decision_kind(status: str) -> DecisionStatus:
+    """A logged status as a :class:`DecisionStatus` member (``"fallback:..."`` -> FALLBACK, unknown -> OTHER)."""
+    if status == DecisionStatus.FALLBACK or status.startswith(f"{DecisionStatus.FALLBACK.value}:"):
+        return DecisionStatus.FALLBACK
+    try:
+        return DecisionStatus(status)
+    except ValueError:
+        return DecisionStatus.OTHER
+
+
 @dataclass(frozen=True)
 class SolverStats:
     """Health of one guidance decision, logged and shown on the scoreboard."""
 
-    # "solved" (keep-out met or not needed), "keepout_unconverged" (stopped early, plan still keeps the
-    # separation), "keepout_violated" (no iterate kept it: the least violating one is flown),
-    # "volume_violated" (no plan from this state stays inside the volume margin: the least violating is flown),
-    # "keepout_and_volume_violated" (both), or "fallback:<reason>" when the shifted previous plan or a braking
-    # command replaced the solve. The safety statuses judge the flown (repaired, re-propagated) plan.
+    #: a :class:`DecisionStatus` value, ``"fallback:<reason>"``, or a solver's own accepted status; the safety
+    #: statuses judge the flown (repaired, re-propagated) plan
     status: str
     iterations: int = 0
     solve_time_s: float = 0.0
@@ -80,6 +114,9 @@ class SolverStats:
     #: the flown plan (after the repair) breaks the keep-out / leaves the volume margin; both can hold at once
     keepout_violated: bool = False
     volume_violated: bool = False
+
+    def kind(self) -> DecisionStatus:
+        return decision_kind(self.status)
 
 
 @dataclass(frozen=True)

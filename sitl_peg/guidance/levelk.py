@@ -81,11 +81,13 @@ from numpy.typing import NDArray
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance import budget as budget_clock
 from sitl_peg.guidance.base import (
+    DecisionStatus,
     GuidanceDecision,
     Plan,
     PointMassState,
     Role,
     SolverStats,
+    fallback_status,
 )
 from sitl_peg.guidance.evader import EvaderPlanner
 from sitl_peg.guidance.keepout import SEPARATION_TOLERANCE_M, plan_separation_m
@@ -364,7 +366,7 @@ class LevelKGuidance:
             plan = braking_plan(t_s, pos, vel, self.limits, self.volume, self.disc, N, self.game.braking_gain_per_s)
             self._last_inputs = None
         stats = SolverStats(
-            status=reason if reason.startswith("fallback") else f"fallback:{reason}",
+            status=fallback_status(reason),
             solve_time_s=time.perf_counter() - t_start,
             fallback=kind,
             level_k=0,
@@ -451,13 +453,13 @@ class LevelKGuidance:
             )
         status = final.solution.status
         if keepout_bad and volume_bad:
-            status = "keepout_and_volume_violated"
+            status = DecisionStatus.KEEPOUT_AND_VOLUME_VIOLATED
         elif keepout_bad:
-            status = "keepout_violated"  # no iterate kept it (least violating flown), or the repair broke it
+            status = DecisionStatus.KEEPOUT_VIOLATED  # no iterate kept it (least violating flown), or the repair broke it
         elif volume_bad:
-            status = "volume_violated"  # no plan stays inside the margin from this state: the least violating one
+            status = DecisionStatus.VOLUME_VIOLATED  # no plan stays inside the margin from this state: the least violating one
         elif final.keepout_status in ("unconverged", "violated"):
-            status = "keepout_unconverged"  # safe (separation kept) but the iterations stopped early
+            status = DecisionStatus.KEEPOUT_UNCONVERGED  # safe (separation kept) but the iterations stopped early
         stats = SolverStats(
             status=status,
             iterations=tally.iterations,

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from sitl_peg.guidance.base import decision_kind
+
 #: (flight mode, armed, in air, connected) of a vehicle
 StatusTuple = tuple[str, bool, bool, bool]
 
@@ -47,7 +49,7 @@ def breach(vehicle: str, depth_m: float, action: str) -> Line:
 
 def guidance_concern(status: str, fallback: str | None) -> str:
     """"" for a plan that keeps every safety constraint, else the fallback used or the violated status."""
-    return fallback or (status if status.endswith("_violated") else "")
+    return fallback or (status if decision_kind(status).violates_safety else "")
 
 
 def guidance_concern_change(vehicle: str, previous: str, status: str, fallback: str | None) -> tuple[str, Line | None]:
