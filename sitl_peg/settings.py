@@ -245,9 +245,19 @@ def _lookup(data: Mapping[str, Any], path: str) -> tuple[bool, Any]:
     return True, node
 
 
-def read(cls: type[_T], data: Mapping[str, Any], prefix: str = "") -> tuple[_T, set[str]]:
-    """Build ``cls`` from a TOML mapping (keys per :func:`file_key`, relative to ``data``); errors name the key
-    as ``prefix + key``. Returns the object and the key paths it used (for the caller's unknown-key check)."""
+def read(cls: type[_T], data: Mapping[str, Any], prefix: str = "", base: _T | None = None) -> tuple[_T, set[str]]:
+    """Build ``cls`` from a TOML mapping (keys per :func:`file_key`, relative to ``data``); errors (``cls.error``)
+    name the key as ``prefix + key``. A key that is absent takes the field's value in ``base`` when one is given,
+    else the field's default. Returns the object and the key paths it used (for the caller's unknown-key check)."""
+    try:
+        return _read(cls, data, prefix, base)
+    except SettingsError as exc:
+        if type(exc) is SettingsError and cls.error is not SettingsError:
+            raise cls.error(exc.field, exc.reason) from None
+        raise
+
+
+def _read(cls: type[_T], data: Mapping[str, Any], prefix: str, base: _T | None) -> tuple[_T, set[str]]:
     hints = _hints(cls)
     kwargs: dict[str, Any] = {}
     used: set[str] = set()
@@ -259,6 +269,9 @@ def read(cls: type[_T], data: Mapping[str, Any], prefix: str = "") -> tuple[_T, 
         found, raw = _lookup(data, key)
         label = prefix + key
         if not found:
+            if base is not None:
+                kwargs[f.name] = getattr(base, f.name)
+                continue
             if f.default is MISSING and f.default_factory is MISSING:
                 if _optional(hints[f.name])[1]:
                     kwargs[f.name] = None
@@ -328,7 +341,7 @@ def write(obj: Settings, skip_none: bool = True) -> dict[str, Any]:
 
 
 def describe(cls: type[Settings]) -> list[dict[str, Any]]:
-    """One row per setting: key, type, default, unit, range, doc (for documentation tables)."""
+    """One row per setting: key, type, default, unit, range, choices, doc (for documentation tables)."""
     rows = []
     hints = _hints(cls)
     for f in fields(cls):  # type: ignore[arg-type]
@@ -344,7 +357,8 @@ def describe(cls: type[Settings]) -> list[dict[str, Any]]:
             default = _to_file_unit(spec, float(default))
         rows.append({
             "key": file_key(f), "type": getattr(hints[f.name], "__name__", str(hints[f.name])), "default": default,
-            "unit": spec.file_unit or spec.unit, "range": f"{lo}, {hi}" if (lo or hi) else "", "doc": spec.doc,
+            "unit": spec.file_unit or spec.unit, "range": f"{lo}, {hi}" if (lo or hi) else "",
+            "choices": ", ".join(repr(c) for c in spec.choices) if spec.choices is not None else "", "doc": spec.doc,
         })  # fmt: skip
     return rows
 
