@@ -13,7 +13,6 @@ from __future__ import annotations
 import importlib
 import inspect
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import fields
 from typing import TYPE_CHECKING, Any, cast
 
 from sitl_peg.game.volume import EngagementVolume
@@ -28,7 +27,16 @@ from sitl_peg.guidance.base import (
     decision_kind,
 )
 from sitl_peg.guidance.levelk import LevelKConfig, LevelKGuidance
-from sitl_peg.guidance.problem import GuidanceConfigError, MpcConfig, VehicleLimits
+from sitl_peg.guidance.problem import (
+    OPPONENT_PREFIX,
+    GuidanceConfigError,
+    MpcConfig,
+    VehicleLimits,
+    check_param_keys,
+    limits_from_params,
+    param_keys,
+    read_params,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -110,32 +118,21 @@ def build_guidance(
     if factory is None:
         broken = "".join(f"; plugin {m} failed to import ({e})" for m, e in sorted(_plugin_errors.items()))
         raise GuidanceConfigError(
-            f"kind: unknown guidance kind {kind!r}; expected one of {', '.join(sorted(_REGISTRY))}{broken}"
+            "kind", f"unknown guidance kind {kind!r}; expected one of {', '.join(sorted(_REGISTRY))}{broken}"
         )
     if not isinstance(role, Role):
-        raise GuidanceConfigError(f"role: must be a Role, got {role!r}")
+        raise GuidanceConfigError("role", f"must be a Role, got {role!r}")
     if not isinstance(params, Mapping):
-        raise GuidanceConfigError(f"params: must be a mapping of parameter names to values, got {type(params).__name__}")
+        raise GuidanceConfigError("params", f"must be a mapping of parameter names to values, got {type(params).__name__}")
     if kind in _TAKES_OPPONENTS:
         takes_opponents = cast(Callable[..., Guidance], factory)
         return takes_opponents(role, params, airframe, volume, name, opponent_airframes=tuple(opponent_airframes))
     return factory(role, params, airframe, volume, name)
 
 
-_MPC_KEYS = frozenset(f.name for f in fields(MpcConfig))
-_GAME_KEYS = frozenset(f.name for f in fields(LevelKConfig))
-_LIMIT_KEYS = frozenset(f.name for f in fields(VehicleLimits))
-#: explicit opponent limits: ``opponent_<VehicleLimits field>`` (overrides what the opponents' airframes give)
-OPPONENT_PREFIX = "opponent_"
-_OPPONENT_LIMIT_KEYS = frozenset(OPPONENT_PREFIX + k for k in _LIMIT_KEYS)
-
-
-def _limits(airframe: Airframe | None, thrust_margin: float, overrides: Mapping[str, Any]) -> VehicleLimits:
-    """Limits of an airframe (default limits without one) with some fields replaced, validated again."""
-    if airframe is None:
-        return VehicleLimits(**overrides)
-    base = VehicleLimits.from_airframe(airframe, thrust_margin)
-    return VehicleLimits(**{**{f.name: getattr(base, f.name) for f in fields(VehicleLimits)}, **overrides})
+#: ``opponent_<VehicleLimits key>``: explicit opponent limits (override what the opponents' airframes give)
+_OPPONENT_LIMIT_KEYS = frozenset(OPPONENT_PREFIX + k for k in param_keys(VehicleLimits))
+_LEVELK_KEYS = param_keys(MpcConfig, LevelKConfig, VehicleLimits) | _OPPONENT_LIMIT_KEYS
 
 
 def _levelk_factory(
@@ -151,29 +148,17 @@ def _levelk_factory(
 
     The opponents' limits come from ``opponent_airframes`` (with the same ``thrust_margin``), then the
     ``opponent_*`` keys override them; with neither, the opponents are assumed to have this vehicle's limits."""
-    known_keys = _MPC_KEYS | _GAME_KEYS | _LIMIT_KEYS | _OPPONENT_LIMIT_KEYS
-    unknown = sorted(set(params) - known_keys)
-    if unknown:
-        raise GuidanceConfigError(f"{unknown[0]}: unknown levelk_mpc parameter (known: {', '.join(sorted(known_keys))})")
-    try:
-        mpc = MpcConfig(**{k: v for k, v in params.items() if k in _MPC_KEYS})
-        game = LevelKConfig(**{k: v for k, v in params.items() if k in _GAME_KEYS})
-        limits = _limits(airframe, game.thrust_margin, {k: v for k, v in params.items() if k in _LIMIT_KEYS})
-    except TypeError as exc:  # e.g. a value of the wrong type reaching a comparison
-        raise GuidanceConfigError(f"params: {exc}") from exc
-    opp_overrides = {k[len(OPPONENT_PREFIX):]: v for k, v in params.items() if k in _OPPONENT_LIMIT_KEYS}
+    check_param_keys("levelk_mpc", params, _LEVELK_KEYS)
+    mpc = read_params(MpcConfig, params)
+    game = read_params(LevelKConfig, params)
+    limits = limits_from_params(params, airframe, game.thrust_margin)
     frames = [a for a in opponent_airframes if a is not None]
     opponent_limits: tuple[VehicleLimits, ...] | None = None
-    try:
-        if frames:
-            opponent_limits = tuple(_limits(a, game.thrust_margin, opp_overrides) for a in frames)
-        elif opp_overrides:
-            own = {f.name: getattr(limits, f.name) for f in fields(VehicleLimits)}
-            opponent_limits = (VehicleLimits(**{**own, **opp_overrides}),)
-    except GuidanceConfigError as exc:  # name the key as written: opponent_<field>
-        raise GuidanceConfigError(f"{OPPONENT_PREFIX}{exc}") from None
-    except TypeError as exc:
-        raise GuidanceConfigError(f"{OPPONENT_PREFIX}limits: {exc}") from exc
+    if frames:
+        opponent_limits = tuple(limits_from_params(params, a, game.thrust_margin, OPPONENT_PREFIX) for a in frames)
+    elif _OPPONENT_LIMIT_KEYS & set(params):
+        opp = {k[len(OPPONENT_PREFIX) :]: v for k, v in params.items() if k in _OPPONENT_LIMIT_KEYS}
+        opponent_limits = (read_params(VehicleLimits, opp, OPPONENT_PREFIX, base=limits),)
     return LevelKGuidance(role, mpc, game, limits, volume, opponent_limits=opponent_limits, name=name)
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -46,12 +46,17 @@ from sitl_peg.guidance.problem import (
     GuidanceConfigError,
     MpcConfig,
     VehicleLimits,
+    check_param_keys,
     hover_input,
+    limits_from_params,
     make_discretisation,
+    param_keys,
+    read_params,
     saturate_thrust,
 )
 from sitl_peg.guidance.setpoint import braking_plan, choose_yaw_rad, make_decision
 from sitl_peg.rotations import GRAVITY_MPS2
+from sitl_peg.settings import Settings, setting
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -177,52 +182,28 @@ def constant_velocity_plan(
     return Plan(t0_s, dt_s, pos, np.asarray(vel, float), np.tile(-_G_E3, (steps, 1)))
 
 
-def _number(name: str, value: Any, lo: float, strict: bool) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
-        raise GuidanceConfigError(f"{name}: must be a finite number, got {value!r}")
-    if value < lo or (strict and value <= lo):
-        raise GuidanceConfigError(f"{name}: must be {'>' if strict else '>='} {lo}, got {value!r}")
-
-
-def _integer(name: str, value: Any, lo: int, hi: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise GuidanceConfigError(f"{name}: must be an integer in [{lo}, {hi}], got {value!r}")
-
-
 @dataclass(frozen=True)
-class ReactiveConfig:
-    """Tuning of the pure-pursuit and PN laws (mission-file keys).
+class ReactiveConfig(Settings):
+    """Tuning of the pure-pursuit and PN laws (mission-file keys). The wall guard brakes at
+    ``wall_brake_accel_mps2`` so the vehicle stops ``wall_margin_m`` inside the engagement volume
+    (:func:`wall_guard_acceleration`)."""
 
-    ``navigation_constant`` is PN's N (3-5 is classical; only PN reads it). ``speed_gain_per_s`` is the
-    bandwidth of the velocity/closing-speed loop. The wall guard brakes at ``wall_brake_accel_mps2`` so the
-    vehicle stops ``wall_margin_m`` inside the engagement volume. ``horizon_steps`` x ``dt_s`` is the length
-    of the constant-input plan handed back (for logs, teammates and the replay).
-    """
+    error = GuidanceConfigError
 
-    navigation_constant: float = 4.0
-    speed_gain_per_s: float = 1.5
-    closing_speed_floor_fraction: float = 0.3
-    wall_margin_m: float = 1.0
-    wall_brake_accel_mps2: float = 2.5
-    wall_gain_per_s: float = 2.0
-    horizon_steps: int = 10
-    dt_s: float = 0.1
-    yaw_mode: str = "velocity"
-    fixed_yaw_rad: float = 0.0
-    thrust_margin: float = 0.85
-
-    def __post_init__(self) -> None:
-        for name in ("navigation_constant", "speed_gain_per_s", "wall_brake_accel_mps2", "wall_gain_per_s", "dt_s"):
-            _number(name, getattr(self, name), 0.0, strict=True)
-        for name in ("closing_speed_floor_fraction", "wall_margin_m"):
-            _number(name, getattr(self, name), 0.0, strict=False)
-        _number("fixed_yaw_rad", self.fixed_yaw_rad, -1e9, strict=False)
-        _integer("horizon_steps", self.horizon_steps, 1, 400)
-        if self.yaw_mode not in YAW_MODES:
-            raise GuidanceConfigError(f"yaw_mode: must be one of {YAW_MODES}, got {self.yaw_mode!r}")
-        _number("thrust_margin", self.thrust_margin, 0.0, strict=True)
-        if self.thrust_margin > 1.0:
-            raise GuidanceConfigError(f"thrust_margin: must be in (0, 1], got {self.thrust_margin!r}")
+    navigation_constant: float = setting(4.0, lo=0.0, lo_open=True, doc="PN's N (3-5 is classical; only PN reads it)")
+    speed_gain_per_s: float = setting(1.5, unit="1/s", lo=0.0, lo_open=True,
+                                      doc="bandwidth of the velocity / closing-speed loop")  # fmt: skip
+    closing_speed_floor_fraction: float = setting(0.3, lo=0.0,
+                                                  doc="PN's closing speed is floored at this fraction of v_max")  # fmt: skip
+    wall_margin_m: float = setting(1.0, unit="m", lo=0.0, doc="the wall guard stops the vehicle this far inside the volume")
+    wall_brake_accel_mps2: float = setting(2.5, unit="m/s^2", lo=0.0, lo_open=True, doc="deceleration the wall guard plans with")
+    wall_gain_per_s: float = setting(2.0, unit="1/s", lo=0.0, lo_open=True, doc="velocity gain of the wall guard")
+    horizon_steps: int = setting(10, lo=1, hi=400, doc="steps of the constant-input plan handed back (logs, teammates, replay)")
+    dt_s: float = setting(0.1, unit="s", lo=0.0, lo_open=True, doc="step length of that plan")
+    yaw_mode: str = setting("velocity", choices=YAW_MODES, doc="heading flown: along the velocity, at the opponent, or fixed")
+    fixed_yaw_rad: float = setting(0.0, unit="rad", doc='heading of yaw_mode "fixed" (NED, from north)')
+    thrust_margin: float = setting(0.85, lo=0.0, lo_open=True, hi=1.0,
+                                   doc="share of the airframe's full thrust guidance may use (the rest: attitude headroom)")  # fmt: skip
 
 
 def _finite_state(s: PointMassState) -> bool:
@@ -259,9 +240,9 @@ class ReactivePursuit:
         name: str = "",
     ) -> None:
         if law not in self.LAWS:
-            raise GuidanceConfigError(f"law: must be one of {self.LAWS}, got {law!r}")
+            raise GuidanceConfigError("law", f"must be one of {', '.join(map(repr, self.LAWS))}, got {law!r}")
         if role is not Role.PURSUER:
-            raise GuidanceConfigError(f"role: {law} is a pursuit law; it cannot fly the {role.value} role")
+            raise GuidanceConfigError("role", f"{law} is a pursuit law; it cannot fly the {role.value} role")
         self.law, self.config, self.limits, self.volume, self.name = law, config, limits, volume, name
         self.role: Role = role
         self._disc = make_discretisation("zoh", config.dt_s)
@@ -346,25 +327,20 @@ class BaselinePlanner(Protocol):
 
 
 @dataclass(frozen=True)
-class BaselineOptions:
+class BaselineOptions(Settings):
     """Decision-level options of the MPC baselines (mission-file keys, next to MpcConfig's)."""
 
-    yaw_mode: str = "velocity"
-    fixed_yaw_rad: float = 0.0
-    thrust_margin: float = 0.85
-    braking_gain_per_s: float = 1.0
-    max_plausible_speed_mps: float = 60.0
-    max_plausible_breach_m: float = 100.0
+    error = GuidanceConfigError
 
-    def __post_init__(self) -> None:
-        if self.yaw_mode not in YAW_MODES:
-            raise GuidanceConfigError(f"yaw_mode: must be one of {YAW_MODES}, got {self.yaw_mode!r}")
-        _number("fixed_yaw_rad", self.fixed_yaw_rad, -1e9, strict=False)
-        _number("thrust_margin", self.thrust_margin, 0.0, strict=True)
-        if self.thrust_margin > 1.0:
-            raise GuidanceConfigError(f"thrust_margin: must be in (0, 1], got {self.thrust_margin!r}")
-        for name in ("braking_gain_per_s", "max_plausible_speed_mps", "max_plausible_breach_m"):
-            _number(name, getattr(self, name), 0.0, strict=True)
+    yaw_mode: str = setting("velocity", choices=YAW_MODES, doc="heading flown: along the velocity, at the opponent, or fixed")
+    fixed_yaw_rad: float = setting(0.0, unit="rad", doc='heading of yaw_mode "fixed" (NED, from north)')
+    thrust_margin: float = setting(0.85, lo=0.0, lo_open=True, hi=1.0,
+                                   doc="share of the airframe's full thrust guidance may use (the rest: attitude headroom)")  # fmt: skip
+    braking_gain_per_s: float = setting(1.0, unit="1/s", lo=0.0, lo_open=True, doc="velocity damping of the braking fallback")
+    max_plausible_speed_mps: float = setting(60.0, unit="m/s", lo=0.0, lo_open=True,
+                                             doc="an observed state faster than this is invalid (fallback)")  # fmt: skip
+    max_plausible_breach_m: float = setting(100.0, unit="m", lo=0.0, lo_open=True,
+                                            doc="an own state farther outside the volume is invalid (fallback)")  # fmt: skip
 
 
 class BaselineMpcGuidance:
@@ -386,7 +362,7 @@ class BaselineMpcGuidance:
         name: str = "",
     ) -> None:
         if role is not Role.PURSUER:
-            raise GuidanceConfigError(f"role: {kind} tracks an opponent and flies only the pursuer role, not {role.value}")
+            raise GuidanceConfigError("role", f"{kind} tracks an opponent and flies only the pursuer role, not {role.value}")
         self.kind, self.planner, self.mpc, self.options = kind, planner, mpc, options
         self.limits, self.volume, self.name = limits, volume, name
         self.role: Role = role
@@ -481,38 +457,19 @@ class BaselineMpcGuidance:
 # ---------------------------------------------------------------------------------------------------------
 # parameters and registration
 
-_LIMIT_KEYS = frozenset(f.name for f in fields(VehicleLimits))
-
-
-def limits_for(airframe: Airframe | None, thrust_margin: float, overrides: Mapping[str, Any]) -> VehicleLimits:
-    """The airframe's limits (or the defaults without one) with mission-file overrides, validated."""
-    base = VehicleLimits.from_airframe(airframe, thrust_margin) if airframe is not None else VehicleLimits()
-    return replace(base, **dict(overrides)) if overrides else base
-
-
-def split_params(kind: str, params: Mapping[str, Any], groups: Sequence[type | frozenset[str]]) -> list[dict[str, Any]]:
-    """Split mission-file params into one dict per group (a dataclass's fields or a key set); an unknown
-    key raises :class:`GuidanceConfigError` naming it and the kind."""
-    if not isinstance(params, Mapping):
-        raise GuidanceConfigError(f"params: must be a mapping of parameter names to values, got {type(params).__name__}")
-    keysets = [frozenset(f.name for f in fields(g)) if isinstance(g, type) else g for g in groups]
-    known = frozenset().union(*keysets)
-    unknown = sorted(set(params) - known)
-    if unknown:
-        raise GuidanceConfigError(f"{unknown[0]}: unknown {kind} parameter (known: {', '.join(sorted(known))})")
-    return [{k: v for k, v in params.items() if k in ks} for ks in keysets]
+def read_kind_params(kind: str, params: Mapping[str, Any], classes: Sequence[type[Settings]]) -> list[Any]:
+    """One object per settings class from a flat mission-file guidance table, after refusing keys that none of
+    them (nor VehicleLimits) declares; :func:`limits_from_params` reads the limits."""
+    check_param_keys(kind, params, param_keys(*classes, VehicleLimits))
+    return [read_params(c, params) for c in classes]
 
 
 def _reactive_factory(law: str) -> Any:
     def factory(
         role: Role, params: Mapping[str, Any], airframe: Airframe | None, volume: EngagementVolume, name: str = ""
     ) -> ReactivePursuit:
-        own, overrides = split_params(law, params, [ReactiveConfig, _LIMIT_KEYS])
-        try:
-            cfg = ReactiveConfig(**own)
-            limits = limits_for(airframe, cfg.thrust_margin, overrides)
-        except TypeError as exc:
-            raise GuidanceConfigError(f"params: {exc}") from exc
+        (cfg,) = read_kind_params(law, params, [ReactiveConfig])
+        limits = limits_from_params(params, airframe, cfg.thrust_margin)
         return ReactivePursuit(law, cfg, limits, volume, role=role, name=name)
 
     factory.__doc__ = f"``{law}``: keys of ReactiveConfig and (overrides of) VehicleLimits."

@@ -111,6 +111,7 @@ from sitl_peg.guidance.problem import (
 from sitl_peg.guidance.pursuer import PursuerPlanner
 from sitl_peg.guidance.setpoint import braking_plan, choose_yaw_rad, make_decision
 from sitl_peg.guidance.socp import PlanOutcome, SocpSolution
+from sitl_peg.settings import Settings, setting
 
 FloatArray = NDArray[np.float64]
 
@@ -142,80 +143,46 @@ class _SolveTally:
 
 
 @dataclass(frozen=True)
-class LevelKConfig:
-    """Game-level tuning of the level-k law (the MPC itself is :class:`MpcConfig`).
+class LevelKConfig(Settings):
+    """Game-level tuning of the level-k law (the MPC itself is :class:`MpcConfig`); mission-file keys of
+    ``levelk_mpc``.
 
-    ``trust_region_m``: the keep-out iterations' box trust region. ``proximal_radius_m``: the free step of the
-    evader's minorize-maximize iterations (their proximal trust region, :mod:`~sitl_peg.guidance.socp`).
-    ``evader_iterations`` / ``prediction_iterations``: at most this many minorize-maximize steps for the evader's
-    own plan / for an evader model on a cold start (no usable memory); ``warm_iterations`` for either when its
-    linearisation is carried from the previous decision (real-time iteration). Each loop stops early when a step
-    moves no position by more than ``evader_step_tolerance_m`` from its linearisation point or the true objective
-    improves by less than ``evader_tolerance`` (relative). ``model_step_ratio``: own steps per step of the
-    opponent models' coarser grid (:mod:`~sitl_peg.guidance.prediction`; 1 = the own grid), ``model_tolerance``
-    their solver tolerance.
+    The minorize-maximize loops (the evader's own plan, the evader models) stop early when a step moves no
+    position by more than ``evader_step_tolerance_m`` from its linearisation point or the true objective improves
+    by less than ``evader_tolerance`` (relative); a loop whose linearisation is carried from the previous decision
+    (real-time iteration) runs at most ``warm_iterations`` steps.
     """
 
-    level_k: int = 1
-    keepout_separation_m: float = 2.0
-    keepout_max_iterations: int = 4
-    keepout_tolerance_m: float = 0.1
-    trust_region_m: float = 3.0
-    proximal_radius_m: float = 6.0
-    evader_iterations: int = 3
-    prediction_iterations: int = 3
-    evader_tolerance: float = 1e-3
-    evader_step_tolerance_m: float = 0.05
-    model_step_ratio: int = 5
-    model_tolerance: float = 1e-5
-    warm_iterations: int = 1
-    evader_hedge: str = "mean"
-    yaw_mode: str = "velocity"
-    fixed_yaw_rad: float = 0.0
-    thrust_margin: float = 0.85
-    max_plausible_speed_mps: float = 60.0
-    max_plausible_breach_m: float = 100.0
-    braking_gain_per_s: float = 1.0
+    error = GuidanceConfigError
 
-    def __post_init__(self) -> None:
-        def integer(name: str, lo: int, hi: int) -> None:
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-                raise GuidanceConfigError(f"{name}: must be an integer in [{lo}, {hi}], got {v!r}")
-
-        def number(name: str, lo: float, positive: bool = True) -> None:
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(float(v)):
-                raise GuidanceConfigError(f"{name}: must be a finite number, got {v!r}")
-            if v < lo or (positive and v <= lo):
-                raise GuidanceConfigError(f"{name}: must be {'>' if positive else '>='} {lo}, got {v!r}")
-
-        integer("level_k", 0, 5)
-        integer("keepout_max_iterations", 1, 50)
-        integer("evader_iterations", 1, 50)
-        integer("prediction_iterations", 1, 50)
-        integer("model_step_ratio", 1, 20)
-        integer("warm_iterations", 1, 50)
-        number("keepout_separation_m", 0.0, positive=False)
-        number("keepout_tolerance_m", 0.0)
-        number("trust_region_m", 0.0)
-        number("proximal_radius_m", 0.0)
-        number("model_tolerance", 0.0)
-        if self.model_tolerance > 1e-3:
-            raise GuidanceConfigError(f"model_tolerance: must be <= 1e-3, got {self.model_tolerance!r}")
-        number("evader_tolerance", 0.0, positive=False)
-        number("evader_step_tolerance_m", 0.0, positive=False)
-        number("fixed_yaw_rad", -1e9, positive=False)
-        number("max_plausible_speed_mps", 0.0)
-        number("max_plausible_breach_m", 0.0)
-        number("braking_gain_per_s", 0.0)
-        number("thrust_margin", 0.0)
-        if self.thrust_margin > 1.0:
-            raise GuidanceConfigError(f"thrust_margin: must be in (0, 1], got {self.thrust_margin!r}")
-        if self.evader_hedge not in EVADER_HEDGES:
-            raise GuidanceConfigError(f"evader_hedge: must be one of {EVADER_HEDGES}, got {self.evader_hedge!r}")
-        if self.yaw_mode not in YAW_MODES:
-            raise GuidanceConfigError(f"yaw_mode: must be one of {YAW_MODES}, got {self.yaw_mode!r}")
+    level_k: int = setting(1, lo=0, hi=5, doc="reasoning level k (0: plan against constant-velocity opponents)")
+    keepout_separation_m: float = setting(2.0, unit="m", lo=0.0,
+                                          doc="least distance to the teammates' broadcast plans (pursuers)")  # fmt: skip
+    keepout_max_iterations: int = setting(4, lo=1, hi=50, doc="keep-out iterations per decision at most")
+    keepout_tolerance_m: float = setting(0.1, unit="m", lo=0.0, lo_open=True,
+                                         doc="the keep-out iterations stop when no position moves by more")  # fmt: skip
+    trust_region_m: float = setting(3.0, unit="m", lo=0.0, lo_open=True, doc="box trust region of the keep-out iterations")
+    proximal_radius_m: float = setting(6.0, unit="m", lo=0.0, lo_open=True,
+        doc="free step of the evader's minorize-maximize iterations (their proximal trust region)")  # fmt: skip
+    evader_iterations: int = setting(3, lo=1, hi=50, doc="minorize-maximize steps for the evader's own plan at most")
+    prediction_iterations: int = setting(3, lo=1, hi=50,
+                                         doc="minorize-maximize steps for an evader model on a cold start at most")  # fmt: skip
+    evader_tolerance: float = setting(1e-3, lo=0.0, doc="relative objective improvement that ends a minorize-maximize loop")
+    evader_step_tolerance_m: float = setting(0.05, unit="m", lo=0.0,
+                                             doc="largest position step that ends a minorize-maximize loop")  # fmt: skip
+    model_step_ratio: int = setting(5, lo=1, hi=20, doc="own steps per step of the opponent models' grid (1: the own grid)")
+    model_tolerance: float = setting(1e-5, lo=0.0, lo_open=True, hi=1e-3, doc="solver tolerance of the opponent models")
+    warm_iterations: int = setting(1, lo=1, hi=50, doc="minorize-maximize steps of a loop with a carried linearisation")
+    evader_hedge: str = setting("mean", choices=EVADER_HEDGES, doc="how the evader weighs its pursuer models of levels 0..k")
+    yaw_mode: str = setting("velocity", choices=YAW_MODES, doc="heading flown: along the velocity, at the opponent, or fixed")
+    fixed_yaw_rad: float = setting(0.0, unit="rad", doc='heading of yaw_mode "fixed" (NED, from north)')
+    thrust_margin: float = setting(0.85, lo=0.0, lo_open=True, hi=1.0,
+                                   doc="share of the airframe's full thrust guidance may use (the rest: attitude headroom)")  # fmt: skip
+    max_plausible_speed_mps: float = setting(60.0, unit="m/s", lo=0.0, lo_open=True,
+                                             doc="an observed state faster than this is invalid (fallback)")  # fmt: skip
+    max_plausible_breach_m: float = setting(100.0, unit="m", lo=0.0, lo_open=True,
+                                            doc="an own state farther outside the volume is invalid (fallback)")  # fmt: skip
+    braking_gain_per_s: float = setting(1.0, unit="1/s", lo=0.0, lo_open=True, doc="velocity damping of the braking fallback")
 
 
 def constant_velocity_prediction(

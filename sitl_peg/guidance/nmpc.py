@@ -36,20 +36,20 @@ from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance import budget as budget_clock
 from sitl_peg.guidance.base import Role
 from sitl_peg.guidance.baselines import (
-    _LIMIT_KEYS,
     BaselineMpcGuidance,
     BaselineOptions,
-    limits_for,
-    split_params,
+    read_kind_params,
 )
 from sitl_peg.guidance.problem import (
     GuidanceConfigError,
     MpcConfig,
     VehicleLimits,
     hover_input,
+    limits_from_params,
     make_discretisation,
 )
 from sitl_peg.guidance.socp import braking_coefficients_s, braking_steps
+from sitl_peg.settings import Settings, setting
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -411,35 +411,23 @@ class NmpcSlsqpPlanner:
 
 
 @dataclass(frozen=True)
-class SlsqpOptions:
+class SlsqpOptions(Settings):
     """SLSQP settings (mission-file keys of ``nmpc_slsqp``)."""
 
-    slsqp_max_iterations: int = 100
-    slsqp_ftol: float = 1e-7
-    slsqp_time_limit_s: float = 0.0  # 0: no limit (SLSQP is slow; a limit makes late solves fall back)
+    error = GuidanceConfigError
 
-    def __post_init__(self) -> None:
-        t = self.slsqp_time_limit_s
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t >= 0):
-            raise GuidanceConfigError(f"slsqp_time_limit_s: must be a finite number >= 0, got {t!r}")
-        v = self.slsqp_max_iterations
-        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 10000:
-            raise GuidanceConfigError(f"slsqp_max_iterations: must be an integer in [1, 10000], got {v!r}")
-        f = self.slsqp_ftol
-        if isinstance(f, bool) or not isinstance(f, (int, float)) or not (math.isfinite(f) and f > 0):
-            raise GuidanceConfigError(f"slsqp_ftol: must be a finite number > 0, got {f!r}")
+    slsqp_max_iterations: int = setting(100, lo=1, hi=10000, doc="SLSQP iterations per solve at most")
+    slsqp_ftol: float = setting(1e-7, lo=0.0, lo_open=True, doc="SLSQP's objective tolerance")
+    slsqp_time_limit_s: float = setting(0.0, unit="s", lo=0.0,
+                                        doc="wall-clock limit of one solve (a late solve falls back); 0: no limit")  # fmt: skip
 
 
 def make_nmpc_slsqp(
     role: Role, params: Mapping[str, Any], airframe: Airframe | None, volume: EngagementVolume, name: str = ""
 ) -> BaselineMpcGuidance:
     """``nmpc_slsqp``: keys of MpcConfig, BaselineOptions, SlsqpOptions and (overrides of) VehicleLimits."""
-    mpc_p, opt_p, slsqp_p, overrides = split_params("nmpc_slsqp", params, [MpcConfig, BaselineOptions, SlsqpOptions, _LIMIT_KEYS])
-    try:
-        mpc, options, slsqp = MpcConfig(**mpc_p), BaselineOptions(**opt_p), SlsqpOptions(**slsqp_p)
-        limits = limits_for(airframe, options.thrust_margin, overrides)
-    except TypeError as exc:
-        raise GuidanceConfigError(f"params: {exc}") from exc
+    mpc, options, slsqp = read_kind_params("nmpc_slsqp", params, [MpcConfig, BaselineOptions, SlsqpOptions])
+    limits = limits_from_params(params, airframe, options.thrust_margin)
     planner = NmpcSlsqpPlanner(
         mpc, limits, volume, slsqp.slsqp_max_iterations, slsqp.slsqp_ftol,
         time_limit_s=slsqp.slsqp_time_limit_s or None,

@@ -26,15 +26,18 @@ Discretisations (``MpcConfig.discretisation``):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from functools import cached_property
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
+from sitl_peg import settings
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.rotations import GRAVITY_MPS2
+from sitl_peg.settings import Settings, SettingsError, setting
 
 if TYPE_CHECKING:  # pragma: no cover - import only for type checkers
     from sitl_peg.airframe import Airframe
@@ -46,49 +49,39 @@ YAW_MODES: tuple[str, ...] = ("velocity", "opponent", "fixed")
 
 GRAVITY_NED_MPS2 = np.array([0.0, 0.0, GRAVITY_MPS2])
 
-
-class GuidanceConfigError(ValueError):
-    """A guidance parameter is missing, unknown, of the wrong type or out of range; the message names it."""
+_S = TypeVar("_S", bound=Settings)
 
 
-def _require(cond: bool, name: str, message: str) -> None:
-    if not cond:
-        raise GuidanceConfigError(f"{name}: {message}")
+class GuidanceConfigError(SettingsError):
+    """A guidance parameter is missing, unknown, of the wrong type or out of range: ``field`` (the parameter as
+    the mission's guidance table names it) and ``reason``; the message is ``"field: reason"``."""
 
-
-def _finite_positive(name: str, value: float) -> None:
-    _require(isinstance(value, (int, float)) and not isinstance(value, bool), name, f"must be a number, got {value!r}")
-    _require(math.isfinite(float(value)) and float(value) > 0.0, name, f"must be finite and > 0, got {value!r}")
-
-
-def _finite_nonnegative(name: str, value: float) -> None:
-    _require(isinstance(value, (int, float)) and not isinstance(value, bool), name, f"must be a number, got {value!r}")
-    _require(math.isfinite(float(value)) and float(value) >= 0.0, name, f"must be finite and >= 0, got {value!r}")
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (type(self), (self.field, self.reason))
 
 
 @dataclass(frozen=True)
-class VehicleLimits:
-    """What the guidance may ask of the vehicle (already including control headroom).
+class VehicleLimits(Settings):
+    """What the guidance may ask of the vehicle (already including control headroom); mission-file keys of every
+    guidance kind, overriding what the airframe gives (:meth:`from_airframe`)."""
 
-    ``u_max_vehicle_mps2`` is the airframe's full specific thrust, used only to normalise the thrust command
-    the way PX4 does (``thrust_normalised = ||u|| / u_max_vehicle``).
-    """
+    error = GuidanceConfigError
 
-    u_min_mps2: float = 2.0
-    u_max_mps2: float = 17.0
-    max_tilt_rad: float = math.radians(35.0)
-    max_horizontal_speed_mps: float = 10.0
-    max_climb_speed_mps: float = 4.0
-    max_descent_speed_mps: float = 3.0
-    u_max_vehicle_mps2: float = 20.0
+    u_min_mps2: float = setting(2.0, unit="m/s^2", lo=0.0, lo_open=True, hi=GRAVITY_MPS2, hi_open=True,
+                                doc="least specific thrust (below g so the vehicle can descend)")  # fmt: skip
+    u_max_mps2: float = setting(17.0, unit="m/s^2", lo=GRAVITY_MPS2, lo_open=True,
+                                doc="largest specific thrust guidance may command (above g so the vehicle can hover)")  # fmt: skip
+    max_tilt_rad: float = setting(math.radians(35.0), unit="rad", lo=0.0, lo_open=True, hi=math.pi / 2, hi_open=True,
+                                  doc="largest angle between the thrust and up (-e3, NED)")  # fmt: skip
+    max_horizontal_speed_mps: float = setting(10.0, unit="m/s", lo=0.0, lo_open=True, doc="largest NED horizontal speed")
+    max_climb_speed_mps: float = setting(4.0, unit="m/s", lo=0.0, lo_open=True, doc="largest upward (-z NED) speed")
+    max_descent_speed_mps: float = setting(3.0, unit="m/s", lo=0.0, lo_open=True, doc="largest downward (+z NED) speed")
+    u_max_vehicle_mps2: float = setting(20.0, unit="m/s^2", lo=0.0, lo_open=True,
+        doc="the airframe's full specific thrust: normalises the thrust command as PX4 does (||u|| / u_max_vehicle)")  # fmt: skip
 
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            _finite_positive(f.name, getattr(self, f.name))
-        _require(self.u_min_mps2 < GRAVITY_MPS2, "u_min_mps2", f"must be below g={GRAVITY_MPS2} so the vehicle can descend")
-        _require(self.u_max_mps2 > GRAVITY_MPS2, "u_max_mps2", f"must exceed g={GRAVITY_MPS2} so the vehicle can hover")
-        _require(self.u_max_mps2 <= self.u_max_vehicle_mps2 * (1 + 1e-9), "u_max_mps2", "must not exceed u_max_vehicle_mps2")
-        _require(self.max_tilt_rad < math.pi / 2, "max_tilt_rad", "must be below pi/2")
+    def check(self, label: Callable[[str], str]) -> None:
+        if self.u_max_mps2 > self.u_max_vehicle_mps2 * (1 + 1e-9):
+            raise SettingsError(label("u_max_mps2"), f"must not exceed u_max_vehicle_mps2 ({self.u_max_vehicle_mps2:g} m/s^2)")
 
     @property
     def cos_tilt(self) -> float:
@@ -99,7 +92,8 @@ class VehicleLimits:
         """Limits from an airframe. ``thrust_margin`` (0, 1] keeps ``1 - margin`` of the full thrust as
         headroom for the attitude loop (PX4's mixer needs differential thrust to keep rotating the vehicle
         while guidance saturates the collective)."""
-        _require(0.0 < thrust_margin <= 1.0, "thrust_margin", f"must be in (0, 1], got {thrust_margin!r}")
+        if not 0.0 < thrust_margin <= 1.0:
+            raise GuidanceConfigError("thrust_margin", f"must be in (0, 1], got {thrust_margin!r}")
         u_full = float(airframe.max_specific_thrust_mps2)
         return cls(
             u_min_mps2=float(airframe.min_specific_thrust_mps2),
@@ -113,82 +107,55 @@ class VehicleLimits:
 
 
 @dataclass(frozen=True)
-class MpcConfig:
-    """Tuning of one MPC problem (one vehicle). Weights are per horizon step.
+class MpcConfig(Settings):
+    """Tuning of one MPC problem (one vehicle); mission-file keys of the MPC guidance kinds.
 
-    ``q_weight`` weights the squared position error (m^2) to the opponent's prediction (thesis Q = q I);
-    ``r_weight`` the squared input change (thesis R = r I), with ``Delta u_0 = u_0 - u_last_applied``.
-    ``gamma_weight`` is a small linear penalty on the thrust slack Gamma (it makes Gamma tight above u_min).
-    Slack weights are exact-penalty weights for the soft volume, speed and keep-out constraints (per metre
-    or m/s of violation, per step) plus a quadratic term to keep the slack small once it is needed. They are
-    two orders of magnitude above the largest tracking gradient in a hall of ~50 m (``2 q ||r - p||`` ~ 100
-    per step), so a slack is non-zero only when the hard constraint is physically infeasible.
+    Weights are per horizon step, in cost per unit of what they penalise (the cost is a pure number). The slack
+    weights are exact-penalty weights for the soft volume, speed and keep-out constraints plus a quadratic term
+    that keeps a slack small once it is needed. They are two orders of magnitude above the largest tracking
+    gradient in a hall of ~50 m (``2 q ||r - p||`` ~ 100 per step), so a slack is non-zero only when the hard
+    constraint is physically infeasible.
 
-    ``volume_margin_m`` (0.5 m) keeps planned positions that far inside the walls: the real vehicle's
-    position-tracking error through PX4-style offboard control is 0.2-0.4 m at the speeds flown in the
-    missions, and the game scores a breach at ``breach.tolerance_m`` (0.2 m) outside the box.
-    ``wall_braking_fraction`` adds the condition ``lo + margin <= r_k + c v_k <= hi - margin`` per axis, with
-    ``c = v_max / (2 a)`` and a that fraction of the deceleration the limits allow
+    ``volume_margin_m`` (0.5 m): the real vehicle's position-tracking error through PX4-style offboard control is
+    0.2-0.4 m at the speeds flown in the missions, and the game scores a breach at ``breach.tolerance_m`` (0.2 m)
+    outside the box. ``wall_braking_fraction`` adds the condition ``lo + margin <= r_k + c v_k <= hi - margin``
+    per axis, with ``c = v_max / (2 a)`` and a that fraction of the deceleration the limits allow
     (:func:`sitl_peg.guidance.socp.braking_coefficients_s`), at k = 1 and k = N: the next state and the last
-    planned state can still stop inside the margin, also beyond the horizon, which a short horizon (N = 10,
-    1 s) otherwise does not see; being proportional to speed it also absorbs tracking lag. 0 turns it off.
-    ``wall_braking_every_step`` puts the wall-braking rows at every step instead (the level-k law's opponent models
-    do: on their coarse grid a vehicle arriving fast at a wall can pass the margin between two steps).
-    ``solver_tolerance``: Clarabel's feasibility and duality-gap tolerances (absolute and relative; its default
-    1e-8). The level-k law's opponent models, which are not flown, use a looser one
+    planned state can still stop inside the margin, also beyond the horizon, which a short horizon (N = 10, 1 s)
+    otherwise does not see; being proportional to speed it also absorbs tracking lag. The level-k law's opponent
+    models, which are not flown, put the wall-braking rows at every step (on their coarse grid a vehicle arriving
+    fast at a wall can pass the margin between two steps) and use a looser solver tolerance
     (``LevelKConfig.model_tolerance``).
     """
 
-    horizon_steps: int = 20
-    dt_s: float = 0.1
-    q_weight: float = 1.0
-    r_weight: float = 0.05
-    gamma_weight: float = 1e-2
-    discretisation: str = "zoh"
-    volume_margin_m: float = 0.5
-    volume_slack_weight: float = 2000.0
-    speed_slack_weight: float = 500.0
-    keepout_slack_weight: float = 2000.0
-    slack_quadratic_weight: float = 50.0
-    time_budget_s: float = 0.05
-    max_solver_iterations: int = 60
-    terminal_weight: float = 1.0
-    wall_braking_fraction: float = 0.8
-    wall_braking_every_step: bool = False
-    solver_tolerance: float = 1e-8
+    error = GuidanceConfigError
 
-    def __post_init__(self) -> None:
-        _require(
-            isinstance(self.horizon_steps, int) and not isinstance(self.horizon_steps, bool),
-            "horizon_steps",
-            f"must be an integer, got {self.horizon_steps!r}",
-        )
-        _require(2 <= self.horizon_steps <= 400, "horizon_steps", f"must be in [2, 400], got {self.horizon_steps}")
-        _finite_positive("dt_s", self.dt_s)
-        _require(self.dt_s <= 2.0, "dt_s", f"must be <= 2 s, got {self.dt_s}")
-        _finite_positive("q_weight", self.q_weight)
-        _finite_positive("r_weight", self.r_weight)
-        _finite_nonnegative("gamma_weight", self.gamma_weight)
-        _finite_nonnegative("volume_margin_m", self.volume_margin_m)
-        for name in ("volume_slack_weight", "speed_slack_weight", "keepout_slack_weight", "slack_quadratic_weight"):
-            _finite_positive(name, getattr(self, name))
-        _finite_positive("time_budget_s", self.time_budget_s)
-        _require(
-            isinstance(self.max_solver_iterations, int) and self.max_solver_iterations >= 5,
-            "max_solver_iterations",
-            f"must be an integer >= 5, got {self.max_solver_iterations!r}",
-        )
-        _finite_positive("terminal_weight", self.terminal_weight)
-        _require(isinstance(self.wall_braking_every_step, bool), "wall_braking_every_step", f"must be true or false, got {self.wall_braking_every_step!r}")
-        _finite_positive("solver_tolerance", self.solver_tolerance)
-        _require(self.solver_tolerance <= 1e-3, "solver_tolerance", f"must be <= 1e-3, got {self.solver_tolerance}")
-        _finite_nonnegative("wall_braking_fraction", self.wall_braking_fraction)
-        _require(self.wall_braking_fraction <= 1.0, "wall_braking_fraction", f"must be in [0, 1], got {self.wall_braking_fraction}")
-        _require(
-            self.discretisation in DISCRETISATIONS,
-            "discretisation",
-            f"must be one of {DISCRETISATIONS}, got {self.discretisation!r}",
-        )
+    horizon_steps: int = setting(20, lo=2, hi=400, doc="N, planned steps")
+    dt_s: float = setting(0.1, unit="s", lo=0.0, lo_open=True, hi=2.0, doc="step length of the plan")
+    q_weight: float = setting(1.0, unit="1/m^2", lo=0.0, lo_open=True,
+                              doc="q: squared position error to the opponent's prediction (thesis Q = q I)")  # fmt: skip
+    r_weight: float = setting(0.05, unit="s^4/m^2", lo=0.0, lo_open=True,
+                              doc="r: squared input change (thesis R = r I), Delta u_0 = u_0 - u_last_applied")  # fmt: skip
+    gamma_weight: float = setting(1e-2, unit="s^2/m", lo=0.0,
+                                  doc="linear penalty on the thrust slack Gamma (makes Gamma tight above u_min)")  # fmt: skip
+    discretisation: str = setting("zoh", choices=DISCRETISATIONS, doc="the model's hold between input nodes (module docstring)")
+    volume_margin_m: float = setting(0.5, unit="m", lo=0.0, doc="planned positions keep this far inside the walls")
+    volume_slack_weight: float = setting(2000.0, unit="1/m", lo=0.0, lo_open=True,
+                                         doc="exact penalty per metre outside the volume margin")  # fmt: skip
+    speed_slack_weight: float = setting(500.0, unit="s/m", lo=0.0, lo_open=True,
+                                        doc="exact penalty per m/s above the speed limits")  # fmt: skip
+    keepout_slack_weight: float = setting(2000.0, unit="1/m", lo=0.0, lo_open=True,
+                                          doc="exact penalty per metre inside the keep-out separation")  # fmt: skip
+    slack_quadratic_weight: float = setting(50.0, lo=0.0, lo_open=True,
+                                            doc="quadratic penalty on every slack (per m^2 or (m/s)^2)")  # fmt: skip
+    time_budget_s: float = setting(0.05, unit="s", lo=0.0, lo_open=True, doc="wall-clock budget of one decision")
+    max_solver_iterations: int = setting(60, lo=5, doc="interior-point iterations per cone program")
+    terminal_weight: float = setting(1.0, lo=0.0, lo_open=True, doc="multiplies q at the last step k = N")
+    wall_braking_fraction: float = setting(0.8, lo=0.0, hi=1.0,
+                                           doc="share of the allowed deceleration the wall-braking rows assume; 0: off")  # fmt: skip
+    wall_braking_every_step: bool = setting(False, doc="wall-braking rows at every step instead of k = 1 and k = N")
+    solver_tolerance: float = setting(1e-8, lo=0.0, lo_open=True, hi=1e-3,
+                                      doc="Clarabel's feasibility and duality-gap tolerances (absolute and relative)")  # fmt: skip
 
     @property
     def n_input_nodes(self) -> int:
@@ -268,8 +235,10 @@ class Discretisation:
 
 def make_discretisation(kind: str, dt_s: float) -> Discretisation:
     """The one-step model for ``kind`` in :data:`DISCRETISATIONS` (see module docstring)."""
-    _require(kind in DISCRETISATIONS, "discretisation", f"must be one of {DISCRETISATIONS}, got {kind!r}")
-    _finite_positive("dt_s", dt_s)
+    if kind not in DISCRETISATIONS:
+        raise GuidanceConfigError("discretisation", f"must be one of {', '.join(map(repr, DISCRETISATIONS))}, got {kind!r}")
+    if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) or not (math.isfinite(dt_s) and dt_s > 0.0):
+        raise GuidanceConfigError("dt_s", f"must be a finite number > 0, got {dt_s!r}")
     I3, Z3 = np.eye(3), np.zeros((3, 3))
     g = GRAVITY_NED_MPS2
     h = float(dt_s)
@@ -355,13 +324,43 @@ def hover_input() -> FloatArray:
     return -GRAVITY_NED_MPS2.copy()
 
 
-def config_from_mapping(cls: type, values: dict[str, Any], prefix: str = "") -> Any:
-    """Build a frozen config dataclass from a mapping, rejecting unknown keys by name."""
-    names = {f.name for f in fields(cls)}
-    unknown = sorted(set(values) - names)
+def param_keys(*classes: type[Settings]) -> frozenset[str]:
+    """The mission-file keys the settings classes declare."""
+    return frozenset(settings.file_key(f) for c in classes for f in fields(c) if settings.spec_of(f) is not None)  # type: ignore[arg-type]
+
+
+def check_param_keys(kind: str, params: Any, known: frozenset[str]) -> Mapping[str, Any]:
+    """``params`` when it is a mapping whose keys are all ``known``, else GuidanceConfigError naming the first
+    unknown key (or ``params``) and the kind."""
+    if not isinstance(params, Mapping):
+        raise GuidanceConfigError("params", f"must be a mapping of parameter names to values, got {type(params).__name__}")
+    unknown = sorted(str(k) for k in set(params) - known)
     if unknown:
-        raise GuidanceConfigError(f"{prefix}{unknown[0]}: unknown parameter (known: {', '.join(sorted(names))})")
-    return cls(**values)
+        raise GuidanceConfigError(unknown[0], f"unknown {kind} parameter (known: {', '.join(sorted(known))})")
+    return params
+
+
+def read_params(cls: type[_S], params: Mapping[str, Any], prefix: str = "", base: _S | None = None) -> _S:
+    """``cls`` from the keys it declares in a flat guidance table (other keys are ignored: see
+    :func:`check_param_keys`); an absent key keeps ``base``'s value, else the default. Errors name the key as
+    ``prefix + key``."""
+    obj, _ = settings.read(cls, params, prefix, base)
+    return obj
+
+
+#: explicit opponent limits in a guidance table: ``opponent_<VehicleLimits key>``
+OPPONENT_PREFIX = "opponent_"
+
+
+def limits_from_params(
+    params: Mapping[str, Any], airframe: Airframe | None, thrust_margin: float, prefix: str = ""
+) -> VehicleLimits:
+    """The airframe's limits (the defaults without one) with the VehicleLimits keys of ``params`` as overrides;
+    with ``prefix`` only the keys ``prefix + <field>`` are read (and named so in errors)."""
+    base = VehicleLimits.from_airframe(airframe, thrust_margin) if airframe is not None else VehicleLimits()
+    if prefix:
+        params = {k[len(prefix) :]: v for k, v in params.items() if isinstance(k, str) and k.startswith(prefix)}
+    return read_params(VehicleLimits, params, prefix, base)
 
 
 def saturate_thrust(u_ned_mps2: FloatArray, limits: VehicleLimits) -> FloatArray:

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -39,19 +39,19 @@ from scipy.spatial import ConvexHull
 from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.guidance.base import Role
 from sitl_peg.guidance.baselines import (
-    _LIMIT_KEYS,
     BaselineMpcGuidance,
     BaselineOptions,
-    limits_for,
-    split_params,
+    read_kind_params,
 )
 from sitl_peg.guidance.problem import (
     GuidanceConfigError,
     MpcConfig,
     VehicleLimits,
+    limits_from_params,
     make_discretisation,
 )
 from sitl_peg.guidance.socp import braking_coefficients_s, braking_steps
+from sitl_peg.settings import Settings, SettingsError, setting
 
 if TYPE_CHECKING:  # pragma: no cover
     from sitl_peg.airframe import Airframe
@@ -79,9 +79,9 @@ def thrust_polytope(limits: VehicleLimits, azimuths: int = 12, rings: int = 2) -
     Returns (G (m, 3), h (m,), vertices (p, 3)).
     """
     if isinstance(azimuths, bool) or not isinstance(azimuths, int) or azimuths < 3:
-        raise GuidanceConfigError(f"thrust_azimuths: must be an integer >= 3, got {azimuths!r}")
+        raise GuidanceConfigError("thrust_azimuths", f"must be an integer >= 3, got {azimuths!r}")
     if isinstance(rings, bool) or not isinstance(rings, int) or rings < 1:
-        raise GuidanceConfigError(f"thrust_rings: must be an integer >= 1, got {rings!r}")
+        raise GuidanceConfigError("thrust_rings", f"must be an integer >= 1, got {rings!r}")
     th, umin, umax = limits.max_tilt_rad, limits.u_min_mps2, limits.u_max_mps2
     phi = 2.0 * math.pi * np.arange(azimuths) / azimuths
     pts = [np.array([0.0, 0.0, -umax]), np.array([0.0, 0.0, -umin])]
@@ -119,24 +119,20 @@ class QpSolution:
 
 
 @dataclass(frozen=True)
-class QpOptions:
+class QpOptions(Settings):
     """Mission-file keys of ``qp_mpc``."""
 
-    qp_solver: str = "clarabel"
-    thrust_azimuths: int = 12
-    thrust_rings: int = 2
-    speed_facets: int = 12
+    error = GuidanceConfigError
 
-    def __post_init__(self) -> None:
+    qp_solver: str = setting("clarabel", doc="qpsolvers backend, one of available_qp_solvers() (sparse, installed)")
+    thrust_azimuths: int = setting(12, lo=3, hi=256, doc="points per ring of the inner thrust polytope")
+    thrust_rings: int = setting(2, lo=1, hi=256, doc="rings of the inner thrust polytope on the u_max sphere cap")
+    speed_facets: int = setting(12, lo=3, hi=256, doc="sides of the regular polygon inscribed in the horizontal speed disc")
+
+    def check(self, label: Callable[[str], str]) -> None:
         if self.qp_solver not in available_qp_solvers():
-            raise GuidanceConfigError(
-                f"qp_solver: {self.qp_solver!r} is not an installed sparse qpsolvers backend (available: {', '.join(available_qp_solvers())})"
-            )
-        for name in ("thrust_azimuths", "thrust_rings", "speed_facets"):
-            v = getattr(self, name)
-            lo = 1 if name == "thrust_rings" else 3
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= 256:
-                raise GuidanceConfigError(f"{name}: must be an integer in [{lo}, 256], got {v!r}")
+            raise SettingsError(label("qp_solver"),
+                f"{self.qp_solver!r} is not an installed sparse qpsolvers backend (available: {', '.join(available_qp_solvers())})")  # fmt: skip
 
 
 class QpMpcPlanner:
@@ -311,12 +307,8 @@ def make_qp_mpc(
     role: Role, params: Mapping[str, Any], airframe: Airframe | None, volume: EngagementVolume, name: str = ""
 ) -> BaselineMpcGuidance:
     """``qp_mpc``: keys of MpcConfig, BaselineOptions, QpOptions and (overrides of) VehicleLimits."""
-    mpc_p, opt_p, qp_p, overrides = split_params("qp_mpc", params, [MpcConfig, BaselineOptions, QpOptions, _LIMIT_KEYS])
-    try:
-        mpc, options, qp = MpcConfig(**mpc_p), BaselineOptions(**opt_p), QpOptions(**qp_p)
-        limits = limits_for(airframe, options.thrust_margin, overrides)
-    except TypeError as exc:
-        raise GuidanceConfigError(f"params: {exc}") from exc
+    mpc, options, qp = read_kind_params("qp_mpc", params, [MpcConfig, BaselineOptions, QpOptions])
+    limits = limits_from_params(params, airframe, options.thrust_margin)
     planner = QpMpcPlanner(mpc, limits, volume, qp)
     return BaselineMpcGuidance("qp_mpc", planner, mpc, options, limits, volume, role=role, name=name)
 
