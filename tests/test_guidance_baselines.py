@@ -107,6 +107,35 @@ def test_bad_parameters_are_named(kind: str, params: dict, name: str) -> None:
         build_guidance(kind, Role.PURSUER, params, None, VOL)
 
 
+@pytest.mark.parametrize(
+    "kind, params, name",
+    [
+        ("pure_pursuit", {"wall_margin_m": -1.0}, "wall_margin_m"),
+        ("pure_pursuit", {"horizon_steps": 0}, "horizon_steps"),
+        ("pure_pursuit", {"thrust_margin": 0.0}, "thrust_margin"),
+        ("proportional_navigation", {"closing_speed_floor_fraction": "0.3"}, "closing_speed_floor_fraction"),
+        ("pure_pursuit", {"max_tilt_rad": 1.6}, "max_tilt_rad"),
+        ("nmpc_slsqp", {"slsqp_ftol": 0.0}, "slsqp_ftol"),
+        ("nmpc_slsqp", {"slsqp_time_limit_s": -0.1}, "slsqp_time_limit_s"),
+        ("nmpc_slsqp", {"max_plausible_speed_mps": 0.0}, "max_plausible_speed_mps"),
+        ("qp_mpc", {"speed_facets": 257}, "speed_facets"),
+        ("qp_mpc", {"thrust_rings": 1.0}, "thrust_rings"),
+        ("qp_mpc", {"yaw_mode": "north"}, "yaw_mode"),
+        # a kind without an MPC refuses time_budget_s by name (what the campaign's time-budget probe reads)
+        ("pure_pursuit", {"time_budget_s": 1.0}, "time_budget_s"),
+    ],
+)
+def test_wrong_values_name_the_key_as_written(kind: str, params: dict, name: str) -> None:
+    with pytest.raises(GuidanceConfigError) as info:
+        build_guidance(kind, Role.PURSUER, params, None, VOL)
+    assert info.value.field == name and str(info.value).startswith(f"{name}: ")
+
+
+def test_mpc_baselines_take_the_mpc_keys() -> None:
+    g = build_guidance("nmpc_slsqp", Role.PURSUER, {"time_budget_s": 1.0, "horizon_steps": 8, "u_max_mps2": 15.0}, None, VOL)
+    assert (g.mpc.time_budget_s, g.mpc.horizon_steps, g.limits.u_max_mps2) == (1.0, 8, 15.0)
+
+
 @pytest.mark.parametrize("kind", ["pure_pursuit", "proportional_navigation", "nmpc_slsqp", "qp_mpc"])
 def test_pursuit_baselines_refuse_the_evader_role(kind: str) -> None:
     with pytest.raises(GuidanceConfigError, match="role"):

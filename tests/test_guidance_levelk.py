@@ -4,6 +4,7 @@ input, and property tests over random states."""
 from __future__ import annotations
 
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +28,19 @@ from sitl_peg.guidance import (
     decision_kind,
     register_guidance,
 )
-from sitl_peg.guidance.problem import GRAVITY_NED_MPS2, check_plan, make_discretisation
+from sitl_peg.guidance.levelk import LevelKConfig
+from sitl_peg.guidance.problem import (
+    GRAVITY_NED_MPS2,
+    MpcConfig,
+    VehicleLimits,
+    check_plan,
+    limits_from_params,
+    make_discretisation,
+    read_params,
+)
+from sitl_peg.mission import dumps_toml, load_mission
 from sitl_peg.rotations import quat_to_euler_zyx, quat_to_rotation_matrix
+from sitl_peg.settings import write as write_settings
 
 VOL = EngagementVolume((-25.0, -25.0, -15.0), (25.0, 25.0, -2.0))
 MODELS = Path(__file__).resolve().parents[1] / "vehicle_models"
@@ -97,6 +109,58 @@ def test_factory_registers_levelk_and_takes_airframe_limits() -> None:
 def test_bad_parameters_are_named(params: dict, name: str) -> None:
     with pytest.raises(GuidanceConfigError, match=name):
         build_guidance("levelk_mpc", Role.PURSUER, params, None, VOL)
+
+
+@pytest.mark.parametrize(
+    "params, name",
+    [
+        ({"level_k": 6}, "level_k"),
+        ({"keepout_separation_m": -0.5}, "keepout_separation_m"),
+        ({"trust_region_m": 0.0}, "trust_region_m"),
+        ({"model_step_ratio": 21}, "model_step_ratio"),
+        ({"model_tolerance": 0.01}, "model_tolerance"),
+        ({"evader_hedge": "maybe"}, "evader_hedge"),
+        ({"thrust_margin": 1.2}, "thrust_margin"),
+        ({"fixed_yaw_rad": float("nan")}, "fixed_yaw_rad"),
+        ({"time_budget_s": -1.0}, "time_budget_s"),
+        ({"u_min_mps2": 10.0}, "u_min_mps2"),
+        ({"opponent_u_min_mps2": 10.0}, "opponent_u_min_mps2"),
+        ({"opponent_u_max_mps2": 30.0}, "opponent_u_max_mps2"),
+        ({"opponent_level_k": 1}, "opponent_level_k"),
+        ({"horizon_steps": {"n": 20}}, "horizon_steps"),
+    ],
+)
+def test_wrong_values_name_the_key_as_written(params: dict, name: str) -> None:
+    """The message starts with the key as the guidance table writes it (the mission loader and the campaign's
+    time-budget probe read it there)."""
+    with pytest.raises(GuidanceConfigError) as info:
+        build_guidance("levelk_mpc", Role.PURSUER, params, None, VOL)
+    assert info.value.field == name and str(info.value).startswith(f"{name}: ")
+
+
+SHIPPED_MISSIONS = sorted((Path(__file__).resolve().parents[1] / "missions").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED_MISSIONS, ids=lambda p: p.stem)
+def test_shipped_guidance_tables_round_trip_through_write_and_read(path: Path) -> None:
+    """Each vehicle's guidance table read into its configs, written back as a TOML table with every key, read again:
+    the same configs, the mission's own values unchanged, and the factory accepts the full table."""
+    m = load_mission(path, check_guidance=False)
+    for v in m.vehicles:
+        assert v.guidance.kind == "levelk_mpc"
+        params = v.guidance.params_dict()
+        mpc, game = read_params(MpcConfig, params), read_params(LevelKConfig, params)
+        limits = limits_from_params(params, v.airframe, game.thrust_margin)
+        parts = [write_settings(c) for c in (mpc, game, limits)]
+        table = {k: val for part in parts for k, val in part.items()}
+        assert len(table) == sum(map(len, parts))  # the three configs' keys are disjoint
+        back = tomllib.loads(dumps_toml({"guidance": {"kind": v.guidance.kind, **table}}))["guidance"]
+        assert back.pop("kind") == "levelk_mpc"
+        assert all(back[k] == val for k, val in params.items()), v.name
+        assert read_params(MpcConfig, back) == mpc and read_params(LevelKConfig, back) == game
+        assert read_params(VehicleLimits, back) == limits
+        g = build_guidance("levelk_mpc", v.role, back, v.airframe, m.volume, v.name)
+        assert isinstance(g, LevelKGuidance) and (g.mpc, g.game, g.limits) == (mpc, game, limits)
 
 
 def test_unknown_kind_is_named_and_registry_accepts_new_kinds() -> None:

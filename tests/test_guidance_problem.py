@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import pickle
+import typing
+from typing import Any
 
 import numpy as np
 import pytest
@@ -10,6 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
+from sitl_peg.guidance.baselines import BaselineOptions, ReactiveConfig
+from sitl_peg.guidance.levelk import LevelKConfig
+from sitl_peg.guidance.nmpc import SlsqpOptions
 from sitl_peg.guidance.problem import (
     GRAVITY_NED_MPS2,
     GuidanceConfigError,
@@ -17,6 +24,7 @@ from sitl_peg.guidance.problem import (
     VehicleLimits,
     make_discretisation,
 )
+from sitl_peg.settings import SettingsError, Spec, describe, spec_of
 
 
 def _integrate(x0: np.ndarray, u_of_t, t_end: float) -> np.ndarray:
@@ -118,3 +126,105 @@ def test_limits_reject_a_vehicle_that_cannot_hover() -> None:
 def test_input_nodes_per_scheme() -> None:
     assert MpcConfig(horizon_steps=10, discretisation="zoh").n_input_nodes == 10
     assert MpcConfig(horizon_steps=10, discretisation="foh").n_input_nodes == 11
+
+
+# ------------------------------------------------------------------ the configs on the settings pattern
+@pytest.mark.parametrize(
+    "cls, kwargs, name",
+    [
+        (MpcConfig, {"horizon_steps": 401}, "horizon_steps"),
+        (MpcConfig, {"dt_s": 2.5}, "dt_s"),
+        (MpcConfig, {"r_weight": -0.05}, "r_weight"),
+        (MpcConfig, {"gamma_weight": -1e-3}, "gamma_weight"),
+        (MpcConfig, {"volume_slack_weight": 0.0}, "volume_slack_weight"),
+        (MpcConfig, {"time_budget_s": 0.0}, "time_budget_s"),
+        (MpcConfig, {"max_solver_iterations": 4}, "max_solver_iterations"),
+        (MpcConfig, {"wall_braking_fraction": 1.5}, "wall_braking_fraction"),
+        (MpcConfig, {"wall_braking_every_step": 1}, "wall_braking_every_step"),
+        (MpcConfig, {"solver_tolerance": 1e-2}, "solver_tolerance"),
+        (MpcConfig, {"volume_margin_m": float("inf")}, "volume_margin_m"),
+        (VehicleLimits, {"u_min_mps2": 10.0}, "u_min_mps2"),
+        (VehicleLimits, {"u_min_mps2": 0.0}, "u_min_mps2"),
+        (VehicleLimits, {"max_climb_speed_mps": -1.0}, "max_climb_speed_mps"),
+        (VehicleLimits, {"u_max_mps2": 19.0, "u_max_vehicle_mps2": 18.0}, "u_max_mps2"),
+        (VehicleLimits, {"max_tilt_rad": "35"}, "max_tilt_rad"),
+    ],
+)
+def test_wrong_values_raise_a_settings_error_that_starts_with_the_field(cls: type, kwargs: dict, name: str) -> None:
+    with pytest.raises(GuidanceConfigError) as info:
+        cls(**kwargs)
+    assert isinstance(info.value, SettingsError) and isinstance(info.value, ValueError)
+    assert info.value.field == name and str(info.value).startswith(f"{name}: ")
+
+
+def test_guidance_config_error_keeps_field_and_reason_through_pickle() -> None:
+    exc = pickle.loads(pickle.dumps(GuidanceConfigError("dt_s", "must be > 0 s")))
+    assert (type(exc), exc.field, exc.reason, str(exc)) == (GuidanceConfigError, "dt_s", "must be > 0 s", "dt_s: must be > 0 s")
+
+
+_UNIT_OF_SUFFIX = {"_s": "s", "_m": "m", "_mps": "m/s", "_mps2": "m/s^2", "_rad": "rad", "_per_s": "1/s"}
+
+
+def test_describe_lists_every_mpc_field_with_unit_and_doc() -> None:
+    rows = {r["key"]: r for r in describe(MpcConfig)}
+    assert list(rows) == [f.name for f in dataclasses.fields(MpcConfig)]
+    for key, row in rows.items():
+        assert row["doc"], key
+        suffix = max((s for s in _UNIT_OF_SUFFIX if key.endswith(s)), key=len, default=None)
+        if suffix is not None:
+            assert row["unit"] == _UNIT_OF_SUFFIX[suffix], key
+        if key.endswith("_weight") and key not in ("terminal_weight", "slack_quadratic_weight"):
+            assert row["unit"], key  # cost per unit of what the weight penalises
+    assert rows["discretisation"]["choices"] == "'zoh', 'foh', 'trapezoidal'"
+    assert rows["time_budget_s"]["range"] == "(0, " and rows["horizon_steps"]["range"] == "[2, 400]"
+    assert {r["key"] for r in describe(VehicleLimits)} == {f.name for f in dataclasses.fields(VehicleLimits)}
+
+
+def _ranged(cls: type) -> list[tuple[str, Spec, type]]:
+    """(field, spec, type) of every numeric field of ``cls`` that declares a bound."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        spec = spec_of(f)
+        if spec is not None and hints[f.name] in (int, float) and (spec.lo is not None or spec.hi is not None):
+            out.append((f.name, spec, hints[f.name]))
+    return out
+
+
+def _inside(spec: Spec, tp: type) -> st.SearchStrategy[Any]:
+    if tp is int:
+        lo = int(spec.lo) + int(spec.lo_open) if spec.lo is not None else -1000
+        return st.integers(lo, int(spec.hi) - int(spec.hi_open) if spec.hi is not None else lo + 1000)
+    lo = spec.lo if spec.lo is not None else -1e6
+    return st.floats(lo, spec.hi if spec.hi is not None else lo + 1e6, exclude_min=spec.lo_open and spec.lo is not None,
+                     exclude_max=spec.hi_open and spec.hi is not None)  # fmt: skip
+
+
+def _outside(spec: Spec, tp: type) -> st.SearchStrategy[Any]:
+    sides = []
+    step = 1 if tp is int else 1e-9
+    if spec.lo is not None:
+        edge = spec.lo if spec.lo_open else spec.lo - step * max(1.0, abs(spec.lo))
+        sides.append(st.floats(edge - 1e6, edge) if tp is float else st.integers(int(edge) - 1000, int(edge)))
+    if spec.hi is not None:
+        edge = spec.hi if spec.hi_open else spec.hi + step * max(1.0, abs(spec.hi))
+        sides.append(st.floats(edge, edge + 1e6) if tp is float else st.integers(int(edge), int(edge) + 1000))
+    return st.one_of(*sides)
+
+
+CONFIGS_WITHOUT_CROSS_FIELD_RULES = [MpcConfig, LevelKConfig, ReactiveConfig, BaselineOptions, SlsqpOptions]
+
+
+@pytest.mark.parametrize("cls", CONFIGS_WITHOUT_CROSS_FIELD_RULES, ids=lambda c: c.__name__)
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_in_range_values_construct_and_an_out_of_range_one_is_named(cls: type, data: st.DataObject) -> None:
+    ranged = _ranged(cls)
+    values = {name: data.draw(_inside(spec, tp), label=name) for name, spec, tp in ranged}
+    cfg = cls(**values)
+    assert all(getattr(cfg, k) == v for k, v in values.items())
+    name, spec, tp = data.draw(st.sampled_from(ranged), label="wrong field")
+    wrong = data.draw(_outside(spec, tp), label="wrong value")
+    with pytest.raises(GuidanceConfigError) as info:
+        cls(**{**values, name: wrong})
+    assert info.value.field == name and str(info.value).startswith(f"{name}: ")
