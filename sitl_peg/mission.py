@@ -607,10 +607,13 @@ def _check_guidance(mission: Mission) -> None:
             )
         except (ValueError, TypeError, KeyError) as exc:
             msg = str(exc)
-            head = msg.split(":", 1)[0].strip()
+            if isinstance(exc, SettingsError):  # GuidanceConfigError: the key as the guidance table names it
+                head, reason = exc.field, exc.reason
+            else:
+                head = msg.split(":", 1)[0].strip()
+                reason = msg.split(":", 1)[1].strip() if ":" in msg else msg
             key = head.rsplit(".", 1)[-1]
             if key == "kind" or key in v.guidance.params:
-                reason = msg.split(":", 1)[1].strip() if ":" in msg else msg
                 raise MissionError(mission.source, f"vehicles[{i}].guidance.{key}", reason) from None
             raise MissionError(mission.source, f"vehicles[{i}].guidance", msg) from None
 

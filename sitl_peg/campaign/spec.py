@@ -335,7 +335,7 @@ def _takes_time_budget(kind: str, role: Role, params: Mapping[str, Any], mission
     try:
         build_guidance(kind, role, {**params, "time_budget_s": 1.0}, vehicle.airframe, mission.volume, name=vehicle.name)
     except GuidanceConfigError as exc:
-        return not str(exc).startswith("time_budget_s")
+        return exc.field != "time_budget_s"
     except (ValueError, TypeError, KeyError):
         return True  # another problem: the mission loader reports it
     return True
