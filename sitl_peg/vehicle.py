@@ -56,7 +56,7 @@ from sitl_peg.autopilot.params import ParamSpec, ParamTable, ParamType
 from sitl_peg.autopilot.px4_params import apply_param_entries, parse_qgc_params
 from sitl_peg.faults import VEHICLE_KINDS, FaultError, FaultSpec, VehicleFaults, parse_cli_fault
 from sitl_peg.link.autopilot_link import AutopilotLink
-from sitl_peg.link.clock import ClockFlags, Grant
+from sitl_peg.link.clock import SETPOINT_WAIT_WALL_S, ClockFlags, Grant
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
 from sitl_peg.link.geo import DEFAULT_HOME, GeoPoint
 from sitl_peg.link.impair import LinkImpairment
@@ -687,6 +687,22 @@ class Vehicle:
                 return
             self._handle_ready(ready, eps, time.monotonic(), budgeted=False)
 
+    def _await_setpoint(self, key: int, fds: list[int], eps: dict[int, MavlinkEndpoint]) -> None:
+        """Read MAVLink input until the setpoint the grant names is in (MAVSDK sends it from its own thread), at
+        most SETPOINT_WAIT_WALL_S of wall time (then counted in ``setpoint_waits_timed_out``)."""
+        give_up = time.monotonic() + SETPOINT_WAIT_WALL_S
+        while self.link.last_setpoint_key != key:
+            left = give_up - time.monotonic()
+            if left <= 0 or self._stop:
+                self.counters.setpoint_waits_timed_out += 1
+                self.rate_log.warn("setpoint_wait", f"lockstep: the setpoint a grant named (key {key:#010x}) did not "
+                                   f"arrive within {SETPOINT_WAIT_WALL_S:g} s at t = {self.steps * PHYSICS_STEP_US * 1e-6:.3f} s "
+                                   f"(last received {self.link.last_setpoint_key:#010x}); stepped without it")  # fmt: skip
+                return
+            ready, _, _ = select.select(fds, [], [], left)
+            if ready:
+                self._handle_ready(ready, eps, time.monotonic(), budgeted=False)
+
     def _serve_grant(self, grant: Grant, max_steps: int | None, fds: list[int], eps: dict[int, MavlinkEndpoint]) -> None:
         """Run up to the granted time (never past it) and answer REACHED; a grant at or before now only re-answers."""
         clock = self.clock
@@ -699,6 +715,8 @@ class Vehicle:
         self.stats.grants += 1
         if until_steps > self.steps:
             self._drain_input(fds, eps)  # setpoints sent before the grant act from its first step
+            if grant.setpoint_key and self.link.last_setpoint_key != grant.setpoint_key:
+                self._await_setpoint(grant.setpoint_key, fds, eps)
             mono = time.monotonic
             link = self.link
             while self.steps < until_steps:

@@ -38,6 +38,7 @@ from sitl_peg.autopilot.commander import (
 from sitl_peg.autopilot.params import ParamTable, ParamType
 from sitl_peg.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
 from sitl_peg.link import fastpack as fp
+from sitl_peg.link import offboard_wire
 from sitl_peg.link.endpoint import MavlinkEndpoint, RateLimitedLog, RejectCounters
 from sitl_peg.link.fastpack import Frame
 from sitl_peg.link.fence_mission import FenceMissionServer
@@ -221,6 +222,7 @@ class AutopilotLink:
         self._last_heartbeat_wall_s = -1e9
         self.wall_keepalive_s: float | None = None  # the vehicle sets 1.0 when it runs slower than real time
         self.setpoints_accepted = 0
+        self.last_setpoint_key = 0  # offboard_wire.message_key of the last offboard setpoint received
         self._t_s = 0.0
         self._t_us = 0
         self._wall_s = 0.0
@@ -396,6 +398,7 @@ class AutopilotLink:
 
     # ----------------------------------------------------------------------------------- setpoints
     def _on_setpoint(self, msg: Any, kind: str) -> None:
+        self.last_setpoint_key = offboard_wire.message_key(msg)
         pos, _, q, _ = self._kinematics_fn()
         sp: TrajectorySetpoint | AttitudeSetpoint
         try:

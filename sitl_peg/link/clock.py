@@ -17,7 +17,11 @@ Messages (little-endian, fixed size, version 1):
             time; ``sysid`` 0 addresses any vehicle, another vehicle's sysid is dropped. Before stepping, the
             vehicle reads every datagram already waiting on its MAVLink sockets, so a setpoint sent before the
             grant acts from the grant's first step. ``until_us`` is a multiple of the physics step (4000 us);
-            a vehicle never simulates past a grant, so one off the grid runs to the last whole step before it
+            ``setpoint_key`` (u32): 0, or the key (:func:`sitl_peg.link.offboard_wire.setpoint_key`) of the offboard
+            setpoint the orchestrator handed MAVSDK last: the vehicle steps once that setpoint is in (waiting at
+            most ``SETPOINT_WAIT_WALL_S`` of wall time, counted), because MAVSDK sends from its own thread and a
+            grant could overtake it. A vehicle never simulates past a grant, so one off the grid runs to the last
+            whole step before it
             (counted as ``clock_invalid``) and REACHED says where it stopped. A grant at or before the
             vehicle's time only asks for a fresh ``REACHED`` (a lost reply is recovered by re-sending the same
             grant; time never runs backwards).
@@ -45,7 +49,9 @@ import struct
 from dataclasses import dataclass
 
 MAGIC = b"SPCK"
-VERSION = 1
+VERSION = 2
+#: the longest a vehicle waits (wall) for the setpoint a grant names before it steps anyway (counted)
+SETPOINT_WAIT_WALL_S = 0.5
 
 
 class ClockKind(enum.IntEnum):
@@ -66,7 +72,7 @@ class ClockDecodeError(ValueError):
 
 # magic, version, kind, sysid, seq
 _HEADER = struct.Struct("<4sBBHI")
-_GRANT = struct.Struct("<4sBBHIQ")
+_GRANT = struct.Struct("<4sBBHIQI")
 _HELLO = struct.Struct("<4sBBHIQ")
 # header, t_us, steps, flags, 16 doubles: position(3), velocity(3), quaternion(4), rates(3), acceleration(3)
 _REACHED = struct.Struct("<4sBBHIQQI16d")
@@ -77,6 +83,7 @@ class Grant:
     seq: int
     until_us: int
     sysid: int = 0
+    setpoint_key: int = 0  # the setpoint to wait for before stepping (0: none)
 
 
 @dataclass(frozen=True)
@@ -108,7 +115,10 @@ class Reached:
 def encode_grant(grant: Grant) -> bytes:
     if grant.until_us < 0 or grant.seq < 0:
         raise ValueError(f"grant: seq and until_us must be >= 0, got {grant}")
-    return _GRANT.pack(MAGIC, VERSION, ClockKind.GRANT, grant.sysid & 0xFFFF, grant.seq & 0xFFFFFFFF, grant.until_us)
+    return _GRANT.pack(
+        MAGIC, VERSION, ClockKind.GRANT, grant.sysid & 0xFFFF, grant.seq & 0xFFFFFFFF, grant.until_us,
+        grant.setpoint_key & 0xFFFFFFFF,
+    )
 
 
 def encode_hello(hello: Hello) -> bytes:
@@ -134,7 +144,8 @@ def decode(data: bytes) -> Grant | Hello | Reached:
     if kind == ClockKind.GRANT:
         if len(data) != _GRANT.size:
             raise ClockDecodeError(f"GRANT of {len(data)} bytes, expected {_GRANT.size}")
-        return Grant(seq=seq, until_us=_GRANT.unpack(data)[5], sysid=sysid)
+        fields = _GRANT.unpack(data)
+        return Grant(seq=seq, until_us=fields[5], sysid=sysid, setpoint_key=fields[6])
     if kind == ClockKind.HELLO:
         if len(data) != _HELLO.size:
             raise ClockDecodeError(f"HELLO of {len(data)} bytes, expected {_HELLO.size}")

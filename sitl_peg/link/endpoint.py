@@ -63,6 +63,7 @@ class RejectCounters:
     socket_error: int = 0
     clock_foreign: int = 0  # lockstep clock datagram from an address other than the orchestrator's
     clock_invalid: int = 0  # lockstep clock datagram that is not a well-formed GRANT (or until_us off the step grid)
+    setpoint_waits_timed_out: int = 0  # lockstep grants whose named setpoint did not arrive in time (stepped anyway)
     foreign_sender: int = 0  # datagram from an address that is not the link's partner (dropped unread)
     unsigned: int = 0  # frame without a signature on a signing link
     bad_signature: int = 0  # frame with a wrong signature, or a replayed/stale timestamp

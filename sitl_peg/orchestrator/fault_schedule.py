@@ -70,6 +70,10 @@ class FaultSchedule:
         lost or late by design), so it takes what MAVSDK has delivered."""
         return frozenset(f.vehicle for f in self.faults if f.kind in LINK_KINDS and f.direction in ("both", "downlink"))
 
+    def uplink_faulted(self) -> frozenset[str]:
+        """Vehicles with a link fault on their uplink: a lockstep grant cannot wait for their setpoints."""
+        return frozenset(f.vehicle for f in self.faults if f.kind in LINK_KINDS and f.direction in ("both", "uplink"))
+
     def launch_args(self, name: str) -> tuple[str, ...]:
         """``sitl-peg vehicle`` options for ``name``: its faults and their seed."""
         specs = self.vehicle_faults(name)

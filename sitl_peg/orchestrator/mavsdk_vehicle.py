@@ -48,6 +48,7 @@ from mavsdk.plugins.telemetry import FlightMode, Telemetry
 from numpy.typing import NDArray
 
 from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.link import offboard_wire as wire
 from sitl_peg.link.geo import GeoPoint, ned_to_global
 from sitl_peg.orchestrator.fleet import FleetCommandError
 
@@ -135,8 +136,13 @@ class MavsdkVehicle:
         executor: Executor | None = None,
         policy: CommandPolicy = CommandPolicy(),
         on_status_change: Callable[[MavsdkVehicle, str, Any], None] | None = None,
+        odometry: bool = False,
     ) -> None:
         self.name = name
+        #: take position, velocity, attitude and the vehicle's time from one ODOMETRY message instead of
+        #: LOCAL_POSITION_NED and ATTITUDE_QUATERNION: every sample is then stamped with the sim time it describes
+        #: (lockstep: the state observed at a tick does not depend on the order MAVSDK delivers two streams in)
+        self.odometry = odometry
         self.url = url
         self.policy = policy
         self._executor = executor
@@ -170,6 +176,8 @@ class MavsdkVehicle:
         self.armable = False
         self.status_texts: list[str] = []
         self.setpoints_sent = 0
+        #: offboard_wire.setpoint_key of the setpoint handed to MAVSDK since the last take_setpoint_key() (0: none)
+        self._setpoint_key = 0
         self.retries = 0  # blocking commands re-sent after a retryable failure (TIMEOUT under loss, ...)
         self.params_set: dict[str, float] = {}  # parameters this adapter set (and the vehicle confirmed)
         #: why the vehicle cannot answer any more ("" while it can); the fleet sets it (e.g. its process exited)
@@ -235,9 +243,25 @@ class MavsdkVehicle:
             self.status_texts.append(text)
             self._notify("status_text", text)
 
+        def odometry(data: Any, _ud: Any = None) -> None:
+            p, q, vb = data.position_body, data.q, data.velocity_body
+            w, x, y, z = q.w, q.x, q.y, q.z
+            bx, by, bz = vb.x_m_s, vb.y_m_s, vb.z_m_s
+            # v_ned = q (x) v_body (x) q*: v + 2 w (r x v) + 2 r x (r x v), r = (x, y, z)
+            cx, cy, cz = y * bz - z * by, z * bx - x * bz, x * by - y * bx
+            vn = bx + 2.0 * (w * cx + y * cz - z * cy)
+            ve = by + 2.0 * (w * cy + z * cx - x * cz)
+            vd = bz + 2.0 * (w * cz + x * cy - y * cx)
+            sample = (monotonic(), p.x_m, p.y_m, p.z_m, vn, ve, vd)
+            self._pv = sample
+            self._q_raw = (w, x, y, z)
+            log.append(sample)
+            self._vehicle_time_s = data.time_usec * 1e-6  # last: a reader that sees this time sees the sample
+
+        kinematics = (("odometry", odometry),) if self.odometry else (
+            ("position_velocity_ned", pos_vel), ("attitude_quaternion", quat))
         for attr, cb in (
-            ("position_velocity_ned", pos_vel),
-            ("attitude_quaternion", quat),
+            *kinematics,
             ("flight_mode", mode),
             ("armed", armed),
             ("in_air", in_air),
@@ -267,10 +291,13 @@ class MavsdkVehicle:
             except RuntimeError:  # loop closed while shutting down
                 pass
 
-    async def set_telemetry_rate(self, rate_hz: float, streams: Iterable[str] = TELEMETRY_RATE_STREAMS) -> list[str]:
-        """Ask the autopilot to stream each of ``streams`` (MAVSDK telemetry names) at ``rate_hz`` (PX4: SET_MESSAGE_
+    async def set_telemetry_rate(self, rate_hz: float, streams: Iterable[str] | None = None) -> list[str]:
+        """Ask the autopilot to stream each of ``streams`` (MAVSDK telemetry names; default the ones this adapter
+        observes: ``TELEMETRY_RATE_STREAMS``, plus ``odometry`` when it reads odometry) at ``rate_hz`` (PX4: SET_MESSAGE_
         INTERVAL; this vehicle counts it in sim time). Returns one problem text per stream that was refused or
         timed out (UNSUPPORTED, TIMEOUT, ...): that stream keeps the autopilot's default rate."""
+        if streams is None:
+            streams = (*TELEMETRY_RATE_STREAMS, "odometry") if self.odometry else TELEMETRY_RATE_STREAMS
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"vehicle {self.name!r}: telemetry rate must be a positive number of Hz, got {rate_hz!r}")
         tel = self._telemetry
@@ -349,7 +376,8 @@ class MavsdkVehicle:
 
     @property
     def vehicle_time_s(self) -> float:
-        """The vehicle's own clock at its newest attitude sample (sim seconds since its boot; NaN before one)."""
+        """The vehicle's own clock at its newest attitude (or odometry) sample (sim seconds since its boot; NaN
+        before one)."""
         return self._vehicle_time_s
 
     def telemetry_age_wall_s(self) -> float:
@@ -548,6 +576,7 @@ class MavsdkVehicle:
         assert self._offboard is not None
         n, e, d = (float(x) for x in position_ned_m)
         self._offboard.set_position_ned(PositionNedYaw(n, e, d, math.degrees(yaw_rad)))
+        self._setpoint_key = wire.setpoint_key(wire.position((n, e, d), yaw_rad))
         self.setpoints_sent += 1
 
     def send_position_velocity_acceleration(
@@ -561,12 +590,17 @@ class MavsdkVehicle:
             VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw_deg),
             AccelerationNed(float(a[0]), float(a[1]), float(a[2])),
         )
+        self._setpoint_key = wire.setpoint_key(wire.position_velocity_acceleration(
+            (float(p[0]), float(p[1]), float(p[2])), (float(v[0]), float(v[1]), float(v[2])),
+            (float(a[0]), float(a[1]), float(a[2])), yaw_rad,
+        ))
         self.setpoints_sent += 1
 
     def send_acceleration(self, acceleration_ned_mps2: Vector) -> None:
         assert self._offboard is not None
         a = acceleration_ned_mps2
         self._offboard.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
+        self._setpoint_key = wire.setpoint_key(wire.acceleration((float(a[0]), float(a[1]), float(a[2]))))
         self.setpoints_sent += 1
 
     def send_attitude(self, roll_rad: float, pitch_rad: float, yaw_rad: float, thrust_normalised: float) -> None:
@@ -574,7 +608,14 @@ class MavsdkVehicle:
         self._offboard.set_attitude(
             Attitude(math.degrees(roll_rad), math.degrees(pitch_rad), math.degrees(yaw_rad), float(thrust_normalised))
         )
+        self._setpoint_key = wire.setpoint_key(wire.attitude(roll_rad, pitch_rad, yaw_rad, float(thrust_normalised)))
         self.setpoints_sent += 1
+
+    def take_setpoint_key(self) -> int:
+        """The key of the newest setpoint handed to MAVSDK since the last call (0: none since), for a lockstep
+        grant to wait for."""
+        key, self._setpoint_key = self._setpoint_key, 0
+        return key
 
     # ------------------------------------------------------------------ teardown
     def close(self, timeout_s: float = 3.0) -> None:

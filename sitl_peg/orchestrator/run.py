@@ -422,6 +422,7 @@ class Run:
             vehicle_args={v.name: self.fault_schedule.launch_args(v.name) for v in m.vehicles}
             if self.fault_schedule is not None and o.connect is None else {},
             no_catch_up=self.fault_schedule.downlink_faulted() if self.fault_schedule is not None else frozenset(),
+            no_setpoint_sync=self.fault_schedule.uplink_faulted() if self.fault_schedule is not None else frozenset(),
         )  # fmt: skip
         return SitlFleet.session(m, starts0, sitl, self.sink, o.land_timeout_s)
 

@@ -58,6 +58,13 @@ from sitl_peg.sim_vehicle import PHYSICS_RATE_HZ, PHYSICS_STEP_US
 
 #: a common multiple of every stream period the vehicle sends (1 Hz, 0.5 Hz, 5 Hz, 10 Hz, 50 Hz)
 STREAM_PHASE_S = 2.0
+#: lockstep: the sim time at which set-up starts once every vehicle is healthy (a multiple of STREAM_PHASE_S). Until
+#: then sim time runs at most at real time while MAVSDK connects, which takes wall time that varies from run to
+#: run; starting set-up at one fixed sim time makes every run from there on the same. A run whose vehicles got
+#: healthy later starts at the next multiple of STREAM_PHASE_S instead, and says so.
+SETUP_START_S = 10.0
+#: lockstep: sim seconds per wall second while MAVSDK connects and the vehicles get healthy
+BOOT_SPEED_CAP = 1.0
 #: set-up and teardown never run sim time faster than this (MAVSDK commands take wall time: a 10 s sim timeout,
 #: e.g. PX4's auto-disarm after arming, must not pass between two of them)
 SETUP_SPEED_CAP = 10.0
@@ -199,6 +206,7 @@ class LockstepClock:
         self._waiters: dict[str, asyncio.Future[None]] = {}
         self._target_us: dict[str, int] = {}
         self._seq = 0
+        self._setpoint_keys: dict[str, int] = {}  # per vehicle, the setpoint the current grant waits for
         self.lost: dict[str, str] = {}
         self.rejected = 0
         self.granted_us = 0
@@ -247,8 +255,10 @@ class LockstepClock:
         except TimeoutError:
             raise FleetCommandError(f"vehicle {name!r}: no lockstep HELLO within {timeout_wall_s:.0f} s") from None
 
-    async def advance_to(self, t_us: int) -> None:
-        """Grant ``t_us`` to every live vehicle and wait for all of them to get there."""
+    async def advance_to(self, t_us: int, setpoint_keys: Mapping[str, int] | None = None) -> None:
+        """Grant ``t_us`` to every live vehicle and wait for all of them to get there; ``setpoint_keys``: per
+        vehicle, the setpoint its grant waits for (see :mod:`sitl_peg.link.clock`)."""
+        self._setpoint_keys = dict(setpoint_keys or {})
         if t_us <= self.granted_us and all(self.reached.get(n) and self.reached[n].t_us >= t_us for n in self._live()):
             return
         self.granted_us = max(self.granted_us, t_us)
@@ -284,7 +294,7 @@ class LockstepClock:
 
     def _grant(self, name: str) -> None:
         if self._transport is not None and name in self._peers:
-            grant = wire.Grant(self._seq, self._target_us[name], self.sysids[name])
+            grant = wire.Grant(self._seq, self._target_us[name], self.sysids[name], self._setpoint_keys.get(name, 0))
             self._transport.sendto(wire.encode_grant(grant), self._peers[name])
 
     def _live(self) -> list[str]:
@@ -356,6 +366,8 @@ class SitlOptions:
     vehicle_args: Mapping[str, Sequence[str]] = field(default_factory=dict)
     #: lockstep: vehicles whose telemetry a tick does not wait for (an injected downlink fault loses or delays it)
     no_catch_up: frozenset[str] = frozenset()
+    #: vehicles whose grants do not wait for the setpoint just sent (a link fault on their uplink loses some by design)
+    no_setpoint_sync: frozenset[str] = frozenset()
 
 
 class SitlFleet:
@@ -381,12 +393,14 @@ class SitlFleet:
         self.wall_clock = SimClock(options.speed_factor) if options.clock is ClockMode.WALL else None
         self.pacer = Pacer(options.speed_factor)
         self.setup_pacer = Pacer(min(options.speed_factor, SETUP_SPEED_CAP))
+        self.boot_pacer = Pacer(min(options.speed_factor, BOOT_SPEED_CAP))
         self._executor = DaemonThreadExecutor()
         self._holds: dict[str, PositionSetpoint | None] = dict.fromkeys(self.names)
         self._free_task: asyncio.Task[None] | None = None
         self._watchdog: LoopWatchdog | None = None
         self._now_us = 0
         self._stepped_setup = False  # lockstep, after health: set-up steps sim time only inside wait_sim
+        self._rates_set = False  # every vehicle streams its telemetry at the asked rate: ticks wait for it
         self.telemetry_stale_ticks = 0
         self._last_status: dict[str, tuple[str, bool, bool, bool]] = {}
         self.relays: dict[str, MavlinkRelay] = {}  # signing relays in front of MAVSDK, per vehicle
@@ -468,7 +482,8 @@ class SitlFleet:
         assert self.clock is not None
         await (pacer or self.pacer).wait_for(t_s)
         t_us = int(round(t_s * 1e6 / PHYSICS_STEP_US)) * PHYSICS_STEP_US
-        await self.clock.advance_to(t_us)
+        keys = {n: v.take_setpoint_key() for n, v in self.vehicles.items()}
+        await self.clock.advance_to(t_us, {n: k for n, k in keys.items() if n not in self.options.no_setpoint_sync})
         self._now_us = max(self._now_us, t_us)
         await self._catch_up_telemetry(t_us)
         for name in self.names:
@@ -481,6 +496,8 @@ class SitlFleet:
         """Wait until MAVSDK has delivered each vehicle's telemetry of ``t_us`` (its attitude timestamp is the
         vehicle's sim time), bounded; counted when it did not come."""
         assert self.clock is not None
+        if not self._rates_set:
+            return  # the default rates: nothing is due at every tick yet
         t_s = t_us * 1e-6
         period = 1.0 / self.options.telemetry_hz
         deadline = time.monotonic() + self.options.telemetry_catch_up_wall_s
@@ -561,14 +578,15 @@ class SitlFleet:
                 await asyncio.sleep(0.02)
 
     async def _free_running(self) -> None:
-        self.setup_pacer.start(self.now_s())
+        pacer = self.setup_pacer if self._stepped_setup else self.boot_pacer
+        pacer.start(self.now_s())
         t = self.now_s()
         while True:
             for name, hold in self._holds.items():
                 if hold is not None and name in self.vehicles:
                     self.vehicles[name].send_position(hold.position_ned_m, hold.yaw_rad)
             t = max(t, self.now_s()) + self.tick_s
-            await self.advance_to(t, self.setup_pacer)
+            await self.advance_to(t, pacer)
             self._status_changes()
 
     def _on_status(self, vehicle: MavsdkVehicle, key: str, value: Any) -> None:
@@ -715,7 +733,9 @@ class SitlFleet:
                         log(f"{name}: the signing relay listens on {host}:{port}, not loopback: other machines can "
                             "reach it (only correctly signed frames pass)", "warning")  # fmt: skip
         for name, url in zip(names, urls, strict=True):
-            v = self.vehicles[name] = MavsdkVehicle(name, url, executor=self._executor, on_status_change=self._on_status)
+            v = self.vehicles[name] = MavsdkVehicle(
+                name, url, executor=self._executor, on_status_change=self._on_status, odometry=self.clock is not None
+            )
             v.gone = lambda n=name: self.health(n).problem if not self.health(n).alive else ""  # type: ignore[misc]
         self.controls = {n: _MavsdkControl(self, v) for n, v in self.vehicles.items()}
         self.free_run(True)  # lockstep: sim time runs (capped) while MAVSDK connects and the vehicles get healthy
@@ -730,9 +750,15 @@ class SitlFleet:
         await each("health", self, lambda c: self.vehicles[c.name].wait_healthy(o.health_timeout_s), log)
         self.free_run(False)
         if self.clock is not None:
-            # on to the next multiple of the slowest stream period: from here every stream (1 Hz heartbeats, 0.5 Hz
-            # home, ...) has the same phase relative to the rest of the run, however long MAVSDK took to connect
-            await self.advance_to(math.ceil(self.now_s() / STREAM_PHASE_S - 1e-9) * STREAM_PHASE_S, self.setup_pacer)
+            # on to one fixed sim time, a multiple of the slowest stream period: from here every stream (1 Hz
+            # heartbeats, 0.5 Hz home, ...) and every sensor-noise draw is the same in every run, however long MAVSDK
+            # took to connect
+            start_s = SETUP_START_S
+            if self.now_s() > SETUP_START_S:
+                start_s = math.ceil(self.now_s() / STREAM_PHASE_S - 1e-9) * STREAM_PHASE_S
+                log(f"the vehicles got healthy only at {self.now_s():.2f} s of sim time: set-up starts at {start_s:.0f} s "
+                    f"instead of {SETUP_START_S:.0f} s, so this run differs from runs that started on time", "warning")  # fmt: skip
+            await self.advance_to(start_s, self.setup_pacer)
             self._stepped_setup = True
 
         async def rate(c: Any) -> None:
@@ -740,6 +766,7 @@ class SitlFleet:
                 log(f"{c.name}: telemetry rate: {problem}", "warning")
 
         await each("telemetry rate", self, rate, log)
+        self._rates_set = True
         for v in self.vehicles.values():
             v.take_position_samples()  # the log's telemetry starts with the setpoint stream
 
