@@ -9,11 +9,18 @@ the ceiling and was still reported "solved".
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from sitl_peg.airframe import load_airframe
 from sitl_peg.guidance import PointMassState, Role, build_guidance
-from sitl_peg.mission import load_mission
+from sitl_peg.guidance.problem import GuidanceConfigError, MpcConfig, VehicleLimits
+from sitl_peg.guidance.socp import braking_coefficients_s
+from sitl_peg.mission import MISSIONS_DIR, load_mission
+from sitl_peg.orchestrator import run_match
 from sitl_peg.rotations import GRAVITY_MPS2
 
 MISSION = load_mission("missions/three_vs_one.toml")
@@ -102,3 +109,61 @@ def test_closed_loop_pursuit_along_the_ceiling_keeps_off_it_while_braking_at_a_w
     ceiling_m, side_m = _flown_clearances_m(*CEILING_CASES[case])
     assert ceiling_m >= 0.3, ceiling_m
     assert side_m >= 0.5 - 0.1, side_m
+
+
+# ---- corners: the wall-braking rows of two side walls and the ceiling bind at once --------------------------------
+
+AIRFRAMES = ("x500.toml", "agile_evader.toml")
+
+
+@pytest.mark.parametrize("airframe", AIRFRAMES)
+def test_the_braking_decelerations_of_a_corner_need_one_thrust_vector(airframe: str) -> None:
+    """The decelerations behind the wall-braking coefficients are achievable together: braking horizontally at
+    the side-wall rows' deceleration and stopping a climb at the ceiling row's (or a descent at the floor row's)
+    is one thrust inside the tilt cone and the thrust limits. (The agile evader's rows used to assume 11.2 m/s^2
+    horizontally, which needs 7.8 m/s^2 of upward thrust, and a climb stop that leaves 4.0.)"""
+    lim = VehicleLimits.from_airframe(load_airframe(Path("vehicle_models") / airframe))
+    c = braking_coefficients_s(lim, MpcConfig().wall_braking_fraction)
+    g = GRAVITY_MPS2
+    turn_s = 2.0 * lim.max_tilt_rad / lim.max_tilt_rate_radps
+    a_xy = lim.max_horizontal_speed_mps / (2.0 * (c[0, 0] - turn_s))
+    a_climb_stop = lim.max_climb_speed_mps / (2.0 * c[1, 2])
+    a_descent_stop = lim.max_descent_speed_mps / (2.0 * c[0, 2])
+    for up in (g - a_climb_stop, g + a_descent_stop):  # upward specific thrust at the ceiling, at the floor
+        tilt = np.arctan2(a_xy, up)
+        assert up > 0.0 and tilt <= lim.max_tilt_rad + 1e-9, (airframe, up, np.degrees(tilt))
+        assert lim.u_min_mps2 <= np.hypot(a_xy, up) <= lim.u_max_mps2 + 1e-9
+    assert a_xy > 0.5 * g * np.tan(lim.max_tilt_rad) and a_climb_stop > 0.1 * g  # and no axis is left without braking
+
+
+def test_the_side_wall_rows_count_the_distance_flown_while_the_thrust_turns_round() -> None:
+    slow, instant = VehicleLimits(max_tilt_rate_radps=np.radians(100.0)), VehicleLimits(max_tilt_rate_radps=1e9)
+    c_slow, c_instant = braking_coefficients_s(slow, 0.8), braking_coefficients_s(instant, 0.8)
+    assert np.allclose(c_slow[:, :2] - c_instant[:, :2], 2.0 * slow.max_tilt_rad / slow.max_tilt_rate_radps, atol=1e-6)
+    assert np.allclose(c_slow[:, 2], c_instant[:, 2])  # vertical braking turns nothing
+    assert not braking_coefficients_s(slow, 0.0).any()  # fraction 0 still turns the rows off
+    with pytest.raises(GuidanceConfigError, match="max_tilt_rate_radps"):
+        VehicleLimits(max_tilt_rate_radps=0.0)
+
+
+def _match_breaches(mission_file: str, seed: int, tmp_path: Path) -> dict[str, int]:
+    m = load_mission(MISSIONS_DIR / mission_file).with_overrides(seed=seed)
+    r = run_match(m, fleet="direct", speed_factor=math.inf, quiet=True, log_dir=tmp_path, handle_signals=False)
+    assert not r.aborted and r.clock == "lockstep" and r.judge == "truth", r.end_reason
+    return dict(r.scoreboard["breaches"])
+
+
+@pytest.mark.parametrize(
+    "mission_file, seed",
+    [
+        # the agile evader ran north-west into the top corner at 7 m/s climbing at 1.7 m/s; braking at the side
+        # walls at full tilt took it 0.25 m through the ceiling, which gave the pursuer the match
+        ("quick_one_vs_one.toml", 3),
+        # the same in the thesis hall: two breaches of 0.43 and 0.37 m at the ceiling in the north-west corner
+        ("one_vs_one_agile_evader.toml", 3),
+    ],
+)
+def test_agile_evader_brakes_in_a_top_corner_without_leaving_the_hall(mission_file: str, seed: int, tmp_path: Path) -> None:
+    """In-process vehicles (rigid body, PX4-style cascade), lockstep: nobody breaches in matches in which the
+    evader used to breach the ceiling at a top corner."""
+    assert _match_breaches(mission_file, seed, tmp_path) == {"pursuer": 0, "evader": 0}

@@ -71,7 +71,9 @@ class VehicleLimits:
     """What the guidance may ask of the vehicle (already including control headroom).
 
     ``u_max_vehicle_mps2`` is the airframe's full specific thrust, used only to normalise the thrust command
-    the way PX4 does (``thrust_normalised = ||u|| / u_max_vehicle``).
+    the way PX4 does (``thrust_normalised = ||u|| / u_max_vehicle``). ``max_tilt_rate_radps`` is how fast the
+    attitude loop turns the thrust direction: the roll/pitch rate limit (MC_ROLLRATE_MAX, MC_PITCHRATE_MAX;
+    PX4's default 220 deg/s, which every vehicle here flies with).
     """
 
     u_min_mps2: float = 2.0
@@ -81,6 +83,7 @@ class VehicleLimits:
     max_climb_speed_mps: float = 4.0
     max_descent_speed_mps: float = 3.0
     u_max_vehicle_mps2: float = 20.0
+    max_tilt_rate_radps: float = math.radians(220.0)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -129,6 +132,7 @@ class MpcConfig:
     missions, and the game scores a breach at ``breach.tolerance_m`` (0.2 m) outside the box.
     ``wall_braking_fraction`` adds the condition ``lo + margin <= r_k + c v_k <= hi - margin`` per axis, with
     ``c = v_max / (2 a)`` and a that fraction of the deceleration the limits allow
+    on all axes at once (a corner), plus the distance flown while the thrust turns round
     (:func:`sitl_peg.guidance.socp.braking_coefficients_s`), at k = 1 and k = N: the next state and the last
     planned state can still stop inside the margin, also beyond the horizon, which a short horizon (N = 10,
     1 s) otherwise does not see; being proportional to speed it also absorbs tracking lag. 0 turns it off.

@@ -620,22 +620,37 @@ def braking_coefficients_s(limits: VehicleLimits, fraction: float) -> FloatArray
 
     A vehicle moving at v >= 0 towards a wall with deceleration a stops within ``v^2 / (2 a) <= v v_max / (2 a)``
     (for v <= v_max), so ``r + (v_max / (2 a)) v <= hi`` is a linear, conservative "can still stop inside"
-    condition; moving away it is looser than ``r <= hi``, which holds separately. ``a`` is ``fraction`` of
-    what the limits allow while holding altitude (horizontal ``min(g tan(tilt), sqrt(u_max^2 - g^2))``, braking a
-    descent ``u_max - g``, braking a climb ``g - u_min``), leaving the rest for tracking error. Row 0 is the
-    upper wall (north, east, floor: NED z down), row 1 the lower. ``fraction = 0`` turns the condition off.
+    condition; moving away it is looser than ``r <= hi``, which holds separately. Row 0 is the upper wall
+    (north, east, floor: NED z down), row 1 the lower. ``fraction = 0`` turns the condition off.
+
+    The decelerations are ``fraction`` of what one thrust vector gives on every axis at once: in a corner the
+    rows of the side walls and of the ceiling or floor bind together, and the thrust set couples them. With
+    ``a_xy = fraction * min(g tan(tilt), sqrt(u_max^2 - g^2))`` (what the limits allow while holding altitude),
+    braking straight back along the horizontal velocity at ``a_xy`` stops each horizontal axis within
+    ``v_i |v_xy| / (2 a_xy) <= v_i v_max / (2 a_xy)``, so one coefficient serves both side walls of a corner.
+    That braking needs an upward thrust of ``a_xy / tan(tilt)``, which leaves ``g - a_xy / tan(tilt)`` to stop a
+    climb (towards the ceiling, -z): ``min(fraction (g - u_min), g - a_xy / tan(tilt))``; stopping a descent
+    ``min(fraction (u_max - g), sqrt(u_max^2 - a_xy^2) - g)``. The rest of the limits is left for tracking error.
+
+    The horizontal rows add the distance ``v T`` flown while the thrust turns from full tilt towards the wall to
+    full tilt away from it, ``T = 2 tilt / max_tilt_rate``: the horizontal acceleration passes from ``+a`` to
+    ``-a`` in that time, so the speed at its end is the speed at its start (the ``a T^2 / 6`` the ramp adds
+    is left to the margin). While it turns, the autopilot (as PX4's) applies the commanded thrust magnitude along
+    a body axis still near the vertical, so a brake started too late also climbs. Vertical braking changes the
+    collective thrust only, no attitude.
     """
     out = np.zeros((2, 3))
     if fraction <= 0.0:
         return out
     g = GRAVITY_MPS2
-    a_h = fraction * min(g * math.tan(limits.max_tilt_rad), math.sqrt(max(limits.u_max_mps2**2 - g * g, 1e-9)))
-    a_up = fraction * (limits.u_max_mps2 - g)  # stops a descent (towards the floor, +z)
-    a_down = fraction * (g - limits.u_min_mps2)  # stops a climb (towards the ceiling, -z)
-    c_h = limits.max_horizontal_speed_mps / (2.0 * a_h)
-    out[:, :2] = c_h
-    out[0, 2] = limits.max_descent_speed_mps / (2.0 * a_up)
-    out[1, 2] = limits.max_climb_speed_mps / (2.0 * a_down)
+    tan_t = math.tan(limits.max_tilt_rad)
+    a_xy = fraction * min(g * tan_t, math.sqrt(max(limits.u_max_mps2**2 - g * g, 1e-9)))  # norm over x and y
+    a_down = min(fraction * (g - limits.u_min_mps2), g - a_xy / tan_t)  # >= (1 - fraction) g: a_xy <= fraction g tan
+    a_up = min(fraction * (limits.u_max_mps2 - g), math.sqrt(max(limits.u_max_mps2**2 - a_xy * a_xy, 0.0)) - g)
+    turn_s = 2.0 * limits.max_tilt_rad / limits.max_tilt_rate_radps
+    out[:, :2] = limits.max_horizontal_speed_mps / (2.0 * a_xy) + turn_s
+    out[0, 2] = limits.max_descent_speed_mps / (2.0 * max(a_up, 1e-3))
+    out[1, 2] = limits.max_climb_speed_mps / (2.0 * max(a_down, 1e-3))  # fraction 1 leaves none beside a_xy
     return out
 
 
