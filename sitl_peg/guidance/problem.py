@@ -78,6 +78,9 @@ class VehicleLimits(Settings):
     max_descent_speed_mps: float = setting(3.0, unit="m/s", lo=0.0, lo_open=True, doc="largest downward (+z NED) speed")
     u_max_vehicle_mps2: float = setting(20.0, unit="m/s^2", lo=0.0, lo_open=True,
         doc="the airframe's full specific thrust: normalises the thrust command as PX4 does (||u|| / u_max_vehicle)")  # fmt: skip
+    max_tilt_rate_radps: float = setting(math.radians(220.0), unit="rad/s", lo=0.0, lo_open=True,
+        doc="how fast the attitude loop turns the thrust direction: the roll/pitch rate limit (MC_ROLLRATE_MAX, "
+            "MC_PITCHRATE_MAX; PX4's default 220 deg/s, which every vehicle here flies with)")  # fmt: skip
 
     def check(self, label: Callable[[str], str]) -> None:
         if self.u_max_mps2 > self.u_max_vehicle_mps2 * (1 + 1e-9):
@@ -120,6 +123,7 @@ class MpcConfig(Settings):
     0.2-0.4 m at the speeds flown in the missions, and the game scores a breach at ``breach.tolerance_m`` (0.2 m)
     outside the box. ``wall_braking_fraction`` adds the condition ``lo + margin <= r_k + c v_k <= hi - margin``
     per axis, with ``c = v_max / (2 a)`` and a that fraction of the deceleration the limits allow
+    on all axes at once (a corner), plus the distance flown while the thrust turns round
     (:func:`sitl_peg.guidance.socp.braking_coefficients_s`), at k = 1 and k = N: the next state and the last
     planned state can still stop inside the margin, also beyond the horizon, which a short horizon (N = 10, 1 s)
     otherwise does not see; being proportional to speed it also absorbs tracking lag. The level-k law's opponent
