@@ -59,12 +59,11 @@ from sitl_peg.sim_vehicle import PHYSICS_RATE_HZ, PHYSICS_STEP_US
 #: a common multiple of every stream period the vehicle sends (1 Hz, 0.5 Hz, 5 Hz, 10 Hz, 50 Hz)
 STREAM_PHASE_S = 2.0
 #: lockstep: the sim time at which set-up starts once every vehicle is healthy (a multiple of STREAM_PHASE_S). Until
-#: then sim time runs at most at real time while MAVSDK connects, which takes wall time that varies from run to
-#: run; starting set-up at one fixed sim time makes every run from there on the same. A run whose vehicles got
-#: healthy later starts at the next multiple of STREAM_PHASE_S instead, and says so.
-SETUP_START_S = 10.0
-#: lockstep: sim seconds per wall second while MAVSDK connects and the vehicles get healthy
-BOOT_SPEED_CAP = 1.0
+#: then sim time runs at the set-up pace while MAVSDK connects, which takes wall time that varies from run to run
+#: (health is seen at 2-4 s of sim time on an idle machine, 2 s of wall time to connect would reach 20 s);
+#: starting set-up at one fixed sim time makes every run from there on the same. A run whose vehicles got healthy
+#: later starts at the next multiple of STREAM_PHASE_S instead, and says so.
+SETUP_START_S = 20.0
 #: set-up and teardown never run sim time faster than this (MAVSDK commands take wall time: a 10 s sim timeout,
 #: e.g. PX4's auto-disarm after arming, must not pass between two of them)
 SETUP_SPEED_CAP = 10.0
@@ -393,7 +392,6 @@ class SitlFleet:
         self.wall_clock = SimClock(options.speed_factor) if options.clock is ClockMode.WALL else None
         self.pacer = Pacer(options.speed_factor)
         self.setup_pacer = Pacer(min(options.speed_factor, SETUP_SPEED_CAP))
-        self.boot_pacer = Pacer(min(options.speed_factor, BOOT_SPEED_CAP))
         self._executor = DaemonThreadExecutor()
         self._holds: dict[str, PositionSetpoint | None] = dict.fromkeys(self.names)
         self._free_task: asyncio.Task[None] | None = None
@@ -578,7 +576,7 @@ class SitlFleet:
                 await asyncio.sleep(0.02)
 
     async def _free_running(self) -> None:
-        pacer = self.setup_pacer if self._stepped_setup else self.boot_pacer
+        pacer = self.setup_pacer
         pacer.start(self.now_s())
         t = self.now_s()
         while True:
