@@ -12,9 +12,8 @@ Schema (``*`` = required; the rest defaults as shown)::
                   compute_latency_s = 0.02 | "mission" (every mission's [rates] compute_latency_s; a fixed latency
                   makes a direct-fleet match deterministic per seed),
                   guidance_time_budget_s = 10.0 | "mission" (replaces time_budget_s in every guidance that takes it:
-                  with a fixed compute latency the budget is only a wall-clock guard, and a guard that fires on a
-                  busy machine would make results depend on the load: at 1 s, 3-vs-1 keep-out decisions on a
-                  two-core machine loaded 7-deep hit it; the guidance's iteration limits bound the work),
+                  with a fixed compute latency the budget is only a guard, on the deciding thread's CPU time in
+                  lockstep; the guidance's iteration limits bound the work),
                   record = "chosen" | "results" | "all" (MCAP logs: of the record_seeds' matches, none, every match),
                   record_seeds = [first report seed]
     [seeds]       report* = [s, ...] | {first = s, count = n}  (the seeds the report is built on),
