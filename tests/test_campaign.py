@@ -97,12 +97,12 @@ def test_variants_replace_or_merge_guidance(tmp_path: Path) -> None:
     [
         (('fleet', 'fleet = "gazebo"'), "campaign.fleet", "must be one of"),
         (('colour', 'colour = 1'), "campaign.colour", "unknown key"),
-        (('sitlmax', 'fleet = "sitl"'), "campaign.speed_factor", "'max' needs the lockstep clock"),
+        (('sitlzero', 'fleet = "sitl"'), "campaign.speed_factor", "must be 'max' or a number > 0"),
         (('latency', 'compute_latency_s = -1'), "campaign.compute_latency_s", "must be in"),
     ],
 )
 def test_campaign_errors_name_file_field_reason(tmp_path: Path, edit: tuple[str, str], field: str, reason: str) -> None:
-    text = TINY.replace('name = "tiny"\n', f'name = "tiny"\n{edit[1]}\n' + ('speed_factor = "max"\n' if edit[0] == "sitlmax" else ""))
+    text = TINY.replace('name = "tiny"\n', f'name = "tiny"\n{edit[1]}\n' + ('speed_factor = 0\n' if edit[0] == "sitlzero" else ""))
     path = _write(tmp_path, text)
     with pytest.raises(CampaignError) as exc:
         load_campaign(path)

@@ -8,7 +8,7 @@ guidance parameter in a variant is reported with the campaign file, the field an
 Schema (``*`` = required; the rest defaults as shown)::
 
     [campaign]    name* (letters, digits, '_', '-', '.'), description = "", question = "" (the report's heading),
-                  fleet = "direct" | "sitl", speed_factor = "max" (direct) | seconds of sim per wall second (sitl),
+                  fleet = "direct" | "sitl" (both in lockstep), speed_factor = "max" | sim seconds per wall second,
                   compute_latency_s = 0.02 | "mission" (every mission's [rates] compute_latency_s; a fixed latency
                   makes a direct-fleet match deterministic per seed),
                   guidance_time_budget_s = 10.0 | "mission" (replaces time_budget_s in every guidance that takes it:
@@ -207,11 +207,9 @@ def parse_campaign(data: Mapping[str, Any], *, source: str = "<mapping>", base_d
     description = c.string("description", "")
     question = c.string("question", "")
     fleet = c.string("fleet", "direct", choices=FLEETS)
-    sf_raw = c.raw("speed_factor", "max" if fleet == "direct" else 1.0)
+    sf_raw = c.raw("speed_factor", "max")
     if sf_raw == "max":
         speed_factor = math.inf
-        if fleet == "sitl":
-            raise c.fail("speed_factor", "'max' needs the lockstep clock; the sitl fleet here flies on the wall clock: give a number")
     elif isinstance(sf_raw, bool) or not isinstance(sf_raw, (int, float)) or not (math.isfinite(sf_raw) and sf_raw > 0):
         raise c.fail("speed_factor", f"must be 'max' or a number > 0, got {sf_raw!r}")
     else:

@@ -756,7 +756,9 @@ class SitlFleet:
                 start_s = math.ceil(self.now_s() / STREAM_PHASE_S - 1e-9) * STREAM_PHASE_S
                 log(f"the vehicles got healthy only at {self.now_s():.2f} s of sim time: set-up starts at {start_s:.0f} s "
                     f"instead of {SETUP_START_S:.0f} s, so this run differs from runs that started on time", "warning")  # fmt: skip
-            await self.advance_to(start_s, self.setup_pacer)
+            unpaced = Pacer(math.inf)  # the vehicles sit on the ground and no command is in flight
+            while self.now_s() < start_s - 1e-9:  # tick by tick: the log keeps its truth stream
+                await self.advance_to(min(start_s, self.now_s() + self.tick_s), unpaced)
             self._stepped_setup = True
 
         async def rate(c: Any) -> None:
