@@ -21,7 +21,7 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(VENV)/bin/ruff check sitl_peg tests
 	$(VENV)/bin/mypy
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n 2
 
 bench: $(VENV)/.installed
 	for a in vehicle guidance match log campaign faults; do $(VENV)/bin/sitl-peg bench $$a; done
