@@ -321,6 +321,8 @@ class Vehicle:
         log.info("%s: %d parameters set, %d unknown here skipped", path, len(res.applied), len(res.unknown))
         for problem in res.rejected:
             log.warning("%s: %s", path, problem)
+        for note in res.clamped:
+            log.warning("%s: %s", path, note)
 
     # ----------------------------------------------------------------------------------- faults
     def _fault_state(self) -> VehicleFaults:

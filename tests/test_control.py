@@ -478,3 +478,26 @@ def test_takeoff_from_the_ground_and_landing_without_windup() -> None:
     for _ in range(int(6.0 / DT)):
         ph.step(cc.update(ph.state, below, DT, landed=ph.landed), DT)
     assert ph.landed and ph.state.position_ned_m[2] == 0.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    name=st.sampled_from(["MPC_XY_VEL_MAX", "MPC_TILTMAX_AIR", "MIS_TAKEOFF_ALT", "GF_ACTION", "COM_DISARM_LAND"]),
+    value=st.floats(min_value=-1e9, max_value=1e9, allow_nan=False),
+)
+def test_property_any_value_is_stored_as_px4_does_and_flown_inside_its_range(name: str, value: float) -> None:
+    table = ParamTable()
+    spec = table.spec(name)
+    if spec.type is ParamType.INT32:
+        value = float(round(value))
+    seen: list[object] = []
+    table.add_listener(lambda n, v: seen.append(v))
+    stored, flown = table.set_any(name, value)
+    assert table.stored(name) == stored and table.get(name) == flown
+    assert seen in ([], [flown])  # listeners (the autopilot) hear the flown value
+    assert spec.min <= flown <= spec.max
+    assert stored == spec.coerce(value, check_range=False)  # as sent (float32 / int32), range or not
+    if spec.min <= value <= spec.max:
+        assert stored == flown
+    table.set(name, spec.default)  # an in-range set forgets the out-of-range value
+    assert table.stored(name) == table.get(name) == spec.coerce(spec.default)

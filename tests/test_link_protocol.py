@@ -201,9 +201,14 @@ def test_param_list_read_set(rig: Rig) -> None:
     wire = param_to_wire(3, ParamType.INT32)
     echo = rig.request(m.MAVLink_param_set_message(1, 1, b"GF_ACTION", wire, m.MAV_PARAM_TYPE_INT32), "PARAM_VALUE")
     assert param_from_wire(echo[0].param_value, ParamType.INT32) == 3 and table.get("GF_ACTION") == 3
-    # out of range: rejected, echo keeps the stored value
+    # out of range: stored and echoed as PX4 does, flown clamped into the range (said in a STATUSTEXT)
     echo = rig.request(m.MAVLink_param_set_message(1, 1, b"MIS_TAKEOFF_ALT", 5000.0, m.MAV_PARAM_TYPE_REAL32), "PARAM_VALUE")
-    assert echo[0].param_value == pytest.approx(2.5) and table.get("MIS_TAKEOFF_ALT") == pytest.approx(2.5)
+    assert echo[0].param_value == pytest.approx(5000.0) and table.get("MIS_TAKEOFF_ALT") == pytest.approx(1000.0)
+    assert table.stored("MIS_TAKEOFF_ALT") == pytest.approx(5000.0)
+    again = rig.request(m.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1), "PARAM_VALUE")
+    assert again[0].param_value == pytest.approx(5000.0)  # what is stored, as PX4 reports it
+    echo = rig.request(m.MAVLink_param_set_message(1, 1, b"MIS_TAKEOFF_ALT", 2.5, m.MAV_PARAM_TYPE_REAL32), "PARAM_VALUE")
+    assert echo[0].param_value == pytest.approx(2.5) and table.get("MIS_TAKEOFF_ALT") == table.stored("MIS_TAKEOFF_ALT")
     # unknown name: no answer (PX4), counted
     bad = rig.v.counters.invalid_value
     assert rig.request(m.MAVLink_param_request_read_message(1, 1, b"NO_SUCH_PARAM", -1), "PARAM_VALUE") == []

@@ -152,10 +152,16 @@ def test_mission_flown_reports_current_and_reached(rig: Rig) -> None:
 def test_param_errors_answer_at_once(rig: Rig) -> None:
     errs = rig.request(m.MAVLink_param_request_read_message(1, 1, b"NO_SUCH_PARAM", -1), "PARAM_ERROR")
     assert errs and errs[0].error == 1 and errs[0].param_id == "NO_SUCH_PARAM"  # DOES_NOT_EXIST
-    rig.request(m.MAVLink_param_set_message(1, 1, b"MPC_XY_CRUISE", 50.0, m.MAV_PARAM_TYPE_REAL32), "PARAM_ERROR")
-    assert _of(rig.last, "PARAM_ERROR")[0].error == 2  # VALUE_OUT_OF_RANGE
-    echo = _of(rig.last, "PARAM_VALUE")
-    assert echo and echo[0].param_value == pytest.approx(5.0) and rig.v.params.get("MPC_XY_CRUISE") == pytest.approx(5.0)
+    # out of its range: stored and echoed at once as PX4 does (no PARAM_ERROR), flown clamped, said in a STATUSTEXT
+    echo = rig.request(m.MAVLink_param_set_message(1, 1, b"MPC_XY_CRUISE", 50.0, m.MAV_PARAM_TYPE_REAL32), "PARAM_VALUE")
+    assert echo[0].param_value == pytest.approx(50.0) and not _of(rig.last, "PARAM_ERROR")
+    spec = rig.v.params.spec("MPC_XY_CRUISE")
+    assert rig.v.params.get("MPC_XY_CRUISE") == pytest.approx(spec.max)
+    assert any("outside" in x.text for x in _of(rig.last, "STATUSTEXT"))
+    for bad in (float("nan"), float("inf")):  # nothing PX4 could store either: refused at once
+        rig.request(m.MAVLink_param_set_message(1, 1, b"MPC_XY_CRUISE", bad, m.MAV_PARAM_TYPE_REAL32), "PARAM_ERROR")
+        assert _of(rig.last, "PARAM_ERROR")[0].error == 2
+    rig.request(m.MAVLink_param_set_message(1, 1, b"MPC_XY_CRUISE", 5.0, m.MAV_PARAM_TYPE_REAL32), "PARAM_VALUE")
     wire = param_to_wire(3, ParamType.INT32)
     errs = rig.request(m.MAVLink_param_set_message(1, 1, b"MPC_XY_CRUISE", wire, m.MAV_PARAM_TYPE_INT32), "PARAM_ERROR")
     assert errs and errs[0].error == 7  # TYPE_MISMATCH

@@ -293,13 +293,13 @@ def test_params_px4_names_refusals_and_a_qgc_params_file(vehicle: Any) -> None:
             await p.set_param_float("RTL_LAND_DELAY", 3.0)
             assert await p.get_param_float("RTL_LAND_DELAY") == pytest.approx(3.0)
             t0 = time.monotonic()
-            with pytest.raises(ParamError) as e:
-                await p.set_param_float("MPC_XY_CRUISE", 50.0)
-            assert e.value.result == ParamResult.VALUE_OUT_OF_RANGE
+            await p.set_param_float("MPC_XY_CRUISE", 50.0)  # outside its range: stored as PX4 does
+            assert await p.get_param_float("MPC_XY_CRUISE") == pytest.approx(50.0)
             with pytest.raises(ParamError) as e:
                 await p.get_param_float("NO_SUCH_PARAM")
             assert e.value.result == ParamResult.DOES_NOT_EXIST
             assert time.monotonic() - t0 < 2.0  # answered, not timed out (MAVSDK's timeout is 3 s per request)
+            await p.set_param_float("MPC_XY_CRUISE", 7.0)
             assert await p.get_param_float("MPC_XY_CRUISE") == pytest.approx(7.0)
             every = await p.get_all_params()
             assert len(every.float_params) + len(every.int_params) > 140

@@ -72,8 +72,9 @@ class ParamSpec:
         if not self.min <= self.default <= self.max:
             raise ValueError(f"parameter {self.name}: default {self.default} outside [{self.min}, {self.max}]")
 
-    def coerce(self, value: object) -> ParamValue:
-        """The value as it would be stored (int for INT32, float32-rounded float for FLOAT), or ValueError."""
+    def coerce(self, value: object, check_range: bool = True) -> ParamValue:
+        """The value as it would be stored (int for INT32, float32-rounded float for FLOAT), or ValueError; without
+        ``check_range`` any finite value of the type (an int32 for INT32) is taken."""
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"parameter {self.name}: value must be a number, got {type(value).__name__} {value!r}")
         if not math.isfinite(value):
@@ -81,9 +82,9 @@ class ParamSpec:
         if self.type is ParamType.INT32:
             if not float(value).is_integer():
                 raise ValueError(f"parameter {self.name} is INT32: value must be an integer, got {value}")
-            lo, hi = self.min, self.max
+            lo, hi = (self.min, self.max) if check_range else (INT32_MIN, INT32_MAX)
         else:
-            lo, hi = _f32(float(self.min)), _f32(float(self.max))
+            lo, hi = (_f32(float(self.min)), _f32(float(self.max))) if check_range else (-math.inf, math.inf)
         if not lo <= value <= hi:
             unit = f" {self.unit}" if self.unit else ""
             raise ValueError(f"parameter {self.name}: value {value} outside [{self.min}, {self.max}]{unit}")
@@ -200,6 +201,9 @@ class ParamTable:
         self._index: dict[str, int] = {}
         self._listeners: list[ParamListener] = []
         self._version = 0
+        #: values stored outside their range (PX4 stores any value: ranges are metadata); the vehicle flies with
+        #: the value clamped into the range (:meth:`get`), the wire reports what is stored (:meth:`stored`)
+        self._outside: dict[str, ParamValue] = {}
         for spec in specs:
             self.add(spec)
 
@@ -242,10 +246,25 @@ class ParamTable:
         except KeyError:
             raise KeyError(f"unknown parameter {name!r}") from None
 
+    def stored(self, name: str) -> ParamValue:
+        """What is stored and reported for ``name``: its value, or the out-of-range value a PARAM_SET stored."""
+        return self._outside.get(name, self.get(name))
+
+    def set_any(self, name: str, value: object) -> tuple[ParamValue, ParamValue]:
+        """PX4's PARAM_SET: store any finite value of the parameter's type; one outside the range is kept as sent
+        (:meth:`stored`) and flown clamped into the range (:meth:`get`, listeners). Returns (stored, flown)."""
+        spec = self.spec(name)
+        raw = spec.coerce(value, check_range=False)
+        flown = self.set(name, min(max(raw, spec.min), spec.max))
+        if raw != flown:
+            self._outside[name] = raw
+        return raw, flown
+
     def set(self, name: str, value: object) -> ParamValue:
         """Store a value (range-checked, type-coerced) and notify listeners; returns what is stored."""
         spec = self.spec(name)
         stored = spec.coerce(value)
+        self._outside.pop(name, None)
         changed = stored != self._values[name]
         self._values[name] = stored
         if changed:

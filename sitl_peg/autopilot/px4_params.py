@@ -14,6 +14,7 @@ working (their value is stored and reported, nothing else).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -224,11 +225,14 @@ class ParamFileResult:
     applied: list[str]
     unknown: list[str]  # names this vehicle does not have (a real PX4's file has ~1000)
     rejected: list[str]  # "NAME: reason"
+    clamped: list[str] = dataclasses.field(default_factory=list)  # "NAME: stored v, flown as w" (outside its range)
 
 
 def apply_param_entries(table: ParamTable, entries: Iterable[ParamFileEntry], skip: Iterable[str] = ()) -> ParamFileResult:
     """Set every known parameter of the autopilot component (1) from ``entries``; unknown names are skipped and
-    reported, values the table refuses (range, type) are reported and leave the parameter unchanged."""
+    reported, values the table refuses (not a number of the type) are reported and leave the parameter unchanged,
+    values outside their range are stored as PX4 stores them and flown clamped (:meth:`ParamTable.set_any`,
+    reported in ``clamped``)."""
     skipped = set(skip)
     res = ParamFileResult([], [], [])
     for e in entries:
@@ -245,9 +249,11 @@ def apply_param_entries(table: ParamTable, entries: Iterable[ParamFileEntry], sk
                 continue
             value = int(value)
         try:
-            table.set(e.name, value)
+            stored, flown = table.set_any(e.name, value)
         except ValueError as exc:
             res.rejected.append(f"{e.name}: {exc} (line {e.line})")
             continue
         res.applied.append(e.name)
+        if stored != flown:
+            res.clamped.append(f"{e.name}: stored {stored}, outside [{spec.min}, {spec.max}]: flown as {flown} (line {e.line})")
     return res

@@ -592,7 +592,7 @@ class AutopilotLink:
     # -------------------------------------------------------------------------------------- params
     def _param_value(self, name: str) -> Any:
         spec = self.params.spec(name)
-        value = self.params.get(name)
+        value = self.params.stored(name)
         return M.MAVLink_param_value_message(
             name.encode("ascii"), param_to_wire(value, spec.type), spec.type.value, self.params.count, self.params.index_of(name)
         )
@@ -637,16 +637,20 @@ class AutopilotLink:
             return
         value = param_from_wire(float(msg.param_value), spec.type)
         try:
-            table.set(name, value)
-        except ValueError as exc:
-            # PX4 stores any value (ranges are ground-station metadata); this vehicle keeps its ranges (a gain
-            # or thrust limit outside them breaks the simulation), says so with PARAM_ERROR VALUE_OUT_OF_RANGE
-            # and echoes the value it kept
+            stored, flown = table.set_any(name, value)
+        except ValueError as exc:  # not finite (or not an int32): nothing PX4 could store either
             self.counters.invalid_value += 1
-            self.statustext(Severity.ERROR, f"param {name}: {value} out of range, kept {table.get(name)}")
             self._rate_log.warn("param", f"PARAM_SET rejected: {exc}")
             self._queue(ep, param_error(peer, name, table.index_of(name), PARAM_ERROR_VALUE_OUT_OF_RANGE))
-        self._queue(ep, self._param_value(name))  # what is stored (unchanged on rejection)
+        else:
+            if stored != flown:
+                # PX4 stores any value (ranges are ground-station metadata) and answers with it; the simulated
+                # autopilot flies with the value clamped into the range (a gain or limit outside it would make
+                # the simulation meaningless) and says so
+                self.statustext(Severity.WARNING, f"param {name}={stored:g} outside [{spec.min:g}, {spec.max:g}]: "
+                                f"stored, flown as {flown:g}")  # fmt: skip
+                self._rate_log.warn("param", f"PARAM_SET {name}={stored} outside its range: flown as {flown}")
+        self._queue(ep, self._param_value(name))  # what is stored
 
     # ---------------------------------------------------------------------------------- telemetry
     def _build_on_request(self, msgid: int) -> list[Any] | None:
