@@ -153,7 +153,8 @@ def test_a_match_on_a_healthy_fleet_is_decided_and_plans_take_effect_after_the_l
     "break_it, kind, words",
     [
         (lambda f: setattr(f.v["evader"], "alive", False), FaultKind.VEHICLE_LOST, "vehicle lost: evader (process exited)"),
-        (lambda f: setattr(f.v["evader"], "connected", False), FaultKind.VEHICLE_LOST, "vehicle lost: evader (link lost)"),
+        (lambda f: (setattr(f.v["evader"], "connected", False), setattr(f.v["evader"], "frozen", True)),
+         FaultKind.VEHICLE_LOST, "vehicle lost: evader (no telemetry"),
         (lambda f: setattr(f.v["evader"], "frozen", True), FaultKind.VEHICLE_LOST, "vehicle lost: evader (no telemetry"),
     ],
 )
@@ -165,6 +166,12 @@ def test_a_lost_vehicle_voids_the_game_and_aborts_the_match(break_it, kind, word
     assert loop.referee.score.snapshot()["games_voided"] == 1
     # every agent holds where it is (the fleet's teardown then lands them)
     assert all(not a.guidance_enabled and isinstance(a.command(fleet.t), PositionSetpoint) for a in loop.agents.values())
+
+
+def test_a_link_that_reports_disconnected_while_telemetry_arrives_loses_no_vehicle():
+    loop, _, _ = _loop(_after(0.3, lambda loop, f: setattr(f.v["evader"], "connected", False)))
+    asyncio.run(loop.run())
+    assert loop.referee.score.is_over and not loop.faults
 
 
 def test_an_offboard_loss_voids_the_game_recovers_the_vehicle_and_the_match_goes_on():

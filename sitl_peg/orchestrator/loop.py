@@ -136,12 +136,14 @@ class ScheduleAccount:
 
 # ----------------------------------------------------------------------------------------------- fault rules
 def _vehicle_lost(name: str, h: VehicleHealth, s: LoopSettings) -> tuple[FaultKind, str] | None:
+    """A vehicle is lost when it cannot answer (process gone) or its telemetry stopped. A link that only reports
+    disconnected (MAVSDK: no HEARTBEAT for 3 s) while telemetry still arrives is not lost: on a lossy link the 1 Hz
+    heartbeats go missing long before the 50 Hz telemetry does."""
     if not h.alive:
         return FaultKind.VEHICLE_LOST, f"vehicle lost: {name} ({h.problem or 'process exited'})"
-    if not h.connected:
-        return FaultKind.VEHICLE_LOST, f"vehicle lost: {name} ({h.problem or 'link lost'})"
     if h.telemetry_age_s > s.telemetry_timeout_s:
-        return FaultKind.VEHICLE_LOST, f"vehicle lost: {name} (no telemetry for {h.telemetry_age_s:.1f} s)"
+        link = f"; {h.problem or 'link lost'}" if not h.connected else ""
+        return FaultKind.VEHICLE_LOST, f"vehicle lost: {name} (no telemetry for {h.telemetry_age_s:.1f} s{link})"
     return None
 
 
