@@ -19,7 +19,6 @@ from vehicle_helpers import (
     MavsdkClient,
     VehicleHandle,
     distance,
-    start_vehicle,
 )
 
 from sitl_peg.airframe import load_airframe
@@ -68,23 +67,6 @@ async def arm_and_takeoff(c: MavsdkClient, altitude_m: float = 2.5) -> None:
         return abs((await c.position_ned())[2] + altitude_m) < 0.15 and await c.flight_mode_name() == "HOLD"
 
     await until(at_alt, 30.0, f"takeoff to {altitude_m} m and HOLD")
-
-
-@pytest.fixture
-def vehicle(tmp_path: Any) -> Any:
-    handles: list[VehicleHandle] = []
-
-    def _start(**kw: Any) -> VehicleHandle:
-        kw.setdefault("speed_factor", K)
-        h = start_vehicle(tmp_dir=tmp_path, **kw)
-        handles.append(h)
-        return h
-
-    yield _start
-    for h in handles:
-        summary = h.stop()
-        assert summary, f"vehicle exited without its summary; stderr:\n{h.stderr_text()[-2000:]}"
-        assert summary["rejects"]["socket_error"] == 0
 
 
 def test_discovery_health_arm_takeoff_land_autodisarm(vehicle: Any) -> None:

@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 from test_vehicle_mavsdk import _mode_is, arm_and_takeoff, connected, run, sim_sleep, until
-from vehicle_helpers import REPO, MavsdkClient, VehicleHandle, distance, start_vehicle
+from vehicle_helpers import REPO, MavsdkClient, distance
 
 from sitl_peg.link.geo import DEFAULT_HOME, ned_to_global
 
@@ -21,23 +21,6 @@ pytestmark = pytest.mark.slow
 
 K = 8.0  # speed factor: these scripts fly tens of seconds of sim time
 DATA = REPO / "tests" / "data"
-
-
-@pytest.fixture
-def vehicle(tmp_path: Path) -> Any:
-    handles: list[VehicleHandle] = []
-
-    def _start(**kw: Any) -> VehicleHandle:
-        kw.setdefault("speed_factor", K)
-        h = start_vehicle(tmp_dir=tmp_path, **kw)
-        handles.append(h)
-        return h
-
-    yield _start
-    for h in handles:
-        summary = h.stop()
-        assert summary, f"vehicle exited without its summary; stderr:\n{h.stderr_text()[-2000:]}"
-        assert summary["rejects"]["socket_error"] == 0
 
 
 def latlon(north_m: float, east_m: float) -> tuple[float, float]:

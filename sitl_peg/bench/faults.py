@@ -140,12 +140,7 @@ def sigint_in_phase(phase: str, mission: Path = QUICK, timeout_s: float = 180.0)
             proc.kill()
             proc.wait()
         time.sleep(0.5)
-        left = _alive(family)
-        for pid in left:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        left = _reap(family)
         logs = list(Path(tmp).glob("*.mcap"))
         intact = None
         if logs:
@@ -154,6 +149,17 @@ def sigint_in_phase(phase: str, mission: Path = QUICK, timeout_s: float = 180.0)
             intact = scan(logs[0]).intact
         return {"phase": phase, "reached": seen, "exit_s": exit_s, "rc": rc, "left": len(left), "log_closed": intact,
                 "tail": lines[-5:]}  # fmt: skip
+
+
+def _reap(family: list[int]) -> list[int]:
+    """The processes of ``family`` still alive (the orphans counted), each then killed so the bench leaves none."""
+    left = _alive(family)
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    return left
 
 
 def sigkill_orchestrator(mission: Path = QUICK, timeout_s: float = 180.0) -> dict[str, Any]:
@@ -176,12 +182,7 @@ def sigkill_orchestrator(mission: Path = QUICK, timeout_s: float = 180.0) -> dic
                 break
         proc.wait()
         time.sleep(1.0)
-        left = _alive(family)
-        for pid in left:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        left = _reap(family)
         return {"reached": seen, "processes": len(family), "pipe_closed_s": closed_s, "left": len(left)}
 
 

@@ -1,0 +1,29 @@
+"""Shared fixtures."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from vehicle_helpers import VehicleHandle, start_vehicle
+
+
+@pytest.fixture
+def vehicle(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Callable[..., VehicleHandle]]:
+    """Starts vehicle processes (``start_vehicle`` keywords; the speed factor defaults to the test module's ``K``)
+    and stops them after the test, checking each left its exit summary without socket errors."""
+    handles: list[VehicleHandle] = []
+
+    def _start(**kw: Any) -> VehicleHandle:
+        kw.setdefault("speed_factor", getattr(request.module, "K", 1.0))
+        h = start_vehicle(tmp_dir=tmp_path, **kw)
+        handles.append(h)
+        return h
+
+    yield _start
+    for h in handles:
+        summary = h.stop()
+        assert summary, f"vehicle exited without its summary; stderr:\n{h.stderr_text()[-2000:]}"
+        assert summary["rejects"]["socket_error"] == 0
