@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from dataclasses import fields as dataclass_fields
@@ -61,7 +60,7 @@ from sitl_peg.faults import FaultError, FaultSpec, parse_faults
 from sitl_peg.game.match import Referee
 from sitl_peg.game.scoring import ScoringRules
 from sitl_peg.game.volume import EngagementVolume
-from sitl_peg.settings import FileError, Settings, SettingsError, TableReader, setting
+from sitl_peg.settings import FileError, Settings, SettingsError, TableReader, read_toml_file, setting
 from sitl_peg.vocabulary import Role
 
 FloatArray = NDArray[np.float64]
@@ -347,25 +346,11 @@ def load_mission(path: str | Path, *, check_guidance: bool = True) -> Mission:
     return parse_mission(data, source=str(p), base_dir=base_dir, check_guidance=check_guidance, source_text=text)
 
 
-def _read_toml(p: Path) -> tuple[dict[str, Any], str]:
-    source = str(p)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MissionError(source, "", "mission file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MissionError(source, "", f"cannot read mission file ({exc})") from None
-    try:
-        return tomllib.loads(text), text
-    except tomllib.TOMLDecodeError as exc:
-        raise MissionError(source, "", f"not valid TOML ({exc})") from None
-
-
 def _read_mission_data(p: Path, chain: tuple[Path, ...]) -> tuple[dict[str, Any], Path, str | None]:
     """(TOML data with every ``based_on`` resolved, the folder its paths are relative to, the file's text if it
     stands alone)."""
     source = str(p)
-    data, text = _read_toml(p)
+    data, text = read_toml_file(p, MissionError, "mission file")
     head = data.get("mission")
     based_on = head.get("based_on") if isinstance(head, dict) else None
     if based_on is None:

@@ -19,10 +19,12 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import tomllib
 import types
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING, dataclass, fields
+from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 _T = TypeVar("_T", bound="Settings")
@@ -376,6 +378,22 @@ class FileError(ValueError):
         self.source = source
         self.field = field
         self.reason = reason
+
+
+def read_toml_file(path: str | Path, error: type[FileError], what: str) -> tuple[dict[str, Any], str]:
+    """(data, text) of a TOML file, or ``error`` naming the file: missing, unreadable or not TOML (``what``: the
+    kind of file, e.g. "mission file")."""
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(source, "", f"{what} not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(source, "", f"cannot read {what} ({exc})") from None
+    try:
+        return tomllib.loads(text), text
+    except tomllib.TOMLDecodeError as exc:
+        raise error(source, "", f"not valid TOML ({exc})") from None
 
 
 class TableReader:

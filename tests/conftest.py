@@ -7,7 +7,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import settings
 from vehicle_helpers import VehicleHandle, start_vehicle
+
+# Property tests judge results, never speed: no per-example deadline (a busy machine would fail them)
+settings.register_profile("sitl-peg", deadline=None)
+settings.load_profile("sitl-peg")
 
 
 @pytest.fixture

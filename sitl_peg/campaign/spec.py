@@ -32,14 +32,13 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from sitl_peg.mission import MISSIONS_DIR, REPO_ROOT, Mission, MissionError, load_mission
-from sitl_peg.settings import REQUIRED, FileError, TableReader
+from sitl_peg.settings import REQUIRED, FileError, TableReader, read_toml_file
 from sitl_peg.vocabulary import Role
 
 CAMPAIGNS_DIR = MISSIONS_DIR / "campaigns"
@@ -363,14 +362,5 @@ def load_campaign(path: str | Path, *, resolve: bool = True) -> Campaign:
     """Read and validate a campaign file (see the module docstring)."""
     p = Path(path)
     source = str(p)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CampaignError(source, "", "campaign file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CampaignError(source, "", f"cannot read campaign file ({exc})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(source, "", f"not valid TOML ({exc})") from None
+    data, text = read_toml_file(p, CampaignError, "campaign file")
     return parse_campaign(data, source=source, base_dir=p.resolve().parent, source_text=text, resolve=resolve)
