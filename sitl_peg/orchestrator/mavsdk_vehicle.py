@@ -51,6 +51,7 @@ from sitl_peg.game.volume import EngagementVolume
 from sitl_peg.link import offboard_wire as wire
 from sitl_peg.link.geo import GeoPoint, ned_to_global
 from sitl_peg.orchestrator.fleet import FleetCommandError
+from sitl_peg.physics.floatmath import qrotate
 
 FloatArray = NDArray[np.float64]
 Vector = FloatArray | Sequence[float]  # three NED components
@@ -136,13 +137,14 @@ class MavsdkVehicle:
         executor: Executor | None = None,
         policy: CommandPolicy = CommandPolicy(),
         on_status_change: Callable[[MavsdkVehicle, str, Any], None] | None = None,
-        odometry: bool = False,
+        lockstep: bool = False,
     ) -> None:
         self.name = name
-        #: take position, velocity, attitude and the vehicle's time from one ODOMETRY message instead of
-        #: LOCAL_POSITION_NED and ATTITUDE_QUATERNION: every sample is then stamped with the sim time it describes
-        #: (lockstep: the state observed at a tick does not depend on the order MAVSDK delivers two streams in)
-        self.odometry = odometry
+        #: the vehicle runs on a lockstep clock: position, velocity, attitude and the vehicle's time come from one
+        #: ODOMETRY message instead of LOCAL_POSITION_NED and ATTITUDE_QUATERNION (every sample stamped with the
+        #: sim time it describes, whatever order MAVSDK delivers streams in), and every setpoint handed to MAVSDK
+        #: keeps its wire key for the next grant (:meth:`take_setpoint_key`)
+        self.lockstep = lockstep
         self.url = url
         self.policy = policy
         self._executor = executor
@@ -245,20 +247,15 @@ class MavsdkVehicle:
 
         def odometry(data: Any, _ud: Any = None) -> None:
             p, q, vb = data.position_body, data.q, data.velocity_body
-            w, x, y, z = q.w, q.x, q.y, q.z
-            bx, by, bz = vb.x_m_s, vb.y_m_s, vb.z_m_s
-            # v_ned = q (x) v_body (x) q*: v + 2 w (r x v) + 2 r x (r x v), r = (x, y, z)
-            cx, cy, cz = y * bz - z * by, z * bx - x * bz, x * by - y * bx
-            vn = bx + 2.0 * (w * cx + y * cz - z * cy)
-            ve = by + 2.0 * (w * cy + z * cx - x * cz)
-            vd = bz + 2.0 * (w * cz + x * cy - y * cx)
+            quat = (q.w, q.x, q.y, q.z)
+            vn, ve, vd = qrotate(quat, (vb.x_m_s, vb.y_m_s, vb.z_m_s))  # ODOMETRY's velocity is in the body frame
             sample = (monotonic(), p.x_m, p.y_m, p.z_m, vn, ve, vd)
             self._pv = sample
-            self._q_raw = (w, x, y, z)
+            self._q_raw = quat
             log.append(sample)
             self._vehicle_time_s = data.time_usec * 1e-6  # last: a reader that sees this time sees the sample
 
-        kinematics = (("odometry", odometry),) if self.odometry else (
+        kinematics = (("odometry", odometry),) if self.lockstep else (
             ("position_velocity_ned", pos_vel), ("attitude_quaternion", quat))
         for attr, cb in (
             *kinematics,
@@ -293,11 +290,11 @@ class MavsdkVehicle:
 
     async def set_telemetry_rate(self, rate_hz: float, streams: Iterable[str] | None = None) -> list[str]:
         """Ask the autopilot to stream each of ``streams`` (MAVSDK telemetry names; default the ones this adapter
-        observes: ``TELEMETRY_RATE_STREAMS``, plus ``odometry`` when it reads odometry) at ``rate_hz`` (PX4: SET_MESSAGE_
+        observes: ``TELEMETRY_RATE_STREAMS``, plus ``odometry`` in lockstep) at ``rate_hz`` (PX4: SET_MESSAGE_
         INTERVAL; this vehicle counts it in sim time). Returns one problem text per stream that was refused or
         timed out (UNSUPPORTED, TIMEOUT, ...): that stream keeps the autopilot's default rate."""
         if streams is None:
-            streams = (*TELEMETRY_RATE_STREAMS, "odometry") if self.odometry else TELEMETRY_RATE_STREAMS
+            streams = (*TELEMETRY_RATE_STREAMS, "odometry") if self.lockstep else TELEMETRY_RATE_STREAMS
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"vehicle {self.name!r}: telemetry rate must be a positive number of Hz, got {rate_hz!r}")
         tel = self._telemetry
@@ -576,7 +573,8 @@ class MavsdkVehicle:
         assert self._offboard is not None
         n, e, d = (float(x) for x in position_ned_m)
         self._offboard.set_position_ned(PositionNedYaw(n, e, d, math.degrees(yaw_rad)))
-        self._setpoint_key = wire.setpoint_key(wire.position((n, e, d), yaw_rad))
+        if self.lockstep:
+            self._setpoint_key = wire.setpoint_key(wire.position((n, e, d), yaw_rad))
         self.setpoints_sent += 1
 
     def send_position_velocity_acceleration(
@@ -590,17 +588,19 @@ class MavsdkVehicle:
             VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw_deg),
             AccelerationNed(float(a[0]), float(a[1]), float(a[2])),
         )
-        self._setpoint_key = wire.setpoint_key(wire.position_velocity_acceleration(
-            (float(p[0]), float(p[1]), float(p[2])), (float(v[0]), float(v[1]), float(v[2])),
-            (float(a[0]), float(a[1]), float(a[2])), yaw_rad,
-        ))
+        if self.lockstep:
+            self._setpoint_key = wire.setpoint_key(wire.position_velocity_acceleration(
+                (float(p[0]), float(p[1]), float(p[2])), (float(v[0]), float(v[1]), float(v[2])),
+                (float(a[0]), float(a[1]), float(a[2])), yaw_rad,
+            ))
         self.setpoints_sent += 1
 
     def send_acceleration(self, acceleration_ned_mps2: Vector) -> None:
         assert self._offboard is not None
         a = acceleration_ned_mps2
         self._offboard.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
-        self._setpoint_key = wire.setpoint_key(wire.acceleration((float(a[0]), float(a[1]), float(a[2]))))
+        if self.lockstep:
+            self._setpoint_key = wire.setpoint_key(wire.acceleration((float(a[0]), float(a[1]), float(a[2]))))
         self.setpoints_sent += 1
 
     def send_attitude(self, roll_rad: float, pitch_rad: float, yaw_rad: float, thrust_normalised: float) -> None:
@@ -608,7 +608,8 @@ class MavsdkVehicle:
         self._offboard.set_attitude(
             Attitude(math.degrees(roll_rad), math.degrees(pitch_rad), math.degrees(yaw_rad), float(thrust_normalised))
         )
-        self._setpoint_key = wire.setpoint_key(wire.attitude(roll_rad, pitch_rad, yaw_rad, float(thrust_normalised)))
+        if self.lockstep:
+            self._setpoint_key = wire.setpoint_key(wire.attitude(roll_rad, pitch_rad, yaw_rad, float(thrust_normalised)))
         self.setpoints_sent += 1
 
     def take_setpoint_key(self) -> int:

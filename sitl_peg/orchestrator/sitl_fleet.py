@@ -732,7 +732,7 @@ class SitlFleet:
                             "reach it (only correctly signed frames pass)", "warning")  # fmt: skip
         for name, url in zip(names, urls, strict=True):
             v = self.vehicles[name] = MavsdkVehicle(
-                name, url, executor=self._executor, on_status_change=self._on_status, odometry=self.clock is not None
+                name, url, executor=self._executor, on_status_change=self._on_status, lockstep=self.clock is not None
             )
             v.gone = lambda n=name: self.health(n).problem if not self.health(n).alive else ""  # type: ignore[misc]
         self.controls = {n: _MavsdkControl(self, v) for n, v in self.vehicles.items()}
