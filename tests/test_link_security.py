@@ -77,7 +77,7 @@ def _stranger(system_id: int) -> tuple[socket.socket, Any]:
 
 @pytest.mark.parametrize("sysid", [42, 255])
 def test_a_stray_process_cannot_command_or_reconfigure_the_vehicle(rig: Rig, sysid: int) -> None:
-    """Everything the issue measured from another port: PARAM_SET, setpoints, DO_SET_MODE, flight termination and
+    """What a stranger on another port tries: PARAM_SET, setpoints, DO_SET_MODE, flight termination and
     SET_MESSAGE_INTERVAL(-1) are dropped unread and counted; the partner keeps its link."""
     rig.c.send(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
     time.sleep(0.005)
@@ -131,7 +131,7 @@ def test_learn_peer_latches_the_first_sender_once() -> None:
 
 
 def test_one_datagram_of_thousands_of_param_list_requests_does_not_freeze_the_vehicle(rig: Rig) -> None:
-    """The issue's 65 kB datagram of 4,642 PARAM_REQUEST_LIST frames: parsed up to the per-datagram frame budget,
+    """A 65 kB datagram of 4,642 PARAM_REQUEST_LIST frames: parsed up to the per-datagram frame budget,
     answered with one parameter list (streamed, in datagrams under the MTU), and the physics keeps stepping."""
     frame = m.MAVLink_param_request_list_message(1, 1).pack(rig.c.mav)
     blob = frame * (65000 // len(frame))

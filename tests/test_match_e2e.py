@@ -125,9 +125,9 @@ def test_two_pursuers_keep_their_separation_above_the_keep_out(tmp_path):
             "scoring.set_win_lead": 1,
             "limits.game_time_limit_s": 12.0,
             "limits.match_time_limit_s": 90.0,
-            # The guidance bounds its keep-out iterations by a wall-clock budget (default 50 ms): on a starved
-            # machine that cuts them short and a plan may violate the keep-out. This test is about the
-            # geometry through the whole stack, so it gives the solver room; the budget trade-off is reported.
+            # The guidance bounds its keep-out iterations by a time budget (default 50 ms, of CPU time in
+            # lockstep) that can cut them short. This test is about the geometry through the whole stack, so it
+            # gives the solver room; the budget trade-off is reported.
             "vehicles[0].guidance.time_budget_s": 0.5,
             "vehicles[1].guidance.time_budget_s": 0.5,
         }
@@ -141,7 +141,7 @@ def test_two_pursuers_keep_their_separation_above_the_keep_out(tmp_path):
     truth1, truth2 = _interp(_truth(log, "pursuer_1"), t), _interp(_truth(log, "pursuer_2"), t)
     sp1, sp2 = _interp(_setpoints(log, "pursuer_1"), t), _interp(_setpoints(log, "pursuer_2"), t)
     # What the orchestrator commanded (each pursuer's own plan sampled at the same sim time). The guidance
-    # enforces the keep-out on whole plan segments (continuous time, b3ce858) against the teammate's last
+    # enforces the keep-out on whole plan segments (continuous time) against the teammate's last
     # broadcast plan; only across one replanning step can it dip, by up to `slack` (measured with that
     # guidance: at most 0.10 m in 3 runs; it was 0.5 m when the keep-out held only at the knots).
     slack = 0.25
