@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol
 
 from sitl_peg.campaign.worker import MatchTask, base_row, run_task
+from sitl_peg.orchestrator.processes import shutdown_process_pool
 
 TaskFn = Callable[[MatchTask], dict[str, Any]]
 
@@ -115,13 +116,7 @@ class ProcessPoolExecutor:
         pool, self._pool = self._pool, None
         if pool is None:
             return
-        procs = list(getattr(pool, "_processes", {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for p in procs:
-            p.join(timeout=5.0)
-            if p.is_alive():
-                p.kill()
-                p.join(timeout=5.0)
+        shutdown_process_pool(pool, join_s=5.0)
 
     def close(self) -> None:
         self._shutdown()

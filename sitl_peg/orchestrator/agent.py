@@ -42,6 +42,7 @@ from sitl_peg.orchestrator.fleet import (
     PositionSetpoint,
     PositionVelocityAccelerationSetpoint,
 )
+from sitl_peg.orchestrator.processes import shutdown_process_pool
 from sitl_peg.rotations import quat_to_euler_zyx
 from sitl_peg.vocabulary import Role
 
@@ -167,13 +168,7 @@ class GuidanceWorker:
         if pool is None:
             return
         if isinstance(pool, ProcessPoolExecutor):
-            procs = list(getattr(pool, "_processes", {}).values())
-            pool.shutdown(wait=False, cancel_futures=True)
-            for p in procs:
-                p.join(timeout=2.0)
-                if p.is_alive():
-                    p.kill()
-                    p.join(timeout=2.0)
+            shutdown_process_pool(pool, join_s=2.0)
         else:
             pool.shutdown(wait=False, cancel_futures=True)
 

@@ -21,6 +21,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -244,3 +245,15 @@ class VehicleProcesses:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def shutdown_process_pool(pool: ProcessPoolExecutor, join_s: float) -> None:
+    """Shut ``pool`` down without waiting for queued work, then give each worker process ``join_s`` to exit
+    before killing it: a worker stuck in a solve never holds the caller's exit."""
+    procs = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        p.join(timeout=join_s)
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=join_s)
