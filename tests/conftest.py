@@ -32,3 +32,13 @@ def vehicle(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Callable
         summary = h.stop()
         assert summary, f"vehicle exited without its summary; stderr:\n{h.stderr_text()[-2000:]}"
         assert summary["rejects"]["socket_error"] == 0
+
+
+@pytest.fixture
+def rig(request: pytest.FixtureRequest) -> Iterator[Any]:
+    """The test module's ``Rig`` (an in-process vehicle with a MAVLink client on loopback), run for 0.1 s of sim
+    time first, closed after the test."""
+    r = request.module.Rig()
+    r.pump(0.1)
+    yield r
+    r.close()

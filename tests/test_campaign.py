@@ -253,6 +253,12 @@ def test_a_failing_match_is_recorded_and_the_campaign_goes_on(tiny, tmp_path: Pa
         run_campaign(tiny, tmp_path / "out", executor=SerialExecutor(), progress=False)
 
 
+def _wait_for_a_finished_match(store: ResultStore, proc: subprocess.Popen[bytes], timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not store.finished() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+
+
 def test_resume_after_a_killed_campaign(tmp_path: Path) -> None:
     text = TINY.replace("report = [3, 4]", "report = [1, 2, 3, 4]")
     path = _write(tmp_path, text)
@@ -261,9 +267,7 @@ def test_resume_after_a_killed_campaign(tmp_path: Path) -> None:
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     store = ResultStore(out)
     try:
-        deadline = time.monotonic() + 120
-        while not store.finished() and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
+        _wait_for_a_finished_match(store, proc)
         assert store.finished(), "no match finished before the deadline"
     finally:
         os.killpg(proc.pid, signal.SIGKILL)  # the campaign and its pool workers, mid-match
@@ -290,9 +294,7 @@ def test_sigterm_stops_a_campaign_cleanly(tmp_path: Path) -> None:
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     store = ResultStore(out)
     try:
-        deadline = time.monotonic() + 120
-        while not store.finished() and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
+        _wait_for_a_finished_match(store, proc)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) in (130, 0)  # 0 only if every match had finished by then
     finally:

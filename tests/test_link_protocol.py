@@ -72,12 +72,6 @@ class Rig:
         return acks[0] if acks else None
 
 
-@pytest.fixture
-def rig() -> Any:
-    r = Rig()
-    r.pump(0.1)
-    yield r
-    r.close()
 
 
 # ------------------------------------------------------------------------------------- identity

@@ -22,14 +22,6 @@ from sitl_peg.link.autopilot_link import param_to_wire
 from sitl_peg.link.geo import DEFAULT_HOME, ned_to_global
 
 
-@pytest.fixture
-def rig() -> Any:
-    r = Rig()
-    r.pump(0.1)
-    yield r
-    r.close()
-
-
 def _of(msgs: list[Any], kind: str) -> list[Any]:
     return [x for x in msgs if x.get_type() == kind]
 

@@ -61,12 +61,6 @@ class Rig:
             out.extend(x for x in (self.c.rx.parse_buffer(data) or []) if x.get_type() != "BAD_DATA")
 
 
-@pytest.fixture
-def rig() -> Any:
-    r = Rig()
-    r.pump(0.1)
-    yield r
-    r.close()
 
 
 def _stranger(system_id: int) -> tuple[socket.socket, Any]:
