@@ -9,7 +9,7 @@ time are exactly there.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -25,6 +25,7 @@ FloatArray = NDArray[np.float64]
 
 PHYSICS_RATE_HZ = 250.0
 PHYSICS_STEP_US = 4000  # 1 / PHYSICS_RATE_HZ in microseconds
+MOTORS_OFF = (0.0, 0.0, 0.0, 0.0)
 
 
 class SimVehicle:
@@ -41,7 +42,7 @@ class SimVehicle:
         params: Mapping[str, float] | None = None,
     ) -> None:
         self.airframe = airframe
-        self.dt_s = 1.0 / PHYSICS_RATE_HZ
+        self.dt_s = PHYSICS_STEP_US / 1e6
         self.params = ParamTable.for_airframe(airframe)
         add_commander_params(self.params)
         self.params.set("MAV_SYS_ID", system_id)
@@ -71,9 +72,11 @@ class SimVehicle:
         )
         self.commander = Commander(self.params, battery, start)
         self.commander.last_yaw_rad = start_yaw_rad
-        self.motors = np.zeros(4)
+        self.motors: Sequence[float] = MOTORS_OFF
+        """The last step's four motor commands in [0, 1] (PX4 order)."""
         self._cascade_active = False
         self.steps = 0
+        """Physics steps run since boot: sim time is ``steps`` x 4000 us."""
         #: fault injection (sitl_peg.faults.VehicleFaults): wind and motor efficiency applied every step when set
         self.faults: Any = None
 
@@ -86,23 +89,23 @@ class SimVehicle:
         return self.steps * PHYSICS_STEP_US
 
     def step(self) -> None:
-        """One physics period: commander -> cascade -> physics -> battery."""
+        """One physics period: commander -> cascade -> physics -> battery, on the physics' float tuples (no numpy
+        in the per-step path)."""
         dt = self.dt_s
         phys = self.physics
-        st = phys.state
         c = self.commander
-        t = self.t_s
         if self.faults is not None:
-            phys.wind_ned_mps, phys.motor_efficiency = self.faults.physics_step(t, dt)
-        sp = c.update(t, st.position_ned_m, st.velocity_ned_mps, st.attitude_q_wxyz, phys.landed, dt)
+            phys.wind_ned_mps, phys.motor_efficiency = self.faults.physics_step(self.steps * dt, dt)
+        p, v, q, w = phys.kinematics()
+        sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
         if sp is None:
-            self.motors = np.zeros(4)
+            self.motors = MOTORS_OFF
             self._cascade_active = False
         else:
             if not self._cascade_active:
                 self.cascade.reset()
                 self._cascade_active = True
-            self.motors = self.cascade.update(st, sp, dt, landed=not c.in_air)
+            self.motors = self.cascade.update_floats(p, v, q, w, sp, dt, landed=not c.in_air)
         phys.step(self.motors, dt)
         c.battery.update(self.motors if sp is not None else None, c.armed, dt)
         self.steps += 1

@@ -50,9 +50,8 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from sitl_peg.airframe import Airframe, AirframeError, load_airframe
-from sitl_peg.autopilot.commander import BatteryModel, Commander, CommandResult, Outcome, add_commander_params
-from sitl_peg.autopilot.control import ControlCascade
-from sitl_peg.autopilot.params import ParamSpec, ParamTable, ParamType
+from sitl_peg.autopilot.commander import CommandResult, Outcome
+from sitl_peg.autopilot.params import ParamSpec, ParamType
 from sitl_peg.autopilot.px4_params import apply_param_entries, parse_qgc_params
 from sitl_peg.faults import VEHICLE_KINDS, FaultError, FaultSpec, VehicleFaults, parse_cli_fault
 from sitl_peg.link.autopilot_link import AutopilotLink
@@ -62,12 +61,10 @@ from sitl_peg.link.geo import DEFAULT_HOME, GeoPoint
 from sitl_peg.link.impair import LinkImpairment
 from sitl_peg.link.lockstep import LockstepClockEndpoint
 from sitl_peg.link.signing import load_key
-from sitl_peg.physics import QuadrotorPhysics
+from sitl_peg.sim_vehicle import MOTORS_OFF, PHYSICS_STEP_US, SimVehicle
 
 log = logging.getLogger("sitl_peg.vehicle")
 
-PHYSICS_STEP_US = 4000
-PHYSICS_RATE_HZ = 1e6 / PHYSICS_STEP_US
 MAX_LAG_WALL_S = 0.1  # behind schedule by more than this: count an overrun and re-base instead of bursting
 MAX_SLEEP_WALL_S = 0.02  # longest sleep of the paced loop: bounds the delay of replies and event-driven output
 PACED_BATCH_STEPS = 32  # steps run back to back before input is polled again when behind schedule
@@ -79,7 +76,6 @@ MAX_SPEED_FACTOR = 1000.0
 MAX_INBOX = 4096  # datagrams read but not yet acted on (paced loop)
 INPUT_SHARE = 0.3  # link input (reading, parsing, acting on MAVLink) may use at most this share of wall time
 INPUT_BURST_WALL_S = 0.02
-_MOTORS_OFF = (0.0, 0.0, 0.0, 0.0)
 _LOOPBACK_PREFIXES = ("127.", "localhost", "::1")
 #: PX4's switch for MAV_CMD_INJECT_FAILURE (disabled by default, as on PX4)
 SYS_FAILURE_EN = ParamSpec("SYS_FAILURE_EN", ParamType.INT32, 0, 0, 1, "Enable failure injection (MAV_CMD_INJECT_FAILURE)")
@@ -214,11 +210,12 @@ class Vehicle:
         self.cfg = cfg
         af = cfg.airframe
         self.dt_s = PHYSICS_STEP_US / 1e6
-        self.params = ParamTable.for_airframe(af)
-        add_commander_params(self.params)
+        start = tuple(float(x) for x in cfg.start_ned_m)
+        self.sim = SimVehicle(af, system_id=cfg.system_id, start_ned_m=start, start_yaw_rad=cfg.start_yaw_rad)  # type: ignore[arg-type]
+        """Physics, cascade, commander and battery, stepped by :meth:`_advance` (the in-process fleet's vehicle)."""
+        self.params = self.sim.params
         if SYS_FAILURE_EN.name not in self.params:
             self.params.add(SYS_FAILURE_EN)
-        self.params.set("MAV_SYS_ID", cfg.system_id)
         self.params.set("SIM_SPEED_FACTOR", min(cfg.speed_factor, 100.0))
         if cfg.params_file is not None:
             self._load_params_file(cfg.params_file)
@@ -231,27 +228,9 @@ class Vehicle:
                 self.params.set(name, value)
             except ValueError as exc:
                 raise ValueError(f"--param {name}={value}: {exc}") from exc
-        start = tuple(float(x) for x in cfg.start_ned_m)
-        self.physics = QuadrotorPhysics(af, initial_position_ned_m=start, ground_z_ned_m=start[2])
-        if cfg.start_yaw_rad:
-            self.physics.reset(start, cfg.start_yaw_rad)
-        self.cascade = ControlCascade(af, self.params)
-        battery = BatteryModel(
-            cells=af.battery_cells,
-            capacity_mah=af.battery_capacity_mah,
-            cell_full_v=af.battery_cell_full_v,
-            cell_empty_v=af.battery_cell_empty_v,
-            idle_current_a=af.battery_idle_current_a,
-            hover_current_a=af.battery_hover_current_a,
-            hover_thrust_sum=4.0 * af.hover_thrust_normalised,
-        )
-        self.commander = Commander(self.params, battery, start)  # type: ignore[arg-type]
-        self.commander.last_yaw_rad = cfg.start_yaw_rad
-        self.motors: Sequence[float] = _MOTORS_OFF
-        """The last step's four motor commands in [0, 1] (PX4 order)."""
-        self._cascade_active = False
-        self.steps = 0
-        """Physics steps run since boot: sim time is ``steps`` x 4000 us."""
+        self.physics = self.sim.physics
+        self.cascade = self.sim.cascade
+        self.commander = self.sim.commander
         self.counters = RejectCounters()
         rate_log = RateLimitedLog(logging.getLogger("sitl_peg.link"))
         i = cfg.instance
@@ -272,7 +251,9 @@ class Vehicle:
             )  # fmt: skip
         truth = None
         if cfg.truth_port is not None:
-            truth = MavlinkEndpoint("truth", "127.0.0.1", 0, ("127.0.0.1", cfg.truth_port), cfg.system_id, 1, self.counters, rate_log)
+            truth = MavlinkEndpoint(
+                "truth", "127.0.0.1", 0, ("127.0.0.1", cfg.truth_port), cfg.system_id, 1, self.counters, rate_log
+            )
         self.link = AutopilotLink(
             system_id=cfg.system_id,
             component_id=1,
@@ -291,7 +272,6 @@ class Vehicle:
         )
         self.link.failure_injector = self._inject_failure
         self.faults: VehicleFaults | None = None
-        self._faulted = False  # physics faults to apply each step
         if cfg.faults:
             self._fault_state()  # built now: the link and telemetry faults are wired into the link here
         self.clock: LockstepClockEndpoint | None = None
@@ -336,14 +316,9 @@ class Vehicle:
                     lk.endpoint.impairment = imp
             if f.has_gnss:
                 self.link.gnss_filter = f.gnss
-            self._faulted = f.has_physics
+            if f.has_physics:
+                self.sim.faults = f  # applied every physics step
         return self.faults
-
-    def _apply_faults(self) -> None:
-        assert self.faults is not None
-        wind, eff = self.faults.physics_step(self.steps * self.dt_s, self.dt_s)
-        self.physics.wind_ned_mps = wind
-        self.physics.motor_efficiency = eff
 
     def _inject_failure(self, unit: int, failure_type: int, instance: int) -> Outcome:
         """MAV_CMD_INJECT_FAILURE, as PX4 takes it: only with SYS_FAILURE_EN = 1; motors (instance 1..4, 0 = all:
@@ -362,7 +337,7 @@ class Vehicle:
             for i in range(4):
                 if instance in (0, i + 1):
                     f.injected_efficiency[i] = levels[failure_type]
-            self._faulted = True
+            self.sim.faults = f
             log.warning("failure injected: motor %s type %d at %.3f s", instance or "all", failure_type, self.t_s)
             return Outcome(CommandResult.ACCEPTED)
         if unit == FAILURE_UNIT_SENSOR_GPS and failure_type in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
@@ -387,26 +362,35 @@ class Vehicle:
         return self.steps * self.dt_s
 
     # ----------------------------------------------------------------------------------- stepping
+    @property
+    def steps(self) -> int:
+        """Physics steps run since boot: sim time is ``steps`` x 4000 us."""
+        return self.sim.steps
+
+    @steps.setter
+    def steps(self, n: int) -> None:
+        self.sim.steps = n
+
+    @property
+    def motors(self) -> Sequence[float]:
+        """The last step's four motor commands in [0, 1] (PX4 order)."""
+        return self.sim.motors
+
+    @motors.setter
+    def motors(self, m: Sequence[float]) -> None:
+        self.sim.motors = m
+
+    @property
+    def _cascade_active(self) -> bool:
+        return self.sim._cascade_active
+
+    @_cascade_active.setter
+    def _cascade_active(self, on: bool) -> None:
+        self.sim._cascade_active = on
+
     def _advance(self) -> None:
         """One physics period without the link: commander -> cascade -> physics -> battery (plain floats)."""
-        dt = self.dt_s
-        phys = self.physics
-        c = self.commander
-        if self._faulted:
-            self._apply_faults()
-        p, v, q, w = phys.kinematics()
-        sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
-        if sp is None:
-            self.motors = _MOTORS_OFF
-            self._cascade_active = False
-        else:
-            if not self._cascade_active:
-                self.cascade.reset()
-                self._cascade_active = True
-            self.motors = self.cascade.update_floats(p, v, q, w, sp, dt, landed=not c.in_air)
-        phys.step(self.motors, dt)
-        c.battery.update(self.motors if sp is not None else None, c.armed, dt)
-        self.steps += 1
+        self.sim.step()
 
     def step(self, wall_s: float = 0.0) -> None:
         """One physics period, then the link's scheduled output at the new sim time and its wall-clock duties."""
@@ -433,13 +417,13 @@ class Vehicle:
         phys, c, link = self.physics, self.commander, self.link
         for _ in range(n):
             t0 = clock()
-            if self._faulted:
-                self._apply_faults()
+            if self.sim.faults is not None:
+                self.physics.wind_ned_mps, self.physics.motor_efficiency = self.sim.faults.physics_step(self.steps * dt, dt)
             p, v, q, w = phys.kinematics()
             sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
             t1 = clock()
             if sp is None:
-                self.motors = _MOTORS_OFF
+                self.motors = MOTORS_OFF
                 self._cascade_active = False
             else:
                 if not self._cascade_active:
@@ -467,7 +451,9 @@ class Vehicle:
         Vehicle._dispatch_input(self, inbox, steps)
         comp.link_input_s += time.thread_time() - t0
 
-    def _handle_ready_timed(self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float, budgeted: bool = True) -> None:
+    def _handle_ready_timed(
+        self, ready: list[Any], eps: dict[int, MavlinkEndpoint], wall_s: float, budgeted: bool = True
+    ) -> None:
         comp = self.stats.components
         assert comp is not None
         t0 = time.thread_time()
@@ -876,7 +862,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``sitl-peg vehicle``: run until SIGINT/SIGTERM (or --max-sim-time); exit 0, or 2 on bad arguments."""
     parser = build_parser()
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    logging.basicConfig(level=args.log_level, stream=sys.stderr, format=f"vehicle{args.instance} %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=args.log_level, stream=sys.stderr, format=f"vehicle{args.instance} %(levelname)s %(name)s: %(message)s"
+    )
     try:
         cfg = config_from_args(args)
         vehicle = Vehicle(cfg, profile_components=args.profile_components)

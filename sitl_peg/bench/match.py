@@ -72,36 +72,51 @@ class TimedSink(FanoutSink):
             self.cpu_s += time.thread_time() - c0
 
 
-def _tree_cpu() -> dict[int, tuple[str, float]]:
-    """pid -> (kind, CPU seconds) of this process and its children."""
-    me = psutil.Process(os.getpid())
-    out = {}
-    for p in [me, *me.children(recursive=True)]:
-        try:
-            t = p.cpu_times()
-            cmd = " ".join(p.cmdline())
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            continue
-        kind = "orchestrator" if p.pid == me.pid else ("vehicle" if " vehicle " in f" {cmd} " else "worker")
-        out[p.pid] = (kind, t.user + t.system)
-    return out
+class ProcessTree:
+    """CPU seconds of this process and the children it had at the first :meth:`cpu` call, by kind. The process list
+    and each one's kind are read once (a scan of ``/proc`` and every command line per control tick cost the bench's
+    own orchestrator bucket ~1 ms a tick); after that one ``/proc/<pid>/stat`` read per process."""
+
+    def __init__(self) -> None:
+        self._procs: list[tuple[psutil.Process, str]] | None = None
+
+    def cpu(self) -> dict[int, tuple[str, float]]:
+        """pid -> (kind, CPU seconds)."""
+        if self._procs is None:
+            me = psutil.Process(os.getpid())
+            procs = []
+            for p in [me, *me.children(recursive=True)]:
+                try:
+                    cmd = " ".join(p.cmdline())
+                except (psutil.NoSuchProcess, psutil.AccessDenied):
+                    continue
+                kind = "orchestrator" if p.pid == me.pid else ("vehicle" if " vehicle " in f" {cmd} " else "worker")
+                procs.append((p, kind))
+            self._procs = procs
+        out = {}
+        for p, kind in self._procs:
+            try:
+                t = p.cpu_times()
+            except (psutil.NoSuchProcess, psutil.AccessDenied):
+                continue
+            out[p.pid] = (kind, t.user + t.system)
+        return out
 
 
 def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_sim_s: float, log_dir: Path) -> dict[str, Any]:
     from sitl_peg.orchestrator.api import run_match
     from sitl_peg.recorder.sink import McapSink
 
-    mission = load_mission(MISSIONS_DIR / SCENARIOS[scenario]).with_overrides(
-        values={"limits.match_time_limit_s": match_sim_s}
-    )
+    mission = load_mission(MISSIONS_DIR / SCENARIOS[scenario]).with_overrides(values={"limits.match_time_limit_s": match_sim_s})
     marks: dict[str, Any] = {}
+    tree = ProcessTree()
     mcap = TimedSink(McapSink(log_dir / f"{scenario}_{fleet}_{clock}_{speed_factor:g}.mcap"))
 
     def hook(loop: Any, t_s: float) -> None:
         if loop.referee.game_start_s is None:
             return
         snap = {
-            "wall": time.monotonic(), "sim": t_s, "cpu": _tree_cpu(), "log": mcap.cpu_s,
+            "wall": time.monotonic(), "sim": t_s, "cpu": tree.cpu(), "log": mcap.cpu_s,
             "physics": getattr(loop.fleet, "physics_cpu_s", 0.0),
             "solve": sum(a.stats.solve_s_total for a in loop.agents.values()),
             "late": sum(a.stats.late_plans for a in loop.agents.values()),

@@ -82,7 +82,11 @@ def _worker_ping() -> int:
 
 
 def _timed_decide(
-    guidance: Guidance, clock: BudgetClock, t_s: float, own: PointMassState, opponents: Sequence[PointMassState],
+    guidance: Guidance,
+    clock: BudgetClock,
+    t_s: float,
+    own: PointMassState,
+    opponents: Sequence[PointMassState],
     plans: Sequence[Plan],
 ) -> tuple[GuidanceDecision, float]:
     """``guidance.decide`` with its time budget on ``clock``: (decision, seconds it took on that clock)."""
@@ -141,20 +145,32 @@ class GuidanceWorker:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="guidance")
             self.pid = os.getpid()
 
+    def submit(
+        self, t_s: float, own: PointMassState, opponents: Sequence[PointMassState], teammate_plans: Sequence[Plan]
+    ) -> asyncio.Future[tuple[GuidanceDecision, float]]:
+        """Start a decision now and return its future: (decision, solve seconds on the budget clock, measured where
+        it ran). A process or thread worker computes while the caller goes on (the match loop steps the fleet
+        meanwhile); ``"inline"`` computes here and returns a finished future (a raised error is in the future)."""
+        loop = asyncio.get_running_loop()
+        if self.mode == "inline":
+            done: asyncio.Future[tuple[GuidanceDecision, float]] = loop.create_future()
+            try:
+                done.set_result(_timed_decide(self.guidance, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans)))
+            except Exception as exc:  # noqa: BLE001 - the caller sees it when it awaits the future
+                done.set_exception(exc)
+            return done
+        assert self._pool is not None, "GuidanceWorker.start() first"
+        if self.mode == "process":
+            fut = self._pool.submit(_worker_decide, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
+        else:
+            fut = self._pool.submit(_timed_decide, self.guidance, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
+        return asyncio.wrap_future(fut, loop=loop)
+
     async def decide(
         self, t_s: float, own: PointMassState, opponents: Sequence[PointMassState], teammate_plans: Sequence[Plan]
     ) -> tuple[GuidanceDecision, float]:
         """(decision, solve seconds on the budget clock, measured where it ran)."""
-        if self.mode == "inline":
-            return _timed_decide(self.guidance, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
-        assert self._pool is not None, "GuidanceWorker.start() first"
-        loop = asyncio.get_running_loop()
-        if self.mode == "process":
-            fut = self._pool.submit(_worker_decide, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
-            return await asyncio.wrap_future(fut, loop=loop)
-        return await loop.run_in_executor(
-            self._pool, _timed_decide, self.guidance, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans)
-        )
+        return await self.submit(t_s, own, opponents, teammate_plans)
 
     async def reset(self) -> None:
         """Forget the guidance's memory between games, if the guidance offers ``reset()``."""
@@ -223,7 +239,7 @@ class Agent:
         self.plan: Plan | None = None  # active: flown and broadcast to teammates
         self.decision: GuidanceDecision | None = None
         self.pending: deque[PendingPlan] = deque()
-        self.in_flight: asyncio.Task[tuple[GuidanceDecision, float]] | None = None
+        self.in_flight: asyncio.Future[tuple[GuidanceDecision, float]] | None = None  # a decision computing
         self.in_flight_observed_s = math.nan
         self.yaw_rad = 0.0
         self.hold_position_ned_m: tuple[float, float, float] | None = None

@@ -240,6 +240,8 @@ class MatchLoop:
         k0 = self._k  # the referee scores on the control ticks counted from the game's start
         while True:
             t = self._t()
+            if self.lockstep:
+                await self._collect_lockstep()
             self._activate(t)
             if (self._k - k0) % self.ticks_per_control == 0:
                 up = self.referee.update(t, self._judged_positions())
@@ -368,13 +370,24 @@ class MatchLoop:
             self._decide_wall(t, due)
 
     async def _decide_lockstep(self, t: float, due: Sequence[Agent]) -> None:
-        """Every due agent decides while sim time waits; teammates due at the same tick decide in turn (each
-        sees the plans its teammates put into effect), the two sides at once."""
+        """Every due agent's decision starts from the state at ``t``. With a compute latency (fixed above zero, or
+        the measured solve time) no plan can take effect before the next tick, so the decisions compute while the
+        fleet steps to it (:meth:`_collect_lockstep` awaits them there, before anything of that tick happens): the
+        same inputs, the same plans, the same ticks as waiting here, with the guidance workers and the simulation
+        busy at once. With a zero latency each plan takes effect at ``t``: teammates due at the same tick decide in
+        turn (each sees the plans its teammates put into effect), the two sides at once, while sim time waits."""
         if not due:
+            return
+        for a in due:
+            a.last_period = (self._k - a.phase_ticks) // self.ticks_per_control
+        if self.settings.compute_latency_s != 0.0:
+            for a in due:
+                own, opps, plans = self._observe_for(a)
+                a.in_flight = a.worker.submit(t, own, opps, plans)
+                a.in_flight_observed_s = t
             return
         by_role: dict[Role, list[Agent]] = {}
         for a in due:
-            a.last_period = (self._k - a.phase_ticks) // self.ticks_per_control
             by_role.setdefault(a.role, []).append(a)
 
         async def side(agents: list[Agent]) -> None:
@@ -387,14 +400,32 @@ class MatchLoop:
                 except Exception as exc:  # noqa: BLE001 - a broken guidance must not take the match down silently
                     self._decision_failed(a, t, exc)
                     continue
-                latency = self.settings.compute_latency_s
-                applied = solve_s if latency is None else latency
-                active_from = self._first_tick_at_or_after(t + applied)
-                self._accepted(a, t, decision, solve_s, applied, active_from)
-                if active_from <= t + 1e-9:
-                    self._activate_agent(a, t)
+                self._accepted(a, t, decision, solve_s, 0.0, t)
+                self._activate_agent(a, t)
 
         await asyncio.gather(*(side(group) for group in by_role.values()))
+
+    async def _collect_lockstep(self) -> None:
+        """Await the decisions :meth:`_decide_lockstep` left computing and queue each at the first tick at or after
+        its observation + compute latency (never before the tick after its observation)."""
+        for a in self.agents.values():
+            fut = a.in_flight
+            if fut is None:
+                continue
+            observed = a.in_flight_observed_s
+            try:
+                decision, solve_s = await fut
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a broken guidance must not take the match down silently
+                a.in_flight = None
+                self._decision_failed(a, observed, exc)
+                continue
+            a.in_flight = None
+            latency = self.settings.compute_latency_s
+            applied = solve_s if latency is None else latency
+            active_from = self._first_tick_at_or_after(observed + max(applied, self.tick_s))
+            self._accepted(a, observed, decision, solve_s, applied, active_from)
 
     def _decide_wall(self, t: float, due: Sequence[Agent]) -> None:
         busy_roles = {a.role for a in self.agents.values() if a.in_flight is not None}
@@ -409,7 +440,7 @@ class MatchLoop:
                 continue  # a teammate is mid-solve: decide next tick, against its new plan
             a.last_period = period
             own, opps, plans = self._observe_for(a)
-            a.in_flight = asyncio.ensure_future(a.worker.decide(t, own, opps, plans))
+            a.in_flight = a.worker.submit(t, own, opps, plans)
             a.in_flight_observed_s = t
             busy_roles.add(a.role)
 
