@@ -25,9 +25,11 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from typing import Any
 
 import numpy as np
 
@@ -42,7 +44,6 @@ from sitl_peg.orchestrator.fleet import (
     PositionSetpoint,
     PositionVelocityAccelerationSetpoint,
 )
-from sitl_peg.orchestrator.processes import shutdown_process_pool
 from sitl_peg.rotations import quat_to_euler_zyx
 from sitl_peg.vocabulary import Role
 
@@ -113,6 +114,114 @@ def _worker_reset() -> None:
     _reset(_WORKER_GUIDANCE)
 
 
+_WORKER_CALLS: dict[str, Callable[..., Any]] = {"decide": _worker_decide, "reset": _worker_reset, "ping": os.getpid}
+
+
+def _serve(conn: Connection, guidance: Guidance, parent_pid: int) -> None:
+    """The guidance process: (call name, args) in, (True, result) or (False, error) out, one at a time, until
+    the orchestrator's end of the pipe closes."""
+    _worker_init(guidance, parent_pid)
+    while True:
+        try:
+            name, args = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            reply: tuple[bool, Any] = (True, _WORKER_CALLS[name](*args))
+        except Exception as exc:  # noqa: BLE001 - sent back to the caller, who decides
+            reply = (False, exc)
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+        except Exception as exc:  # noqa: BLE001 - an unpicklable result or error: say what it was
+            conn.send((False, RuntimeError(f"guidance worker: cannot send the {name} result back: {exc!r}")))
+
+
+class _ProcessHost:
+    """One forked guidance process and the orchestrator's end of its pipe. A call is pickled and written by the
+    caller's thread and its reply read by the event loop when the pipe is readable: no executor feeder or
+    management thread contends for the GIL with the loop (each submit to a process pool cost the loop up to a GIL
+    switch interval). Replies come in call order."""
+
+    def __init__(self, guidance: Guidance) -> None:
+        ctx = multiprocessing.get_context("fork")
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.process = ctx.Process(target=_serve, args=(child, guidance, os.getpid()), name="guidance", daemon=True)
+        self.process.start()
+        child.close()
+        self._waiting: deque[asyncio.Future[Any]] = deque()
+        self._reader_loop: asyncio.AbstractEventLoop | None = None
+
+    def call_blocking(self, name: str, timeout_s: float) -> Any:
+        """A call outside any event loop (start-up)."""
+        self.conn.send((name, ()))
+        if not self.conn.poll(timeout_s):
+            raise TimeoutError(f"guidance worker did not answer {name} within {timeout_s:.0f} s ({self._exit_text()})")
+        ok, value = self.conn.recv()
+        if not ok:
+            raise value
+        return value
+
+    def call(self, name: str, *args: Any) -> asyncio.Future[Any]:
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[Any] = loop.create_future()
+        if self._reader_loop is not loop:
+            self._detach()
+            loop.add_reader(self.conn.fileno(), self._readable)
+            self._reader_loop = loop
+        try:
+            self.conn.send((name, args))
+        except (BrokenPipeError, EOFError, OSError) as exc:
+            fut.set_exception(RuntimeError(f"guidance worker process gone ({self._exit_text()}): {exc}"))
+            return fut
+        self._waiting.append(fut)
+        return fut
+
+    def _readable(self) -> None:
+        try:
+            ok, value = self.conn.recv()
+        except (EOFError, OSError):
+            self._detach()
+            err = RuntimeError(f"guidance worker process gone ({self._exit_text()})")
+            while self._waiting:
+                fut = self._waiting.popleft()
+                if not fut.done():
+                    fut.set_exception(err)
+            return
+        if not self._waiting:
+            return
+        fut = self._waiting.popleft()
+        if fut.done():  # cancelled by the caller: the reply is dropped
+            return
+        if ok:
+            fut.set_result(value)
+        else:
+            fut.set_exception(value)
+
+    def _exit_text(self) -> str:
+        self.process.join(timeout=0)
+        code = self.process.exitcode
+        return "still running" if code is None else f"exit code {code}"
+
+    def _detach(self) -> None:
+        loop, self._reader_loop = self._reader_loop, None
+        if loop is not None and not loop.is_closed() and not self.conn.closed:
+            loop.remove_reader(self.conn.fileno())
+
+    def close(self, join_s: float) -> None:
+        self._detach()
+        self.conn.close()
+        self.process.join(timeout=join_s)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(timeout=join_s)
+        while self._waiting:
+            fut = self._waiting.popleft()
+            if not fut.done():
+                fut.cancel()
+
+
 class GuidanceWorker:
     """Hosts one Guidance object in its own process, a thread, or inline, and runs ``decide`` there, with the
     decision's time budget on ``clock`` (:mod:`sitl_peg.guidance.budget`: wall time when the vehicles fly in real
@@ -124,23 +233,23 @@ class GuidanceWorker:
         self.mode = mode
         self.clock = clock
         self.guidance = guidance
-        self._pool: Executor | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._host: _ProcessHost | None = None
         self.pid: int | None = None
 
     def start(self) -> None:
         """Create the worker now (before MAVSDK starts its threads: fork is not thread-safe)."""
-        if self._pool is not None or self.mode == "inline":
-            self.pid = os.getpid()
+        if self.mode == "inline" or self._pool is not None or self._host is not None:
+            self.pid = self.pid or os.getpid()
             return
         if self.mode == "process":
-            pool = ProcessPoolExecutor(
-                max_workers=1,
-                mp_context=multiprocessing.get_context("fork"),
-                initializer=_worker_init,
-                initargs=(self.guidance, os.getpid()),
-            )
-            self.pid = pool.submit(_worker_ping).result(timeout=60)
-            self._pool = pool
+            host = _ProcessHost(self.guidance)
+            try:
+                self.pid = int(host.call_blocking("ping", timeout_s=60.0))
+            except BaseException:
+                host.close(join_s=2.0)
+                raise
+            self._host = host
         else:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="guidance")
             self.pid = os.getpid()
@@ -159,11 +268,10 @@ class GuidanceWorker:
             except Exception as exc:  # noqa: BLE001 - the caller sees it when it awaits the future
                 done.set_exception(exc)
             return done
+        if self._host is not None:
+            return self._host.call("decide", self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
         assert self._pool is not None, "GuidanceWorker.start() first"
-        if self.mode == "process":
-            fut = self._pool.submit(_worker_decide, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
-        else:
-            fut = self._pool.submit(_timed_decide, self.guidance, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
+        fut = self._pool.submit(_timed_decide, self.guidance, self.clock, t_s, own, tuple(opponents), tuple(teammate_plans))
         return asyncio.wrap_future(fut, loop=loop)
 
     async def decide(
@@ -174,18 +282,17 @@ class GuidanceWorker:
 
     async def reset(self) -> None:
         """Forget the guidance's memory between games, if the guidance offers ``reset()``."""
-        if self.mode == "process" and self._pool is not None:
-            await asyncio.wrap_future(self._pool.submit(_worker_reset))
+        if self._host is not None:
+            await self._host.call("reset")
         else:
             _reset(self.guidance)
 
     def close(self) -> None:
+        host, self._host = self._host, None
+        if host is not None:
+            host.close(join_s=2.0)
         pool, self._pool = self._pool, None
-        if pool is None:
-            return
-        if isinstance(pool, ProcessPoolExecutor):
-            shutdown_process_pool(pool, join_s=2.0)
-        else:
+        if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
 
 

@@ -116,8 +116,9 @@ class TruthState:
 @dataclass(frozen=True, slots=True)
 class VehicleHealth:
     """Link and flight state of one vehicle. ``flight_mode`` uses MAVSDK's names ("OFFBOARD", "HOLD", ...);
-    ``telemetry_age_s`` is sim seconds since the newest position telemetry; ``problem`` says why the vehicle
-    is not alive or not connected ("" when it is)."""
+    ``telemetry_age_s`` is sim seconds since the newest position telemetry; an age up to
+    ``telemetry_age_floor_s`` never counts as a lost vehicle (wall clock: a process briefly descheduled on a busy
+    machine); ``problem`` says why the vehicle is not alive or not connected ("" when it is)."""
 
     alive: bool
     connected: bool
@@ -126,6 +127,7 @@ class VehicleHealth:
     in_air: bool
     telemetry_age_s: float
     problem: str = ""
+    telemetry_age_floor_s: float = 0.0
 
 
 # ----------------------------------------------------------------------------------------------- the interface

@@ -141,7 +141,7 @@ def _vehicle_lost(name: str, h: VehicleHealth, s: LoopSettings) -> tuple[FaultKi
     heartbeats go missing long before the 50 Hz telemetry does."""
     if not h.alive:
         return FaultKind.VEHICLE_LOST, f"vehicle lost: {name} ({h.problem or 'process exited'})"
-    if h.telemetry_age_s > s.telemetry_timeout_s:
+    if h.telemetry_age_s > max(s.telemetry_timeout_s, h.telemetry_age_floor_s):
         link = f"; {h.problem or 'link lost'}" if not h.connected else ""
         return FaultKind.VEHICLE_LOST, f"vehicle lost: {name} (no telemetry for {h.telemetry_age_s:.1f} s{link})"
     return None
@@ -493,7 +493,7 @@ class MatchLoop:
         acc = self.schedule.telemetry_age_max_s
         for name in self.fleet.names:
             age = self.fleet.health(name).telemetry_age_s
-            if math.isfinite(age) and age > acc.get(name, 0.0):
+            if math.isfinite(age) and age >= acc.get(name, 0.0):
                 acc[name] = age
         return first_fault(self.fleet, t, self.settings)
 

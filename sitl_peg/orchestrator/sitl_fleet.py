@@ -446,15 +446,15 @@ class SitlFleet:
             alive, problem = False, "process exited"
         elif self.clock is not None and name in self.clock.lost:
             alive, problem = False, self.clock.lost[name]
+        floor = 0.0
         if self.clock is not None:
             age = self.now_s() - v.vehicle_time_s if math.isfinite(v.vehicle_time_s) else math.inf
         else:
-            age_wall = v.telemetry_age_wall_s()
-            # sim-time rule with a wall floor: a process briefly descheduled on a busy machine is not lost
-            floor = 0.75 * self.options.speed_factor
-            age = age_wall * self.options.speed_factor if age_wall * self.options.speed_factor > floor else 0.0
+            age = v.telemetry_age_wall_s() * self.options.speed_factor
+            floor = 0.75 * self.options.speed_factor  # 0.75 s of wall time
         return VehicleHealth(alive, v.connected, v.flight_mode, v.armed, v.in_air, age,
-                             problem if not alive else ("" if v.connected else "MAVSDK connection lost"))  # fmt: skip
+                             problem if not alive else ("" if v.connected else "MAVSDK connection lost"),
+                             floor)  # fmt: skip
 
     def send(self, name: str, command: OffboardCommand) -> None:
         v = self.vehicles[name]
