@@ -241,6 +241,42 @@ def test_process_worker_keeps_guidance_memory_and_does_not_stall_the_loop():
     assert ticks >= 20
 
 
+class _Failing(_BusyPursuer):
+    """Raises on its second decision and kills its own process on its third."""
+
+    def decide(self, t_s, own, opponents, teammate_plans):
+        if self.calls == 1:
+            self.calls += 1
+            raise ValueError("solver exploded at t = 1")
+        if self.calls == 2:
+            os._exit(7)
+        return super().decide(t_s, own, opponents, teammate_plans)
+
+
+def test_process_worker_returns_errors_and_names_a_dead_worker():
+    own = PointMassState(np.zeros(3), np.zeros(3))
+
+    async def go() -> list[str]:
+        worker = GuidanceWorker(_Failing(0.0), mode="process")
+        worker.start()
+        out = []
+        d, _ = await worker.decide(0.0, own, [], [])
+        out.append(d.stats.status)
+        for t in (1.0, 2.0, 3.0):
+            try:
+                await worker.decide(t, own, [], [])
+            except Exception as exc:  # noqa: BLE001 - the test records what the caller sees
+                out.append(f"{type(exc).__name__}: {exc}")
+        worker.close()
+        return out
+
+    out = asyncio.run(asyncio.wait_for(go(), timeout=60))
+    assert out[0] == "solved"
+    assert out[1] == "ValueError: solver exploded at t = 1"  # the guidance's own error, as raised in the worker
+    assert out[2].startswith("RuntimeError: guidance worker process gone") and "exit code 7" in out[2]
+    assert out[3].startswith("RuntimeError: guidance worker process gone")  # and every later call says so at once
+
+
 def test_scripted_evader_flies_a_consistent_figure_eight():
     mod = load_scripted_evader_module()
     ev = mod.FigureEightEvader(amplitude_m=3.0, period_s=8.0, horizon_steps=20, dt_s=0.1)

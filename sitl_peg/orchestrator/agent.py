@@ -200,7 +200,7 @@ class _ProcessHost:
             fut.set_exception(value)
 
     def _exit_text(self) -> str:
-        self.process.join(timeout=0)
+        self.process.join(timeout=0.5)  # its end of the pipe closed: it is exiting
         code = self.process.exitcode
         return "still running" if code is None else f"exit code {code}"
 
