@@ -323,3 +323,18 @@ def test_on_the_wall_clock_late_plans_are_counted_and_the_run_says_it_was_off_sc
     assert {w.vehicle for w in warnings} >= {"pursuer", "evader"}
     late = [d for d in sink.of(DecisionMade) if d.late]
     assert late and all(d.active_from_s - d.t_s > 0.1 for d in late)
+
+
+@pytest.mark.parametrize(("late", "skipped", "off"), [(0, 1, False), (2, 3, False), (3, 3, True), (0, 6, True)])
+def test_off_schedule_counts_late_and_skipped_plans_against_one_limit(late: int, skipped: int, off: bool) -> None:
+    from sitl_peg.orchestrator.agent import Agent
+    from sitl_peg.orchestrator.fleet import ClockMode
+    from sitl_peg.orchestrator.loop import ScheduleAccount
+
+    agent = Agent("pursuer", Role.PURSUER, GuidanceWorker(_Chase(Role.PURSUER), mode="inline"))
+    agent.stats.decisions, agent.stats.late_plans, agent.stats.skipped = 100, late, skipped
+    summary = ScheduleAccount(ticks=1000).summary({"pursuer": agent}, ClockMode.WALL, 0.05)
+    assert summary["off_schedule"] is off  # 5 % of the 100 + skipped plans due
+    assert summary["vehicles"]["pursuer"]["skipped_decisions"] == skipped  # shown whether or not it flags the run
+    if off:
+        assert "pursuer" in summary["reasons"][0] and f"{late} of 100 plans late" in summary["reasons"][0]

@@ -91,7 +91,7 @@ class LoopSettings:
     reposition_tolerance_m: float = 0.6
     reposition_speed_mps: float = 0.5
     reposition_timeout_s: float = 30.0
-    #: wall clock: off schedule when more than this share of plans is late
+    #: wall clock: off schedule when more than this share of the plans due is late or skipped
     late_share_limit: float = 0.05
 
 
@@ -109,7 +109,9 @@ class ScheduleAccount:
         reasons = []
         for n, a in agents.items():
             st = a.stats
-            share = st.late_plans / st.decisions if st.decisions else 0.0
+            # a skipped decision is a plan that came more than a period late: both count against the one limit
+            due = st.decisions + st.skipped
+            share = (st.late_plans + st.skipped) / due if due else 0.0
             per[n] = {
                 "decisions": st.decisions,
                 "late_plans": st.late_plans,
@@ -119,9 +121,8 @@ class ScheduleAccount:
                 "telemetry_age_max_s": self.telemetry_age_max_s.get(n, math.nan),
             }
             if share > late_share_limit:
-                reasons.append(f"{n}: {st.late_plans} of {st.decisions} plans late ({share:.0%})")
-            if st.skipped:
-                reasons.append(f"{n}: {st.skipped} decisions skipped (previous one still computing)")
+                skipped = f", {st.skipped} skipped (previous one still computing)" if st.skipped else ""
+                reasons.append(f"{n}: {st.late_plans} of {st.decisions} plans late{skipped} ({share:.0%} of {due} due)")
         if clock is ClockMode.WALL and self.missed_ticks:
             reasons.append(f"{self.missed_ticks} of {self.ticks} setpoint ticks more than one period late")
         return {
@@ -434,7 +435,7 @@ class MatchLoop:
             if a.in_flight is not None:
                 a.stats.skipped += 1
                 a.last_period = period
-                self._warn(a.name, "skipped", "a decision still computing when the next was due")
+                self._warn_if_late(a)
                 continue
             if a.role in busy_roles and sum(1 for b in self.agents.values() if b.role is a.role) > 1:
                 continue  # a teammate is mid-solve: decide next tick, against its new plan
@@ -470,9 +471,16 @@ class MatchLoop:
             return
         late = active_from - observed > self.control_period_s + 1e-9
         self.sink.on_decision(DecisionMade(observed, a.name, decision, solve_s, latency_s, active_from, late))
+        self._warn_if_late(a)
+
+    def _warn_if_late(self, a: Agent) -> None:
+        """Say so (once per vehicle) when the share of ``a``'s plans due that came late or were skipped is past the
+        limit; before 20 plans are due, of 20 (one late first plan is not yet a trend)."""
         st = a.stats
-        if st.decisions >= 20 and st.late_plans / st.decisions > self.settings.late_share_limit:
-            self._warn(a.name, "late", f"{st.late_plans} of {st.decisions} plans late")
+        due = st.decisions + st.skipped
+        if st.late_plans + st.skipped > self.settings.late_share_limit * max(due, 20):
+            skipped = f", {st.skipped} skipped (previous one still computing)" if st.skipped else ""
+            self._warn(a.name, "late", f"{st.late_plans} of {st.decisions} plans late{skipped}")
 
     def _decision_failed(self, a: Agent, t: float, exc: BaseException) -> None:
         a.failed(exc)
