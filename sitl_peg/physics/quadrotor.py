@@ -212,9 +212,9 @@ class QuadrotorPhysics:
             raise ValueError(f"motor_commands_normalised must have 4 entries (PX4 motor order), got {len(u)}")
         for i in range(4):
             ui = u[i]
-            if type(ui) is not float and (isinstance(ui, bool) or not isinstance(ui, (int, float))):
-                raise ValueError(f"motor_commands_normalised[{i}] must be a finite number, got {ui!r}")
-            if not -math.inf < ui < math.inf:
+            if type(ui) is float and 0.0 <= ui <= 1.0:
+                continue  # the usual case: a float command in range
+            if isinstance(ui, bool) or not isinstance(ui, (int, float)) or not -math.inf < ui < math.inf:
                 raise ValueError(f"motor_commands_normalised[{i}] must be a finite number, got {ui!r}")
             u[i] = 0.0 if ui < 0.0 else (1.0 if ui > 1.0 else float(ui))
         if not (dt_s > 0.0 and dt_s < 1.0):
@@ -254,28 +254,37 @@ class QuadrotorPhysics:
         m = self._m
         fex, fey, fez = efx / m, efy / m, efz / m + GRAVITY_MPS2
 
-        # -- rigid body: RK4 -------------------------------------------------------------------------
+        # -- rigid body: RK4 (the stages written out: the same sums as a loop over the 10 states) ---------------
         f = self._derivative
         px, py, pz = self._p
         s0 = (*self._v, *self._q, *self._w)
         wind = self.wind_ned_mps
         k1 = f(s0, thrust, tx, ty, tz, fex, fey, fez, wind)
         h2 = 0.5 * dt_s
-        s1 = [a + h2 * b for a, b in zip(s0, k1)]
+        a0, a1_, a2_, a3, a4, a5, a6, a7, a8, a9 = s0
+        b0, b1, b2, b3, b4, b5, b6, b7, b8, b9 = k1
+        s1 = (a0 + h2 * b0, a1_ + h2 * b1, a2_ + h2 * b2, a3 + h2 * b3, a4 + h2 * b4, a5 + h2 * b5, a6 + h2 * b6,
+              a7 + h2 * b7, a8 + h2 * b8, a9 + h2 * b9)  # fmt: skip
         k2 = f(s1, thrust, tx, ty, tz, fex, fey, fez, wind)
-        s2 = [a + h2 * b for a, b in zip(s0, k2)]
+        c0, c1, c2, c3, c4, c5, c6, c7, c8, c9 = k2
+        s2 = (a0 + h2 * c0, a1_ + h2 * c1, a2_ + h2 * c2, a3 + h2 * c3, a4 + h2 * c4, a5 + h2 * c5, a6 + h2 * c6,
+              a7 + h2 * c7, a8 + h2 * c8, a9 + h2 * c9)  # fmt: skip
         k3 = f(s2, thrust, tx, ty, tz, fex, fey, fez, wind)
-        s3 = [a + dt_s * b for a, b in zip(s0, k3)]
-        k4 = f(s3, thrust, tx, ty, tz, fex, fey, fez, wind)
+        d0, d1, d2, d3, d4, d5, d6, d7, d8, d9 = k3
+        s3 = (a0 + dt_s * d0, a1_ + dt_s * d1, a2_ + dt_s * d2, a3 + dt_s * d3, a4 + dt_s * d4, a5 + dt_s * d5,
+              a6 + dt_s * d6, a7 + dt_s * d7, a8 + dt_s * d8, a9 + dt_s * d9)  # fmt: skip
+        e0, e1, e2, e3, e4, e5, e6, e7, e8, e9 = f(s3, thrust, tx, ty, tz, fex, fey, fez, wind)
         h6 = dt_s / 6.0
-        s = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)]
         # p' = v at each stage: p += dt/6 (v0 + 2 v1 + 2 v2 + v3)
-        px += h6 * (s0[0] + 2.0 * s1[0] + 2.0 * s2[0] + s3[0])
-        py += h6 * (s0[1] + 2.0 * s1[1] + 2.0 * s2[1] + s3[1])
-        pz += h6 * (s0[2] + 2.0 * s1[2] + 2.0 * s2[2] + s3[2])
-        q = qnormalize((s[3], s[4], s[5], s[6]))
-        v = [s[0], s[1], s[2]]
-        w = [s[7], s[8], s[9]]
+        px += h6 * (a0 + 2.0 * s1[0] + 2.0 * s2[0] + s3[0])
+        py += h6 * (a1_ + 2.0 * s1[1] + 2.0 * s2[1] + s3[1])
+        pz += h6 * (a2_ + 2.0 * s1[2] + 2.0 * s2[2] + s3[2])
+        q = qnormalize((a3 + h6 * (b3 + 2.0 * c3 + 2.0 * d3 + e3), a4 + h6 * (b4 + 2.0 * c4 + 2.0 * d4 + e4),
+                        a5 + h6 * (b5 + 2.0 * c5 + 2.0 * d5 + e5), a6 + h6 * (b6 + 2.0 * c6 + 2.0 * d6 + e6)))  # fmt: skip
+        v = [a0 + h6 * (b0 + 2.0 * c0 + 2.0 * d0 + e0), a1_ + h6 * (b1 + 2.0 * c1 + 2.0 * d1 + e1),
+             a2_ + h6 * (b2 + 2.0 * c2 + 2.0 * d2 + e2)]  # fmt: skip
+        w = [a7 + h6 * (b7 + 2.0 * c7 + 2.0 * d7 + e7), a8 + h6 * (b8 + 2.0 * c8 + 2.0 * d8 + e8),
+             a9 + h6 * (b9 + 2.0 * c9 + 2.0 * d9 + e9)]  # fmt: skip
 
         # -- ground contact ------------------------------------------------------------------------
         gz = self.ground_z_ned_m
