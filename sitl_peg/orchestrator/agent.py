@@ -115,16 +115,21 @@ def _worker_reset() -> None:
 
 
 _WORKER_CALLS: dict[str, Callable[..., Any]] = {"decide": _worker_decide, "reset": _worker_reset, "ping": os.getpid}
+_STOP = "stop"
 
 
-def _serve(conn: Connection, guidance: Guidance, parent_pid: int) -> None:
+def _serve(conn: Connection, parent_end: Connection, guidance: Guidance, parent_pid: int) -> None:
     """The guidance process: (call name, args) in, (True, result) or (False, error) out, one at a time, until
-    the orchestrator's end of the pipe closes."""
+    ``stop`` or the orchestrator's end of the pipe closes (the fork's copy of that end is closed first; a worker
+    forked later holds a copy too, hence the explicit ``stop``)."""
+    parent_end.close()
     _worker_init(guidance, parent_pid)
     while True:
         try:
             name, args = conn.recv()
         except (EOFError, OSError):
+            return
+        if name == _STOP:
             return
         try:
             reply: tuple[bool, Any] = (True, _WORKER_CALLS[name](*args))
@@ -147,7 +152,7 @@ class _ProcessHost:
     def __init__(self, guidance: Guidance) -> None:
         ctx = multiprocessing.get_context("fork")
         self.conn, child = ctx.Pipe(duplex=True)
-        self.process = ctx.Process(target=_serve, args=(child, guidance, os.getpid()), name="guidance", daemon=True)
+        self.process = ctx.Process(target=_serve, args=(child, self.conn, guidance, os.getpid()), name="guidance", daemon=True)
         self.process.start()
         child.close()
         self._waiting: deque[asyncio.Future[Any]] = deque()
@@ -211,7 +216,12 @@ class _ProcessHost:
 
     def close(self, join_s: float) -> None:
         self._detach()
-        self.conn.close()
+        if not self.conn.closed:
+            try:
+                self.conn.send((_STOP, ()))  # queued behind a decision still computing, which then ends
+            except (BrokenPipeError, EOFError, OSError):
+                pass
+            self.conn.close()
         self.process.join(timeout=join_s)
         if self.process.is_alive():
             self.process.kill()

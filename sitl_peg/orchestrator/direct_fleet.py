@@ -141,6 +141,9 @@ class _DirectControl:
     async def land(self) -> None:
         self._check("land", self.vehicle.commander.land(self.vehicle.t_s))
 
+    async def disarm(self) -> None:
+        self._check("disarm", self.vehicle.commander.disarm(self.vehicle.t_s))
+
     def landed(self) -> bool:
         c = self.vehicle.commander
         return not c.in_air and not c.armed

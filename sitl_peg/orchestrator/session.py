@@ -62,6 +62,10 @@ class VehicleControl(Protocol):
         """Command a landing (returns once the command is accepted)."""
         ...
 
+    async def disarm(self) -> None:
+        """Disarm a vehicle on the ground (returns once the command is accepted)."""
+        ...
+
     def landed(self) -> bool:
         """On the ground and disarmed (PX4 auto-disarms after landing), by telemetry."""
         ...
@@ -130,9 +134,7 @@ async def bring_up(
     await each("arm", fleet, lambda c: c.arm(), log)
     await each("takeoff command", fleet, lambda c: c.takeoff(altitude[c.name]))
     # every command is out before sim time runs on: the climbs then happen at the same sim times in every run
-    await fleet.wait_sim(
-        "takeoff", lambda: all(c.took_off(altitude[c.name]) for c in fleet.controls.values()), takeoff_timeout_s
-    )
+    await fleet.wait_sim("takeoff", lambda: all(c.took_off(altitude[c.name]) for c in fleet.controls.values()), takeoff_timeout_s)
     log("takeoff: done for all vehicles")
     for name in fleet.names:
         obs = fleet.observe(name)
@@ -146,13 +148,20 @@ async def bring_up(
 
 
 async def bring_down(fleet: ManagedFleet, land_timeout_s: float, skip: set[str], log: Callable[[str], None]) -> None:
-    """Land every vehicle that still answers and is armed (not those in ``skip``), in parallel."""
+    """Land every vehicle that still answers and is armed (not those in ``skip``), in parallel; one armed on the
+    ground (stopped before or during takeoff) is disarmed instead of waiting for PX4's pre-flight auto-disarm."""
     fleet.free_run(True)
     for name in fleet.names:
         fleet.set_hold(name, None)
 
     async def land(c: VehicleControl) -> VehicleControl | None:
         try:
+            if not fleet.health(c.name).in_air:
+                try:
+                    await c.disarm()
+                    return c
+                except FleetCommandError:
+                    pass  # lifting off as the telemetry said "on the ground": land it
             await c.land()
             return c
         except FleetCommandError as exc:

@@ -333,6 +333,9 @@ class _MavsdkControl:
     async def land(self) -> None:
         await self.v.land(wait=False)
 
+    async def disarm(self) -> None:
+        await self.v.disarm()
+
     def landed(self) -> bool:
         return not self.v.in_air and not self.v.armed
 
