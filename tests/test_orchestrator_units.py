@@ -232,7 +232,10 @@ def test_process_worker_keeps_guidance_memory_and_does_not_stall_the_loop():
         d, _ = await worker.decide(4.0, own, [opp], [])
         iters.append(d.stats.iterations)
         task.cancel()
+        host = worker._host
+        assert host is not None
         worker.close()
+        assert host.process.exitcode == 0  # stopped by its message, not killed after the join timeout
         return iters, ticks, worker.pid or 0
 
     iters, ticks, _ = asyncio.run(go())
