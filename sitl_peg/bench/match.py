@@ -12,7 +12,9 @@ Measured from the start of the first game to the end of the run's last control t
 (sim s / wall s), late plans (took effect more than one control period after their observation), setpoint ticks
 missed (wall clock), and CPU seconds per simulated second by component: ``guidance`` (decisions, wherever they
 ran), ``physics`` (vehicle physics + autopilot: the vehicle processes, or the in-process stepping), ``logging`` (the
-MCAP sink), ``orchestrator`` (everything else in the orchestrator process: the loop, MAVSDK, telemetry). CPU is
+MCAP sink), ``orchestrator`` (everything else in the orchestrator process), split into ``loop`` (its main thread:
+the match loop, the referee, the scoreboard and the telemetry handling) and ``mavsdk`` (its other threads: MAVSDK's
+receive, send and timer threads). CPU is
 psutil user+sys time; 1.0 per sim s at real time is one core.
 """
 
@@ -102,6 +104,15 @@ class ProcessTree:
             out[p.pid] = (kind, t.user + t.system)
         return out
 
+    @staticmethod
+    def main_thread_cpu() -> float:
+        """CPU seconds of this process's main thread (the event loop, the match loop, the sinks, in-process
+        physics); the process's other threads are MAVSDK's (and short-lived helpers)."""
+        for th in psutil.Process(os.getpid()).threads():
+            if th.id == os.getpid():
+                return float(th.user_time + th.system_time)
+        return math.nan
+
 
 def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_sim_s: float, log_dir: Path) -> dict[str, Any]:
     from sitl_peg.orchestrator.api import run_match
@@ -116,7 +127,7 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
         if loop.referee.game_start_s is None:
             return
         snap = {
-            "wall": time.monotonic(), "sim": t_s, "cpu": tree.cpu(), "log": mcap.cpu_s,
+            "wall": time.monotonic(), "sim": t_s, "cpu": tree.cpu(), "main": tree.main_thread_cpu(), "log": mcap.cpu_s,
             "physics": getattr(loop.fleet, "physics_cpu_s", 0.0),
             "solve": sum(a.stats.solve_s_total for a in loop.agents.values()),
             "late": sum(a.stats.late_plans for a in loop.agents.values()),
@@ -157,6 +168,8 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
         "physics_per_sim_s": (by_kind["vehicle"] + physics_inproc) / sim,
         "logging_per_sim_s": logging / sim,
         "orchestrator_per_sim_s": max(0.0, by_kind["orchestrator"] - logging - physics_inproc) / sim,
+        "loop_per_sim_s": max(0.0, b["main"] - a["main"] - logging - physics_inproc) / sim,
+        "mavsdk_per_sim_s": max(0.0, by_kind["orchestrator"] - (b["main"] - a["main"])) / sim,
         "solve_wall_per_sim_s": (b["solve"] - a["solve"]) / sim,
         "load_1min": os.getloadavg()[0],
         "off_schedule": result.off_schedule,
@@ -197,6 +210,7 @@ def run(quick: bool) -> BenchResult:
         summary=summary,
         notes=[
             "CPU columns: seconds per simulated second (1.0 = one core busy at real time); guidance = worker processes",
+            "orchestrator = loop + mavsdk: loop = the orchestrator's main thread (match loop, sinks other than the MCAP log); mavsdk = its other threads",
             "physics = vehicle processes (sitl) or the in-process stepping (direct); logging = the MCAP sink",
             "late plans in lockstep come only from a compute latency above the control period; the shipped missions fix it at 20 ms",
             "load_1min: the machine is shared with other jobs; compare rows of one run",
