@@ -282,13 +282,18 @@ class DirectFleet:
 
     # ------------------------------------------------------------------ stepping
     def _run_until(self, target_steps: int) -> None:
+        """Step to ``target_steps``; the telemetry sampled on the way goes to the sink afterwards, so
+        :attr:`physics_cpu_s` holds the stepping and sampling alone."""
+        sampled: list[TelemetrySampled] = []
         c0 = time.thread_time()
         try:
-            self._steps_until(target_steps)
+            self._steps_until(target_steps, sampled)
         finally:
             self.physics_cpu_s += time.thread_time() - c0
+            for e in sampled:
+                self.sink.on_telemetry(e)
 
-    def _steps_until(self, target_steps: int) -> None:
+    def _steps_until(self, target_steps: int, sampled: list[TelemetrySampled]) -> None:
         every = self._telemetry_steps
         vehicles = [(n, v) for n, v in self.vehicles.items() if n not in self.killed]
         while self._steps < target_steps:
@@ -301,7 +306,7 @@ class DirectFleet:
                     if obs is None:
                         continue  # no fix: the telemetry keeps its last sample and ages
                     self._observed[name] = obs
-                    self.sink.on_telemetry(TelemetrySampled(name, obs))
+                    sampled.append(TelemetrySampled(name, obs))
 
     # ------------------------------------------------------------------ set-up / teardown support
     def set_hold(self, name: str, setpoint: PositionSetpoint | None) -> None:
