@@ -176,6 +176,13 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
     }
 
 
+def _row(rows: list[dict[str, Any]], scenario: str, fleet: str, clock: str, speed_factor: float | str) -> dict[str, Any] | None:
+    for r in rows:
+        if (r["scenario"], r["fleet"], r["clock"], r["speed_factor"]) == (scenario, fleet, clock, speed_factor):
+            return r
+    return None
+
+
 def run(quick: bool) -> BenchResult:
     sim_s = 15.0 if quick else 40.0
     inf = math.inf
@@ -189,10 +196,8 @@ def run(quick: bool) -> BenchResult:
             rows.append(run_once(scenario, fleet, clock, k, sim_s, Path(tmp)))
 
     def rtf(scenario: str, fleet: str, clock: str) -> float:
-        for r in rows:
-            if (r["scenario"], r["fleet"], r["clock"], r["speed_factor"]) == (scenario, fleet, clock, "max"):
-                return float(r.get("real_time_factor", math.nan))
-        return math.nan
+        r = _row(rows, scenario, fleet, clock, "max")
+        return float(r.get("real_time_factor", math.nan)) if r is not None else math.nan
 
     summary = {
         "1v1_sitl_lockstep_max_rtf": rtf("1v1", "sitl", "lockstep"),
@@ -201,8 +206,19 @@ def run(quick: bool) -> BenchResult:
         "aim_3v1_sitl_lockstep_at_least_2x": rtf("3v1", "sitl", "lockstep") >= 2.0,
         "1v1_direct_max_rtf": rtf("1v1", "direct", "lockstep"),
         "aim_1v1_direct_at_least_20x": rtf("1v1", "direct", "lockstep") >= 20.0,
+        "aim_1v1_sitl_lockstep_at_least_10x": rtf("1v1", "sitl", "lockstep") >= 10.0,
         "lockstep_late_plans": sum(1 for r in rows if r["clock"] == "lockstep" and r.get("late_plans_pct", 0) > 0),
     }
+    wall3 = _row(rows, "3v1", "sitl", "wall", 1.0)
+    if wall3 is not None and "cpu_per_sim_s" in wall3:
+        summary["3v1_sitl_k1_cpu_cores"] = wall3["cpu_per_sim_s"]
+        summary["aim_3v1_sitl_k1_on_schedule_under_one_core"] = bool(not wall3["off_schedule"] and wall3["cpu_per_sim_s"] < 1.0)
+    for scenario, n in (("1v1", 2), ("3v1", 4)):
+        row = _row(rows, scenario, "sitl", "wall", 1.0)
+        if row is not None and "orchestrator_per_sim_s" in row:
+            pct = 100.0 * row["orchestrator_per_sim_s"] / n
+            summary[f"{scenario}_sitl_k1_orchestrator_pct_per_vehicle"] = pct
+            summary[f"aim_{scenario}_orchestrator_at_most_4pct_per_vehicle_at_k1"] = bool(pct <= 4.0)
     return BenchResult(
         area="match",
         title="Whole matches of the shipped missions: real-time factor and CPU per simulated second by component",
