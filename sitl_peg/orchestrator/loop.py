@@ -6,9 +6,10 @@ One tick per setpoint period (sim time ``k * tick_s``)::
     positions -> (control ticks) fault rules, then the agents due replan -> every agent's setpoint goes out ->
     sim time advances one tick
 
-Lockstep: an agent's decision is awaited while sim time waits, and takes effect after a compute latency in sim
-time (the mission's fixed ``compute_latency_s`` for a target onboard computer, or the measured solve time), at
-the first tick at or after it, as a setpoint stream sampling the newest plan would. Nothing is ever late in sim
+Lockstep: an agent's decision takes effect after a compute latency in sim time (the mission's fixed
+``compute_latency_s`` for a target onboard computer, or the measured solve time), at the first tick at or after
+it, as a setpoint stream sampling the newest plan would; sim time never passes that tick before the decision is
+in (it computes in its worker while the fleet steps to the next tick, and is awaited there). Nothing is ever late in sim
 time because the machine is busy; a plan is late only when its latency exceeds the control period. Wall clock:
 decisions run while the vehicles fly on; a decision still running when the next is due skips that tick, a plan
 takes effect at the first tick after it arrives, and ticks that come more than a period late are counted.
