@@ -330,3 +330,19 @@ def test_scoreboard_draws_at_its_refresh_rate_and_asks_for_solver_health_only_wh
     assert out.getvalue().count("\n") == 1 and len(asked) == 1  # drawn once (the first update)
     assert "t=   29.9s" in board.last_line and "P299-E0" in board.last_line  # but the newest state is at hand
     assert len(asked) == 2
+
+
+def test_a_timed_sink_counts_its_cpu_and_a_failing_one_is_named_by_the_sink_it_times():
+    from sitl_peg.orchestrator.sinks import CollectingSink, FanoutSink, NullSink, TextLogged, TimedSink
+
+    class Exploding(NullSink):
+        def on_text(self, e: TextLogged) -> None:
+            raise OSError("disk full")
+
+    kept = TimedSink(CollectingSink())
+    fan = FanoutSink([TimedSink(Exploding()), kept])
+    fan.on_text(TextLogged(1.0, "hello", "info", "test"))
+    assert fan.failed == {"Exploding": "OSError: disk full"}
+    texts = [e.text for e in kept.inner.events]  # type: ignore[attr-defined]
+    assert texts[0] == "Exploding stopped: OSError: disk full" and texts[-1] == "hello"
+    assert kept.sink_label == "CollectingSink" and kept.cpu_s > 0.0

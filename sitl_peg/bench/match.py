@@ -12,8 +12,8 @@ Measured from the start of the first game to the end of the run's last control t
 (sim s / wall s), late plans (took effect more than one control period after their observation), setpoint ticks
 missed (wall clock), and CPU seconds per simulated second by component: ``guidance`` (decisions, wherever they
 ran), ``physics`` (vehicle physics + autopilot: the vehicle processes, or the in-process stepping), ``logging`` (the
-MCAP sink), ``orchestrator`` (everything else in the orchestrator process), split into ``loop`` (its main thread:
-the match loop, the referee, the scoreboard and the telemetry handling) and ``mavsdk`` (its other threads: MAVSDK's
+MCAP sink), ``scoreboard`` (the live scoreboard sink), ``orchestrator`` (everything else in the orchestrator
+process), split into ``loop`` (its main thread: the match loop, the referee and the telemetry handling) and ``mavsdk`` (its other threads: MAVSDK's
 receive, send and timer threads). CPU is
 psutil user+sys time; 1.0 per sim s at real time is one core.
 """
@@ -32,46 +32,9 @@ import psutil
 
 from sitl_peg.bench import BenchResult
 from sitl_peg.mission import MISSIONS_DIR, load_mission
-from sitl_peg.orchestrator.sinks import FanoutSink
+from sitl_peg.orchestrator.sinks import TimedSink
 
 SCENARIOS = {"1v1": "one_vs_one.toml", "2v1": "two_vs_one.toml", "3v1": "three_vs_one.toml"}
-
-
-class TimedSink(FanoutSink):
-    """A fan-out to one sink that adds up this thread's CPU time spent inside it (every event goes through
-    :meth:`_timed`)."""
-
-    def __init__(self, inner: Any) -> None:
-        super().__init__([inner])
-        self.cpu_s = 0.0
-
-    def on_truth(self, e: Any) -> None:
-        self._timed(super().on_truth, e)
-
-    def on_telemetry(self, e: Any) -> None:
-        self._timed(super().on_telemetry, e)
-
-    def on_status(self, e: Any) -> None:
-        self._timed(super().on_status, e)
-
-    def on_setpoint(self, e: Any) -> None:
-        self._timed(super().on_setpoint, e)
-
-    def on_decision(self, e: Any) -> None:
-        self._timed(super().on_decision, e)
-
-    def on_referee(self, e: Any) -> None:
-        self._timed(super().on_referee, e)
-
-    def on_text(self, e: Any) -> None:
-        self._timed(super().on_text, e)
-
-    def _timed(self, forward: Any, e: Any) -> None:
-        c0 = time.thread_time()
-        try:
-            forward(e)
-        finally:
-            self.cpu_s += time.thread_time() - c0
 
 
 class ProcessTree:
@@ -121,13 +84,16 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
     mission = load_mission(MISSIONS_DIR / SCENARIOS[scenario]).with_overrides(values={"limits.match_time_limit_s": match_sim_s})
     marks: dict[str, Any] = {}
     tree = ProcessTree()
-    mcap = TimedSink(McapSink(log_dir / f"{scenario}_{fleet}_{clock}_{speed_factor:g}.mcap"))
+    mcap = McapSink(log_dir / f"{scenario}_{fleet}_{clock}_{speed_factor:g}.mcap")
+
+    def sink_cpu(loop: Any) -> dict[str, float]:
+        return {s.sink_label: s.cpu_s for s in getattr(loop.sink, "sinks", ()) if isinstance(s, TimedSink)}
 
     def hook(loop: Any, t_s: float) -> None:
         if loop.referee.game_start_s is None:
             return
         snap = {
-            "wall": time.monotonic(), "sim": t_s, "cpu": tree.cpu(), "main": tree.main_thread_cpu(), "log": mcap.cpu_s,
+            "wall": time.monotonic(), "sim": t_s, "cpu": tree.cpu(), "main": tree.main_thread_cpu(), "sinks": sink_cpu(loop),
             "physics": getattr(loop.fleet, "physics_cpu_s", 0.0),
             "solve": sum(a.stats.solve_s_total for a in loop.agents.values()),
             "late": sum(a.stats.late_plans for a in loop.agents.values()),
@@ -138,8 +104,8 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
         marks["last"] = snap
 
     result = run_match(
-        mission, fleet=fleet, clock=clock, speed_factor=speed_factor, record=False, sinks=(mcap,), quiet=True,
-        tick_hook=hook, handle_signals=False, output=io.StringIO(), worker_mode="process",
+        mission, fleet=fleet, clock=clock, speed_factor=speed_factor, record=False, sinks=(mcap,), quiet=False,
+        tick_hook=hook, handle_signals=False, output=io.StringIO(), worker_mode="process", time_sinks=True,
     )  # fmt: skip
     a, b = marks.get("first"), marks.get("last")
     row: dict[str, Any] = {"scenario": scenario, "fleet": fleet, "clock": clock,
@@ -152,7 +118,12 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
     for pid, (kind, cpu1) in b["cpu"].items():
         cpu0 = a["cpu"].get(pid, (kind, 0.0))[1]
         by_kind[kind] += cpu1 - cpu0
-    logging = b["log"] - a["log"]
+
+    def sink_s(label: str) -> float:
+        return float(b["sinks"].get(label, 0.0) - a["sinks"].get(label, 0.0))
+
+    logging = sink_s("McapSink")
+    scoreboard = sink_s("ScoreboardSink")
     physics_inproc = b["physics"] - a["physics"]
     guidance = by_kind["worker"]  # process workers
     decisions = b["decisions"] - a["decisions"]
@@ -167,8 +138,9 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
         "guidance_per_sim_s": guidance / sim,
         "physics_per_sim_s": (by_kind["vehicle"] + physics_inproc) / sim,
         "logging_per_sim_s": logging / sim,
-        "orchestrator_per_sim_s": max(0.0, by_kind["orchestrator"] - logging - physics_inproc) / sim,
-        "loop_per_sim_s": max(0.0, b["main"] - a["main"] - logging - physics_inproc) / sim,
+        "scoreboard_per_sim_s": scoreboard / sim,
+        "orchestrator_per_sim_s": max(0.0, by_kind["orchestrator"] - logging - scoreboard - physics_inproc) / sim,
+        "loop_per_sim_s": max(0.0, b["main"] - a["main"] - logging - scoreboard - physics_inproc) / sim,
         "mavsdk_per_sim_s": max(0.0, by_kind["orchestrator"] - (b["main"] - a["main"])) / sim,
         "solve_wall_per_sim_s": (b["solve"] - a["solve"]) / sim,
         "load_1min": os.getloadavg()[0],
@@ -226,7 +198,8 @@ def run(quick: bool) -> BenchResult:
         summary=summary,
         notes=[
             "CPU columns: seconds per simulated second (1.0 = one core busy at real time); guidance = worker processes",
-            "orchestrator = loop + mavsdk: loop = the orchestrator's main thread (match loop, sinks other than the MCAP log); mavsdk = its other threads",
+            "orchestrator = loop + mavsdk: loop = the orchestrator's main thread without the sinks timed apart (match loop, referee, telemetry handling); mavsdk = its other threads",
+            "logging = the MCAP sink, scoreboard = the live scoreboard sink (printing into a buffer, as to a pipe)",
             "physics = vehicle processes (sitl) or the in-process stepping (direct); logging = the MCAP sink",
             "late plans in lockstep come only from a compute latency above the control period; the shipped missions fix it at 20 ms",
             "load_1min: the machine is shared with other jobs; compare rows of one run",

@@ -37,7 +37,15 @@ from sitl_peg.orchestrator.fleet import ClockMode, Fleet, FleetCommandError
 from sitl_peg.orchestrator.loop import LoopSettings, MatchAborted, MatchLoop
 from sitl_peg.orchestrator.processes import FleetError
 from sitl_peg.orchestrator.scoreboard import Scoreboard, ScoreboardSink
-from sitl_peg.orchestrator.sinks import FanoutSink, RefereeUpdated, RunFinished, RunSink, RunStarted, TextLogged
+from sitl_peg.orchestrator.sinks import (
+    FanoutSink,
+    RefereeUpdated,
+    RunFinished,
+    RunSink,
+    RunStarted,
+    TextLogged,
+    TimedSink,
+)
 from sitl_peg.vocabulary import Role
 
 FLEET_KINDS: tuple[str, ...] = ("sitl", "direct")
@@ -80,6 +88,7 @@ class RunOptions:
     #: MAVLink 2 signing key file for every vehicle link (else the mission's [security]); SITL fleet only
     signing_key_file: Path | None = None
     sinks: tuple[RunSink, ...] = ()  # further sinks (a campaign's collector, ...)
+    time_sinks: bool = False  # each sink's CPU time accounted (sinks.TimedSink; ``sitl-peg bench match``)
     #: where every vehicle's GCS link sends (``sitl-peg run``: 127.0.0.1:14550, as PX4's multi-instance SITL, so one
     #: QGC sees the whole match); None: no GCS link (the Python API's default: scripts and campaigns running many
     #: matches at once would all talk to the same ground station with the same system ids)
@@ -230,7 +239,9 @@ def loop_settings(mission: Mission, options: RunOptions) -> LoopSettings:
     )
 
 
-def make_agents(mission: Mission, workers: Mapping[str, GuidanceWorker], setpoint_mode: str, ticks_per_control: int) -> dict[str, Agent]:
+def make_agents(
+    mission: Mission, workers: Mapping[str, GuidanceWorker], setpoint_mode: str, ticks_per_control: int
+) -> dict[str, Agent]:
     """One agent per vehicle; teammates replan on staggered ticks of the control period."""
     agents = {}
     for v in mission.vehicles:
@@ -346,6 +357,8 @@ class Run:
         if o.view:
             sinks.extend(self._live_view())
         sinks.extend(o.sinks)
+        if o.time_sinks:
+            sinks = [TimedSink(s) for s in sinks]
         self.sink = FanoutSink(sinks)
         m = self.mission
         self.sink.on_run_started(
