@@ -130,6 +130,12 @@ class MpcConfig(Settings):
     models, which are not flown, put the wall-braking rows at every step (on their coarse grid a vehicle arriving
     fast at a wall can pass the margin between two steps) and use a looser solver tolerance
     (``LevelKConfig.model_tolerance``).
+
+    ``velocity_weight`` (tracking only, SOCP template) adds ``sum_k w_v ||v_k - vhat_k||^2`` to thesis eq. 3.3,
+    with ``vhat`` the opponent's velocity implied by its predicted positions
+    (:func:`sitl_peg.guidance.socp.reference_velocities`): the position term alone lets a pursuer arrive at the
+    evader with several m/s of closing speed, fly through the capture radius and spend its thrust braking while
+    the evader turns away; with the velocity term it arrives at matched velocity and can follow the next turn.
     """
 
     error = GuidanceConfigError
@@ -155,6 +161,8 @@ class MpcConfig(Settings):
     time_budget_s: float = setting(0.05, unit="s", lo=0.0, lo_open=True, doc="wall-clock budget of one decision")
     max_solver_iterations: int = setting(60, lo=5, doc="interior-point iterations per cone program")
     terminal_weight: float = setting(1.0, lo=0.0, lo_open=True, doc="multiplies q at the last step k = N")
+    velocity_weight: float = setting(0.0, unit="s^2/m^2", lo=0.0,
+        doc="tracking only: squared velocity error to the opponent's predicted velocity (0: off)")  # fmt: skip
     wall_braking_fraction: float = setting(0.8, lo=0.0, hi=1.0,
                                            doc="share of the allowed deceleration the wall-braking rows assume; 0: off")  # fmt: skip
     wall_braking_every_step: bool = setting(False, doc="wall-braking rows at every step instead of k = 1 and k = N")

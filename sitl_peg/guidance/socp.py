@@ -210,11 +210,14 @@ class SocpTemplate:
         w[-1] *= cfg.terminal_weight
         self._w = w
         self.step_weights = w  # w_k for k = 1..N (read-only use)
+        self._wv = np.full(N, cfg.velocity_weight if self.mode == "track" else 0.0)
         if self.mode == "track":
             for k in range(N):
                 for i in range(3):
                     j = self._r_idx[k, i]
                     Pt.add(j, j, 2.0 * w[k])
+                    if self._wv[k] > 0.0:
+                        Pt.add(j + 3, j + 3, 2.0 * self._wv[k])
         else:
             if self.epigraph:
                 q0[o_t : o_t + N] = -w
@@ -459,6 +462,8 @@ class SocpTemplate:
                 raise ValueError("reference_ned_m: a tracking problem needs the opponent's predicted positions")
             ref = np.asarray(reference_ned_m, float)
             q[self._r_idx] = -2.0 * self._w[:, None] * ref
+            if self.config.velocity_weight > 0.0:
+                q[self._r_idx + 3] = -2.0 * self._wv[:, None] * reference_velocities(ref, self.config.dt_s)
         else:
             if targets_ned_m is None or rbar is None:
                 raise ValueError("targets_ned_m, linearisation_ned_m: an evasion problem needs both")
@@ -593,6 +598,15 @@ class SocpTemplate:
             max_speed_slack_mps=nan,
             max_keepout_slack_m=nan,
         )
+
+
+def reference_velocities(reference_ned_m: FloatArray, dt_s: float) -> FloatArray:
+    """The opponent's velocities at k = 1..N implied by its predicted positions (N, 3) at k = 1..N: central
+    differences inside the horizon, one-sided at k = N (the prediction carries no velocity of its own)."""
+    ref = np.asarray(reference_ned_m, float)
+    if ref.shape[0] < 2:
+        return np.zeros_like(ref)
+    return np.asarray(np.gradient(ref, dt_s, axis=0), dtype=np.float64)
 
 
 def _guard_time_limit_s(limit_s: float) -> float:
