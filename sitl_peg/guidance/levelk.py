@@ -151,6 +151,14 @@ class LevelKConfig(Settings):
     position by more than ``evader_step_tolerance_m`` from its linearisation point or the true objective improves
     by less than ``evader_tolerance`` (relative); a loop whose linearisation is carried from the previous decision
     (real-time iteration) runs at most ``warm_iterations`` steps.
+
+    ``actuation_lag_s`` (T): the MPC models ``v' = u + g``, but a multirotor turns its thrust by tilting, so its
+    horizontal acceleration follows the command with a lag (the x500 behind PX4-style control: ~0.1 s, measured
+    as the delay that best aligns the commanded and the flown acceleration). The flown command leads the plan's
+    first input by the first-order-lag inverse on the horizontal axes, ``u_cmd = u_0 + (T / dt) (u_0 - u_prev)``
+    (``u_prev`` the previous plan's first input), saturated to the thrust set; the collective (vertical) thrust
+    responds at the rotor time constant and is sent unchanged. The plan, the carried inputs and ``Delta u_0``
+    keep the planned input. Not applied to fallbacks.
     """
 
     error = GuidanceConfigError
@@ -182,6 +190,8 @@ class LevelKConfig(Settings):
                                              doc="an observed state faster than this is invalid (fallback)")  # fmt: skip
     max_plausible_breach_m: float = setting(100.0, unit="m", lo=0.0, lo_open=True,
                                             doc="an own state farther outside the volume is invalid (fallback)")  # fmt: skip
+    actuation_lag_s: float = setting(0.0, unit="s", lo=0.0, hi=1.0,
+                                     doc="first-order lag of the vehicle's acceleration response that the command leads (0: off)")  # fmt: skip
     braking_gain_per_s: float = setting(1.0, unit="1/s", lo=0.0, lo_open=True, doc="velocity damping of the braking fallback")
 
 
@@ -358,9 +368,22 @@ class LevelKGuidance:
             self._last_yaw,
             self.game.fixed_yaw_rad,
         )
-        decision = make_decision(plan, stats, self.limits, yaw, predictions)
+        flown = plan
+        lag = self.game.actuation_lag_s
+        if lag > 0.0 and stats.fallback is None and np.all(np.isfinite(plan.specific_thrust_ned_mps2[0])):
+            u0 = plan.specific_thrust_ned_mps2[0]
+            lead = u0.copy()
+            lead[:2] += (lag / self.mpc.dt_s) * (u0[:2] - self._last_u[:2])
+            lead = saturate_thrust(lead, self.limits)
+            U = plan.specific_thrust_ned_mps2.copy()
+            U[0] = lead
+            flown = replace(plan, specific_thrust_ned_mps2=U)
+        decision = make_decision(flown, stats, self.limits, yaw, predictions)
         self._last_yaw = yaw
-        self._last_u = decision.acceleration_ned_mps2 - GRAVITY_NED_MPS2
+        if lag > 0.0:  # the planned input, not the led command, is where the next plan's Delta u_0 starts
+            self._last_u = saturate_thrust(plan.specific_thrust_ned_mps2[0], self.limits)
+        else:
+            self._last_u = decision.acceleration_ned_mps2 - GRAVITY_NED_MPS2
         if np.all(np.isfinite(plan.positions_ned_m[0])):
             self._last_position = plan.positions_ned_m[0].copy()
         self._last_plan = plan if keep_plan else None
