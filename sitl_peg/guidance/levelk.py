@@ -41,6 +41,24 @@ evader level 0 / 1 (mean hedge) / 1 (worst hedge) / 2 (mean hedge) gave away 0 /
 good as the hedged level 1 or a little better, and level 2 is worse in every variant measured (12 games, sets
 0-11: unhedged 1736 of 2400 time-points, worst hedge 178).
 
+The pursuer's capture hold (``MpcConfig.velocity_weight``, ``LevelKConfig.actuation_lag_s``). With thesis eq. 3.3
+alone the pursuer reached the evader but could not stay within the capture radius: it arrived with several m/s of
+closing speed (2.5-9 m/s relative speed on entering the radius), flew through and spent its thrust braking while
+the evader turned away, and when it did follow, it trailed ~0.8 m behind (its plan expected to close in; about a
+quarter of each planned velocity change was lost to the vehicle's actuation lag). Measured in the thesis 1-vs-1
+campaign (``missions/campaigns/thesis_one_vs_one.toml``, 30 seeded matches, 180 games, in-process vehicles,
+lockstep, 20 ms compute latency), the x500 pursuer against the shipped level-1 evader: games with a capture
+74 % -> 96 %, pursuer time-points per game mean 3.8 -> 32.2 (max 17 -> 90), median closest approach 0.75 -> 0.37 m,
+no breaches before or after, pursuer decision CPU (median) 2.24 -> 2.38 ms. On the 10 held-back seeds (60 games):
+captures 92 %, 31.6 time-points per game (max 86). Each term alone helps far less (seeds 1-3, 18 games: 3.5
+time-points per game without either, 19.6 with velocity_weight 2.0 alone, 44.1 with both; seeds 1-15, 90 games:
+5.6 with the lead alone against 3.6). The pursuer still wins no game: the best games reach 80-90 of the 100
+time-points at the 15 s limit. Measured and not kept: a Huber tracking cost (iteratively reweighted, 1 or 2 m),
+geometrically discounted tracking weights (0.8, 0.9), terminal_weight 10, r_weight 0.01 alone (more time-points,
+and a pursuer breach at a top corner in 90 games), velocity_weight 0.5 with the lead (breaches at the ceiling in
+top corners), wall_braking_fraction 0.6 (the pursuer stays away from an evader near a wall: 17 % captures) and
+velocity_weight 1.0, 3.0 or 5.0 (fewer time-points than 2.0).
+
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``.
 
