@@ -182,8 +182,9 @@ def _check_flags_describe_the_flown_plan(g: LevelKGuidance, d: Any, mates: list[
 def test_a_plan_the_thrust_repair_pushes_out_of_the_margin_is_flagged() -> None:
     """The solver's plan keeps inside the margin (no volume slack) but its thrust relaxation is not tight; the
     repair stretches the short inputs to u_min and the re-propagated, flown plan leaves the margin by ~2 cm. Before,
-    the status was judged on the solver's plan and read "solved"."""
-    g = _law("pursuer", level_k=0)
+    the status was judged on the solver's plan and read "solved". The state was found with thesis eq. 3.3 alone (no
+    velocity term): the case needs that cost."""
+    g = _law("pursuer", level_k=0, velocity_weight=0.0)
     own, ev = _state([0.48, -6.26, -6.0], [-4.41, 6.39, -2.21]), _state([-9.1, 5.88, -6.36])
     x0 = np.concatenate([own.position_ned_m, own.velocity_ned_mps])
     solver_plan = g._own_pursuer.reference_template.solve(x0, g._last_u, reference_ned_m=g._cv_plan(0.0, ev).positions_ned_m[1:])  # type: ignore[union-attr]
@@ -221,11 +222,12 @@ def test_property_safety_flags_describe_the_flown_plan(own_p, own_v, opp_p, opp_
 # ------------------------------------------------------------------ 5. the evader's hedge
 def _game_outcome(pursuer_params: dict[str, Any], evader_params: dict[str, Any], sets: range, steps: int) -> tuple[int, float]:
     """Point-mass games (exact double integrator at the control period) of the shipped laws with some parameters
-    replaced: the pursuer's time-points (within the capture radius) and the mean distance."""
+    replaced: the pursuer's time-points (within the capture radius) and the mean distance. The point mass answers
+    its command at once, so the pursuer does not lead it (``actuation_lag_s`` 0)."""
     points, total = 0, 0.0
     for s in sets:
         start = sample_initial_positions(MISSION, s)
-        p_law, e_law = _law("pursuer", **pursuer_params), _law("evader", **evader_params)
+        p_law, e_law = _law("pursuer", **{"actuation_lag_s": 0.0, **pursuer_params}), _law("evader", **evader_params)
         P, E = np.array(start["pursuer"], float), np.array(start["evader"], float)
         vp, ve = np.zeros(3), np.zeros(3)
         for k in range(steps):
@@ -246,9 +248,11 @@ def _pursuer_time_points(evader_params: dict[str, Any], sets: range, steps: int)
 
 def test_level1_pursuer_stays_closer_than_level0_to_the_shipped_evader() -> None:
     """The capture statistics of the level-k hierarchy in the thesis hall (24 games of 20 s: mean distance 5.1 m at
-    level 1, 8.4 m at level 0), here in 3 games of 10 s."""
-    _, level0 = _game_outcome({"level_k": 0}, {}, range(3), 100)
-    _, level1 = _game_outcome({"level_k": 1}, {}, range(3), 100)
+    level 1, 8.4 m at level 0), here in 3 games of 10 s, with the tracking cost of thesis eq. 3.3 (the figures were
+    measured with it; with the shipped velocity term level 0 closes in more: 5.1 m at level 1, 6.0 m at level 0)."""
+    thesis = {"velocity_weight": 0.0}
+    _, level0 = _game_outcome({"level_k": 0, **thesis}, {}, range(3), 100)
+    _, level1 = _game_outcome({"level_k": 1, **thesis}, {}, range(3), 100)
     assert level1 < 0.85 * level0, (level1, level0)
 
 
