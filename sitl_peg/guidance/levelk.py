@@ -49,8 +49,11 @@ quarter of each planned velocity change was lost to the vehicle's actuation lag)
 campaign (``missions/campaigns/thesis_one_vs_one.toml``, 30 seeded matches, 180 games, in-process vehicles,
 lockstep, 20 ms compute latency), the x500 pursuer against the shipped level-1 evader: games with a capture
 74 % -> 96 %, pursuer time-points per game mean 3.8 -> 32.2 (max 17 -> 90), median closest approach 0.75 -> 0.37 m,
-no breaches before or after, pursuer decision CPU (median) 2.24 -> 2.38 ms. On the 10 held-back seeds (60 games):
-captures 92 %, 31.6 time-points per game (max 86). Each term alone helps far less (seeds 1-3, 18 games: 3.5
+no breaches before or after, pursuer decision CPU (median) 2.24 -> 2.38 ms (the unchanged evader's 2.33 -> 2.39 ms
+in the same runs; ``sitl-peg bench guidance``: one_vs_one level-1 pursuer 1.51 -> 1.57 cone programs a decision).
+On the 10 held-back seeds (60 games): captures 77 -> 92 %, time-points per game 4.3 -> 31.6 (max 17 -> 86). The
+cooperative missions (seeds 1-4, 24 games each, same settings): two_vs_one 5.8 -> 15.4 time-points per game,
+three_vs_one 9.2 -> 14.5, no pursuer breach (one before, in three_vs_one). Each term alone helps far less (seeds 1-3, 18 games: 3.5
 time-points per game without either, 19.6 with velocity_weight 2.0 alone, 44.1 with both; seeds 1-15, 90 games:
 5.6 with the lead alone against 3.6). The pursuer still wins no game: the best games reach 80-90 of the 100
 time-points at the 15 s limit. Measured and not kept: a Huber tracking cost (iteratively reweighted, 1 or 2 m),
