@@ -41,6 +41,27 @@ evader level 0 / 1 (mean hedge) / 1 (worst hedge) / 2 (mean hedge) gave away 0 /
 good as the hedged level 1 or a little better, and level 2 is worse in every variant measured (12 games, sets
 0-11: unhedged 1736 of 2400 time-points, worst hedge 178).
 
+The pursuer's capture hold (``MpcConfig.velocity_weight``, ``LevelKConfig.actuation_lag_s``). With thesis eq. 3.3
+alone the pursuer reached the evader but could not stay within the capture radius: it arrived with several m/s of
+closing speed (2.5-9 m/s relative speed on entering the radius), flew through and spent its thrust braking while
+the evader turned away, and when it did follow, it trailed ~0.8 m behind (its plan expected to close in; about a
+quarter of each planned velocity change was lost to the vehicle's actuation lag). Measured in the thesis 1-vs-1
+campaign (``missions/campaigns/thesis_one_vs_one.toml``, 30 seeded matches, 180 games, in-process vehicles,
+lockstep, 20 ms compute latency), the x500 pursuer against the shipped level-1 evader: games with a capture
+74 % -> 96 %, pursuer time-points per game mean 3.8 -> 32.2 (max 17 -> 90), median closest approach 0.75 -> 0.37 m,
+no breaches before or after, pursuer decision CPU (median) 2.24 -> 2.38 ms (the unchanged evader's 2.33 -> 2.39 ms
+in the same runs; ``sitl-peg bench guidance``: one_vs_one level-1 pursuer 1.51 -> 1.57 cone programs a decision).
+On the 10 held-back seeds (60 games): captures 77 -> 92 %, time-points per game 4.3 -> 31.6 (max 17 -> 86). The
+cooperative missions (seeds 1-4, 24 games each, same settings): two_vs_one 5.8 -> 15.4 time-points per game,
+three_vs_one 9.2 -> 14.5, no pursuer breach (one before, in three_vs_one). Each term alone helps far less (seeds 1-3, 18 games: 3.5
+time-points per game without either, 19.6 with velocity_weight 2.0 alone, 44.1 with both; seeds 1-15, 90 games:
+5.6 with the lead alone against 3.6). The pursuer still wins no game: the best games reach 80-90 of the 100
+time-points at the 15 s limit. Measured and not kept: a Huber tracking cost (iteratively reweighted, 1 or 2 m),
+geometrically discounted tracking weights (0.8, 0.9), terminal_weight 10, r_weight 0.01 alone (more time-points,
+and a pursuer breach at a top corner in 90 games), velocity_weight 0.5 with the lead (breaches at the ceiling in
+top corners), wall_braking_fraction 0.6 (the pursuer stays away from an evader near a wall: 17 % captures) and
+velocity_weight 1.0, 3.0 or 5.0 (fewer time-points than 2.0).
+
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``.
 
@@ -151,6 +172,14 @@ class LevelKConfig(Settings):
     position by more than ``evader_step_tolerance_m`` from its linearisation point or the true objective improves
     by less than ``evader_tolerance`` (relative); a loop whose linearisation is carried from the previous decision
     (real-time iteration) runs at most ``warm_iterations`` steps.
+
+    ``actuation_lag_s`` (T): the MPC models ``v' = u + g``, but a multirotor turns its thrust by tilting, so its
+    horizontal acceleration follows the command with a lag (the x500 behind PX4-style control: ~0.1 s, measured
+    as the delay that best aligns the commanded and the flown acceleration). The flown command leads the plan's
+    first input by the first-order-lag inverse on the horizontal axes, ``u_cmd = u_0 + (T / dt) (u_0 - u_prev)``
+    (``u_prev`` the previous plan's first input), saturated to the thrust set; the collective (vertical) thrust
+    responds at the rotor time constant and is sent unchanged. The plan, the carried inputs and ``Delta u_0``
+    keep the planned input. Not applied to fallbacks.
     """
 
     error = GuidanceConfigError
@@ -182,6 +211,8 @@ class LevelKConfig(Settings):
                                              doc="an observed state faster than this is invalid (fallback)")  # fmt: skip
     max_plausible_breach_m: float = setting(100.0, unit="m", lo=0.0, lo_open=True,
                                             doc="an own state farther outside the volume is invalid (fallback)")  # fmt: skip
+    actuation_lag_s: float = setting(0.0, unit="s", lo=0.0, hi=1.0,
+                                     doc="first-order lag of the vehicle's acceleration response that the command leads (0: off)")  # fmt: skip
     braking_gain_per_s: float = setting(1.0, unit="1/s", lo=0.0, lo_open=True, doc="velocity damping of the braking fallback")
 
 
@@ -358,9 +389,22 @@ class LevelKGuidance:
             self._last_yaw,
             self.game.fixed_yaw_rad,
         )
-        decision = make_decision(plan, stats, self.limits, yaw, predictions)
+        flown = plan
+        lag = self.game.actuation_lag_s
+        if lag > 0.0 and stats.fallback is None and np.all(np.isfinite(plan.specific_thrust_ned_mps2[0])):
+            u0 = plan.specific_thrust_ned_mps2[0]
+            lead = u0.copy()
+            lead[:2] += (lag / self.mpc.dt_s) * (u0[:2] - self._last_u[:2])
+            lead = saturate_thrust(lead, self.limits)
+            U = plan.specific_thrust_ned_mps2.copy()
+            U[0] = lead
+            flown = replace(plan, specific_thrust_ned_mps2=U)
+        decision = make_decision(flown, stats, self.limits, yaw, predictions)
         self._last_yaw = yaw
-        self._last_u = decision.acceleration_ned_mps2 - GRAVITY_NED_MPS2
+        if lag > 0.0:  # the planned input, not the led command, is where the next plan's Delta u_0 starts
+            self._last_u = saturate_thrust(plan.specific_thrust_ned_mps2[0], self.limits)
+        else:
+            self._last_u = decision.acceleration_ned_mps2 - GRAVITY_NED_MPS2
         if np.all(np.isfinite(plan.positions_ned_m[0])):
             self._last_position = plan.positions_ned_m[0].copy()
         self._last_plan = plan if keep_plan else None
