@@ -215,56 +215,6 @@ def sink_label(sink: RunSink) -> str:
     return str(getattr(sink, "sink_label", None) or type(sink).__name__)
 
 
-class TimedSink(NullSink):
-    """Forwards every event to ``inner`` and adds up this thread's CPU time spent inside it (``cpu_s``); a raised
-    error passes through, so a fan-out reports and drops it by the inner sink's name."""
-
-    def __init__(self, inner: RunSink) -> None:
-        self.inner = inner
-        self.sink_label = sink_label(inner)
-        self.cpu_s = 0.0
-
-    def _timed(self, deliver: Callable[[], None]) -> None:
-        c0 = time.thread_time()
-        try:
-            deliver()
-        finally:
-            self.cpu_s += time.thread_time() - c0
-
-    def on_run_started(self, e: RunStarted) -> None:
-        self._timed(lambda: self.inner.on_run_started(e))
-
-    def on_truth(self, e: TruthSampled) -> None:
-        self._timed(lambda: self.inner.on_truth(e))
-
-    def on_telemetry(self, e: TelemetrySampled) -> None:
-        self._timed(lambda: self.inner.on_telemetry(e))
-
-    def on_status(self, e: StatusChanged) -> None:
-        self._timed(lambda: self.inner.on_status(e))
-
-    def on_setpoint(self, e: SetpointSent) -> None:
-        self._timed(lambda: self.inner.on_setpoint(e))
-
-    def on_decision(self, e: DecisionMade) -> None:
-        self._timed(lambda: self.inner.on_decision(e))
-
-    def on_referee(self, e: RefereeUpdated) -> None:
-        self._timed(lambda: self.inner.on_referee(e))
-
-    def on_text(self, e: TextLogged) -> None:
-        self._timed(lambda: self.inner.on_text(e))
-
-    def on_schedule_warning(self, e: ScheduleWarning) -> None:
-        self._timed(lambda: self.inner.on_schedule_warning(e))
-
-    def on_run_finished(self, e: RunFinished) -> None:
-        self._timed(lambda: self.inner.on_run_finished(e))
-
-    def close(self) -> None:
-        self.inner.close()
-
-
 class FanoutSink(NullSink):
     """Every event to each sink in order. A sink that raises is dropped, and the others get a warning naming it."""
 
@@ -328,3 +278,24 @@ class FanoutSink(NullSink):
                 s.close()
             except Exception as exc:  # noqa: BLE001
                 self.failed[sink_label(s)] = f"close: {type(exc).__name__}: {exc}"
+
+
+class TimedSink(FanoutSink):
+    """Forwards every event to ``inner`` and adds up this thread's CPU time spent inside it (``cpu_s``); a raised
+    error passes through, so a fan-out reports and drops it by the inner sink's name."""
+
+    def __init__(self, inner: RunSink) -> None:
+        super().__init__([inner])
+        self.inner = inner
+        self.sink_label = sink_label(inner)
+        self.cpu_s = 0.0
+
+    def _each(self, deliver: Callable[[RunSink], None], t_s: float) -> None:
+        c0 = time.thread_time()
+        try:
+            deliver(self.inner)
+        finally:
+            self.cpu_s += time.thread_time() - c0
+
+    def close(self) -> None:
+        self.inner.close()
