@@ -61,7 +61,7 @@ from sitl_peg.link.geo import DEFAULT_HOME, GeoPoint
 from sitl_peg.link.impair import LinkImpairment
 from sitl_peg.link.lockstep import LockstepClockEndpoint
 from sitl_peg.link.signing import load_key
-from sitl_peg.sim_vehicle import MOTORS_OFF, PHYSICS_STEP_US, SimVehicle
+from sitl_peg.sim_vehicle import PHYSICS_STEP_US, SimVehicle
 
 log = logging.getLogger("sitl_peg.vehicle")
 
@@ -289,6 +289,7 @@ class Vehicle:
         self._stop = False
         if profile_components:
             self.stats.components = ComponentCpu()
+            self._time_components(self.stats.components)
             self._run_steps = self._run_steps_timed  # type: ignore[method-assign]
             self._handle_ready = self._handle_ready_timed  # type: ignore[method-assign]
             self._dispatch_input = self._dispatch_input_timed  # type: ignore[method-assign]
@@ -367,26 +368,10 @@ class Vehicle:
         """Physics steps run since boot: sim time is ``steps`` x 4000 us."""
         return self.sim.steps
 
-    @steps.setter
-    def steps(self, n: int) -> None:
-        self.sim.steps = n
-
     @property
     def motors(self) -> Sequence[float]:
         """The last step's four motor commands in [0, 1] (PX4 order)."""
         return self.sim.motors
-
-    @motors.setter
-    def motors(self, m: Sequence[float]) -> None:
-        self.sim.motors = m
-
-    @property
-    def _cascade_active(self) -> bool:
-        return self.sim._cascade_active
-
-    @_cascade_active.setter
-    def _cascade_active(self, on: bool) -> None:
-        self.sim._cascade_active = on
 
     def _advance(self) -> None:
         """One physics period without the link: commander -> cascade -> physics -> battery (plain floats)."""
@@ -409,40 +394,40 @@ class Vehicle:
         self.stats.steps += n
 
     def _run_steps_timed(self, n: int, wall_s: float) -> None:
-        """:meth:`_run_steps` with the CPU time of each part accounted in ``stats.components``."""
+        """:meth:`_run_steps` with the link's per-step output timed into ``stats.components`` (the vehicle's own
+        parts are timed by the wrappers :meth:`_time_components` put on them)."""
         comp = self.stats.components
         assert comp is not None
         clock = time.thread_time
         dt = self.dt_s
-        phys, c, link = self.physics, self.commander, self.link
+        link = self.link
         for _ in range(n):
+            self._advance()
             t0 = clock()
-            if self.sim.faults is not None:
-                self.physics.wind_ned_mps, self.physics.motor_efficiency = self.sim.faults.physics_step(self.steps * dt, dt)
-            p, v, q, w = phys.kinematics()
-            sp = c.update(self.steps * dt, p, v, q, phys.landed, dt)
-            t1 = clock()
-            if sp is None:
-                self.motors = MOTORS_OFF
-                self._cascade_active = False
-            else:
-                if not self._cascade_active:
-                    self.cascade.reset()
-                    self._cascade_active = True
-                self.motors = self.cascade.update_floats(p, v, q, w, sp, dt, landed=not c.in_air)
-            t2 = clock()
-            phys.step(self.motors, dt)
-            t3 = clock()
-            c.battery.update(self.motors if sp is not None else None, c.armed, dt)
-            self.steps += 1
-            t4 = clock()
             link.service(self.steps * dt, wall_s)
-            t5 = clock()
-            comp.commander_s += (t1 - t0) + (t4 - t3)
-            comp.cascade_s += t2 - t1
-            comp.physics_s += t3 - t2
-            comp.streams_s += t5 - t4
+            comp.streams_s += clock() - t0
         self.stats.steps += n
+
+    def _time_components(self, comp: ComponentCpu) -> None:
+        """Wrap the physics step, the cascade and the commander (with the battery) of this vehicle so that each
+        call adds its thread CPU time to ``comp``: the profiled vehicle steps the same :meth:`SimVehicle.step`."""
+        clock = time.thread_time
+
+        def timed(fn: Any, field: str) -> Any:
+            def call(*args: Any, **kwargs: Any) -> Any:
+                t0 = clock()
+                try:
+                    return fn(*args, **kwargs)
+                finally:
+                    setattr(comp, field, getattr(comp, field) + clock() - t0)
+
+            return call
+
+        sim = self.sim
+        sim.physics.step = timed(sim.physics.step, "physics_s")  # type: ignore[method-assign]
+        sim.cascade.update_floats = timed(sim.cascade.update_floats, "cascade_s")  # type: ignore[method-assign]
+        sim.commander.update = timed(sim.commander.update, "commander_s")  # type: ignore[method-assign]
+        sim.commander.battery.update = timed(sim.commander.battery.update, "commander_s")  # type: ignore[method-assign]
 
     def _dispatch_input_timed(self, inbox: deque[_Input], steps: int) -> None:
         comp = self.stats.components
