@@ -78,10 +78,6 @@ def _watch_parent(parent_pid: int) -> None:
             os._exit(1)
 
 
-def _worker_ping() -> int:
-    return os.getpid()
-
-
 def _timed_decide(
     guidance: Guidance,
     clock: BudgetClock,
@@ -324,6 +320,16 @@ class AgentStats:
     statuses: dict[str, int] = field(default_factory=dict)
     last_status: str = "-"
     last_error: str = ""
+
+    @property
+    def plans_due(self) -> int:
+        """Plans that should have come: the decisions made and those skipped (the previous one still computing)."""
+        return self.decisions + self.skipped
+
+    @property
+    def late_or_skipped(self) -> int:
+        """Plans due that came more than a control period late or not at all."""
+        return self.late_plans + self.skipped
 
 
 @dataclass(frozen=True)

@@ -111,8 +111,8 @@ class ScheduleAccount:
         for n, a in agents.items():
             st = a.stats
             # a skipped decision is a plan that came more than a period late: both count against the one limit
-            due = st.decisions + st.skipped
-            share = (st.late_plans + st.skipped) / due if due else 0.0
+            due = st.plans_due
+            share = st.late_or_skipped / due if due else 0.0
             per[n] = {
                 "decisions": st.decisions,
                 "late_plans": st.late_plans,
@@ -478,8 +478,7 @@ class MatchLoop:
         """Say so (once per vehicle) when the share of ``a``'s plans due that came late or were skipped is past the
         limit; before 20 plans are due, of 20 (one late first plan is not yet a trend)."""
         st = a.stats
-        due = st.decisions + st.skipped
-        if st.late_plans + st.skipped > self.settings.late_share_limit * max(due, 20):
+        if st.late_or_skipped > self.settings.late_share_limit * max(st.plans_due, 20):
             skipped = f", {st.skipped} skipped (previous one still computing)" if st.skipped else ""
             self._warn(a.name, "late", f"{st.late_plans} of {st.decisions} plans late{skipped}")
 
