@@ -67,15 +67,6 @@ class ProcessTree:
             out[p.pid] = (kind, t.user + t.system)
         return out
 
-    @staticmethod
-    def main_thread_cpu() -> float:
-        """CPU seconds of this process's main thread (the event loop, the match loop, the sinks, in-process
-        physics); the process's other threads are MAVSDK's (and short-lived helpers)."""
-        for th in psutil.Process(os.getpid()).threads():
-            if th.id == os.getpid():
-                return float(th.user_time + th.system_time)
-        return math.nan
-
 
 def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_sim_s: float, log_dir: Path) -> dict[str, Any]:
     from sitl_peg.orchestrator.api import run_match
@@ -89,11 +80,11 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
     def sink_cpu(loop: Any) -> dict[str, float]:
         return {s.sink_label: s.cpu_s for s in getattr(loop.sink, "sinks", ()) if isinstance(s, TimedSink)}
 
-    def hook(loop: Any, t_s: float) -> None:
+    def hook(loop: Any, t_s: float) -> None:  # runs on the main thread: thread_time is its CPU
         if loop.referee.game_start_s is None:
             return
         snap = {
-            "wall": time.monotonic(), "sim": t_s, "cpu": tree.cpu(), "main": tree.main_thread_cpu(), "sinks": sink_cpu(loop),
+            "wall": time.monotonic(), "sim": t_s, "cpu": tree.cpu(), "main": time.thread_time(), "sinks": sink_cpu(loop),
             "physics": getattr(loop.fleet, "physics_cpu_s", 0.0),
             "solve": sum(a.stats.solve_s_total for a in loop.agents.values()),
             "late": sum(a.stats.late_plans for a in loop.agents.values()),
