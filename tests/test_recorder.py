@@ -434,7 +434,8 @@ def test_sigkill_loses_at_most_about_a_second(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("small") / "small.mcap"
-    with RunRecorder(path, chunk_size_bytes=4096) as rec:  # many small chunks
+    # many small chunks, closed by size alone (not by wall-clock age), so the bytes do not depend on machine load
+    with RunRecorder(path, chunk_size_bytes=4096, max_chunk_age_s=1e9) as rec:
         for k in range(300):
             rec.vehicle_truth(
                 k * 0.02,
