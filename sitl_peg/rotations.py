@@ -102,18 +102,13 @@ def attitude_from_thrust_direction(specific_thrust_ned_mps2: FloatArray, yaw_rad
     """Attitude whose body -z axis (FRD 'up') points along the commanded thrust, with the given yaw.
 
     This is PX4's ``bodyzToAttitude``: the thrust vector fixes two degrees of freedom and the yaw
-    fixes the third. A zero or non-finite thrust gives level attitude at that yaw.
+    fixes the third. A zero or non-finite thrust gives level attitude at that yaw. Computed on floats by
+    :func:`sitl_peg.physics.floatmath.attitude_from_body_z` (the control cascade's version).
     """
-    f = np.asarray(specific_thrust_ned_mps2, dtype=float)
-    n = float(np.linalg.norm(f))
+    from sitl_peg.physics.floatmath import attitude_from_body_z
+
+    fx, fy, fz = (float(c) for c in specific_thrust_ned_mps2)
+    n = math.sqrt(fx * fx + fy * fy + fz * fz)
     if not math.isfinite(n) or n < 1e-9:
         return euler_zyx_to_quat(0.0, 0.0, yaw_rad)
-    body_z = -f / n  # FRD z axis points opposite to thrust
-    y_c = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
-    body_x = np.cross(y_c, body_z)
-    if np.linalg.norm(body_x) < 1e-9:  # thrust horizontal and along the yaw's y axis: degenerate
-        body_x = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
-    body_x /= np.linalg.norm(body_x)
-    body_y = np.cross(body_z, body_x)
-    R = np.column_stack([body_x, body_y, body_z])
-    return rotation_matrix_to_quat(R)
+    return np.array(attitude_from_body_z((-fx / n, -fy / n, -fz / n), yaw_rad))

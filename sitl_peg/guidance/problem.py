@@ -385,16 +385,18 @@ def saturate_thrust(u_ned_mps2: FloatArray, limits: VehicleLimits) -> FloatArray
     Non-finite input gives hover, the one command that is always safe to hold.
     """
     u = np.asarray(u_ned_mps2, dtype=float)
-    if u.shape != (3,) or not np.all(np.isfinite(u)):
+    if u.shape != (3,):
         return hover_input()
-    up = min(max(-float(u[2]), limits.u_min_mps2 * limits.cos_tilt), limits.u_max_mps2)
-    h = u[:2].copy()
-    h_norm = math.hypot(h[0], h[1])
+    ux, uy, uz = float(u[0]), float(u[1]), float(u[2])  # floats: ~10x cheaper than numpy on a 3-vector
+    if not (math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz)):
+        return hover_input()
+    up = min(max(-uz, limits.u_min_mps2 * limits.cos_tilt), limits.u_max_mps2)
+    h_norm = math.hypot(ux, uy)
     h_cap = min(up * math.tan(limits.max_tilt_rad), math.sqrt(max(limits.u_max_mps2**2 - up * up, 0.0)))
     if h_norm > h_cap:
-        h *= h_cap / h_norm
-    out = np.array([h[0], h[1], -up])
-    n = float(np.linalg.norm(out))
+        ux, uy = ux * (h_cap / h_norm), uy * (h_cap / h_norm)
+    out = np.array([ux, uy, -up])
+    n = math.sqrt(ux * ux + uy * uy + up * up)
     if n < limits.u_min_mps2:
         out *= limits.u_min_mps2 * (1.0 + 1e-12) / n
     return out

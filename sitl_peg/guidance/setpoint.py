@@ -74,7 +74,7 @@ def make_decision(
     return GuidanceDecision(
         acceleration_ned_mps2=u0 + GRAVITY_NED_MPS2,
         attitude_q_wxyz=attitude_from_thrust_direction(u0, yaw_rad),
-        thrust_normalised=min(1.0, max(0.0, float(np.linalg.norm(u0)) / limits.u_max_vehicle_mps2)),
+        thrust_normalised=min(1.0, max(0.0, math.sqrt(float(u0 @ u0)) / limits.u_max_vehicle_mps2)),
         plan=plan,
         stats=stats,
         predicted_opponents=tuple(predicted_opponents),
