@@ -10,7 +10,8 @@ the fixed 20 ms compute latency), each flown with a short match time limit on
 
 Measured from the start of the first game to the end of the run's last control tick. Columns: real-time factor
 (sim s / wall s), late plans (took effect more than one control period after their observation), setpoint ticks
-missed (wall clock), and CPU seconds per simulated second by component: ``guidance`` (decisions, wherever they
+missed (wall clock), ``cpu_bound_rtf`` (the machine's cores over the CPU seconds per simulated second: no overlap
+of the parts can run faster), and CPU seconds per simulated second by component: ``guidance`` (decisions, wherever they
 ran), ``physics`` (vehicle physics + autopilot: the vehicle processes, or the in-process stepping), ``logging`` (the
 MCAP sink), ``scoreboard`` (the live scoreboard sink), ``orchestrator`` (everything else in the orchestrator
 process), split into ``loop`` (its main thread: the match loop, the referee and the telemetry handling) and ``mavsdk`` (its other threads: MAVSDK's
@@ -126,6 +127,8 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
         "late_plans_pct": 100.0 * late / decisions if decisions else math.nan,
         "missed_ticks": b["missed"] - a["missed"],
         "cpu_per_sim_s": sum(by_kind.values()) / sim,
+        # the highest real-time factor this CPU cost allows with every core busy, whatever the overlap
+        "cpu_bound_rtf": (os.cpu_count() or 1) * sim / sum(by_kind.values()) if sum(by_kind.values()) > 0 else math.inf,
         "guidance_per_sim_s": guidance / sim,
         "physics_per_sim_s": (by_kind["vehicle"] + physics_inproc) / sim,
         "logging_per_sim_s": logging / sim,
@@ -169,6 +172,9 @@ def run(quick: bool) -> BenchResult:
         "aim_3v1_sitl_lockstep_at_least_2x": rtf("3v1", "sitl", "lockstep") >= 2.0,
         "1v1_direct_max_rtf": rtf("1v1", "direct", "lockstep"),
         "aim_1v1_direct_at_least_20x": rtf("1v1", "direct", "lockstep") >= 20.0,
+        # 20x on this machine needs at most cores / 20 CPU s per sim s in all (with perfect overlap)
+        "1v1_direct_cpu_per_sim_s_allowed_for_20x": (os.cpu_count() or 1) / 20.0,
+        "1v1_direct_cpu_per_sim_s": float((_row(rows, "1v1", "direct", "lockstep", "max") or {}).get("cpu_per_sim_s", math.nan)),
         "aim_1v1_sitl_lockstep_at_least_10x": rtf("1v1", "sitl", "lockstep") >= 10.0,
         "lockstep_late_plans": sum(1 for r in rows if r["clock"] == "lockstep" and r.get("late_plans_pct", 0) > 0),
     }

@@ -101,6 +101,7 @@ class EvaderPlanner:
                 linearisation_ned_m=rbar,
                 trust_radius_m=trust_radius_m,
                 time_limit_s=max(1e-3, remaining),
+                with_objective=n_iter > 1,  # a single step runs no objective test
             )
             solves += 1
             ipm += sol.iterations

@@ -683,12 +683,14 @@ class LevelKGuidance:
         constant velocity (clamped to the hall), what level-0 pursuers assume; the carried plan measured worse
         (the pursuer took 2 time-points instead of 0 in 12 thesis games, median closest approach 1.6 m instead of 2.7 m).
         """
-        cv = constant_velocity_prediction(PointMassState(x0[:3], x0[3:]), self.grid.steps, self.grid.dt_s, self.volume)[1:]
+        def cv() -> FloatArray:
+            return constant_velocity_prediction(PointMassState(x0[:3], x0[3:]), self.grid.steps, self.grid.dt_s, self.volume)[1:]
+
         if self.role is Role.EVADER or self._last_plan is None or self._last_inputs is None:
-            return cv
+            return cv()
         shift = round((t_s - self._last_plan.t0_s) / self.mpc.dt_s)
         if not 0 <= shift < self.mpc.horizon_steps:
-            return cv
+            return cv()
         n_fine = self.grid.steps * self.grid.ratio
         tail = self._last_inputs[shift:]
         extra = n_fine + (self.mpc.n_input_nodes - self.mpc.horizon_steps) - tail.shape[0]

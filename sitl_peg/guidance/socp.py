@@ -434,6 +434,7 @@ class SocpTemplate:
         trust_radius_m: float = 5.0,
         time_limit_s: float | None = None,
         keepout_start_ned_m: FloatArray | None = None,
+        with_objective: bool = True,
     ) -> SocpSolution:
         """Solve for the measured state ``x0`` (6,) and the last applied input ``u_last`` (3,).
 
@@ -445,6 +446,8 @@ class SocpTemplate:
         ``keepout_plans_ned_m`` (n_keepout, N, 3) are teammates' broadcast positions at k = 1..N and
         ``keepout_start_ned_m`` (n_keepout, 3) their positions at k = 0 (without it the first segment, from the
         measured state to r_1, is linearised at r_1 alone).
+        ``with_objective`` (evade): compute ``epigraph`` and ``penalty_cost`` (what a minorize-maximize loop's
+        true objective needs); without it they stay empty / NaN.
         """
         N = self.N
         x0 = np.asarray(x0, float)
@@ -471,12 +474,12 @@ class SocpTemplate:
             P_t = np.asarray(targets_ned_m, float).reshape(self.n_targets, -1, N, 3)
             diff = rbar[None, None, :, :] - P_t
             dist = np.sqrt(np.einsum("jhki,jhki->jhk", diff, diff))[..., None]
-            if np.all(dist > 1e-9):
+            if (dist > 1e-9).all():
                 nrm = diff / dist
             else:  # a pursuer on the linearisation point: any unit vector keeps the minorant valid
                 nrm = _unit_normals(diff, fallback=rbar[None, None, :, :] - self.volume.centre_ned_m)
             # the mean over hypotheses of n' (r - p) is g' r + c with g the mean normal
-            grad = nrm.mean(axis=1)  # (n_targets, N, 3)
+            grad = nrm[:, 0] if nrm.shape[1] == 1 else nrm.mean(axis=1)  # (n_targets, N, 3)
             const = -np.einsum("jhki,jhki->jk", nrm, P_t) / P_t.shape[1]
             if self.epigraph:
                 A_data[self._ep_data] = -grad
@@ -543,12 +546,12 @@ class SocpTemplate:
         X = z[: 6 * (N + 1)].reshape(N + 1, 6)
         U = z[o["u"] : o["u"] + 3 * self.nu].reshape(self.nu, 3)
         G = z[o["g"] : o["g"] + self.nu]
-        gap = float(np.max(G - np.sqrt(np.einsum("ki,ki->k", U, U))))
+        gap = float((G - np.sqrt(np.einsum("ki,ki->k", U, U))).max())
         # the largest slack of each kind in one reduction: volume, braking, speed, keep-out blocks are contiguous
         slack_max = np.maximum.reduceat(z[o["sv"] : o["t"]], self._slack_starts)
         epigraph = np.zeros(0)
         penalty_cost = math.nan
-        if self.mode == "evade":
+        if self.mode == "evade" and with_objective:
             R = X[1:, :3]
             if self.epigraph:
                 epigraph = z[o["t"] : o["t"] + N].copy()
