@@ -69,7 +69,9 @@ class RerunLiveView:
                     recording=self.rec,
                 )
             elif sink == "serve":
-                self.url = self.rec.serve_grpc(default_blueprint=bp)
+                # rerun-sdk 0.47 renamed serve_grpc to serve_relay (the old name warns)
+                serve = getattr(self.rec, "serve_relay", None) or self.rec.serve_grpc
+                self.url = serve(default_blueprint=bp)
             elif sink.startswith("connect:"):
                 self.rec.connect_grpc(sink.split(":", 1)[1], default_blueprint=bp)
             else:
