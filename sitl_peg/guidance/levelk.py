@@ -214,6 +214,11 @@ class LevelKConfig(Settings):
     actuation_lag_s: float = setting(0.0, unit="s", lo=0.0, hi=1.0,
                                      doc="first-order lag of the vehicle's acceleration response that the command leads (0: off)")  # fmt: skip
     braking_gain_per_s: float = setting(1.0, unit="1/s", lo=0.0, lo_open=True, doc="velocity damping of the braking fallback")
+    capture_aim_offset_m: float = setting(0.0, unit="m", lo=0.0, hi=1.0,
+        doc="pursuer: within capture_range_m, aim this far from the evader's prediction towards the hall's vertical centre line (0: off)")  # fmt: skip
+    capture_role_margin_m: float = setting(0.0, unit="m", lo=0.0,
+        doc="pursuers: the one nearer to the evader than every teammate by this margin drops the keep-out (0: off)")  # fmt: skip
+    capture_range_m: float = setting(3.0, unit="m", lo=0.0, doc="pursuer: distance to the evader below which capture_aim_offset_m applies")
 
 
 def constant_velocity_prediction(
@@ -443,7 +448,12 @@ class LevelKGuidance:
             target = min(valid_opps, key=lambda o: float(np.linalg.norm(o.position_ned_m - x0[:3])))
             if self.game.keepout_separation_m > 0.0 and teammate_plans:
                 mates_all = self._sample_plans(teammate_plans, self._own_times_s(t_s))
-            final, predictions, level = self._decide_pursuer(t_s, x0, target, teammate_plans, mates_all, deadline, tally)
+            model_mates = mates_all.shape[0] > 0
+            if model_mates and self._is_capturer(x0, target, mates_all):
+                mates_all = np.zeros((0, self.mpc.horizon_steps + 1, 3))  # the teammates keep out of this plan
+            final, predictions, level = self._decide_pursuer(
+                t_s, x0, target, teammate_plans, mates_all, deadline, tally, model_mates
+            )
         else:
             final, predictions, level = self._decide_evader(t_s, x0, valid_opps, deadline, tally)
         if final is None or not final.ok:
@@ -539,6 +549,7 @@ class LevelKGuidance:
         mates_all: FloatArray,
         deadline: float,
         tally: _SolveTally,
+        model_mates: bool = False,
     ) -> tuple[PlanOutcome | None, list[Plan], int]:
         own_planner, own_model, evader_model = self._own_pursuer, self._own_model_pursuer, self._opp_evader
         assert own_planner is not None and own_model is not None and evader_model is not None
@@ -552,7 +563,11 @@ class LevelKGuidance:
             carried, is_warm = self._initial_guess(t_s, x0)
             warm_keepout = carried if is_warm else None
 
+        near = float(np.linalg.norm(e_x0[:3] - x0[:3])) < g.capture_range_m
+
         def own_plan(reference: FloatArray, until: float = deadline) -> PlanOutcome:
+            if near and g.capture_aim_offset_m > 0.0:
+                reference = self._inside_aim(reference)
             return count(
                 own_planner.plan(
                     x0, self._last_u, reference, mates, g.keepout_separation_m, g.trust_region_m,
@@ -568,7 +583,7 @@ class LevelKGuidance:
             # the evader model at level 1 is what a level-0 evader does, and each level best-responds to the one
             # below. The models run on the coarse grid; only the last, flown plan runs on the own grid.
             tc = self.grid.times_s(t_s)
-            mates_c = self._sample_plans(teammate_plans, tc[1:]) if mates_all.shape[0] else np.zeros((0, self.grid.steps, 3))
+            mates_c = self._sample_plans(teammate_plans, tc[1:]) if model_mates else np.zeros((0, self.grid.steps, 3))
             p_model = self._self_model(t_s, x0)
             e_model: SocpSolution | None = None
             reached = 0
@@ -602,6 +617,29 @@ class LevelKGuidance:
             best, level = own_plan(prediction.positions_ned_m[1:], self._rescue_deadline(deadline)), 0
         assert prediction is not None
         return best, [prediction], level
+
+    def _is_capturer(self, x0: FloatArray, evader: PointMassState, mates_all: FloatArray) -> bool:
+        """Whether this pursuer is the capturer (``capture_role_margin_m`` > 0): nearer to the evader than every
+        teammate (their broadcast plans at now) by more than the margin. The capturer plans without the keep-out;
+        every other pursuer keeps out of its broadcast plan. The margin exceeds the teammates' disagreement about
+        where they are (a broadcast plan is at most a control period old), so two pursuers are never both it."""
+        margin = self.game.capture_role_margin_m
+        if margin <= 0.0 or not mates_all.shape[0]:
+            return False
+        e = np.asarray(evader.position_ned_m, float)
+        d_own = float(np.linalg.norm(e - x0[:3]))
+        d_mates = np.linalg.norm(mates_all[:, 0] - e[None], axis=1)
+        return bool(d_own + margin < float(np.min(d_mates)))
+
+    def _inside_aim(self, reference: FloatArray) -> FloatArray:
+        """The evader's predicted positions moved ``capture_aim_offset_m`` horizontally towards the hall's vertical
+        centre line (not past it)."""
+        ref = np.asarray(reference, float).copy()
+        to_c = self.volume.centre_ned_m[None, :2] - ref[:, :2]
+        d = np.linalg.norm(to_c, axis=1, keepdims=True)
+        step = np.minimum(self.game.capture_aim_offset_m, d)
+        ref[:, :2] += np.where(d > 1e-9, to_c / np.maximum(d, 1e-9), 0.0) * step
+        return ref
 
     def _decide_evader(
         self, t_s: float, x0: FloatArray, pursuers: Sequence[PointMassState], deadline: float, tally: _SolveTally

@@ -1,0 +1,83 @@
+"""Cooperative pursuit in the thesis hall (``missions/two_vs_one.toml``: two x500 pursuers with the 2 m keep-out of
+thesis Problem 3 against one x500 evader, level-1 convex MPC): the capturer role (``capture_role_margin_m``).
+
+With the keep-out alone, two pursuers near the evader push each other out of the 1 m capture radius (two vehicles
+2 m apart can both be within 1 m of the evader only on opposite sides of it). With the role, the pursuer nearer
+to the evader than every teammate by the margin plans without the keep-out and the others keep out of its
+broadcast plan, so the separation between pursuers is still kept by one of each pair.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from sitl_peg.guidance import LevelKGuidance, Plan, PointMassState, build_guidance
+from sitl_peg.guidance.keepout import SEPARATION_TOLERANCE_M, plan_separation_m
+from sitl_peg.guidance.problem import GRAVITY_NED_MPS2
+from sitl_peg.mission import MISSIONS_DIR, load_mission
+
+MISSION = load_mission(MISSIONS_DIR / "two_vs_one.toml")
+HALL = MISSION.volume
+
+
+def _pursuer(name: str, **overrides: Any) -> LevelKGuidance:
+    """The shipped pursuer at level 0 (the hovering evader predicted to hover: the geometry is the test's alone)."""
+    v = MISSION.vehicle(name)
+    params = {**v.guidance.params_dict(), "time_budget_s": 2.0, "level_k": 0, **overrides}
+    g = build_guidance(v.guidance.kind, v.role, params, v.airframe, HALL, name=v.name,
+                       opponent_airframes=[MISSION.vehicle("evader").airframe])  # fmt: skip
+    assert isinstance(g, LevelKGuidance)
+    return g
+
+
+def _state(p: Any, v: Any = (0.0, 0.0, 0.0)) -> PointMassState:
+    return PointMassState(np.array(p, dtype=float), np.array(v, dtype=float))
+
+
+def _hover_plan(p: Any, n: int = 20) -> Plan:
+    P = np.tile(np.array(p, dtype=float), (n + 1, 1))
+    return Plan(0.0, 0.1, P, np.zeros((n + 1, 3)), np.tile(-GRAVITY_NED_MPS2, (n, 1)))
+
+
+EVADER = _state([0.0, 0.0, -7.0])
+#: pursuer_1 1.0 m from the evader, its teammate hovering beyond the evader, 1.38 m from it and 2.2 m from
+#: pursuer_1: with the keep-out pursuer_1 can come no nearer to the evader than 2 - 1.38 = 0.62 m
+NEAR, MATE = [-1.0, 0.0, -7.0], [1.0, 0.95, -7.0]
+
+
+def _closest_planned_m(d: Any) -> float:
+    return float(np.min(np.linalg.norm(d.plan.positions_ned_m - EVADER.position_ned_m, axis=1)))
+
+
+def test_the_capturer_drops_the_keepout_and_closes_in() -> None:
+    """With the keep-out alone pursuer_1 keeps 2 m from the teammate's plan and so 0.65 m or more from the evader;
+    as the capturer (1.0 m from the evader against the teammate's 1.38 m, margin 0.3 m) it plans nearer to the
+    evader, through the teammate's keep-out."""
+    mate = _hover_plan(MATE)
+    keep = _pursuer("pursuer_1").decide(0.0, _state(NEAR), [EVADER], [mate])
+    role = _pursuer("pursuer_1", capture_role_margin_m=0.3).decide(0.0, _state(NEAR), [EVADER], [mate])
+    sep_keep = plan_separation_m(keep.plan.positions_ned_m, mate.positions_ned_m[None], 2.0)
+    sep_role = plan_separation_m(role.plan.positions_ned_m, mate.positions_ned_m[None], 2.0)
+    assert sep_keep >= 2.0 - SEPARATION_TOLERANCE_M - 1e-6, sep_keep
+    assert sep_role < 1.9 and keep.stats.keepout_iterations >= 1 and role.stats.keepout_iterations == 0
+    # measured: the capturer plans to within 0.49 m of the evader in the 2 s horizon (1.76 m from the teammate), the
+    # keep-out plan 0.70 m (exactly 2 m from the teammate)
+    assert _closest_planned_m(role) < 0.55 < 0.62 < _closest_planned_m(keep)
+    assert role.stats.fallback is None and keep.stats.fallback is None
+
+
+@pytest.mark.parametrize(
+    ("own_at", "mate_at"),
+    [([-1.0, 0.0, -7.0], [0.9, 0.75, -7.0]), ([-1.5, 0.0, -7.0], [0.6, 0.3, -7.0])],
+    ids=["within_the_margin", "nearer"],
+)
+def test_a_pursuer_that_is_not_the_capturer_keeps_out_of_it(own_at: list[float], mate_at: list[float]) -> None:
+    """The teammate as near to the evader as pursuer_1 (1.17 m against 1.0 m: within the margin) or nearer (0.67 m
+    against 1.5 m): pursuer_1 keeps the keep-out, so of two pursuers at most one drops it."""
+    mate = _hover_plan(mate_at)
+    d = _pursuer("pursuer_1", capture_role_margin_m=0.3).decide(0.0, _state(own_at), [EVADER], [mate])
+    sep = plan_separation_m(d.plan.positions_ned_m, mate.positions_ned_m[None], 2.0)
+    assert d.stats.keepout_iterations >= 1 and sep >= 2.0 - SEPARATION_TOLERANCE_M - 1e-6, sep
