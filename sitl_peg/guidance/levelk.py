@@ -62,6 +62,39 @@ and a pursuer breach at a top corner in 90 games), velocity_weight 0.5 with the 
 top corners), wall_braking_fraction 0.6 (the pursuer stays away from an evader near a wall: 17 % captures) and
 velocity_weight 1.0, 3.0 or 5.0 (fewer time-points than 2.0).
 
+Where the shipped pursuer loses its time-points (the same campaign, 12 games traced tick by tick: the first game of
+seeds 1-12). After the first capture both vehicles fly at the ceiling's margin, mostly at 5-8 m/s along the walls.
+Of the 415 time-points lost after a first capture, 371 come in 16 runs of 5 or more (10 of them right after
+the first capture). Such a run follows a capture entered at 1.3-5.6 m/s of relative speed (median 2.4) that held
+2-14 time-points (median 5): the evader turns away (typically doubling back out of a corner) while the pursuer
+still brakes the speed it arrived with (when the evader leaves the radius: evader 3.9-8.5 m/s, median 5.8, pursuer
+1.8-8.2 m/s, median 3.6), opens 1.3-7.2 m, and the pursuer needs 1-5 s to close in again. The 16 shorter losses
+follow captures entered at 0.7-2.8 m/s (median 1.2) that held 4-32 time-points (median 17). The approach to the
+first capture takes 5.8 s on average (2.2-10 s, barely tied to the 6-20 m start distance; in 7 of the 12 traced
+games the vertical offset averages 1.2-2.5 m during it, with descent limited to 1.5 m/s). So no game is won: a win needs at most 49 of the first 150 time-points
+outside the radius, approach included. The level-1 evader model is the better predictor (mean error 0.53 / 1.7 /
+5.4 m at 0.5 / 1 / 2 s ahead, constant velocity 0.90 / 3.1 / 8.0 m). With the game time limit at 17.5 / 19.5 s
+instead of 15 s the same pursuer wins 7 of 194 / 41 of 245 games (30 matches). Measured on seeds 1-10 (60 games;
+shipped: 36.6 time-points a game, median 24, captures 98 %) and not kept: velocity weight 5 / 10 within 3 m of the
+evader (17.7 / 8.2, captures 85 / 68 %: the pursuer matches a fleeing evader's velocity and stops closing in), 0.5
+within 3 m (15.4), 5 within 1.2 m and 4 within 1.5 m (36.0 / 36.5), a horizon of 10 steps (6.8), aiming 0.3 m
+from the evader towards the hall's vertical centre line within 3 m (29.1), the vertical tracking weight x3 / x0.3
+(31.7 / 34.2), ``thrust_margin`` 0.95 (31.6), ``wall_braking_fraction`` 1.0 (0.2, captures 7 %), and an evader
+model that mirrors Algorithm 2 (the evader's own pursuer models, tracking and constant velocity, mean hedge) in
+place of the best response to the carried plan (5.9, captures 28 %; its prediction error 0.68 m at 0.5 s).
+
+The capturer role between pursuers (``capture_role_margin_m``, ``capturer_separation_m``). With the 2 m keep-out on
+every pursuer, two pursuers can both be within the 1 m capture radius only on opposite sides of the evader, so
+near the evader they push each other out of it: more pursuers scored fewer time-points. The pursuer nearer to the
+evader than every teammate by the margin (0.3 m) keeps only 1.5 m from its teammates' plans; the others keep the
+full 2 m, also from its plan. Measured (``missions/campaigns/cooperation.toml`` as in its header, seeds 1-12, one
+game each; without -> with the role): two_vs_one captures 92 -> 100 %, mean time-point share 13.7 -> 29.5 %
+(17.5 -> 42.2 time-points a game), three_vs_one 92 -> 100 %, 11.0 -> 30.2 % (13.3 -> 43.1), against the one
+pursuer's 100 % and 26.1 % (37.6); least distance between two pursuers in any game 1.75 -> 1.18 m and 1.10 -> 0.85 m;
+least-violating keep-out fallbacks 5.4 -> 5.6 % and 9.8 -> 9.8 % of the pursuers' decisions; no pursuer breach.
+Measured and not kept: the capturer without any keep-out (32.9 / 23.7 % of the time-points in the first 12 games,
+least distance 1.01 / 0.42 m, one pursuer breach in three_vs_one) and with 1.0 m (32.0 / 32.3 %, 1.13 / 0.75 m).
+
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``.
 
@@ -214,11 +247,10 @@ class LevelKConfig(Settings):
     actuation_lag_s: float = setting(0.0, unit="s", lo=0.0, hi=1.0,
                                      doc="first-order lag of the vehicle's acceleration response that the command leads (0: off)")  # fmt: skip
     braking_gain_per_s: float = setting(1.0, unit="1/s", lo=0.0, lo_open=True, doc="velocity damping of the braking fallback")
-    capture_aim_offset_m: float = setting(0.0, unit="m", lo=0.0, hi=1.0,
-        doc="pursuer: within capture_range_m, aim this far from the evader's prediction towards the hall's vertical centre line (0: off)")  # fmt: skip
     capture_role_margin_m: float = setting(0.0, unit="m", lo=0.0,
         doc="pursuers: the one nearer to the evader than every teammate by this margin drops the keep-out (0: off)")  # fmt: skip
-    capture_range_m: float = setting(3.0, unit="m", lo=0.0, doc="pursuer: distance to the evader below which capture_aim_offset_m applies")
+    capturer_separation_m: float = setting(0.0, unit="m", lo=0.0,
+        doc="the capturer's relaxed keep-out from its teammates' plans (0: none; they keep out of its plan)")  # fmt: skip
 
 
 def constant_velocity_prediction(
@@ -442,6 +474,7 @@ class LevelKGuidance:
             return self._fallback(t_s, own, "no_valid_opponent", t_start, ())
         x0 = np.concatenate([np.asarray(own.position_ned_m, float), np.asarray(own.velocity_ned_mps, float)])
         tally = _SolveTally()
+        separation = self.game.keepout_separation_m  # from the teammates' plans, this decision
         mates_all = np.zeros((0, self.mpc.horizon_steps + 1, 3))
         if self.role is Role.PURSUER:
             # one evader in the game; if several are reported, chase the nearest
@@ -450,9 +483,12 @@ class LevelKGuidance:
                 mates_all = self._sample_plans(teammate_plans, self._own_times_s(t_s))
             model_mates = mates_all.shape[0] > 0
             if model_mates and self._is_capturer(x0, target, mates_all):
-                mates_all = np.zeros((0, self.mpc.horizon_steps + 1, 3))  # the teammates keep out of this plan
+                # the teammates keep out of this plan: the capturer keeps only the relaxed separation (or none)
+                separation = self.game.capturer_separation_m
+                if separation <= 0.0:
+                    mates_all = np.zeros((0, self.mpc.horizon_steps + 1, 3))
             final, predictions, level = self._decide_pursuer(
-                t_s, x0, target, teammate_plans, mates_all, deadline, tally, model_mates
+                t_s, x0, target, teammate_plans, mates_all, deadline, tally, model_mates, separation
             )
         else:
             final, predictions, level = self._decide_evader(t_s, x0, valid_opps, deadline, tally)
@@ -464,13 +500,13 @@ class LevelKGuidance:
         keepout_bad = False
         self._keepout_active = False
         if mates_all.shape[0]:
-            sep = plan_separation_m(plan.positions_ned_m, mates_all, self.game.keepout_separation_m)
-            keepout_bad = sep < self.game.keepout_separation_m - SEPARATION_TOLERANCE_M
+            sep = plan_separation_m(plan.positions_ned_m, mates_all, separation)
+            keepout_bad = sep < separation - SEPARATION_TOLERANCE_M
             # the next decision starts its keep-out iterations from this plan while the keep-out binds (a plan that
             # needed it and touches the separation, within the iterations' tolerance)
             self._keepout_active = (
                 final.keepout_status != "not_needed"
-                and sep < self.game.keepout_separation_m + self.game.keepout_tolerance_m
+                and sep < separation + self.game.keepout_tolerance_m
             )
         status = final.solution.status
         if keepout_bad and volume_bad:
@@ -550,6 +586,7 @@ class LevelKGuidance:
         deadline: float,
         tally: _SolveTally,
         model_mates: bool = False,
+        separation_m: float | None = None,
     ) -> tuple[PlanOutcome | None, list[Plan], int]:
         own_planner, own_model, evader_model = self._own_pursuer, self._own_model_pursuer, self._opp_evader
         assert own_planner is not None and own_model is not None and evader_model is not None
@@ -563,14 +600,12 @@ class LevelKGuidance:
             carried, is_warm = self._initial_guess(t_s, x0)
             warm_keepout = carried if is_warm else None
 
-        near = float(np.linalg.norm(e_x0[:3] - x0[:3])) < g.capture_range_m
+        separation = g.keepout_separation_m if separation_m is None else separation_m
 
         def own_plan(reference: FloatArray, until: float = deadline) -> PlanOutcome:
-            if near and g.capture_aim_offset_m > 0.0:
-                reference = self._inside_aim(reference)
             return count(
                 own_planner.plan(
-                    x0, self._last_u, reference, mates, g.keepout_separation_m, g.trust_region_m,
+                    x0, self._last_u, reference, mates, separation, g.trust_region_m,
                     g.keepout_max_iterations, g.keepout_tolerance_m, until, mates_start, warm_keepout,
                 )
             )
@@ -620,9 +655,10 @@ class LevelKGuidance:
 
     def _is_capturer(self, x0: FloatArray, evader: PointMassState, mates_all: FloatArray) -> bool:
         """Whether this pursuer is the capturer (``capture_role_margin_m`` > 0): nearer to the evader than every
-        teammate (their broadcast plans at now) by more than the margin. The capturer plans without the keep-out;
-        every other pursuer keeps out of its broadcast plan. The margin exceeds the teammates' disagreement about
-        where they are (a broadcast plan is at most a control period old), so two pursuers are never both it."""
+        teammate (their broadcast plans sampled at now) by more than the margin. The capturer keeps only
+        ``capturer_separation_m`` from its teammates' plans (none at 0); every other pursuer keeps the full
+        keep-out, also from the capturer's plan. Two pursuers both take the role only if their broadcast plans at
+        now are off from where they are by more than the margin together."""
         margin = self.game.capture_role_margin_m
         if margin <= 0.0 or not mates_all.shape[0]:
             return False
@@ -630,16 +666,6 @@ class LevelKGuidance:
         d_own = float(np.linalg.norm(e - x0[:3]))
         d_mates = np.linalg.norm(mates_all[:, 0] - e[None], axis=1)
         return bool(d_own + margin < float(np.min(d_mates)))
-
-    def _inside_aim(self, reference: FloatArray) -> FloatArray:
-        """The evader's predicted positions moved ``capture_aim_offset_m`` horizontally towards the hall's vertical
-        centre line (not past it)."""
-        ref = np.asarray(reference, float).copy()
-        to_c = self.volume.centre_ned_m[None, :2] - ref[:, :2]
-        d = np.linalg.norm(to_c, axis=1, keepdims=True)
-        step = np.minimum(self.game.capture_aim_offset_m, d)
-        ref[:, :2] += np.where(d > 1e-9, to_c / np.maximum(d, 1e-9), 0.0) * step
-        return ref
 
     def _decide_evader(
         self, t_s: float, x0: FloatArray, pursuers: Sequence[PointMassState], deadline: float, tally: _SolveTally

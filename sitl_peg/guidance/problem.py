@@ -163,8 +163,6 @@ class MpcConfig(Settings):
     terminal_weight: float = setting(1.0, lo=0.0, lo_open=True, doc="multiplies q at the last step k = N")
     velocity_weight: float = setting(0.0, unit="s^2/m^2", lo=0.0,
         doc="tracking only: squared velocity error to the opponent's predicted velocity (0: off)")  # fmt: skip
-    vertical_weight_factor: float = setting(1.0, lo=0.0, lo_open=True,
-        doc="tracking only: multiplies q (and nothing else) on the down axis")  # fmt: skip
     wall_braking_fraction: float = setting(0.8, lo=0.0, hi=1.0,
                                            doc="share of the allowed deceleration the wall-braking rows assume; 0: off")  # fmt: skip
     wall_braking_every_step: bool = setting(False, doc="wall-braking rows at every step instead of k = 1 and k = N")

@@ -211,13 +211,11 @@ class SocpTemplate:
         self._w = w
         self.step_weights = w  # w_k for k = 1..N (read-only use)
         self._wv = np.full(N, cfg.velocity_weight if self.mode == "track" else 0.0)
-        #: per-axis factor of the tracking weight (tracking only): MpcConfig.vertical_weight_factor on the down axis
-        self._axis_w = np.array([1.0, 1.0, cfg.vertical_weight_factor if self.mode == "track" else 1.0])
         if self.mode == "track":
             for k in range(N):
                 for i in range(3):
                     j = self._r_idx[k, i]
-                    Pt.add(j, j, 2.0 * w[k] * self._axis_w[i])
+                    Pt.add(j, j, 2.0 * w[k])
                     if self._wv[k] > 0.0:
                         Pt.add(j + 3, j + 3, 2.0 * self._wv[k])
         else:
@@ -463,7 +461,7 @@ class SocpTemplate:
             if reference_ned_m is None:
                 raise ValueError("reference_ned_m: a tracking problem needs the opponent's predicted positions")
             ref = np.asarray(reference_ned_m, float)
-            q[self._r_idx] = -2.0 * self._w[:, None] * self._axis_w[None, :] * ref
+            q[self._r_idx] = -2.0 * self._w[:, None] * ref
             if self.config.velocity_weight > 0.0:
                 q[self._r_idx + 3] = -2.0 * self._wv[:, None] * reference_velocities(ref, self.config.dt_s)
         else:
