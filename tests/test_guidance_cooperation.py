@@ -9,15 +9,21 @@ broadcast plan, so the separation between pursuers is still kept by one of each 
 
 from __future__ import annotations
 
+import io
+import itertools
+import math
 from typing import Any
 
 import numpy as np
 import pytest
 
+from sitl_peg.game.scoring import ScoreEventKind
 from sitl_peg.guidance import LevelKGuidance, Plan, PointMassState, build_guidance
 from sitl_peg.guidance.keepout import SEPARATION_TOLERANCE_M, plan_separation_m
 from sitl_peg.guidance.problem import GRAVITY_NED_MPS2
 from sitl_peg.mission import MISSIONS_DIR, load_mission
+from sitl_peg.orchestrator import run_match
+from sitl_peg.orchestrator.sinks import NullSink, RefereeUpdated, TruthSampled
 
 MISSION = load_mission(MISSIONS_DIR / "two_vs_one.toml")
 HALL = MISSION.volume
@@ -52,13 +58,17 @@ def _closest_planned_m(d: Any) -> float:
     return float(np.min(np.linalg.norm(d.plan.positions_ned_m - EVADER.position_ned_m, axis=1)))
 
 
-def test_the_capturer_drops_the_keepout_and_closes_in() -> None:
-    """With the keep-out alone pursuer_1 keeps 2 m from the teammate's plan and so 0.65 m or more from the evader;
-    as the capturer (1.0 m from the evader against the teammate's 1.38 m, margin 0.3 m) it plans nearer to the
-    evader, through the teammate's keep-out."""
+def test_the_capturer_relaxes_the_keepout_and_closes_in() -> None:
+    """With the keep-out alone pursuer_1 keeps 2 m from the teammate's plan and so 0.62 m or more from the evader;
+    as the capturer (1.0 m from the evader against the teammate's 1.38 m, margin 0.3 m), without a keep-out of its
+    own (``capturer_separation_m = 0``) or with the shipped 1.5 m, it plans nearer to the evader."""
     mate = _hover_plan(MATE)
-    keep = _pursuer("pursuer_1").decide(0.0, _state(NEAR), [EVADER], [mate])
-    role = _pursuer("pursuer_1", capture_role_margin_m=0.3).decide(0.0, _state(NEAR), [EVADER], [mate])
+    keep = _pursuer("pursuer_1", capture_role_margin_m=0.0).decide(0.0, _state(NEAR), [EVADER], [mate])
+    shipped = _pursuer("pursuer_1")
+    assert shipped.game.capture_role_margin_m == pytest.approx(0.3) and shipped.game.capturer_separation_m == pytest.approx(1.5)
+    relaxed = shipped.decide(0.0, _state(NEAR), [EVADER], [mate])
+    role = _pursuer("pursuer_1", capturer_separation_m=0.0).decide(0.0, _state(NEAR), [EVADER], [mate])
+    sep_relaxed = plan_separation_m(relaxed.plan.positions_ned_m, mate.positions_ned_m[None], 1.5)
     sep_keep = plan_separation_m(keep.plan.positions_ned_m, mate.positions_ned_m[None], 2.0)
     sep_role = plan_separation_m(role.plan.positions_ned_m, mate.positions_ned_m[None], 2.0)
     assert sep_keep >= 2.0 - SEPARATION_TOLERANCE_M - 1e-6, sep_keep
@@ -66,7 +76,9 @@ def test_the_capturer_drops_the_keepout_and_closes_in() -> None:
     # measured: the capturer plans to within 0.49 m of the evader in the 2 s horizon (1.76 m from the teammate), the
     # keep-out plan 0.70 m (exactly 2 m from the teammate)
     assert _closest_planned_m(role) < 0.55 < 0.62 < _closest_planned_m(keep)
-    assert role.stats.fallback is None and keep.stats.fallback is None
+    # the shipped capturer keeps 1.5 m from the teammate's plan (here it needs no keep-out iteration for that)
+    assert sep_relaxed >= 1.5 - SEPARATION_TOLERANCE_M and _closest_planned_m(relaxed) < 0.55
+    assert role.stats.fallback is None and keep.stats.fallback is None and relaxed.stats.fallback is None
 
 
 @pytest.mark.parametrize(
@@ -81,3 +93,55 @@ def test_a_pursuer_that_is_not_the_capturer_keeps_out_of_it(own_at: list[float],
     d = _pursuer("pursuer_1", capture_role_margin_m=0.3).decide(0.0, _state(own_at), [EVADER], [mate])
     sep = plan_separation_m(d.plan.positions_ned_m, mate.positions_ned_m[None], 2.0)
     assert d.stats.keepout_iterations >= 1 and sep >= 2.0 - SEPARATION_TOLERANCE_M - 1e-6, sep
+
+
+# ------------------------------------------------------------------ one game, in-process vehicles, lockstep
+ONE_GAME = {
+    "scoring.sets_per_match": 1,
+    "scoring.sets_to_win_match": 1,
+    "scoring.set_win_games": 1,
+    "scoring.set_win_lead": 1,
+    "rates.compute_latency_s": 0.02,
+}
+#: the pursuers as before the capturer role: every one keeps the 2 m keep-out from every teammate
+KEEPOUT_ONLY = {f"vehicles[{i}].guidance.capture_role_margin_m": 0.0 for i in range(2)}
+
+
+class _Game(NullSink):
+    """The pursuers' time-points of the first game and the least distance between the pursuers while it is played."""
+
+    def __init__(self) -> None:
+        self.points, self.playing, self.separation_m = 0, False, math.inf
+        self.at: dict[str, np.ndarray] = {}
+
+    def on_truth(self, e: TruthSampled) -> None:
+        self.at[e.vehicle] = e.state.position_ned_m
+        if self.playing:
+            pursuers = [p for name, p in self.at.items() if name.startswith("pursuer")]
+            for a, b in itertools.combinations(pursuers, 2):
+                self.separation_m = min(self.separation_m, float(np.linalg.norm(a - b)))
+
+    def on_referee(self, e: RefereeUpdated) -> None:
+        self.playing = e.update.game_time_s is not None and not e.update.game_ended
+        for ev in e.update.events:
+            if ev.kind is ScoreEventKind.TIME_POINT and ev.side is not None and ev.side.value == "pursuer":
+                self.points += 1
+
+
+def _game(seed: int, **overrides: Any) -> _Game:
+    m = load_mission(MISSIONS_DIR / "two_vs_one.toml").with_overrides(seed=seed, values={**ONE_GAME, **overrides})
+    sink = _Game()
+    r = run_match(m, fleet="direct", speed_factor=math.inf, quiet=True, output=io.StringIO(), record=False,
+                  handle_signals=False, sinks=(sink,))  # fmt: skip
+    assert not r.aborted and r.clock == "lockstep" and r.judge == "truth", r.end_reason
+    assert sum(n for side, n in dict(r.scoreboard["breaches"]).items() if side != "evader") == 0
+    return sink
+
+
+def test_two_pursuers_with_the_capturer_role_hold_the_capture_where_the_keepout_pushed_them_out() -> None:
+    """Seed 2 of the cooperation campaign's 2-vs-1: measured 88 time-points with the capturer role (pursuers at
+    least 1.77 m apart), 6 with the keep-out alone (1.93 m)."""
+    shipped = _game(2)
+    assert shipped.points >= 70 and shipped.separation_m > 1.5, (shipped.points, shipped.separation_m)
+    before = _game(2, **KEEPOUT_ONLY)
+    assert before.points < 20, before.points
