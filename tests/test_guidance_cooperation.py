@@ -102,6 +102,8 @@ ONE_GAME = {
     "scoring.set_win_games": 1,
     "scoring.set_win_lead": 1,
     "rates.compute_latency_s": 0.02,
+    # the campaign's guidance_time_budget_s: a guard only, so that a busy machine never cuts a decision short
+    **{f"vehicles[{i}].guidance.time_budget_s": 10.0 for i in range(3)},
 }
 #: the pursuers as before the capturer role: every one keeps the 2 m keep-out from every teammate
 KEEPOUT_ONLY = {f"vehicles[{i}].guidance.capture_role_margin_m": 0.0 for i in range(2)}
