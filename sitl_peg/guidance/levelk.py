@@ -66,13 +66,13 @@ Where the shipped pursuer loses its time-points (the same campaign, 12 games tra
 seeds 1-12). After the first capture both vehicles fly at the ceiling's margin, mostly at 5-8 m/s along the walls.
 Of the 415 time-points lost after a first capture, 371 come in 16 runs of 5 or more (10 of them right after
 the first capture). Such a run follows a capture entered at 1.3-5.6 m/s of relative speed (median 2.4) that held
-2-14 time-points (median 5): the evader turns away (typically doubling back out of a corner) while the pursuer
+2-14 time-points (median 5): the evader turns away (doubles back, often out of a corner) while the pursuer
 still brakes the speed it arrived with (when the evader leaves the radius: evader 3.9-8.5 m/s, median 5.8, pursuer
 1.8-8.2 m/s, median 3.6), opens 1.3-7.2 m, and the pursuer needs 1-5 s to close in again. The 16 shorter losses
 follow captures entered at 0.7-2.8 m/s (median 1.2) that held 4-32 time-points (median 17). The approach to the
 first capture takes 5.8 s on average (2.2-10 s, barely tied to the 6-20 m start distance; in 7 of the 12 traced
-games the vertical offset averages 1.2-2.5 m during it, with descent limited to 1.5 m/s). So no game is won: a win needs at most 49 of the first 150 time-points
-outside the radius, approach included. The level-1 evader model is the better predictor (mean error 0.53 / 1.7 /
+games the vertical offset averages 1.2-2.5 m during it, with descent limited to 1.5 m/s). So no game is won: a
+win needs at most 49 of the first 150 time-points outside the radius, approach included. The level-1 evader model is the better predictor (mean error 0.53 / 1.7 /
 5.4 m at 0.5 / 1 / 2 s ahead, constant velocity 0.90 / 3.1 / 8.0 m). With the game time limit at 17.5 / 19.5 s
 instead of 15 s the same pursuer wins 7 of 194 / 41 of 245 games (30 matches). Measured on seeds 1-10 (60 games;
 shipped: 36.6 time-points a game, median 24, captures 98 %) and not kept: velocity weight 5 / 10 within 3 m of the
@@ -92,8 +92,10 @@ game each; without -> with the role): two_vs_one captures 92 -> 100 %, mean time
 (17.5 -> 42.2 time-points a game), three_vs_one 92 -> 100 %, 11.0 -> 30.2 % (13.3 -> 43.1), against the one
 pursuer's 100 % and 26.1 % (37.6); least distance between two pursuers in any game 1.75 -> 1.18 m and 1.10 -> 0.85 m;
 least-violating keep-out fallbacks 5.4 -> 5.6 % and 9.8 -> 9.8 % of the pursuers' decisions; no pursuer breach.
-Measured and not kept: the capturer without any keep-out (32.9 / 23.7 % of the time-points in the first 12 games,
-least distance 1.01 / 0.42 m, one pursuer breach in three_vs_one) and with 1.0 m (32.0 / 32.3 %, 1.13 / 0.75 m).
+On the 5 held-back seeds: share 12.0 -> 10.5 % (two_vs_one) and 7.6 -> 23.4 % (three_vs_one), least distance
+1.73 -> 1.29 m and 1.66 -> 1.58 m. Measured and not kept (the same 12 games, with the missions' own time budget):
+the capturer without any keep-out (share 30.7 / 20.9 %, least distance 1.01 / 0.42 m, one pursuer breach in
+three_vs_one) and with 1.0 m (29.6 / 29.8 %, 1.13 / 0.75 m).
 
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``.
