@@ -55,8 +55,8 @@ On the 10 held-back seeds (60 games): captures 77 -> 92 %, time-points per game 
 cooperative missions (seeds 1-4, 24 games each, same settings): two_vs_one 5.8 -> 15.4 time-points per game,
 three_vs_one 9.2 -> 14.5, no pursuer breach (one before, in three_vs_one). Each term alone helps far less (seeds 1-3, 18 games: 3.5
 time-points per game without either, 19.6 with velocity_weight 2.0 alone, 44.1 with both; seeds 1-15, 90 games:
-5.6 with the lead alone against 3.6). The pursuer still wins no game: the best games reach 80-90 of the 100
-time-points at the 15 s limit. Measured and not kept: a Huber tracking cost (iteratively reweighted, 1 or 2 m),
+5.6 with the lead alone against 3.6). With a 15 s game time limit the pursuer won no game: the best games
+reached 80-90 of the 100 time-points at the limit. Measured and not kept: a Huber tracking cost (iteratively reweighted, 1 or 2 m),
 geometrically discounted tracking weights (0.8, 0.9), terminal_weight 10, r_weight 0.01 alone (more time-points,
 and a pursuer breach at a top corner in 90 games), velocity_weight 0.5 with the lead (breaches at the ceiling in
 top corners), wall_braking_fraction 0.6 (the pursuer stays away from an evader near a wall: 17 % captures) and
@@ -71,10 +71,11 @@ still brakes the speed it arrived with (when the evader leaves the radius: evade
 1.8-8.2 m/s, median 3.6), opens 1.3-7.2 m, and the pursuer needs 1-5 s to close in again. The 16 shorter losses
 follow captures entered at 0.7-2.8 m/s (median 1.2) that held 4-32 time-points (median 17). The approach to the
 first capture takes 5.8 s on average (2.2-10 s, barely tied to the 6-20 m start distance; in 7 of the 12 traced
-games the vertical offset averages 1.2-2.5 m during it, with descent limited to 1.5 m/s). So no game is won: a
-win needs at most 49 of the first 150 time-points outside the radius, approach included. The level-1 evader model is the better predictor (mean error 0.53 / 1.7 /
-5.4 m at 0.5 / 1 / 2 s ahead, constant velocity 0.90 / 3.1 / 8.0 m). With the game time limit at 17.5 / 19.5 s
-instead of 15 s the same pursuer wins 7 of 194 / 41 of 245 games (30 matches). Measured on seeds 1-10 (60 games;
+games the vertical offset averages 1.2-2.5 m during it, with descent limited to 1.5 m/s). So with a 15 s game time
+limit no game was won: a win needed at most 49 of the first 150 time-points outside the radius, approach included. The level-1 evader model is the better predictor (mean error 0.53 / 1.7 /
+5.4 m at 0.5 / 1 / 2 s ahead, constant velocity 0.90 / 3.1 / 8.0 m). With the game time limit at 17.5 s (as the
+thesis missions now ship it) / 19.5 s instead of 15 s the same pursuer wins 7 of 194 / 41 of 245 games (30
+matches; at 17.5 s 2 of 64 games on the 10 held-back seeds). Measured on seeds 1-10 (60 games;
 shipped: 36.6 time-points a game, median 24, captures 98 %) and not kept: velocity weight 5 / 10 within 3 m of the
 evader (17.7 / 8.2, captures 85 / 68 %: the pursuer matches a fleeing evader's velocity and stops closing in), 0.5
 within 3 m (15.4), 5 within 1.2 m and 4 within 1.5 m (36.0 / 36.5), a horizon of 10 steps (6.8), aiming 0.3 m
