@@ -251,7 +251,7 @@ class LevelKConfig(Settings):
                                      doc="first-order lag of the vehicle's acceleration response that the command leads (0: off)")  # fmt: skip
     braking_gain_per_s: float = setting(1.0, unit="1/s", lo=0.0, lo_open=True, doc="velocity damping of the braking fallback")
     capture_role_margin_m: float = setting(0.0, unit="m", lo=0.0,
-        doc="pursuers: the one nearer to the evader than every teammate by this margin drops the keep-out (0: off)")  # fmt: skip
+        doc="pursuers: the one nearer to the evader than every teammate by this margin keeps only capturer_separation_m (0: off)")  # fmt: skip
     capturer_separation_m: float = setting(0.0, unit="m", lo=0.0,
         doc="the capturer's relaxed keep-out from its teammates' plans (0: none; they keep out of its plan)")  # fmt: skip
 
