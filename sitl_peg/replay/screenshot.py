@@ -13,6 +13,7 @@ import shutil
 import socket
 import time
 from pathlib import Path
+from typing import Any
 
 from sitl_peg.replay.layout import TIMELINE
 
@@ -56,7 +57,13 @@ def screenshot(
     """Open ``rrd_path`` in a headless viewer, pause at sim time ``at_s`` and save ``png_path``.
 
     Returns the text of every view report (errors/warnings the views show; empty when all views draw)."""
-    from rerun.experimental import ViewerClient
+    import rerun as rr
+
+    # rerun-sdk 0.47 has the viewer client as rerun.Viewer (rerun.experimental.ViewerClient warns there)
+    if hasattr(rr, "Viewer"):
+        ViewerClient: Any = rr.Viewer
+    else:
+        from rerun.experimental import ViewerClient
 
     previous = os.environ.get("RUST_LOG")
     os.environ["RUST_LOG"] = (
