@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from sitl_peg.guidance import (
@@ -93,11 +93,30 @@ coords = st.tuples(st.floats(-7.5, 7.5), st.floats(-7.5, 7.5), st.floats(-9.5, -
 speeds = st.tuples(st.floats(-6.0, 6.0), st.floats(-6.0, 6.0), st.floats(-1.5, 1.5))
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+#: the agile evader's horizontal braking (m/s^2) and the time to tilt its thrust from level to full braking at
+#: PX4's 220 deg/s roll/pitch rate (s): what the premise "it can stop before the margin" is judged with
+AGILE_BRAKING_MPS2 = 14.0
+AGILE_TILT_TIME_S = 0.25
+
+
+def _can_stop_before_the_margin(p: np.ndarray, v: np.ndarray) -> bool:
+    """Whether a vehicle at p flying at v can stop before the hall's margin on both horizontal axes: the distance
+    flown while its thrust tilts plus the braking distance, towards the wall it flies at."""
+    for i in (0, 1):
+        room = (HI[i] - p[i]) if v[i] > 0 else (p[i] - LO[i])
+        if abs(v[i]) * AGILE_TILT_TIME_S + v[i] ** 2 / (2.0 * AGILE_BRAKING_MPS2) > room:
+            return False
+    return True
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(p_e=coords, v_e=speeds, p_p=coords, v_p=speeds)
 def test_property_evader_models_stay_in_the_margin_when_they_can_stop(p_e, v_e, p_p, v_p) -> None:  # type: ignore[no-untyped-def]
-    """An evader 2.5 m or more inside the walls at up to 6 m/s can stop before the margin (the agile airframe brakes
-    at ~14 m/s^2): its model must not leave the margin by more than the between-step bulge of the model grid."""
+    """An evader that can still stop before the margin at the last of three decisions (checked with the agile
+    airframe's ~14 m/s^2 of braking and its thrust's tilt time): its model must not leave the margin by more than the
+    between-step bulge of the model grid. (At 6 m/s flown straight at a wall from 2.5 m inside, three decisions
+    later it is 0.8 m from the margin and cannot stop: the model then leaves the margin as the vehicle would.)"""
+    assume(_can_stop_before_the_margin(np.array(p_e) + 0.2 * np.array(v_e), np.array(v_e)))
     g = _law("pursuer")
     own, ev = np.array(p_p), np.array(p_e)
     for k in range(3):
