@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -10,9 +11,12 @@ import pytest
 from hypothesis import settings
 from vehicle_helpers import VehicleHandle, start_vehicle
 
-# Property tests judge results, never speed: no per-example deadline (a busy machine would fail them)
-settings.register_profile("sitl-peg", deadline=None)
-settings.load_profile("sitl-peg")
+# Property tests judge results, never speed: no per-example deadline (a busy machine would fail them). They draw the
+# same examples on every run, so `make test` cannot meet a new counterexample by chance; HYPOTHESIS_PROFILE=explore
+# draws new ones on every run to look for them.
+settings.register_profile("sitl-peg", deadline=None, derandomize=True)
+settings.register_profile("explore", deadline=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "sitl-peg"))
 
 
 @pytest.fixture
