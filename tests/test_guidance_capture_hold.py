@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from game_helpers import ONE_GAME
 
 from sitl_peg.game.scoring import ScoreEventKind
 from sitl_peg.guidance import LevelKGuidance, PointMassState, Role, build_guidance

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from game_helpers import ONE_GAME
 
 from sitl_peg.game.scoring import ScoreEventKind
 from sitl_peg.guidance import LevelKGuidance, Plan, PointMassState, build_guidance
@@ -96,15 +97,8 @@ def test_a_pursuer_that_is_not_the_capturer_keeps_out_of_it(own_at: list[float],
 
 
 # ------------------------------------------------------------------ one game, in-process vehicles, lockstep
-ONE_GAME = {
-    "scoring.sets_per_match": 1,
-    "scoring.sets_to_win_match": 1,
-    "scoring.set_win_games": 1,
-    "scoring.set_win_lead": 1,
-    "rates.compute_latency_s": 0.02,
-    # the campaign's guidance_time_budget_s: a guard only, so that a busy machine never cuts a decision short
-    **{f"vehicles[{i}].guidance.time_budget_s": 10.0 for i in range(3)},
-}
+#: one game, with the campaign's guidance_time_budget_s: a guard only, so that a busy machine never cuts a decision short
+GAME = {**ONE_GAME, **{f"vehicles[{i}].guidance.time_budget_s": 10.0 for i in range(3)}}
 #: the pursuers as before the capturer role: every one keeps the 2 m keep-out from every teammate
 KEEPOUT_ONLY = {f"vehicles[{i}].guidance.capture_role_margin_m": 0.0 for i in range(2)}
 
@@ -131,7 +125,7 @@ class _Game(NullSink):
 
 
 def _game(seed: int, **overrides: Any) -> _Game:
-    m = load_mission(MISSIONS_DIR / "two_vs_one.toml").with_overrides(seed=seed, values={**ONE_GAME, **overrides})
+    m = load_mission(MISSIONS_DIR / "two_vs_one.toml").with_overrides(seed=seed, values={**GAME, **overrides})
     sink = _Game()
     r = run_match(m, fleet="direct", speed_factor=math.inf, quiet=True, output=io.StringIO(), record=False,
                   handle_signals=False, sinks=(sink,))  # fmt: skip
