@@ -26,13 +26,6 @@ from sitl_peg.mission import MISSIONS_DIR, load_mission
 from sitl_peg.orchestrator import run_match
 from sitl_peg.orchestrator.sinks import NullSink, RefereeUpdated
 
-ONE_GAME = {
-    "scoring.sets_per_match": 1,
-    "scoring.sets_to_win_match": 1,
-    "scoring.set_win_games": 1,
-    "scoring.set_win_lead": 1,
-    "rates.compute_latency_s": 0.02,
-}
 #: the pursuer's guidance before the capture-hold terms (thesis eq. 3.3 alone, the planned input sent as is)
 THESIS_PURSUER = {"vehicles[0].guidance.velocity_weight": 0.0, "vehicles[0].guidance.actuation_lag_s": 0.0}
 
@@ -88,6 +81,12 @@ def test_reference_velocities_of_a_constant_velocity_prediction_are_exact() -> N
     k = np.arange(1, 21)[:, None] * 0.1
     ref = np.array([1.0, -2.0, -7.0]) + k * np.array([4.0, -3.0, 0.5])
     assert np.allclose(reference_velocities(ref, 0.1), [4.0, -3.0, 0.5])
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 20])
+def test_reference_velocities_are_numpys_gradient_bit_for_bit(n: int) -> None:
+    ref = np.random.default_rng(n).uniform(-10.0, 10.0, (n, 3))
+    assert np.array_equal(reference_velocities(ref, 0.1), np.gradient(ref, 0.1, axis=0))
 
 
 def test_velocity_term_brings_the_planned_velocity_to_the_evaders() -> None:

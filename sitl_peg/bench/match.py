@@ -120,15 +120,16 @@ def run_once(scenario: str, fleet: str, clock: str, speed_factor: float, match_s
     guidance = by_kind["worker"]  # process workers
     decisions = b["decisions"] - a["decisions"]
     late = b["late"] - a["late"]
+    cpu_s = sum(by_kind.values())
     return {
         **row,
         "sim_s": sim,
         "real_time_factor": sim / wall,
         "late_plans_pct": 100.0 * late / decisions if decisions else math.nan,
         "missed_ticks": b["missed"] - a["missed"],
-        "cpu_per_sim_s": sum(by_kind.values()) / sim,
+        "cpu_per_sim_s": cpu_s / sim,
         # the highest real-time factor this CPU cost allows with every core busy, whatever the overlap
-        "cpu_bound_rtf": (os.cpu_count() or 1) * sim / sum(by_kind.values()) if sum(by_kind.values()) > 0 else math.inf,
+        "cpu_bound_rtf": (os.cpu_count() or 1) * sim / cpu_s if cpu_s > 0 else math.inf,
         "guidance_per_sim_s": guidance / sim,
         "physics_per_sim_s": (by_kind["vehicle"] + physics_inproc) / sim,
         "logging_per_sim_s": logging / sim,
