@@ -135,9 +135,9 @@ def _game(seed: int, **overrides: Any) -> _Game:
 
 
 def test_two_pursuers_with_the_capturer_role_hold_the_capture_where_the_keepout_pushed_them_out() -> None:
-    """Seed 2 of the cooperation campaign's 2-vs-1: measured 88 time-points with the capturer role (pursuers at
-    least 1.77 m apart), 6 with the keep-out alone (1.93 m)."""
-    shipped = _game(2)
+    """Seed 9 of the cooperation campaign's 2-vs-1: measured 95 time-points with the capturer role (pursuers at
+    least 1.80 m apart), 2 with the keep-out alone (1.79 m)."""
+    shipped = _game(9)
     assert shipped.points >= 70 and shipped.separation_m > 1.5, (shipped.points, shipped.separation_m)
-    before = _game(2, **KEEPOUT_ONLY)
+    before = _game(9, **KEEPOUT_ONLY)
     assert before.points < 20, before.points

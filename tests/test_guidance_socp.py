@@ -302,6 +302,29 @@ def test_keepout_warm_started_from_the_carried_plan_skips_the_free_plan() -> Non
     assert warm.solves < cold.solves and warm.min_separation_m >= 2.0 - 1e-3
 
 
+def test_keepout_real_time_iteration_refines_a_carried_plan_once_and_says_it_is_unconverged() -> None:
+    """With ``warm_iterations = 1`` a carried plan gets one keep-out step when that step keeps the separation:
+    one program, reported unconverged while the step still moved the plan by more than the tolerance. A carried
+    plan straight through the teammate, in a trust region too small to clear it in one step, keeps iterating
+    from the carried plan (no free plan) until an iterate keeps the separation."""
+    planner = PursuerPlanner(CFG, LIM, VOL)
+    N = CFG.horizon_steps
+    x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
+    target = np.tile([10.0, 0.0, -8.0], (N, 1))
+    mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    first = planner.plan(x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=1)
+    assert first.keepout_status == "unconverged"
+    once = planner.plan(x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=10,
+                        warm_start_ned_m=first.solution.positions_ned_m[1:], warm_iterations=1)
+    assert once.warm_started and once.solves == once.keepout_iterations == 1
+    assert once.keepout_status == "unconverged" and once.min_separation_m >= 2.0 - 1e-3
+    through = planner.plan(x0, hover_input(), target).solution.positions_ned_m[1:]
+    out = planner.plan(x0, hover_input(), target, mate, 2.0, trust_radius_m=0.3, keepout_max_iterations=10,
+                       warm_start_ned_m=through, warm_iterations=1)
+    assert out.warm_started and out.solves == out.keepout_iterations > 1
+    assert out.min_separation_m >= 2.0 - 1e-3
+
+
 def test_keepout_warm_start_that_finds_no_safe_plan_falls_back_to_the_cold_sequence() -> None:
     """A carried plan straight through the teammate (the free plan) inside a 0.1 m trust region gives no safe
     iterate in one step: the cold sequence (free plan, then iterations from it) runs after it, and says so."""

@@ -100,6 +100,7 @@ def plan_with_keepout(
     deadline_s: float,
     teammates_start_ned_m: FloatArray | None = None,
     warm_start_ned_m: FloatArray | None = None,
+    warm_iterations: int | None = None,
 ) -> PlanOutcome:
     """Pursuer plan tracking ``reference_ned_m`` (N, 3) that keeps ``separation_m`` from teammates (M, N, 3) at
     k = 1..N (``teammates_start_ned_m`` (M, 3) at k = 0, for the first segment) in continuous time.
@@ -113,6 +114,10 @@ def plan_with_keepout(
     ``warm_start_ned_m`` (N, 3), the previous decision's plan carried forward while the keep-out was active
     (real-time iteration): the iterations start about it, without the plan that ignores the teammates. If none of
     them keeps the separation, the cold sequence above runs after them (within the same guard).
+    ``warm_iterations``: the iterations from the carried plan end after this many once an iterate keeps the
+    separation (one refinement per decision; the linearisation carries on to the next), reported ``"unconverged"``
+    unless that step also met the tolerance; an iterate that misses the separation goes on up to
+    ``max_iterations``. None: up to ``max_iterations``, as the cold sequence.
     """
     budget = free.config.time_budget_s
     mates = np.asarray(teammates_ned_m, float)
@@ -125,11 +130,11 @@ def plan_with_keepout(
             return min_separation_continuous_m(s.positions_ned_m[1:], mates)
         return plan_separation_m(s.positions_ned_m, np.concatenate([starts[:, None, :], mates], axis=1), separation_m)
 
-    def iterate(rbar: FloatArray, best: SocpSolution | None, best_sep: float, first: bool) -> tuple[
+    def iterate(rbar: FloatArray, best: SocpSolution | None, best_sep: float, first: bool, safe_after: int) -> tuple[
         tuple[SocpSolution, float] | None, SocpSolution | None, float, int, bool
     ]:
         """Successive convexification from ``rbar``: (last safe iterate, least violating, its separation,
-        iterations, converged)."""
+        iterations, converged); a safe iterate ends it from the ``safe_after``-th iteration on."""
         nonlocal solves, ipm, t_solver
         last_safe: tuple[SocpSolution, float] | None = None
         iterations = 0
@@ -165,6 +170,8 @@ def plan_with_keepout(
             if step < tolerance_m and nxt.max_keepout_slack_m <= SEPARATION_TOLERANCE_M:
                 converged = last_safe is not None and last_safe[0] is nxt
                 break
+            if iterations >= safe_after and last_safe is not None and last_safe[0] is nxt:
+                break
         return last_safe, best, best_sep, iterations, converged
 
     def outcome(last_safe: tuple[SocpSolution, float] | None, best: SocpSolution, best_sep: float, iterations: int,
@@ -178,17 +185,18 @@ def plan_with_keepout(
         early = converged and iterations < max_iterations
         return replace(out, keepout_status=status, min_separation_m=chosen_sep, converged_early=early, warm_started=warm)
 
-    warm_iterations = 0
+    warm_steps = 0
     warm_best: SocpSolution | None = None
     warm_sep = -math.inf
     warm = warm_start_ned_m is not None and mates.shape[0] > 0
     if warm:
         assert warm_start_ned_m is not None
-        last_safe, warm_best, warm_sep, warm_iterations, converged = iterate(
-            np.asarray(warm_start_ned_m, float), None, -math.inf, first=True
+        last_safe, warm_best, warm_sep, warm_steps, converged = iterate(
+            np.asarray(warm_start_ned_m, float), None, -math.inf, True,
+            max_iterations if warm_iterations is None else warm_iterations,
         )
         if last_safe is not None and warm_best is not None:
-            return outcome(last_safe, warm_best, warm_sep, warm_iterations, converged, warm=True)
+            return outcome(last_safe, warm_best, warm_sep, warm_steps, converged, warm=True)
         # no safe iterate from the carried plan: the cold sequence (its failed steps stay counted)
 
     sol = free.solve(x0, u_last, reference_ned_m=reference_ned_m, time_limit_s=max(budget, deadline_s - budget_clock.now_s()))
@@ -197,14 +205,14 @@ def plan_with_keepout(
     t_solver += sol.solve_time_s
     if not sol.ok or mates.shape[0] == 0:
         if sol.ok or warm_best is None:
-            return PlanOutcome(sol, solves, ipm, t_solver, keepout_iterations=warm_iterations, warm_started=warm)
-        return outcome(None, warm_best, warm_sep, warm_iterations, False, warm=True)
+            return PlanOutcome(sol, solves, ipm, t_solver, keepout_iterations=warm_steps, warm_started=warm)
+        return outcome(None, warm_best, warm_sep, warm_steps, False, warm=True)
     sep_free = separation(sol)
     if sep_free >= separation_m - SEPARATION_TOLERANCE_M:
-        return PlanOutcome(sol, solves, ipm, t_solver, keepout_iterations=warm_iterations, min_separation_m=sep_free, warm_started=warm)
+        return PlanOutcome(sol, solves, ipm, t_solver, keepout_iterations=warm_steps, min_separation_m=sep_free, warm_started=warm)
     best, best_sep = sol, sep_free
     if warm_best is not None and _least_violating_key(warm_best, warm_sep) > _least_violating_key(best, best_sep):
         best, best_sep = warm_best, warm_sep
-    last_safe, best_it, best_sep, iterations, converged = iterate(sol.positions_ned_m[1:], best, best_sep, first=not warm)
+    last_safe, best_it, best_sep, iterations, converged = iterate(sol.positions_ned_m[1:], best, best_sep, not warm, max_iterations)
     assert best_it is not None
-    return outcome(last_safe, best_it, best_sep, warm_iterations + iterations, converged, warm=warm)
+    return outcome(last_safe, best_it, best_sep, warm_steps + iterations, converged, warm=warm)

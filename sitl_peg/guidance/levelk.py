@@ -20,9 +20,17 @@ step over the same horizon and carry their linearisation from one decision to th
 one minorize-maximize step per decision, ``warm_iterations``); only the flown plan is solved on the own grid. A
 level-1 decision costs one own-grid program plus one model of about a quarter of its cost; level k adds
 ``2k - 1`` models (pursuer) or ``k`` per pursuer plus ``k - 1`` (evader). While the keep-out binds, a pursuer
-starts its keep-out iterations from its carried plan (:func:`~sitl_peg.guidance.keepout.plan_with_keepout`). The
-opponents' limits come from their airframes (``build_guidance``'s ``opponent_airframes``) or the ``opponent_*``
-parameters.
+starts its keep-out iterations from its carried plan (:func:`~sitl_peg.guidance.keepout.plan_with_keepout`) and
+ends them after ``warm_iterations`` once an iterate keeps the separation: the keep-out linearisation too is
+refined once per decision and carried on, so a level-1 decision in a squeeze costs one own-grid program plus the
+model, as outside it. Measured in the cooperation campaign's games (seeds 1-30, one game each, as below), the
+iterations to convergence (tolerance ``keepout_tolerance_m``) against one refinement: programs per pursuer
+decision in the bench's recorded games median 3 -> 2 (mean 3.5 -> 2.6 in two_vs_one); mean time-point share
+25.5 -> 24.4 % (two_vs_one) and 21.4 -> 21.2 % (three_vs_one), games with a capture 100 -> 93 % and 97 -> 100 %,
+pursuer decisions flying a least-violating keep-out plan 7.3 -> 6.2 % and 10.4 -> 9.5 %, least distance between
+two pursuers in any game 1.18 -> 0.38 m and 0.85 -> 1.09 m, pursuer breaches 0 -> 0 and 0 -> 1 (games are
+chaotic: single games move both ways, these differences are within the spread of 30 games). The opponents' limits
+come from their airframes (``build_guidance``'s ``opponent_airframes``) or the ``opponent_*`` parameters.
 
 The evader maximises the sum of its (unsquared) distances, where thesis eq. 3.3 uses one quadratic J for both
 sides. The gradient of the squared distance shrinks with the distance, so an evader maximising it cares least
@@ -237,7 +245,8 @@ class LevelKConfig(Settings):
                                              doc="largest position step that ends a minorize-maximize loop")  # fmt: skip
     model_step_ratio: int = setting(5, lo=1, hi=20, doc="own steps per step of the opponent models' grid (1: the own grid)")
     model_tolerance: float = setting(1e-5, lo=0.0, lo_open=True, hi=1e-3, doc="solver tolerance of the opponent models")
-    warm_iterations: int = setting(1, lo=1, hi=50, doc="minorize-maximize steps of a loop with a carried linearisation")
+    warm_iterations: int = setting(1, lo=1, hi=50,
+        doc="steps of a loop with a carried linearisation (minorize-maximize; keep-out once an iterate keeps the separation)")  # fmt: skip
     evader_hedge: str = setting("mean", choices=EVADER_HEDGES, doc="how the evader weighs its pursuer models of levels 0..k")
     yaw_mode: str = setting("velocity", choices=YAW_MODES, doc="heading flown: along the velocity, at the opponent, or fixed")
     fixed_yaw_rad: float = setting(0.0, unit="rad", doc='heading of yaw_mode "fixed" (NED, from north)')
@@ -609,7 +618,7 @@ class LevelKGuidance:
             return count(
                 own_planner.plan(
                     x0, self._last_u, reference, mates, separation, g.trust_region_m,
-                    g.keepout_max_iterations, g.keepout_tolerance_m, until, mates_start, warm_keepout,
+                    g.keepout_max_iterations, g.keepout_tolerance_m, until, mates_start, warm_keepout, g.warm_iterations,
                 )
             )
 

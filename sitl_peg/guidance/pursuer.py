@@ -48,10 +48,11 @@ class PursuerPlanner:
         deadline_s: float | None = None,
         teammates_start_ned_m: FloatArray | None = None,
         warm_start_ned_m: FloatArray | None = None,
+        warm_iterations: int | None = None,
     ) -> PlanOutcome:
         """Track ``evader_ned_m`` (N, 3); with teammates (M, N, 3) at k = 1..N and ``separation_m > 0`` keep clear
         of them in continuous time (``teammates_start_ned_m`` (M, 3): their positions at k = 0; see ``keepout``,
-        also for ``warm_start_ned_m``, the previous plan carried forward)."""
+        also for ``warm_start_ned_m``, the previous plan carried forward, and ``warm_iterations``)."""
         deadline = budget_clock.now_s() + self.config.time_budget_s if deadline_s is None else deadline_s
         mates = np.zeros((0, self.config.horizon_steps, 3)) if teammates_ned_m is None else np.asarray(teammates_ned_m, float)
         if separation_m <= 0.0 or mates.shape[0] == 0:
@@ -74,4 +75,5 @@ class PursuerPlanner:
             deadline,
             teammates_start_ned_m,
             warm_start_ned_m,
+            warm_iterations,
         )
