@@ -141,3 +141,17 @@ def test_two_pursuers_with_the_capturer_role_hold_the_capture_where_the_keepout_
     assert shipped.points >= 70 and shipped.separation_m > 1.5, (shipped.points, shipped.separation_m)
     before = _game(9, **KEEPOUT_ONLY)
     assert before.points < 20, before.points
+
+
+def test_the_reference_program_of_a_pursuer_with_teammates_has_the_keepout_shape() -> None:
+    """What benchmarks divide a decision by: with a teammate's plan the reference is one keep-out program (it keeps
+    the 2 m from the teammate, linearised at the constant-velocity path), without one the tracking program (it
+    flies to the evader past the teammate)."""
+    law = _pursuer("pursuer_1", capture_role_margin_m=0.0)
+    mate = _hover_plan(MATE)
+    free = law.reference_program(_state(NEAR), [EVADER])
+    shaped = law.reference_program(_state(NEAR), [EVADER], 0.0, [mate])
+    assert free.ok and shaped.ok
+    sep_free = plan_separation_m(free.positions_ned_m, mate.positions_ned_m[None], 2.0)
+    sep_shaped = plan_separation_m(shaped.positions_ned_m, mate.positions_ned_m[None], 2.0)
+    assert sep_free < 1.9 and sep_shaped >= 2.0 - SEPARATION_TOLERANCE_M, (sep_free, sep_shaped)  # measured 1.76, 2.01

@@ -10,8 +10,9 @@ exact double integrator at the control period, start positions drawn as the miss
 tests do not use) are recorded first; then each measured law replays one vehicle's recorded states in order, with
 the opponents' and teammates' recorded states and broadcast plans, so its memory is warm as in flight. After
 every decision the same law solves one program of its flown plan's shape from the same state
-(:meth:`~sitl_peg.guidance.levelk.LevelKGuidance.reference_program`); ``ratio`` is the median decision time over
-the median of those programs. Columns: ``dec_ms``/``dec_p99_ms`` process CPU time of a decision (median, 99th
+(:meth:`~sitl_peg.guidance.levelk.LevelKGuidance.reference_program`: for a pursuer whose flown plan came from the
+keep-out iterations, the keep-out program with as many teammates, ``keepout_shape`` counts those decisions);
+``ratio`` is the median decision time over the median of those programs. Columns: ``dec_ms``/``dec_p99_ms`` process CPU time of a decision (median, 99th
 percentile; CPU time is less disturbed than wall time by other load on a shared machine), ``dec_wall_ms`` its wall
 median, ``dec_mean_ms`` its mean (what a vehicle's guidance costs per period on average), ``one_ms`` the reference program's CPU median, ``programs`` the median (``programs_mean`` the mean) number
 of cone programs per decision (opponent models on their coarser grid count as one each), ``aim`` whether the ratio
@@ -344,6 +345,22 @@ def record_games(mission: Mission, sets: tuple[int, ...], steps: int, capture_ra
     return games, {"pursuer_time_points": float(points), "time_points": float(len(sets) * steps), "closest_m": closest}
 
 
+def _reference_programs(
+    law: LevelKGuidance, own: PointMassState, opps: list[PointMassState], t_s: float, mates: list[Plan]
+) -> dict[str, tuple[Any, float]]:
+    """The reference program(s) for one decision and their process CPU: ``"free"`` (the tracking or evasion
+    program) and, for a pursuer with teammates' plans, ``"keepout"`` (the keep-out program of that many)."""
+    out: dict[str, tuple[Any, float]] = {}
+    c = time.process_time()
+    ref = law.reference_program(own, opps)
+    out["free"] = (ref, time.process_time() - c)
+    if mates and law.role is Role.PURSUER:
+        c = time.process_time()
+        ref = law.reference_program(own, opps, t_s, mates)
+        out["keepout"] = (ref, time.process_time() - c)
+    return out
+
+
 def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: list[list[Tick]]) -> dict[str, Any]:
     """One vehicle's law at ``level`` deciding on the recorded states, timed against one program of the same shape."""
     law = build_for_mission(mission, vehicle, level_k=level)
@@ -353,6 +370,7 @@ def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: 
     cpu, wall, one, programs = [], [], [], []
     nontight = repaired = early = warm = cut = 0
     statuses: dict[str, int] = {}
+    shapes = {"free": 0, "keepout": 0}
     for ticks in games:
         law.reset()
         for i, (t, states, plans) in enumerate(ticks):
@@ -361,24 +379,24 @@ def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: 
                 opps, mates = [states[p] for p in pursuers], []
             else:
                 opps, mates = [states[evader]], [plans[p] for p in pursuers if p != vehicle.name and p in plans]
-            # the reference program right before the decision on even ticks and right after it on odd ones, so
-            # that neither gets the other's warm caches systematically
+            # the reference programs right before the decision on even ticks and right after it on odd ones, so
+            # that neither gets the other's warm caches systematically; a pursuer with teammates gets both shapes
+            # (tracking, keep-out) and is compared with the one its flown plan came from
             if i % 2 == 0:
-                c1 = time.process_time()
-                ref = law.reference_program(own, opps)
-                dr = time.process_time() - c1
+                refs = _reference_programs(law, own, opps, t, mates)
             c0, w0 = time.process_time(), time.perf_counter()
             d = law.decide(t, own, opps, mates)
             dc, dw = time.process_time() - c0, time.perf_counter() - w0
             if i % 2 == 1:
-                c1 = time.process_time()
-                ref = law.reference_program(own, opps)
-                dr = time.process_time() - c1
+                refs = _reference_programs(law, own, opps, t, mates)
             if i == 0:  # the first decision of a game builds templates and starts cold
                 continue
             st = d.stats
             cpu.append(dc)
             wall.append(dw)
+            shape = "keepout" if st.keepout_iterations > 0 and "keepout" in refs else "free"
+            ref, dr = refs[shape]
+            shapes[shape] += 1
             if ref.ok:
                 one.append(dr)
             programs.append(st.solves)
@@ -410,6 +428,7 @@ def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: 
         "warm": warm / max(1, len(programs)),
         "cut": cut,
         "n": len(programs),
+        "keepout_shape": shapes["keepout"],
         "statuses": ",".join(f"{k}={v}" for k, v in sorted(statuses.items())),
     }
     return row

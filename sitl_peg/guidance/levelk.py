@@ -25,7 +25,7 @@ ends them after ``warm_iterations`` once an iterate keeps the separation: the ke
 refined once per decision and carried on, so a level-1 decision in a squeeze costs one own-grid program plus the
 model, as outside it. Measured in the cooperation campaign's games (seeds 1-30, one game each, as below), the
 iterations to convergence (tolerance ``keepout_tolerance_m``) against one refinement: programs per pursuer
-decision in the bench's recorded games median 3 -> 2 (mean 3.5 -> 2.6 in two_vs_one); mean time-point share
+decision in the bench's recorded games median 3 -> 2 (mean 3.5 -> 2.7 in two_vs_one); mean time-point share
 25.5 -> 24.4 % (two_vs_one) and 21.4 -> 21.2 % (three_vs_one), games with a capture 100 -> 93 % and 97 -> 100 %,
 pursuer decisions flying a least-violating keep-out plan 7.3 -> 6.2 % and 10.4 -> 9.5 %, least distance between
 two pursuers in any game 1.18 -> 0.38 m and 0.85 -> 1.09 m, pursuer breaches 0 -> 0 and 0 -> 1 (games are
@@ -548,18 +548,34 @@ class LevelKGuidance:
         self._last_inputs = U_full
         return decision
 
-    def reference_program(self, own: PointMassState, opponents: Sequence[PointMassState]) -> SocpSolution:
+    def reference_program(
+        self,
+        own: PointMassState,
+        opponents: Sequence[PointMassState],
+        t_s: float = 0.0,
+        teammate_plans: Sequence[Plan] = (),
+    ) -> SocpSolution:
         """One cone program of the shape of the flown plan's program, solved from this state against the
         constant-velocity predictions (the level-0 problem), without touching the law's memory: the unit in which
-        benchmarks state what a whole decision costs. Pursuer: the tracking program without keep-out rows.
-        Evader: the evasion program with as many targets as its flown plan has at ``level_k`` (with the hedge,
-        one per pursuer and level 0..k), linearised at its constant-velocity path."""
+        benchmarks state what a whole decision costs. Pursuer: the tracking program; with ``teammate_plans`` (and
+        a keep-out) the keep-out program of that many teammates, linearised at this pursuer's constant-velocity
+        path (the shape of a plan flown from the keep-out iterations). Evader: the evasion program with as many
+        targets as its flown plan has at ``level_k`` (with the hedge, one per pursuer and level 0..k), linearised
+        at its constant-velocity path."""
         N, dt = self.mpc.horizon_steps, self.mpc.dt_s
         x0 = np.concatenate([np.asarray(own.position_ned_m, float), np.asarray(own.velocity_ned_mps, float)])
         preds = np.array([constant_velocity_prediction(o, N, dt, self.volume)[1:] for o in opponents])
         if self.role is Role.PURSUER:
             assert self._own_pursuer is not None
-            return self._own_pursuer.reference_template.solve(x0, self._last_u, reference_ned_m=preds[0])
+            mates = self._sample_plans(teammate_plans, self._own_times_s(t_s)) if teammate_plans else np.zeros((0, N + 1, 3))
+            if self.game.keepout_separation_m <= 0.0 or not mates.shape[0]:
+                return self._own_pursuer.reference_template.solve(x0, self._last_u, reference_ned_m=preds[0])
+            return self._own_pursuer.keepout_template(mates.shape[0]).solve(
+                x0, self._last_u, reference_ned_m=preds[0],
+                linearisation_ned_m=self._cold_guess(x0, dt * np.arange(1, N + 1, dtype=np.float64)),
+                keepout_plans_ned_m=mates[:, 1:], keepout_separation_m=self.game.keepout_separation_m,
+                trust_radius_m=self.game.trust_region_m, keepout_start_ned_m=mates[:, 0],
+            )  # fmt: skip
         assert self._own_evader is not None
         copies = self.game.level_k + 1 if (self.game.evader_hedge != "none" and self.game.level_k >= 1) else 1
         targets = np.stack([preds] * copies, axis=1)  # (M, hypotheses, N, 3)

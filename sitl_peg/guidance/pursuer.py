@@ -28,7 +28,8 @@ class PursuerPlanner:
         """The tracking program without keep-out (the first program of every plan)."""
         return self._free
 
-    def _keepout_template(self, n_teammates: int) -> SocpTemplate:
+    def keepout_template(self, n_teammates: int) -> SocpTemplate:
+        """The tracking program with keep-out rows for ``n_teammates`` and the trust region."""
         tpl = self._keepout.get(n_teammates)
         if tpl is None:
             tpl = SocpTemplate(self.config, self.limits, self.volume, mode="track", n_keepout=n_teammates, trust_region=True)
@@ -63,7 +64,7 @@ class PursuerPlanner:
             return PlanOutcome(sol, 1, sol.iterations, sol.solve_time_s)
         return plan_with_keepout(
             self._free,
-            self._keepout_template(mates.shape[0]),
+            self.keepout_template(mates.shape[0]),
             x0,
             u_last,
             evader_ned_m,
