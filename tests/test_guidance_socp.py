@@ -4,6 +4,7 @@ repair, soft constraints, the evader's minorize-maximize iterations and the keep
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -339,3 +340,21 @@ def test_keepout_warm_start_that_finds_no_safe_plan_falls_back_to_the_cold_seque
     assert out.warm_started and out.solves == 3 and out.keepout_iterations == 2  # warm step, free plan, one cold step
     assert out.keepout_status in ("violated", "unconverged")
     assert out.min_separation_m == pytest.approx(min_separation_continuous_m(out.solution.positions_ned_m[1:], mate))
+
+
+def test_keepout_headway_slows_the_approach_to_a_teammate_and_is_off_at_zero() -> None:
+    """Flying at 5 m/s straight at a hovering teammate: the keep-out alone lets the plan arrive at the 2 m
+    separation at speed; with a 0.6 s headway the plan slows down earlier and keeps more than 2 m (measured 2.00
+    against 2.78 m, first-step speed 5.5 against 4.3 m/s). At 0 s the template has no headway rows."""
+    N = CFG.horizon_steps
+    x0 = np.array([-10.0, 0.0, -8.0, 5.0, 0.0, 0.0])
+    target = np.tile([10.0, 0.0, -8.0], (N, 1))
+    mate = np.tile([-5.0, 0.3, -8.0], (1, N, 1))
+    plain = PursuerPlanner(CFG, LIM, VOL)
+    headway = PursuerPlanner(replace(CFG, keepout_headway_s=0.6), LIM, VOL)
+    assert plain.keepout_template(1).n_var + N == headway.keepout_template(1).n_var
+    outs = [p.plan(x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=10, teammates_start_ned_m=mate[:, 0])
+            for p in (plain, headway)]  # fmt: skip
+    assert all(o.ok and o.min_separation_m >= 2.0 - 1e-3 for o in outs)
+    assert outs[1].min_separation_m > outs[0].min_separation_m + 0.5
+    assert outs[1].solution.states[1, 3] < outs[0].solution.states[1, 3] - 0.5

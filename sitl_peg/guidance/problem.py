@@ -166,6 +166,8 @@ class MpcConfig(Settings):
     wall_braking_fraction: float = setting(0.8, lo=0.0, hi=1.0,
                                            doc="share of the allowed deceleration the wall-braking rows assume; 0: off")  # fmt: skip
     wall_braking_every_step: bool = setting(False, doc="wall-braking rows at every step instead of k = 1 and k = N")
+    keepout_headway_s: float = setting(0.0, unit="s", lo=0.0, hi=5.0,
+        doc="pursuers: the keep-out also for the relative position plus this many seconds of relative velocity (0: off)")  # fmt: skip
     solver_tolerance: float = setting(1e-8, lo=0.0, lo_open=True, hi=1e-3,
                                       doc="Clarabel's feasibility and duality-gap tolerances (absolute and relative)")  # fmt: skip
 

@@ -22,7 +22,9 @@ Constraints (Clarabel form A z + s = b, s in K):
   the thesis's z-up cone); soft volume ``lo + margin - s_k <= r_k <= hi - margin + s_k`` and wall braking
   ``lo + margin - s_k <= r_k + c v_k <= hi - margin + s_k`` (per axis) at k = 1 and N (:func:`braking_coefficients_s`); soft vertical
   speed; slacks >= 0; keep-out half-spaces ``m' (r_k - p_jk) >= d - s_ko,k`` for the normals m of both
-  segments meeting at step k (:func:`segment_normals`, continuous-time keep-out); trust region
+  segments meeting at step k (:func:`segment_normals`, continuous-time keep-out), with ``keepout_headway_s``
+  (tau) also ``m' (r_k - p_jk) + tau m' (v_k - vp_jk) >= d - s_kh,k`` (a time headway on the closing speed,
+  m the normal of ``rbar_k - p_jk``, its slack as cheap as the wall braking's); trust region
   ``|r_k - rbar_k|_inf <= rho`` (unless the evader's trust region is proximal, below); evader epigraph
   ``t_k <= n_jk' (r_k - p_jk)``;
 - second-order cones: ``||u_k|| <= Gamma_k`` and ``||v_xy,k|| <= v_max + sigma_k``.
@@ -190,13 +192,18 @@ class SocpTemplate:
         o_sb = o_sv + 3 * N  # volume slacks: s_{k,i} at o_sv + 3 k + i; then the wall-braking slacks
         o_ss = o_sb + n_brake
         o_sk = o_ss + N
-        o_t = o_sk + (N if self.n_keepout else 0)
+        # keep-out headway rows at every step (one slack per step, shared by the teammates)
+        self._kh_steps = np.arange(N if self.n_keepout and cfg.keepout_headway_s > 0.0 else 0, dtype=np.int64)
+        n_kh = int(self._kh_steps.size)
+        o_skh = o_sk + (N if self.n_keepout else 0)
+        o_t = o_skh + n_kh
         n = o_t + (N if self.epigraph else 0)
         self.n_var = n
-        self._o = {"u": o_u, "g": o_g, "sv": o_sv, "sb": o_sb, "ss": o_ss, "sk": o_sk, "t": o_t}
+        self._o = {"u": o_u, "g": o_g, "sv": o_sv, "sb": o_sb, "ss": o_ss, "sk": o_sk, "skh": o_skh, "t": o_t}
         self._n_brake = n_brake
         # the slack blocks that are present, as offsets into z[o_sv:o_t] (for one reduction per solve)
         blocks = [("sv", o_sv), ("sb", o_sb), ("ss", o_ss)] + ([("sk", o_sk)] if self.n_keepout else [])
+        blocks += [("skh", o_skh)] if n_kh else []
         blocks = [(name, off) for name, off in blocks if name != "sb" or n_brake]
         self._slack_starts = np.array([off - o_sv for _, off in blocks], dtype=np.int64)
         self._slack_block = {name: i for i, (name, _) in enumerate(blocks)}
@@ -248,6 +255,8 @@ class SocpTemplate:
         ]
         if self.n_keepout:
             slack_weights.append((o_sk, N, cfg.keepout_slack_weight))
+        if n_kh:  # a conservative proxy as the wall braking: its slack is as cheap
+            slack_weights.append((o_skh, n_kh, BRAKING_SLACK_FRACTION * cfg.keepout_slack_weight))
         for off, count, lin in slack_weights:
             q0[off : off + count] = lin
             for k in range(count):
@@ -314,6 +323,7 @@ class SocpTemplate:
             At.add(rr, vz, -1.0)
             At.add(rr, o_ss + k, -1.0)
         slack_ranges = [(o_sv, 3 * N), (o_sb, n_brake), (o_ss, N)] + ([(o_sk, N)] if self.n_keepout else [])
+        slack_ranges += [(o_skh, n_kh)] if n_kh else []
         for off, count in slack_ranges:
             for k in range(count):
                 At.add(new_row(0.0), off + k, -1.0)
@@ -345,6 +355,19 @@ class SocpTemplate:
                     for i in range(3):
                         self._ko_entries[j, k, side, i] = At.add(rr, self._r_idx[k, i], 0.0)
                     At.add(rr, o_sk + k, -1.0)
+        # keep-out headway at the steps of _kh_steps: -m' (r_k + tau v_k) - s_kh <= -(d + m' (p_jk + tau vp_jk)), m the
+        # unit normal from teammate j's plan point to rbar_k, vp_jk the teammate's velocity on its plan segment into
+        # step k, tau = keepout_headway_s. Normals and b per solve; inactive rows: m = 0, b = 0.
+        self._kh_rows = np.zeros((self.n_keepout, n_kh), dtype=np.int64)
+        self._kh_entries = np.zeros((self.n_keepout, n_kh, 2, 3), dtype=np.int64)  # [..., 0, :] r_k, [..., 1, :] v_k
+        for j in range(self.n_keepout if n_kh else 0):
+            for kb, k in enumerate(self._kh_steps):
+                rr = new_row(0.0)
+                self._kh_rows[j, kb] = rr
+                for i in range(3):
+                    self._kh_entries[j, kb, 0, i] = At.add(rr, self._r_idx[k, i], 0.0)
+                    self._kh_entries[j, kb, 1, i] = At.add(rr, self._r_idx[k, i] + 3, 0.0)
+                At.add(rr, o_skh + kb, -1.0)
         # trust region around rbar (b per solve)
         self._tr_rows = np.zeros((N, 3, 2), dtype=np.int64)
         if self.trust_region:
@@ -384,11 +407,12 @@ class SocpTemplate:
         self.n_con = row
         self._A, pos = At.to_csc((row, n))
         self._ko_data = pos[self._ko_entries] if self.n_keepout else np.zeros((0, N, 2, 3), dtype=np.int64)
+        self._kh_data = pos[self._kh_entries] if n_kh else np.zeros((0, 0, 2, 3), dtype=np.int64)
         self._ep_data = pos[self._ep_entries] if self.epigraph else np.zeros((0, N, 3), dtype=np.int64)
         self._A_data = self._A.data.copy()
         self._b0 = np.asarray(b0, dtype=float)
         # the rows of b that a solve writes (the rest keep their assembled values): updated in place, by index
-        written = [np.arange(self._row_x0, self._row_x0 + 6), self._ep_rows.ravel(), self._ko_rows.ravel()]
+        written = [np.arange(self._row_x0, self._row_x0 + 6), self._ep_rows.ravel(), self._ko_rows.ravel(), self._kh_rows.ravel()]
         if self.trust_region:
             written.append(self._tr_rows.ravel())
         self._b_rows = np.unique(np.concatenate(written)).astype(np.int64)
@@ -502,6 +526,8 @@ class SocpTemplate:
             b[self._ko_rows] = np.where(
                 active, -(keepout_separation_m + np.einsum("jksi,jki->jks", nrm, Pk)), 0.0
             )
+            if self._kh_steps.size:
+                self._headway_rows(A_data, b, x0, rbar, start, Pk, keepout_separation_m, trust_radius_m)
         if self.trust_region:
             if rbar is None:
                 raise ValueError("linearisation_ned_m: the trust region needs a centre")
@@ -583,6 +609,27 @@ class SocpTemplate:
             penalty_cost=penalty_cost,
             max_braking_slack_m=float(slack_max[self._slack_block["sb"]]) if self._n_brake else 0.0,
         )
+
+    def _headway_rows(
+        self, A_data: FloatArray, b: FloatArray, x0: FloatArray, rbar: FloatArray, start: FloatArray | None,
+        Pk: FloatArray, separation_m: float, trust_radius_m: float,
+    ) -> None:  # fmt: skip
+        """Write the keep-out headway rows' normals and b (``MpcConfig.keepout_headway_s``): at the steps k of
+        ``_kh_steps``, ``m' (r_k - p_jk) + tau m' (v_k - vp_jk) >= d`` with m the unit normal of ``rbar_k - p_jk``,
+        so closing on a teammate's plan at speed w asks for ``tau w`` more than the separation (a time headway)."""
+        tau, ks, dt = self.config.keepout_headway_s, self._kh_steps, self.config.dt_s
+        first = Pk[:, :1] if start is None else start[:, None, :]
+        P_full = np.concatenate([first, Pk], axis=1)  # (M, N + 1, 3) at k = 0..N
+        p_k = Pk[:, ks]
+        vp_k = (P_full[:, ks + 1] - P_full[:, ks]) / dt  # the teammate's velocity on its segment into step k
+        diff = rbar[ks][None] - p_k
+        nrm = _unit_normals(diff, fallback=np.broadcast_to(x0[:3][None, None] - P_full[:, :1], diff.shape))
+        reach = separation_m + 2.0 * trust_radius_m + 1.0 + tau * 2.0 * self.limits.max_horizontal_speed_mps
+        active = (np.linalg.norm(diff, axis=2) < reach)[..., None]
+        nrm = np.where(active, nrm, 0.0)
+        A_data[self._kh_data[:, :, 0]] = -nrm
+        A_data[self._kh_data[:, :, 1]] = -tau * nrm
+        b[self._kh_rows] = np.where(active[..., 0], -(separation_m + np.einsum("jki,jki->jk", nrm, p_k + tau * vp_k)), 0.0)
 
     def _failed(self, status: str, iterations: int = 0, wall: float = 0.0) -> SocpSolution:
         N, nu = self.N, self.nu
