@@ -361,7 +361,7 @@ class SocpTemplate:
         self._kh_rows = np.zeros((self.n_keepout, n_kh), dtype=np.int64)
         self._kh_entries = np.zeros((self.n_keepout, n_kh, 2, 3), dtype=np.int64)  # [..., 0, :] r_k, [..., 1, :] v_k
         for j in range(self.n_keepout if n_kh else 0):
-            for kb, k in enumerate(self._kh_steps):
+            for kb, k in enumerate(self._kh_steps.tolist()):
                 rr = new_row(0.0)
                 self._kh_rows[j, kb] = rr
                 for i in range(3):
