@@ -135,11 +135,11 @@ def _game(seed: int, **overrides: Any) -> _Game:
 
 
 def test_two_pursuers_with_the_capturer_role_hold_the_capture_where_the_keepout_pushed_them_out() -> None:
-    """Seed 9 of the cooperation campaign's 2-vs-1: measured 95 time-points with the capturer role (pursuers at
-    least 1.80 m apart), 2 with the keep-out alone (1.79 m)."""
-    shipped = _game(9)
+    """Seed 12 of the cooperation campaign's 2-vs-1: measured 88 time-points with the capturer role (pursuers at
+    least 1.82 m apart), 5 with the keep-out alone (1.67 m)."""
+    shipped = _game(12)
     assert shipped.points >= 70 and shipped.separation_m > 1.5, (shipped.points, shipped.separation_m)
-    before = _game(9, **KEEPOUT_ONLY)
+    before = _game(12, **KEEPOUT_ONLY)
     assert before.points < 20, before.points
 
 
@@ -155,3 +155,14 @@ def test_the_reference_program_of_a_pursuer_with_teammates_has_the_keepout_shape
     sep_free = plan_separation_m(free.positions_ned_m, mate.positions_ned_m[None], 2.0)
     sep_shaped = plan_separation_m(shaped.positions_ned_m, mate.positions_ned_m[None], 2.0)
     assert sep_free < 1.9 and sep_shaped >= 2.0 - SEPARATION_TOLERANCE_M, (sep_free, sep_shaped)  # measured 1.76, 2.01
+
+
+def test_the_keepout_headway_keeps_two_pursuers_apart_in_a_squeeze_at_a_wall() -> None:
+    """Seed 6 of the cooperation campaign's 2-vs-1: without the headway the two pursuers, closing at 3-4 m/s near
+    a wall, found no plan keeping the separation for several decisions and came within 0.38 m of each other
+    (measured); with the shipped 0.15 s headway they stay 1.82 m apart (the game itself changes little: 9 and 11
+    time-points)."""
+    shipped = _game(6)
+    assert shipped.separation_m > 1.5, shipped.separation_m
+    without = _game(6, **{f"vehicles[{i}].guidance.keepout_headway_s": 0.0 for i in range(2)})
+    assert without.separation_m < 1.0, without.separation_m
