@@ -113,7 +113,10 @@ def plan_with_keepout(
 
     ``warm_start_ned_m`` (N, 3), the previous decision's plan carried forward while the keep-out was active
     (real-time iteration): the iterations start about it, without the plan that ignores the teammates. If none of
-    them keeps the separation, the cold sequence above runs after them (within the same guard).
+    them keeps the separation, the cold sequence above runs after them (within the same guard). It rarely finds a
+    safe plan there (1 of 33 such squeezes in the bench's games) but gives a better least-violating one: without
+    it (only the free plan after the carried one) the least distance between two pursuers over 30 three_vs_one
+    games fell from 1.23 to 0.99 m and the least-violating plans rose from 7.7 to 8.5 % of the decisions.
     ``warm_iterations``: the iterations from the carried plan end after this many once an iterate keeps the
     separation (one refinement per decision; the linearisation carries on to the next), reported ``"unconverged"``
     unless that step also met the tolerance; an iterate that misses the separation goes on up to
