@@ -112,7 +112,8 @@ at 3-4 m/s from 2.4 m apart near a wall (one chasing the evader towards the othe
 separation for 8 decisions in a row and came within 0.38 m. The headway asks for the separation plus 0.15 s of
 the closing speed along the keep-out normal at every step of the keep-out iterations (they run whenever the plan
 without the keep-out comes within the separation in the horizon), so pursuers slow their approach early in the
-plan. Measured over seeds 1-30 (one game each, as above; headway 0 / 0.15 / 0.3 s): least distance between two pursuers 0.38 / 1.32 / 1.21 m (two_vs_one) and 1.09 / 1.23 / 1.19 m (three_vs_one);
+plan. Measured over seeds 1-30 (one game each, as above; headway 0 / 0.15 / 0.3 s): least distance between two
+pursuers 0.38 / 1.32 / 1.21 m (two_vs_one) and 1.09 / 1.23 / 1.19 m (three_vs_one);
 pursuer decisions flying a least-violating keep-out plan 6.2 / 4.8 / 5.0 % and 9.5 / 7.7 / 6.2 %; mean
 time-point share 24.4 / 24.8 / 20.9 % and 21.2 / 18.2 / 18.1 %; games with a capture 93 / 100 / 93 % and
 100 / 97 / 97 %; pursuer breaches 0 / 2 / 0 and 1 / 0 / 0. The one pursuer on the same seeds: share 26.8 %,
