@@ -25,7 +25,8 @@ from sitl_peg.campaign.results import TIMING_COLUMNS, ResultStore, wilson_interv
 from sitl_peg.campaign.runner import run_campaign
 from sitl_peg.campaign.spec import CAMPAIGNS_DIR, CampaignError, load_campaign, parse_campaign
 from sitl_peg.mission import MISSIONS_DIR, load_mission
-from sitl_peg.orchestrator.sinks import RefereeUpdated, RunStarted
+from sitl_peg.orchestrator.fleet import TruthState
+from sitl_peg.orchestrator.sinks import RefereeUpdated, RunStarted, TruthSampled
 
 QUICK = str(MISSIONS_DIR / "quick_one_vs_one.toml")
 
@@ -182,6 +183,38 @@ def test_collector_time_to_first_capture_and_closest_approach() -> None:
     assert row["time_point_share_pursuer"] == 0.5
     summary = sink.match_summary()
     assert math.isclose(summary["time_to_first_capture_s"], 0.4) and summary["games_with_capture"] == 1
+
+
+def test_collector_least_pursuer_separation_counts_only_while_a_game_is_played() -> None:
+    """Two pursuers' truth samples: 0.5 m apart before the game starts (repositioning), then 3.0, 1.2 and 2.0 m
+    during it: the game's and the match's least separation is 1.2 m; one pursuer alone gives NaN."""
+    m = load_mission(QUICK)
+    ref = m.make_referee()
+    roles = {"pursuer": "pursuer", "pursuer_2": "pursuer", "evader": "evader"}
+    sink = CampaignCollector()
+    sink.on_run_started(RunStarted("quick", "", {}, 0, 1.0, "direct", "lockstep", "truth", {}, [], m.scoring, m.volume,
+                                   roles))  # fmt: skip
+
+    def at(t: float, name: str, east_m: float) -> None:
+        z3 = np.zeros(3)
+        sink.on_truth(TruthSampled(name, TruthState(t, np.array([0.0, east_m, -5.0]), z3, np.array([1.0, 0, 0, 0]), z3)))
+
+    at(9.9, "pursuer", 0.0)
+    at(9.9, "pursuer_2", 0.5)
+    at(9.9, "evader", 0.2)  # the evader's distance to a pursuer is not a pursuer separation
+    sink.on_referee(RefereeUpdated(ref.start_game(10.0), ref.snapshot()))
+    for t, east in ((10.1, 3.0), (10.2, 1.2), (10.3, 2.0)):
+        at(t, "pursuer_2", east)
+    (row,) = sink.game_rows()
+    assert math.isclose(row["pursuer_separation_min_m"], 1.2)
+    assert math.isclose(sink.match_summary()["pursuer_separation_min_m"], 1.2)
+    alone = CampaignCollector()
+    alone.on_run_started(RunStarted("quick", "", {}, 0, 1.0, "direct", "lockstep", "truth", {}, [], m.scoring, m.volume,
+                                    {"pursuer": "pursuer", "evader": "evader"}))  # fmt: skip
+    ref2 = m.make_referee()
+    alone.on_referee(RefereeUpdated(ref2.start_game(20.0), ref2.snapshot()))
+    (row,) = alone.game_rows()
+    assert math.isnan(row["pursuer_separation_min_m"])
 
 
 def test_collector_breach_penalty_points_are_not_captures() -> None:

@@ -6,6 +6,8 @@ Per game (from the referee's updates and the guidance decisions between its star
   closest pursuer within the capture radius at a scoring tick); NaN when the pursuers won none;
 - ``closest_approach_m``: the smallest closest-pursuer distance over the game's referee updates (one per control
   tick, judged from truth);
+- ``pursuer_separation_min_m``: the least distance between two pursuers over the simulator's truth samples while
+  the game is played (NaN with one pursuer, or without truth: ``--connect``);
 - time-points of each side and the pursuers' share, breaches of each side, the winner and why;
 - per side: decisions, fallbacks, solve time p50/p99 and total (wall seconds of ``decide()`` in the worker that
   ran it, as the match loop measures it: it grows when other jobs load the machine) and, on the direct fleet, the
@@ -26,7 +28,7 @@ import numpy as np
 
 from sitl_peg.game.match import RefereePhase
 from sitl_peg.game.scoring import ScoreEventKind
-from sitl_peg.orchestrator.sinks import DecisionMade, NullSink, RefereeUpdated, RunStarted
+from sitl_peg.orchestrator.sinks import DecisionMade, NullSink, RefereeUpdated, RunStarted, TruthSampled
 from sitl_peg.vocabulary import Role
 
 SIDES: tuple[str, ...] = (Role.PURSUER.value, Role.EVADER.value)
@@ -65,6 +67,7 @@ class _Game:
     breaches: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SIDES, 0))
     first_capture_s: float = math.nan
     closest_m: float = math.inf
+    pursuer_separation_m: float = math.inf
     sides: dict[str, _Side] = field(default_factory=lambda: {s: _Side() for s in SIDES})
 
 
@@ -78,10 +81,22 @@ class CampaignCollector(NullSink):
         self.games: list[_Game] = []
         self._current: _Game | None = None
         self._last_snapshot: dict[str, Any] = {}
+        self._pursuers_at: dict[str, tuple[float, float, float]] = {}  # latest truth position of each pursuer (NED, m)
 
     # ------------------------------------------------------------------ events
     def on_run_started(self, e: RunStarted) -> None:
         self.roles = dict(e.roles)
+
+    def on_truth(self, e: TruthSampled) -> None:
+        if self.roles.get(e.vehicle) != Role.PURSUER.value:
+            return
+        p = e.state.position_ned_m
+        at = self._pursuers_at[e.vehicle] = (float(p[0]), float(p[1]), float(p[2]))
+        g = self._current
+        if g is not None:
+            for name, other in self._pursuers_at.items():
+                if name != e.vehicle:
+                    g.pursuer_separation_m = min(g.pursuer_separation_m, math.dist(at, other))
 
     def on_decision(self, e: DecisionMade) -> None:
         g = self._current
@@ -147,6 +162,7 @@ class CampaignCollector(NullSink):
                 "captured": not math.isnan(g.first_capture_s),
                 "time_to_first_capture_s": g.first_capture_s,
                 "closest_approach_m": g.closest_m if math.isfinite(g.closest_m) else math.nan,
+                "pursuer_separation_min_m": _finite_or_nan(g.pursuer_separation_m),
                 "time_points_pursuer": tp["pursuer"],
                 "time_points_evader": tp["evader"],
                 "time_point_share_pursuer": tp["pursuer"] / total if total else math.nan,
@@ -181,6 +197,7 @@ class CampaignCollector(NullSink):
             "games_with_capture": sum(1 for g in self.games if not math.isnan(g.first_capture_s)),
             "time_to_first_capture_s": first,
             "closest_approach_m": closest if math.isfinite(closest) else math.nan,
+            "pursuer_separation_min_m": _finite_or_nan(min((g.pursuer_separation_m for g in self.games), default=math.inf)),
             "time_points_pursuer": tp["pursuer"],
             "time_points_evader": tp["evader"],
             "time_point_share_pursuer": tp["pursuer"] / total if total else math.nan,
@@ -194,6 +211,10 @@ class CampaignCollector(NullSink):
             out.update(_side_columns(side, sum(g.sides[side].decisions for g in self.games),
                                      sum(g.sides[side].fallbacks for g in self.games), solve, cpu))  # fmt: skip
         return out
+
+
+def _finite_or_nan(x: float) -> float:
+    return x if math.isfinite(x) else math.nan
 
 
 def _side_columns(side: str, decisions: int, fallbacks: int, solve_s: list[float], cpu_s: list[float]) -> dict[str, Any]:

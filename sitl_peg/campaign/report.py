@@ -83,8 +83,8 @@ def _rate(rate: float, ci: Sequence[float] | None) -> str:
 def group_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
     head = ["mission", "variant", "matches", "games", "starts", "pursuer match wins [95 % CI]", "pursuer game wins [95 % CI]",
             "games with a capture [95 % CI]", "time to first capture, median s", "pursuer time-point share, mean",
-            "closest approach, median m", "breaches P/E", "pursuer solve p50 / p99 ms (wall)", "evader solve p50 ms (wall)",
-            "pursuer fallbacks", "errors"]  # fmt: skip
+            "closest approach, median m", "least pursuer separation m", "breaches P/E", "pursuer solve p50 / p99 ms (wall)",
+            "evader solve p50 ms (wall)", "pursuer fallbacks", "errors"]  # fmt: skip
     rows = []
     for g in summary.get("groups", []):
         rows.append([
@@ -93,7 +93,8 @@ def group_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]
             _rate(g["pursuer_game_win_rate"], g["pursuer_game_win_ci95"]),
             _rate(g["capture_rate"], g["capture_ci95"]),
             _f(g["time_to_first_capture_s_median"], 1), _f(g["time_point_share_pursuer_mean"], 3),
-            _f(g["closest_approach_m_median"]), f"{g['breaches_pursuer']}/{g['breaches_evader']}",
+            _f(g["closest_approach_m_median"]), _f(g.get("pursuer_separation_min_m")),
+            f"{g['breaches_pursuer']}/{g['breaches_evader']}",
             f"{_f(g['solve_ms_p50_pursuer_median'], 1)} / {_f(g['solve_ms_p99_pursuer_median'], 1)}",
             _f(g["solve_ms_p50_evader_median"], 1), str(g["fallbacks_pursuer"]), str(g["errors"]),
         ])  # fmt: skip

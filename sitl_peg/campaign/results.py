@@ -168,9 +168,15 @@ def _median(series: Any) -> float:
     return float(vals.median()) if len(vals) else math.nan
 
 
+def _least(series: Any) -> float:
+    vals = series.dropna()
+    return float(vals.min()) if len(vals) else math.nan
+
+
 def summarise(matches: Any, games: Any) -> dict[str, Any]:
     """Per (mission, variant): matches, errors, pursuer match and game win rates and game capture rate with Wilson
-    95 % intervals, medians of time to first capture (captured games), time-point share and closest approach."""
+    95 % intervals, medians of time to first capture (captured games), time-point share and closest approach, and
+    the least distance between two pursuers in any game."""
     groups: list[dict[str, Any]] = []
     if matches.empty:
         return {"groups": groups, "matches": 0}
@@ -199,6 +205,7 @@ def summarise(matches: Any, games: Any) -> dict[str, Any]:
             "time_to_first_capture_s_median": _median(g["time_to_first_capture_s"]) if n_game else math.nan,
             "time_point_share_pursuer_mean": float(g["time_point_share_pursuer"].mean()) if n_game else math.nan,
             "closest_approach_m_median": _median(g["closest_approach_m"]) if n_game else math.nan,
+            "pursuer_separation_min_m": _least(g["pursuer_separation_min_m"]) if n_game and "pursuer_separation_min_m" in g else math.nan,
             "breaches_pursuer": int(ok["breaches_pursuer"].sum()) if n_match and "breaches_pursuer" in ok else 0,
             "breaches_evader": int(ok["breaches_evader"].sum()) if n_match and "breaches_evader" in ok else 0,
             "solve_ms_p50_pursuer_median": _median(ok["solve_ms_p50_pursuer"]) if n_match and "solve_ms_p50_pursuer" in ok else math.nan,
