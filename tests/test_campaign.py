@@ -286,6 +286,22 @@ def test_a_failing_match_is_recorded_and_the_campaign_goes_on(tiny, tmp_path: Pa
         run_campaign(tiny, tmp_path / "out", executor=SerialExecutor(), progress=False)
 
 
+def test_an_interrupt_right_after_a_save_still_counts_that_match(tiny, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C (or SIGTERM) landing after a match's record is on disk but before the runner counted it: the run's
+    record still says one match ran (the count is read back from the store; SIGTERM hit exactly there once)."""
+    save = ResultStore.save
+
+    def save_then_interrupt(self: ResultStore, record: dict) -> Path:
+        save(self, record)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ResultStore, "save", save_then_interrupt)
+    run = run_campaign(tiny, tmp_path / "out", executor=SerialExecutor(), progress=False)
+    store = ResultStore(tmp_path / "out")
+    assert run.interrupted and run.ran == len(store.finished()) == 1 and run.errors == 0
+    assert store.runs()[-1]["ran"] == 1
+
+
 def _wait_for_a_finished_match(store: ResultStore, proc: subprocess.Popen[bytes], timeout_s: float = 120.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not store.finished() and time.monotonic() < deadline and proc.poll() is None:

@@ -138,13 +138,18 @@ def run_campaign(
                 bar.set_postfix(errors=run.errors, refresh=False)
     except KeyboardInterrupt:
         run.interrupted = True
-        print(f"\ncampaign interrupted: {run.ran} matches finished this run are saved; --resume goes on", file=stream)
     finally:
         if bar is not None:
             bar.close()
         if own_executor and ex is not None:
             ex.close()
         run.wall_s = time.monotonic() - wall0
+        # what this run saved, read back from the store: an interrupt can land between a save and the counting
+        saved_now = {k.id for k in todo} & store.finished()
+        run.ran = len(saved_now)
+        run.errors = sum(1 for r in store.records() if r.get("match_id") in saved_now and r.get("error"))
+        if run.interrupted:
+            print(f"\ncampaign interrupted: {run.ran} matches finished this run are saved; --resume goes on", file=stream)
         run.summary = store.write_tables() if store.finished() else {}
         store.append_run({
             "started_utc": started, "wall_s": run.wall_s, "command_line": list(command_line) or list(sys.argv),
