@@ -251,14 +251,19 @@ def test_property_keepout_plans_keep_clear_in_continuous_time(mate_p, mate_v, ow
         assert out.keepout_status == "violated" and sep == pytest.approx(out.min_separation_m)
 
 
-def test_keepout_iteration_limit_is_flagged_and_returns_the_least_violating_iterate() -> None:
-    """One iteration inside a 0.1 m trust region cannot clear a teammate hovering on the path: the result says
-    so instead of "solved", and it is the iterate farthest from the teammate, not the free plan."""
-    planner = PursuerPlanner(CFG, LIM, VOL)
+def _teammate_in_the_way() -> tuple[PursuerPlanner, np.ndarray, np.ndarray, np.ndarray]:
+    """A pursuer hovering at x = -10 m tracking a target at x = +10 m, with a teammate hovering on the line at -6 m."""
     N = CFG.horizon_steps
     x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
     target = np.tile([10.0, 0.0, -8.0], (N, 1))
     mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    return PursuerPlanner(CFG, LIM, VOL), x0, target, mate
+
+
+def test_keepout_iteration_limit_is_flagged_and_returns_the_least_violating_iterate() -> None:
+    """One iteration inside a 0.1 m trust region cannot clear a teammate hovering on the path: the result says
+    so instead of "solved", and it is the iterate farthest from the teammate, not the free plan."""
+    planner, x0, target, mate = _teammate_in_the_way()
     free = planner.plan(x0, hover_input(), target)
     sep_free = min_separation_continuous_m(free.solution.positions_ned_m[1:], mate)
     assert sep_free < 1.7
@@ -274,11 +279,7 @@ def test_keepout_iteration_limit_is_flagged_and_returns_the_least_violating_iter
 def test_keepout_with_its_deadline_already_passed_still_runs_one_iteration() -> None:
     """A starved machine (deadline gone before the keep-out starts) must not hand back the colliding free plan:
     the first keep-out iteration always runs, and stopping after it is flagged as unconverged."""
-    planner = PursuerPlanner(CFG, LIM, VOL)
-    N = CFG.horizon_steps
-    x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
-    target = np.tile([10.0, 0.0, -8.0], (N, 1))
-    mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    planner, x0, target, mate = _teammate_in_the_way()
     out = planner.plan(
         x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=8, deadline_s=time.perf_counter() - 1.0
     )
@@ -290,11 +291,7 @@ def test_keepout_with_its_deadline_already_passed_still_runs_one_iteration() -> 
 def test_keepout_warm_started_from_the_carried_plan_skips_the_free_plan() -> None:
     """Real-time iteration of the keep-out: started about the previous (converged, safe) plan, the iterations need
     neither the plan that ignores the teammate nor more steps than the cold sequence, and the answer keeps clear."""
-    planner = PursuerPlanner(CFG, LIM, VOL)
-    N = CFG.horizon_steps
-    x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
-    target = np.tile([10.0, 0.0, -8.0], (N, 1))
-    mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    planner, x0, target, mate = _teammate_in_the_way()
     cold = planner.plan(x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=10)
     assert cold.keepout_status == "converged" and not cold.warm_started
     warm = planner.plan(x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=10,
@@ -308,11 +305,7 @@ def test_keepout_real_time_iteration_refines_a_carried_plan_once_and_says_it_is_
     one program, reported unconverged while the step still moved the plan by more than the tolerance. A carried
     plan straight through the teammate, in a trust region too small to clear it in one step, keeps iterating
     from the carried plan (no free plan) until an iterate keeps the separation."""
-    planner = PursuerPlanner(CFG, LIM, VOL)
-    N = CFG.horizon_steps
-    x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
-    target = np.tile([10.0, 0.0, -8.0], (N, 1))
-    mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    planner, x0, target, mate = _teammate_in_the_way()
     first = planner.plan(x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=1)
     assert first.keepout_status == "unconverged"
     once = planner.plan(x0, hover_input(), target, mate, 2.0, 3.0, keepout_max_iterations=10,
@@ -329,11 +322,7 @@ def test_keepout_real_time_iteration_refines_a_carried_plan_once_and_says_it_is_
 def test_keepout_warm_start_that_finds_no_safe_plan_falls_back_to_the_cold_sequence() -> None:
     """A carried plan straight through the teammate (the free plan) inside a 0.1 m trust region gives no safe
     iterate in one step: the cold sequence (free plan, then iterations from it) runs after it, and says so."""
-    planner = PursuerPlanner(CFG, LIM, VOL)
-    N = CFG.horizon_steps
-    x0 = np.array([-10.0, 0.0, -8.0, 0.0, 0.0, 0.0])
-    target = np.tile([10.0, 0.0, -8.0], (N, 1))
-    mate = np.tile([-6.0, 0.0, -8.0], (1, N, 1))
+    planner, x0, target, mate = _teammate_in_the_way()
     through = planner.plan(x0, hover_input(), target).solution.positions_ned_m[1:]
     out = planner.plan(x0, hover_input(), target, mate, 2.0, trust_radius_m=0.1, keepout_max_iterations=1,
                        warm_start_ned_m=through)
