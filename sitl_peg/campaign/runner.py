@@ -130,9 +130,8 @@ def run_campaign(
             tasks = tasks_for(campaign, todo, out, seeds, inject_errors)
             for task, record in ex.run(tasks):
                 store.save(record)
-                run.ran += 1
                 if record.get("error"):
-                    run.errors += 1
+                    run.errors += 1  # for the progress bar; the run's record counts from the store below
                     bar.write(f"match {task.key.id} failed: {record['error']}")
                 bar.update(1)
                 bar.set_postfix(errors=run.errors, refresh=False)
