@@ -27,6 +27,11 @@ TrajectorySetpoint NaN semantics are PX4's, per axis: position given -> position
 acceleration add as feed-forward); only velocity -> velocity control (+ acceleration feed-forward); only
 acceleration -> acceleration control; an axis with nothing commanded gets zero acceleration. A NaN yaw
 holds the heading (integrating ``yaw_rate_radps`` if given).
+
+The TrajectorySetpoint path runs compiled (``sitl_peg/autopilot/_cascade.c``, built on install): the same
+floating-point operations in the same order as the Python stages below (``_update_filters``, ``_trajectory``,
+``_attitude``, ``_rates``, ``_mix``), which stay the reference and fly AttitudeSetpoints; the two give
+bit-identical motor commands (a test flies both). :attr:`ControlCascade.reference_python` runs the reference.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.airframe import ROTOR_LAYOUT_X, Airframe
+from sitl_peg.autopilot import _cascade
 from sitl_peg.autopilot.params import ParamTable
 from sitl_peg.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
 from sitl_peg.physics.floatmath import (
@@ -93,6 +99,9 @@ def _constrain_xy(v0x: float, v0y: float, v1x: float, v1y: float, vmax: float) -
 
 class ControlCascade:
     """The vehicle's inner loops; call :meth:`update` at the physics rate with the latest setpoint."""
+
+    reference_python: bool = False
+    """Fly TrajectorySetpoints with the Python reference instead of the compiled kernel (both give the same bits)."""
 
     def __init__(self, airframe: Airframe, params: ParamTable) -> None:
         if not isinstance(airframe, Airframe):
@@ -194,14 +203,16 @@ class ControlCascade:
             self._refresh_params()
         if len(p) != 3 or len(v) != 3 or len(qs) != 4 or len(w) != 3 or not math.isfinite(sum(p) + sum(v) + sum(qs) + sum(w)):
             raise ValueError("state must hold finite position(3), velocity(3), attitude quaternion(4), body rates(3)")
-        q: Quat = qnormalize((qs[0], qs[1], qs[2], qs[3]))
-        yaw_now = yaw_of(q)
-        self._update_filters(v, w, dt_s)
-
         kind = type(setpoint)
         if kind is not self._last_kind:
             self._vel_int = [0.0, 0.0, 0.0]  # PX4 starts the position controller afresh on a mode change
             self._last_kind = kind
+        if kind is TrajectorySetpoint and not self.reference_python:
+            return self._trajectory_compiled(p, v, qs, w, setpoint, dt_s, landed)  # type: ignore[arg-type]
+
+        q: Quat = qnormalize((qs[0], qs[1], qs[2], qs[3]))
+        yaw_now = yaw_of(q)
+        self._update_filters(v, w, dt_s)
 
         if isinstance(setpoint, TrajectorySetpoint):
             q_sp, thrust, yaw_rate_ff = self._trajectory(p, v, yaw_now, setpoint, dt_s, landed)
@@ -235,17 +246,42 @@ class ControlCascade:
         self._last_rate_sp = rate_sp
         return self._mix(thrust, torque)
 
+    def _trajectory_compiled(
+        self, p: Sequence[float], v: Sequence[float], qs: Sequence[float], w: Sequence[float],
+        sp: TrajectorySetpoint, dt_s: float, landed: bool,
+    ) -> list[float]:  # fmt: skip
+        """The TrajectorySetpoint path of :meth:`update_floats` in one call of the compiled kernel."""
+        pos_sp, vel_ff, acc_ff, yaw_sp, yaw_rate = self._trajectory_inputs(sp)
+        if dt_s != self._alpha_dt_s:
+            self._set_filter_alphas(dt_s)
+        motors, thrust, q_sp, rate_sp, self._yaw_hold = _cascade.trajectory_step(
+            self._native_params, p, v, qs, w, self._vel_prev, self._rate_prev, self._acc_f, self._dw_f, self._vel_int,
+            self._rate_int, self._sat_pos, self._sat_neg, self._yaw_hold, pos_sp, vel_ff, acc_ff, yaw_sp, yaw_rate,
+            dt_s, landed, self._alpha_v, self._alpha_w,
+        )  # fmt: skip
+        self._vel_prev = v
+        self._rate_prev = w
+        self.last_thrust_normalised = thrust
+        self._last_q_sp = q_sp
+        self._last_rate_sp = rate_sp
+        return motors
+
     # ---- stages ---------------------------------------------------------------------------------
-    def _trajectory(
-        self, p: Sequence[float], v: Sequence[float], yaw_now: float, sp: TrajectorySetpoint, dt_s: float, landed: bool
-    ) -> tuple[Quat, float, float]:
-        """Position/velocity/acceleration loops -> (attitude setpoint, collective thrust, yaw-rate ff)."""
+    def _trajectory_inputs(self, sp: TrajectorySetpoint) -> tuple[list[float], list[float], list[float], float, float]:
+        """The setpoint's position, velocity and acceleration (NaN = free) and yaw, yaw rate, validated."""
         pos_sp = self._vec_or_nan(sp.position_ned_m, "TrajectorySetpoint.position_ned_m")
         vel_ff = self._vec_or_nan(sp.velocity_ned_mps, "TrajectorySetpoint.velocity_ned_mps")
         acc_ff = self._vec_or_nan(sp.acceleration_ned_mps2, "TrajectorySetpoint.acceleration_ned_mps2")
         yaw_sp, yaw_rate = float(sp.yaw_rad), float(sp.yaw_rate_radps)
         if math.isinf(yaw_sp) or math.isinf(yaw_rate):
             raise ValueError("TrajectorySetpoint yaw_rad / yaw_rate_radps must be finite or NaN")
+        return pos_sp, vel_ff, acc_ff, yaw_sp, yaw_rate
+
+    def _trajectory(
+        self, p: Sequence[float], v: Sequence[float], yaw_now: float, sp: TrajectorySetpoint, dt_s: float, landed: bool
+    ) -> tuple[Quat, float, float]:
+        """Position/velocity/acceleration loops -> (attitude setpoint, collective thrust, yaw-rate ff)."""
+        pos_sp, vel_ff, acc_ff, yaw_sp, yaw_rate = self._trajectory_inputs(sp)
 
         # heading: commanded, or held (integrating a yaw-rate setpoint)
         if self._yaw_hold is None:
@@ -430,11 +466,14 @@ class ControlCascade:
         return out
 
     # ---- helpers ----------------------------------------------------------------------------------
+    def _set_filter_alphas(self, dt_s: float) -> None:
+        self._alpha_v = _lpf_alpha(dt_s, self._veld_lp)
+        self._alpha_w = _lpf_alpha(dt_s, self._dterm_lp)
+        self._alpha_dt_s = dt_s
+
     def _update_filters(self, v: Sequence[float], w: Sequence[float], dt_s: float) -> None:
         if dt_s != self._alpha_dt_s:
-            self._alpha_v = _lpf_alpha(dt_s, self._veld_lp)
-            self._alpha_w = _lpf_alpha(dt_s, self._dterm_lp)
-            self._alpha_dt_s = dt_s
+            self._set_filter_alphas(dt_s)
         vp = self._vel_prev
         if vp is not None:
             a = self._alpha_v
@@ -511,5 +550,13 @@ class ControlCascade:
         self._gain_vel_p = (self._xy_vp, self._xy_vp, self._z_vp)
         self._gain_vel_i = (self._xy_vi, self._xy_vi, self._z_vi)
         self._gain_vel_d = (self._xy_vd, self._xy_vd, self._z_vd)
+        # the compiled kernel's parameters, in the order _cascade.trajectory_step reads them
+        self._native_params = (
+            *self._gain_pos, *self._gain_vel_p, *self._gain_vel_d, *self._gain_vel_i, self._vxy_max, self._vz_up,
+            self._vz_dn, self._hover, self._thr_min, self._cos_tilt, self._tan_tilt, self._thr_max, self._xy_margin,
+            self._xy_vp, self._yaw_rate_max, self._yaw_w, self._roll_p, self._pitch_p, self._yaw_p_eff, *self._rate_max,
+            *self._rate_p, *self._rate_i, *self._rate_d, *self._rate_int_lim, _I_FACTOR_RATE_RADPS, _G, *_MIX_ROLL,
+            *_MIX_PITCH, *_MIX_YAW,
+        )  # fmt: skip
         self._alpha_dt_s = -1.0  # low-pass coefficients are recomputed for the next dt
         self._param_version = pt.version

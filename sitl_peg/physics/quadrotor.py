@@ -23,7 +23,10 @@ hold of the force impulse); the rigid body is then integrated with classical RK4
 renormalised. Ground contact is a projection after each step (inelastic: no sinking, no bounce) with
 Coulomb friction while the landing gear carries weight; resting on the ground holds the vehicle level.
 
-Hot loop in plain floats (see :mod:`sitl_peg.physics.floatmath`): ~13 us per step measured on the dev box.
+The step runs compiled (``sitl_peg/physics/_rigid_body.c``, built on install): the same floating-point
+operations in the same order as the plain-float Python reference :meth:`QuadrotorPhysics._step_python`, so the
+two give bit-identical trajectories (a test steps both); set :attr:`QuadrotorPhysics.reference_python` to run
+the reference.
 The model has no stochastic terms; ``seed`` is kept so that callers can add seeded disturbances
 through ``external_force_ned_n`` / ``external_torque_body_nm`` deterministically.
 """
@@ -38,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sitl_peg.airframe import Airframe
+from sitl_peg.physics import _rigid_body
 from sitl_peg.physics.floatmath import Quat, Vec3, qnormalize, yaw_of
 from sitl_peg.rotations import GRAVITY_MPS2
 
@@ -70,6 +74,9 @@ class RigidBodyState:
 
 class QuadrotorPhysics:
     """One quadrotor in a flat world with ground at ``ground_z_ned_m``; advance it with :meth:`step`."""
+
+    reference_python: bool = False
+    """Step with the Python reference instead of the compiled kernel (both give the same bits)."""
 
     def __init__(
         self,
@@ -114,8 +121,13 @@ class QuadrotorPhysics:
         self._body_consts = (
             self._du, self._dv, self._dw, 1.0 / self._m, self._ixx, self._iyy, self._izz, self._dp, self._dq, self._dr
         )
+        # the compiled step's constants, in the order _rigid_body.step reads them
+        self._native_consts = (
+            self._k, self._wmax, self._m, self._du, self._dv, self._dw, self._ixx, self._iyy, self._izz,
+            self._dp, self._dq, self._dr, self._mu, *self._roll_coef, *self._pitch_coef, *self._yaw_coef,
+        )  # fmt: skip
         self._lag_cache_dt = -1.0
-        self._lag_e = self._lag_a1 = self._lag_a2 = 0.0
+        self._lag = (0.0, 0.0, 0.0)
 
         self.time_s = 0.0
         self._thrust_n = 0.0
@@ -220,15 +232,29 @@ class QuadrotorPhysics:
         if not (dt_s > 0.0 and dt_s < 1.0):
             raise ValueError(f"dt_s must be in (0, 1) s, got {dt_s}")
 
-        # -- rotors: exact first-order lag, exact step-mean of w^2 --------------------------------
+        # -- rotors: the exact first-order lag over dt (cached per dt) ----------------------------
         if dt_s != self._lag_cache_dt:
             r = dt_s / self._tau_m
             e = math.exp(-r)
-            self._lag_e = e
-            self._lag_a1 = (1.0 - e) / r
-            self._lag_a2 = (1.0 - e * e) / (2.0 * r)
+            self._lag = (e, (1.0 - e) / r, (1.0 - e * e) / (2.0 * r))
             self._lag_cache_dt = dt_s
-        e, a1, a2 = self._lag_e, self._lag_a1, self._lag_a2
+        if self.reference_python:
+            self._step_python(u, dt_s)
+        else:
+            (self._p, self._v, self._q, self._w, self._accel_ned, self._thrust_n, self._contact, self._landed) = (
+                _rigid_body.step(
+                    self._native_consts, u, self._rotor, self.motor_efficiency, self._p, self._v, self._q, self._w,
+                    _floats3(self.external_force_ned_n), _floats3(self.external_torque_body_nm), self.wind_ned_mps,
+                    dt_s, self._lag, self.ground_z_ned_m,
+                )
+            )  # fmt: skip
+        self.time_s += dt_s
+        self._state_cache = None
+
+    def _step_python(self, u: list[float], dt_s: float) -> None:
+        """The step in plain Python floats: the reference the compiled kernel reproduces bit for bit."""
+        # -- rotors: exact first-order lag, exact step-mean of w^2 --------------------------------
+        e, a1, a2 = self._lag
         rotor = self._rotor
         wmax = self._wmax
         thrust_w2 = 0.0
@@ -317,8 +343,6 @@ class QuadrotorPhysics:
         self._v = (v[0], v[1], v[2])
         self._q = q
         self._w = (w[0], w[1], w[2])
-        self.time_s += dt_s
-        self._state_cache = None
 
     # ---- internals -------------------------------------------------------------------------------
     def _derivative(
