@@ -9,7 +9,7 @@ SPEED ?= max
 
 .PHONY: demo test bench clean-venv
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml $(wildcard sitl_peg/*/*.c sitl_peg/*/*.h)
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
 	$(PY) -m pip install -e '.[test]'

@@ -385,12 +385,15 @@ class Vehicle:
         self.link.poll_wall(wall_s)
 
     def _run_steps(self, n: int, wall_s: float) -> None:
-        """``n`` physics periods back to back, each followed by the link's output due at its sim time."""
+        """``n`` physics periods back to back, each followed by the link's output due at its sim time; what they
+        queued leaves after the last (one datagram per link: the steps take microseconds of wall time, and every
+        frame carries its own sim time)."""
         link = self.link
         dt = self.dt_s
         for _ in range(n):
             self._advance()
-            link.service(self.steps * dt, wall_s)
+            link.service(self.steps * dt, wall_s, flush=False)
+        link.flush()
         self.stats.steps += n
 
     def _run_steps_timed(self, n: int, wall_s: float) -> None:
@@ -404,8 +407,11 @@ class Vehicle:
         for _ in range(n):
             self._advance()
             t0 = clock()
-            link.service(self.steps * dt, wall_s)
+            link.service(self.steps * dt, wall_s, flush=False)
             comp.streams_s += clock() - t0
+        t0 = clock()
+        link.flush()
+        comp.streams_s += clock() - t0
         self.stats.steps += n
 
     def _time_components(self, comp: ComponentCpu) -> None:

@@ -820,9 +820,10 @@ class AutopilotLink:
         ]
 
     # ----------------------------------------------------------------------------------- service
-    def service(self, t_s: float, wall_s: float) -> None:
+    def service(self, t_s: float, wall_s: float, flush: bool = True) -> None:
         """Once per physics step: status texts, state-change heartbeats, the streams due per link, the truth
-        stream. Costs a few comparisons on the steps where nothing is due."""
+        stream. Costs a few comparisons on the steps where nothing is due. ``flush=False`` keeps the frames
+        queued for :meth:`flush`, so that the steps a wake runs back to back leave in one datagram per link."""
         self._set_time(t_s, wall_s)
         if self.impairment is not None and self.impairment.pending():
             self._release_impaired(t_s)
@@ -848,6 +849,11 @@ class AutopilotLink:
                         self._queue(lk.endpoint, m)
         if self._param_lists:
             self._send_param_lists()
+        if flush and self._pending:
+            self._flush()
+
+    def flush(self) -> None:
+        """Send what :meth:`service` queued (one datagram per link, split where it would exceed the size)."""
         if self._pending:
             self._flush()
 
