@@ -384,20 +384,9 @@ static PyObject *trajectory_step(PyObject *Py_UNUSED(module), PyObject *const *a
         return NULL;
     store_bools(args[11], new_pos);
     store_bools(args[12], new_neg);
-    PyObject *out = PyTuple_New(5);
-    if (out == NULL) return NULL;
-    PyTuple_SET_ITEM(out, 0, list_of(motors, 4));
-    PyTuple_SET_ITEM(out, 1, PyFloat_FromDouble(collective));
-    PyTuple_SET_ITEM(out, 2, tuple_of(q_sp, 4));
-    PyTuple_SET_ITEM(out, 3, list_of(rate_sp, 3));
-    PyTuple_SET_ITEM(out, 4, PyFloat_FromDouble(yaw_hold));
-    for (int i = 0; i < 5; i++) {
-        if (PyTuple_GET_ITEM(out, i) == NULL) {
-            Py_DECREF(out);
-            return NULL;
-        }
-    }
-    return out;
+    PyObject *out[5] = {list_of(motors, 4), PyFloat_FromDouble(collective), tuple_of(q_sp, 4), list_of(rate_sp, 3),
+                        PyFloat_FromDouble(yaw_hold)};
+    return tuple_taking(out, 5);
 }
 
 static PyMethodDef methods[] = {

@@ -4,7 +4,7 @@
 
    step(consts, u, rotor, eff, p, v, q, w, ext_force_ned_n, ext_torque_body_nm, wind_ned_mps, dt_s, lag, ground_z)
      consts : (k, w_max, m, d_u, d_v, d_w, I_xx, I_yy, I_zz, d_p, d_q, d_r, mu, roll_coef[4], pitch_coef[4],
-               yaw_coef[4]), SI units, as QuadrotorPhysics builds it
+               yaw_coef[4], g), SI units, as QuadrotorPhysics builds it
      u      : four motor commands in [0, 1] (already validated)
      rotor  : list of four rotor speeds rad/s, advanced in place
      eff    : four motor efficiencies
@@ -13,9 +13,8 @@
    returns (p, v, q, w, accel_ned_mps2, thrust_n, contact, landed) */
 #include "native_float.h"
 
-#define GRAVITY_MPS2 9.80665
 #define CONTACT_EPS_M 1e-9
-#define N_CONSTS 25
+#define N_CONSTS 26
 
 typedef struct {
     double du, dv, dw, im, ixx, iyy, izz, dp, dq, dr;
@@ -69,7 +68,7 @@ static PyObject *rigid_body_step(PyObject *Py_UNUSED(module), PyObject *const *a
     double gz_ground = PyFloat_AsDouble(args[13]);
     if (gz_ground == -1.0 && PyErr_Occurred()) return NULL;
 
-    const double k = c[0], wmax = c[1], m = c[2], mu = c[12];
+    const double k = c[0], wmax = c[1], m = c[2], mu = c[12], gravity = c[25];
     const double *rc = c + 13, *pc = c + 17, *yc = c + 21;
     Body b = {c[3], c[4], c[5], 1.0 / m, c[6], c[7], c[8], c[9], c[10], c[11]};
 
@@ -90,7 +89,7 @@ static PyObject *rigid_body_step(PyObject *Py_UNUSED(module), PyObject *const *a
     tx += et[0];
     ty += et[1];
     tz += et[2];
-    double fex = ef[0] / m, fey = ef[1] / m, fez = ef[2] / m + GRAVITY_MPS2;
+    double fex = ef[0] / m, fey = ef[1] / m, fez = ef[2] / m + gravity;
 
     /* rigid body: RK4 */
     double k1[10], k2[10], k3[10], k4[10], s1[10], s2[10], s3[10];
@@ -145,23 +144,9 @@ static PyObject *rigid_body_step(PyObject *Py_UNUSED(module), PyObject *const *a
     double pn[3] = {px, py, pz};
     if (store_doubles(args[2], rotor, 4, "rotor")) return NULL;
 
-    PyObject *out = PyTuple_New(8);
-    if (out == NULL) return NULL;
-    PyTuple_SET_ITEM(out, 0, tuple_of(pn, 3));
-    PyTuple_SET_ITEM(out, 1, tuple_of(v, 3));
-    PyTuple_SET_ITEM(out, 2, tuple_of(q, 4));
-    PyTuple_SET_ITEM(out, 3, tuple_of(w, 3));
-    PyTuple_SET_ITEM(out, 4, tuple_of(accel, 3));
-    PyTuple_SET_ITEM(out, 5, PyFloat_FromDouble(thrust));
-    PyTuple_SET_ITEM(out, 6, PyBool_FromLong(contact));
-    PyTuple_SET_ITEM(out, 7, PyBool_FromLong(landed));
-    for (int i = 0; i < 8; i++) {
-        if (PyTuple_GET_ITEM(out, i) == NULL) {
-            Py_DECREF(out);
-            return NULL;
-        }
-    }
-    return out;
+    PyObject *out[8] = {tuple_of(pn, 3), tuple_of(v, 3), tuple_of(q, 4), tuple_of(w, 3), tuple_of(accel, 3),
+                        PyFloat_FromDouble(thrust), PyBool_FromLong(contact), PyBool_FromLong(landed)};
+    return tuple_taking(out, 8);
 }
 
 static PyMethodDef methods[] = {

@@ -82,8 +82,9 @@ static inline int read_doubles(PyObject *seq, Py_ssize_t n, double *out, const c
     return 0;
 }
 
-static inline PyObject *tuple_of(const double *x, Py_ssize_t n) {
-    PyObject *t = PyTuple_New(n);
+/* A new tuple (as_list 0) or list (as_list 1) of n floats, or NULL with a Python error set. */
+static inline PyObject *floats_of(const double *x, Py_ssize_t n, int as_list) {
+    PyObject *t = as_list ? PyList_New(n) : PyTuple_New(n);
     if (t == NULL) return NULL;
     for (Py_ssize_t i = 0; i < n; i++) {
         PyObject *f = PyFloat_FromDouble(x[i]);
@@ -91,23 +92,30 @@ static inline PyObject *tuple_of(const double *x, Py_ssize_t n) {
             Py_DECREF(t);
             return NULL;
         }
-        PyTuple_SET_ITEM(t, i, f);
+        if (as_list)
+            PyList_SET_ITEM(t, i, f);
+        else
+            PyTuple_SET_ITEM(t, i, f);
     }
     return t;
 }
 
-static inline PyObject *list_of(const double *x, Py_ssize_t n) {
-    PyObject *t = PyList_New(n);
-    if (t == NULL) return NULL;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *f = PyFloat_FromDouble(x[i]);
-        if (f == NULL) {
-            Py_DECREF(t);
-            return NULL;
-        }
-        PyList_SET_ITEM(t, i, f);
-    }
+static inline PyObject *tuple_of(const double *x, Py_ssize_t n) { return floats_of(x, n, 0); }
+static inline PyObject *list_of(const double *x, Py_ssize_t n) { return floats_of(x, n, 1); }
+
+/* A tuple of the n new references in items (each may be NULL after a failed allocation: then every one is
+   released and NULL returned with the Python error set). */
+static inline PyObject *tuple_taking(PyObject **items, Py_ssize_t n) {
+    PyObject *t = NULL;
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (items[i] == NULL) goto fail;
+    t = PyTuple_New(n);
+    if (t == NULL) goto fail;
+    for (Py_ssize_t i = 0; i < n; i++) PyTuple_SET_ITEM(t, i, items[i]);
     return t;
+fail:
+    for (Py_ssize_t i = 0; i < n; i++) Py_XDECREF(items[i]);
+    return NULL;
 }
 
 /* Overwrite the n items of a list of floats in place; 0 on success, -1 with a Python error set. */

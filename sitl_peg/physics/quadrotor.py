@@ -124,7 +124,7 @@ class QuadrotorPhysics:
         # the compiled step's constants, in the order _rigid_body.step reads them
         self._native_consts = (
             self._k, self._wmax, self._m, self._du, self._dv, self._dw, self._ixx, self._iyy, self._izz,
-            self._dp, self._dq, self._dr, self._mu, *self._roll_coef, *self._pitch_coef, *self._yaw_coef,
+            self._dp, self._dq, self._dr, self._mu, *self._roll_coef, *self._pitch_coef, *self._yaw_coef, GRAVITY_MPS2,
         )  # fmt: skip
         self._lag_cache_dt = -1.0
         self._lag = (0.0, 0.0, 0.0)
