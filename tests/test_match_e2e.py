@@ -402,3 +402,41 @@ def test_a_telemetry_stream_the_autopilot_refuses_is_reported_and_the_others_are
         problems, rate_hz = asyncio.run(fly(fleet.processes[v0.name].launch.mavsdk_url))
     assert len(problems) == 1 and problems[0].startswith("raw_imu at 10 Hz not applied"), problems
     assert rate_hz == pytest.approx(10.0, rel=0.15)  # speed factor 1: sim Hz = wall Hz
+
+
+def test_kinematic_streams_the_adapter_does_not_read_are_slowed_on_its_link(tmp_path):
+    import asyncio
+    import time
+
+    from sitl_peg.orchestrator.mavsdk_vehicle import IDLE_STREAM_RATE_HZ, MavsdkVehicle
+
+    mission = load_mission(QUICK)
+    v0 = mission.vehicles[0]
+    launch = VehicleLaunch(v0.name, v0.airframe_path, 0, mission.home.lat_deg, mission.home.lon_deg,
+                           mission.home.alt_m_amsl, 1.0, truth_port=None)  # fmt: skip
+
+    async def fly(url: str) -> tuple[list[str], float, float]:
+        v = MavsdkVehicle("probe", url)
+        euler: list[float] = []
+        try:
+            await v.connect(timeout_s=30.0)
+            tel = v._telemetry
+            assert tel is not None
+            handle = tel.subscribe_attitude_euler(lambda _data, _ud=None: euler.append(time.monotonic()))
+            problems = await v.set_telemetry_rate(20.0)  # wall clock: reads position/velocity and the quaternion
+            await asyncio.sleep(0.5)
+            v.take_position_samples()
+            euler.clear()
+            await asyncio.sleep(4.0)
+            t = [s[0] for s in v.take_position_samples()]
+            tel.unsubscribe_attitude_euler(handle)
+            return problems, (len(t) - 1) / (t[-1] - t[0]), len(euler) / 4.0
+        finally:
+            v.close()
+
+    with VehicleProcesses(output_dir=tmp_path / "vehicles") as fleet:
+        fleet.start([launch])
+        problems, read_hz, euler_hz = asyncio.run(fly(fleet.processes[v0.name].launch.mavsdk_url))
+    assert problems == []
+    assert read_hz == pytest.approx(20.0, rel=0.15)  # speed factor 1: sim Hz = wall Hz
+    assert euler_hz <= 2.0 * IDLE_STREAM_RATE_HZ  # ATTITUDE: 50 Hz by default, not read by the adapter

@@ -58,6 +58,11 @@ Vector = FloatArray | Sequence[float]  # three NED components
 
 # Telemetry streams whose rate the mission sets (MAVSDK set_rate_<name>): what the orchestrator subscribes to.
 TELEMETRY_RATE_STREAMS = ("position_velocity_ned", "attitude_quaternion")
+# The kinematic streams this adapter does not read (wall clock: it reads the two above; lockstep: odometry only) are
+# slowed to IDLE_STREAM_RATE_HZ on its link: neither the vehicle nor MAVSDK then encodes and parses them at the
+# control rate, and they stay on for anything else MAVSDK serves. Other links (a ground station) keep their rates.
+UNREAD_STREAMS = {False: ("odometry", "attitude_euler"), True: ("position_velocity_ned", "attitude_quaternion", "attitude_euler")}
+IDLE_STREAM_RATE_HZ = 1.0
 
 # A position/velocity sample as the callback stores it: (arrival time.monotonic(), n, e, d, vn, ve, vd).
 PositionVelocitySample = tuple[float, float, float, float, float, float, float]
@@ -289,29 +294,36 @@ class MavsdkVehicle:
                 pass
 
     async def set_telemetry_rate(self, rate_hz: float, streams: Iterable[str] | None = None) -> list[str]:
-        """Ask the autopilot to stream each of ``streams`` (MAVSDK telemetry names; default the ones this adapter
-        observes: ``TELEMETRY_RATE_STREAMS``, plus ``odometry`` in lockstep) at ``rate_hz`` (PX4: SET_MESSAGE_
-        INTERVAL; this vehicle counts it in sim time). Returns one problem text per stream that was refused or
-        timed out (UNSUPPORTED, TIMEOUT, ...): that stream keeps the autopilot's default rate."""
-        if streams is None:
-            streams = (*TELEMETRY_RATE_STREAMS, "odometry") if self.lockstep else TELEMETRY_RATE_STREAMS
+        """Ask the autopilot to stream each of ``streams`` (MAVSDK telemetry names) at ``rate_hz`` (PX4: SET_MESSAGE_
+        INTERVAL; this vehicle counts it in sim time). By default: the streams this adapter reads
+        (``TELEMETRY_RATE_STREAMS`` on the wall clock, ``odometry`` in lockstep) at ``rate_hz``, the kinematic
+        streams it does not read (``UNREAD_STREAMS``) at ``IDLE_STREAM_RATE_HZ``. Returns one problem text per
+        stream that was refused or timed out (UNSUPPORTED, TIMEOUT, ...): that stream keeps the autopilot's
+        default rate."""
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"vehicle {self.name!r}: telemetry rate must be a positive number of Hz, got {rate_hz!r}")
+        requests: list[tuple[str, float]]
+        if streams is None:
+            read = ("odometry",) if self.lockstep else TELEMETRY_RATE_STREAMS
+            requests = [(s, float(rate_hz)) for s in read]
+            requests += [(s, min(float(rate_hz), IDLE_STREAM_RATE_HZ)) for s in UNREAD_STREAMS[self.lockstep]]
+        else:
+            requests = [(s, float(rate_hz)) for s in streams]
         tel = self._telemetry
         assert tel is not None
         problems: list[str] = []
         policy = CommandPolicy(attempts=2, timeout_s=min(self.policy.timeout_s, 6.0), backoff_s=self.policy.backoff_s)
-        for stream in streams:
+        for stream, hz in requests:
             setter = getattr(tel, f"set_rate_{stream}", None)
             if setter is None:
                 raise ValueError(f"vehicle {self.name!r}: MAVSDK telemetry has no stream {stream!r}")
-            def request(set_rate: Callable[[float], Any] = setter) -> Any:
-                return set_rate(float(rate_hz))
+            def request(set_rate: Callable[[float], Any] = setter, hz: float = hz) -> Any:
+                return set_rate(hz)
 
             try:
-                await self._run(f"telemetry rate {stream} {rate_hz:g} Hz", request, policy)
+                await self._run(f"telemetry rate {stream} {hz:g} Hz", request, policy)
             except VehicleError as exc:
-                problems.append(f"{stream} at {rate_hz:g} Hz not applied, default rate kept ({exc})")
+                problems.append(f"{stream} at {hz:g} Hz not applied, default rate kept ({exc})")
         return problems
 
     # ------------------------------------------------------------------ telemetry
