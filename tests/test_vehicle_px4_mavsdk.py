@@ -308,6 +308,9 @@ def test_manual_control_position_and_altitude_mode(vehicle: Any) -> None:
                 await mc.set_manual_control_input(sticks["x"], sticks["y"], sticks["z"], sticks["r"])
                 await asyncio.sleep(0.02)
 
+        # the joystick streams from this test's event loop: a 3 s (sim) loss timeout instead of PX4's 0.5 s lets it
+        # stall for 0.75 s of wall time on a busy machine before the vehicle reads it as lost
+        await c.param.set_param_float("COM_RC_LOSS_T", 3.0)
         task = asyncio.create_task(joystick())
         try:
             await asyncio.sleep(0.3)

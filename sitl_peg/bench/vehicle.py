@@ -19,6 +19,8 @@ Rows (one per configuration, all measured in one run so the ratios compare):
   component split.
 * ``in-process``: the step loop without any process, socket wait or other load: microseconds per step and CPU
   per simulated second per component (warm caches; the floor of what the process rows can reach).
+  ``in-process, Python reference`` is the same loop with the physics step and the cascade in their Python
+  references instead of the compiled kernels (the same trajectory, bit for bit).
 
 Latency method: the bench encodes a sequence number in each setpoint's yaw (yaw_deg = (seq mod 3600) / 10),
 notes CLOCK_MONOTONIC just before the MAVSDK call, and the vehicle (``--setpoint-log``) notes the kernel's
@@ -367,10 +369,15 @@ def _lockstep(grant_steps: int, window_s: float, profile: bool) -> dict[str, Any
     return row
 
 
-def _in_process(steps: int) -> dict[str, Any]:
-    """The step loop alone (warm): microseconds per step and CPU ms per sim second per component."""
+def _in_process(steps: int, python_reference: bool = False) -> dict[str, Any]:
+    """The step loop alone (warm): microseconds per step and CPU ms per sim second per component; with
+    ``python_reference`` the physics step and the cascade run their Python references."""
     from sitl_peg.airframe import load_airframe
+    from sitl_peg.autopilot.control import ControlCascade
+    from sitl_peg.physics import QuadrotorPhysics
     from sitl_peg.vehicle import Vehicle, VehicleConfig
+
+    QuadrotorPhysics.reference_python = ControlCascade.reference_python = python_reference
 
     peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     peer.bind(("127.0.0.1", 0))
@@ -403,10 +410,11 @@ def _in_process(steps: int) -> dict[str, Any]:
         sim_s = done * STEP_US * 1e-6
         summary = {"components_cpu_s": comp.as_dict()}
     finally:
+        QuadrotorPhysics.reference_python = ControlCascade.reference_python = False
         v.close()
         peer.close()
     row: dict[str, Any] = {
-        "config": "in-process",
+        "config": "in-process, Python reference" if python_reference else "in-process",
         "vehicles": 1,
         "step_us": us,
         "cpu_per_vehicle_pct": 100.0 * cpu / sim_s,  # at K = 1 if nothing else ran
@@ -427,6 +435,7 @@ def run(quick: bool) -> BenchResult:
         tmp = Path(d)
         # process rows without MAVSDK first: the MAVSDK instances of the fleet rows keep threads in this process
         rows.append(_in_process(2000 if quick else 10000))
+        rows.append(_in_process(2000 if quick else 10000, python_reference=True))
         rows.append(_paced_pymavlink(1000.0, window, 50.0, "max speed", []))
         rows.append(_lockstep(5, window / 2 if quick else window, profile=False))
         rows.append(_lockstep(25, window / 2 if quick else window, profile=False))
@@ -441,6 +450,8 @@ def run(quick: bool) -> BenchResult:
     top = next(r for r in rows if r["config"] == "max speed")
     ls5 = next(r for r in rows if r["config"] == "lockstep 5")
     ls25 = next(r for r in rows if r["config"] == "lockstep 25")
+    compiled = next(r for r in rows if r["config"] == "in-process")
+    reference = next(r for r in rows if r["config"] == "in-process, Python reference")
     return BenchResult(
         area="vehicle",
         title="vehicle processes: CPU per vehicle, real-time factors, lockstep rate, CPU per sim second per component",
@@ -452,6 +463,9 @@ def run(quick: bool) -> BenchResult:
             "lockstep_sim_s_per_wall_s_5_step_grants": ls5["real_time_factor"],
             "lockstep_sim_s_per_wall_s_25_step_grants": ls25["real_time_factor"],
             "lockstep_cpu_ms_per_sim_s_25_step_grants": ls25["cpu_ms_per_sim_s"],
+            "in_process_step_us": compiled["step_us"],
+            "in_process_step_us_python_reference": reference["step_us"],
+            "in_process_speedup_of_compiled_kernels": reference["step_us"] / compiled["step_us"],
             "setpoint_latency_p50_us": one["latency_p50_us"],
             "setpoint_latency_p99_us": one["latency_p99_us"],
             "meets_3pct_per_vehicle_at_k1": bool(one["cpu_per_vehicle_pct"] <= 3.0),
