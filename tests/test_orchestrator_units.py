@@ -346,3 +346,31 @@ def test_a_timed_sink_counts_its_cpu_and_a_failing_one_is_named_by_the_sink_it_t
     texts = [e.text for e in kept.inner.events]  # type: ignore[attr-defined]
     assert texts[0] == "Exploding stopped: OSError: disk full" and texts[-1] == "hello"
     assert kept.sink_label == "CollectingSink" and kept.cpu_s > 0.0
+
+
+def test_waiting_for_the_vehicle_time_is_woken_by_the_telemetry_thread_and_times_out_without_it() -> None:
+    import threading
+    import time
+
+    from sitl_peg.orchestrator.mavsdk_vehicle import MavsdkVehicle
+
+    async def scenario() -> tuple[bool, float, bool, float]:
+        v = MavsdkVehicle("probe", "udpin://127.0.0.1:0", lockstep=True)
+        v._loop = asyncio.get_running_loop()
+
+        def telemetry_thread() -> None:  # as MAVSDK's callback thread: a newer sample, then the wake
+            time.sleep(0.05)
+            v._vehicle_time_s = 2.0
+            v._wake_time_waiter()
+
+        threading.Thread(target=telemetry_thread).start()
+        t0 = time.monotonic()
+        woken = await v.wait_vehicle_time(1.98, timeout_s=5.0)
+        woken_after = time.monotonic() - t0
+        t0 = time.monotonic()
+        stale = await v.wait_vehicle_time(3.0, timeout_s=0.1)
+        return woken, woken_after, stale, time.monotonic() - t0
+
+    woken, woken_after, stale, waited = asyncio.run(scenario())
+    assert woken and woken_after < 4.0  # woken by the sample, long before its 5 s timeout
+    assert not stale and waited >= 0.09  # no newer sample: the timeout, reported

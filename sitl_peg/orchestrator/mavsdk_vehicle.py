@@ -75,6 +75,11 @@ GEOFENCE_BUDGET_S = 60.0
 _RETRYABLE = {"TIMEOUT", "BUSY", "COMMAND_DENIED", "CONNECTION_ERROR", "NO_SYSTEM", "UNKNOWN", "FAILED"}
 
 
+def _resolve(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
 class DaemonThreadExecutor(Executor):
     """Runs each blocking MAVSDK call in a daemon thread of its own. A call stuck inside MAVSDK (its link gone, or
     MAVSDK destroyed under it) then never keeps the process from exiting; the threads of a ThreadPoolExecutor are
@@ -173,6 +178,8 @@ class MavsdkVehicle:
         self._q_read: tuple[float, float, float, float] | None = None
         self._q = np.array(self._q_raw)
         self._vehicle_time_s = math.nan
+        # (sim time, future) of a coroutine in wait_vehicle_time; the telemetry callback resolves it
+        self._time_waiter: tuple[float, asyncio.Future[None]] | None = None
         # every position/velocity sample since the last take_position_samples() (for the log), bounded
         self._pv_log: deque[PositionVelocitySample] = deque(maxlen=1024)
         self.flight_mode = "UNKNOWN"
@@ -227,6 +234,8 @@ class MavsdkVehicle:
         def quat(data: Any, _ud: Any = None) -> None:
             self._q_raw = (data.w, data.x, data.y, data.z)
             self._vehicle_time_s = data.timestamp_us * 1e-6
+            if self._time_waiter is not None:
+                self._wake_time_waiter()
 
         def mode(data: Any, _ud: Any = None) -> None:
             self._set_status("flight_mode", FlightMode(data).name)
@@ -259,6 +268,8 @@ class MavsdkVehicle:
             self._q_raw = quat
             log.append(sample)
             self._vehicle_time_s = data.time_usec * 1e-6  # last: a reader that sees this time sees the sample
+            if self._time_waiter is not None:
+                self._wake_time_waiter()
 
         kinematics = (("odometry", odometry),) if self.lockstep else (
             ("position_velocity_ned", pos_vel), ("attitude_quaternion", quat))
@@ -388,6 +399,34 @@ class MavsdkVehicle:
         """The vehicle's own clock at its newest attitude (or odometry) sample (sim seconds since its boot; NaN
         before one)."""
         return self._vehicle_time_s
+
+    async def wait_vehicle_time(self, t_s: float, timeout_s: float) -> bool:
+        """Until :attr:`vehicle_time_s` reaches ``t_s`` (True) or ``timeout_s`` of wall time passed (False). Woken by
+        the telemetry callback itself (no polling): what a lockstep tick waits for MAVSDK to deliver."""
+        if self._vehicle_time_s >= t_s:
+            return True
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[None] = loop.create_future()
+        self._time_waiter = (t_s, fut)
+        try:
+            if self._vehicle_time_s >= t_s:  # the sample came while the waiter was being set up
+                return True
+            done, _ = await asyncio.wait((fut,), timeout=timeout_s)
+            return bool(done) or self._vehicle_time_s >= t_s
+        finally:
+            self._time_waiter = None
+
+    def _wake_time_waiter(self) -> None:
+        """Telemetry thread: resolve the waiter once the vehicle's time has reached what it waits for."""
+        waiter = self._time_waiter
+        loop = self._loop
+        if waiter is None or loop is None or self._vehicle_time_s < waiter[0]:
+            return
+        self._time_waiter = None
+        try:
+            loop.call_soon_threadsafe(_resolve, waiter[1])
+        except RuntimeError:  # loop closed while shutting down
+            pass
 
     def telemetry_age_wall_s(self) -> float:
         return time.monotonic() - self._pos_wall_s

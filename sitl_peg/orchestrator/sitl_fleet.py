@@ -499,17 +499,14 @@ class SitlFleet:
         assert self.clock is not None
         if not self._rates_set:
             return  # the default rates: nothing is due at every tick yet
-        t_s = t_us * 1e-6
-        period = 1.0 / self.options.telemetry_hz
+        due_s = t_us * 1e-6 - 1.0 / self.options.telemetry_hz + 1e-6
         deadline = time.monotonic() + self.options.telemetry_catch_up_wall_s
-        live = [n for n in self.names if n not in self.clock.lost and n not in self.options.no_catch_up]
-        while True:
-            if all(self.vehicles[n].vehicle_time_s >= t_s - period + 1e-6 for n in live):
-                return
-            if time.monotonic() > deadline:
+        for n in self.names:
+            if n in self.clock.lost or n in self.options.no_catch_up:
+                continue
+            if not await self.vehicles[n].wait_vehicle_time(due_s, max(0.0, deadline - time.monotonic())):
                 self.telemetry_stale_ticks += 1
                 return
-            await asyncio.sleep(0.0005)
 
     def _drain_telemetry(self) -> None:
         for name, v in self.vehicles.items():
