@@ -18,6 +18,9 @@ Two clocks drive it:
   batches of ``LOCKSTEP_BATCH_STEPS``, streams are sent at the steps they are due, as when paced) and answers
   REACHED with its exact state. While no grant comes it keeps serving MAVLink at once and sends a HEARTBEAT
   once per wall second, so MAVSDK stays connected while sim time waits. The vehicle never paces itself here.
+  A lockstep vehicle process runs under Linux's SCHED_BATCH policy (where there is one): its results never
+  depend on when it runs, and a batch task woken by a grant does not preempt the orchestrator that is still
+  sending the other vehicles theirs (measured: the thesis 1-vs-1 and 3-vs-1 at max 5-10 % sooner).
 
 Every timeout inside the vehicle (COM_OF_LOSS_T, auto-disarm, ...) and every MAVLink timestamp is sim time.
 
@@ -39,6 +42,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import select
 import signal
 import sys
@@ -849,6 +853,18 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
     )
 
 
+def _batch_scheduling() -> None:
+    """This process under SCHED_BATCH (Linux): scheduled as CPU-bound, it does not preempt a running task when it
+    wakes. Kept as it is where the policy does not exist or is refused."""
+    policy = getattr(os, "SCHED_BATCH", None)
+    if policy is None:
+        return
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+    except OSError as exc:
+        log.info("SCHED_BATCH not applied (%s): scheduled as usual", exc)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``sitl-peg vehicle``: run until SIGINT/SIGTERM (or --max-sim-time); exit 0, or 2 on bad arguments."""
     parser = build_parser()
@@ -884,6 +900,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
+    if cfg.lockstep_port is not None:
+        _batch_scheduling()
     # one line on stdout tells a parent process which ports were bound (useful with port 0)
     ready: dict[str, Any] = {"event": "ready", "sysid": cfg.system_id, "api_local_port": vehicle.api_local_port}
     if vehicle.clock is not None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import socket
 import time
 from collections.abc import Iterator
@@ -340,3 +341,14 @@ def test_vehicle_launch_passes_the_lockstep_port() -> None:
     locked = VehicleLaunch("p1", Path("vehicle_models/x500.toml"), 0, 41.0, 29.0, 80.0, 1.0, lockstep_port=45678)
     cmd = locked.with_free_ports().command("python")
     assert cmd[cmd.index("--lockstep-port") + 1] == "45678"
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="SCHED_BATCH is Linux's")
+def test_a_lockstep_vehicle_runs_as_a_batch_task_and_a_paced_one_does_not(lockstep: Any, vehicle: Any) -> None:
+    rig = lockstep()
+    paced = vehicle(speed_factor=1.0)
+    deadline = time.monotonic() + 10.0  # the policy is set right after start-up
+    while os.sched_getscheduler(rig.handle.proc.pid) != os.SCHED_BATCH and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert os.sched_getscheduler(rig.handle.proc.pid) == os.SCHED_BATCH
+    assert os.sched_getscheduler(paced.proc.pid) == os.SCHED_OTHER  # wall-clock pacing keeps its wake-ups
