@@ -123,3 +123,49 @@ def test_set_state_rejects_what_the_kernel_could_not_step() -> None:
     ph = QuadrotorPhysics(X500, (0.0, 0.0, -5.0))
     with pytest.raises(ValueError, match="attitude_q_wxyz"):
         ph.set_state(dataclasses.replace(ph.state, attitude_q_wxyz=np.zeros(4)))
+
+
+_maybe = st.one_of(st.just(float("nan")), st.floats(-40.0, 40.0))
+_state = st.tuples(
+    st.tuples(_f, _f, _f),  # position NED m
+    st.tuples(st.floats(-12, 12), st.floats(-12, 12), st.floats(-12, 12)),  # velocity NED m/s
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(
+        lambda q: sum(x * x for x in q) > 0.01
+    ),
+    st.tuples(st.floats(-6, 6), st.floats(-6, 6), st.floats(-6, 6)),  # body rates rad/s
+)
+
+
+def _cascade_snapshot(c: ControlCascade) -> tuple[object, ...]:
+    return (
+        tuple(c._vel_int), tuple(c._rate_int), tuple(c._acc_f), tuple(c._dw_f), c._yaw_hold, tuple(c._sat_pos),
+        tuple(c._sat_neg), c.last_thrust_normalised, tuple(c._last_q_sp), tuple(c._last_rate_sp),
+    )  # fmt: skip
+
+
+@settings(max_examples=300)
+@given(
+    pos=st.tuples(_maybe, _maybe, _maybe),
+    vel=st.tuples(_maybe, _maybe, _maybe),
+    acc=st.tuples(_maybe, _maybe, _maybe),
+    yaw=st.one_of(st.just(float("nan")), st.floats(-4.0, 4.0)),
+    yaw_rate=st.one_of(st.just(float("nan")), st.floats(-3.0, 3.0)),
+    states=st.lists(_state, min_size=1, max_size=6),
+    landed=st.booleans(),
+)
+def test_a_compiled_cascade_step_gives_the_python_reference_bits(
+    pos: tuple[float, ...], vel: tuple[float, ...], acc: tuple[float, ...], yaw: float, yaw_rate: float,
+    states: list[tuple[tuple[float, ...], ...]], landed: bool,
+) -> None:  # fmt: skip
+    from sitl_peg.autopilot.params import ParamTable
+    from sitl_peg.autopilot.setpoints import TrajectorySetpoint
+
+    sp = TrajectorySetpoint(np.array(pos), np.array(vel), np.array(acc), yaw, yaw_rate)
+    native = ControlCascade(X500, ParamTable.for_airframe(X500))
+    reference = ControlCascade(X500, ParamTable.for_airframe(X500))
+    reference.reference_python = True
+    for p, v, q, w in states:
+        got = native.update_floats(p, v, q, w, sp, 0.004, landed)
+        expected = reference.update_floats(p, v, q, w, sp, 0.004, landed)
+        assert got == expected
+        assert _cascade_snapshot(native) == _cascade_snapshot(reference)
