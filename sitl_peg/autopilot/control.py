@@ -252,8 +252,7 @@ class ControlCascade:
     ) -> list[float]:  # fmt: skip
         """The TrajectorySetpoint path of :meth:`update_floats` in one call of the compiled kernel."""
         pos_sp, vel_ff, acc_ff, yaw_sp, yaw_rate = self._trajectory_inputs(sp)
-        if dt_s != self._alpha_dt_s:
-            self._set_filter_alphas(dt_s)
+        self._filter_alphas_for(dt_s)
         motors, thrust, q_sp, rate_sp, self._yaw_hold = _cascade.trajectory_step(
             self._native_params, p, v, qs, w, self._vel_prev, self._rate_prev, self._acc_f, self._dw_f, self._vel_int,
             self._rate_int, self._sat_pos, self._sat_neg, self._yaw_hold, pos_sp, vel_ff, acc_ff, yaw_sp, yaw_rate,
@@ -466,14 +465,15 @@ class ControlCascade:
         return out
 
     # ---- helpers ----------------------------------------------------------------------------------
-    def _set_filter_alphas(self, dt_s: float) -> None:
-        self._alpha_v = _lpf_alpha(dt_s, self._veld_lp)
-        self._alpha_w = _lpf_alpha(dt_s, self._dterm_lp)
-        self._alpha_dt_s = dt_s
+    def _filter_alphas_for(self, dt_s: float) -> None:
+        """The low-pass coefficients for ``dt_s`` (recomputed only when dt or the parameters changed)."""
+        if dt_s != self._alpha_dt_s:
+            self._alpha_v = _lpf_alpha(dt_s, self._veld_lp)
+            self._alpha_w = _lpf_alpha(dt_s, self._dterm_lp)
+            self._alpha_dt_s = dt_s
 
     def _update_filters(self, v: Sequence[float], w: Sequence[float], dt_s: float) -> None:
-        if dt_s != self._alpha_dt_s:
-            self._set_filter_alphas(dt_s)
+        self._filter_alphas_for(dt_s)
         vp = self._vel_prev
         if vp is not None:
             a = self._alpha_v

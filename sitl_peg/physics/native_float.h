@@ -28,7 +28,7 @@ static inline double py_mod(double a, double b) {
 }
 
 /* math.hypot itself: CPython's two-argument hypot is correctly rounded and the C library's is not always, so
-   the kernels call it to stay bit-identical (once per step at most). */
+   the kernels call it to stay bit-identical (the cascade once or twice a step, the physics only on the ground). */
 static PyObject *py_hypot_fn = NULL;
 
 static inline int import_py_hypot(void) {
