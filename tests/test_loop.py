@@ -227,13 +227,13 @@ def test_a_guidance_that_raises_is_counted_and_the_match_goes_on():
     assert any("guidance failed: RuntimeError: solver exploded" in getattr(e, "text", "") for e in sink.events)
 
 
-def _direct(speed_factor: float, worker_mode: str = "inline"):
+def _direct(speed_factor: float, worker_mode: str = "inline", sinks=()):
     mission = load_mission(QUICK).with_overrides(
         values={"rates.compute_latency_s": 0.02, "scoring.time_points_per_game": 6, "limits.game_time_limit_s": 2.0,
                 "limits.match_time_limit_s": 40.0}
     )
     return run_match(mission, fleet="direct", speed_factor=speed_factor, quiet=True, record=False,
-                     worker_mode=worker_mode, handle_signals=False)  # fmt: skip
+                     worker_mode=worker_mode, handle_signals=False, sinks=sinks)  # fmt: skip
 
 
 def test_the_direct_fleet_gives_the_same_match_bit_for_bit_at_any_speed_factor():
@@ -247,6 +247,36 @@ def test_the_direct_fleet_gives_the_same_match_bit_for_bit_at_any_speed_factor()
             assert r.vehicles[name]["decisions"] == first.vehicles[name]["decisions"]
             assert r.vehicles[name]["statuses"] == first.vehicles[name]["statuses"]
     assert first.clock == "lockstep" and first.fleet == "direct" and first.judge == "truth"
+
+
+class _IdleCounting(CollectingSink):
+    """Counts the loop's idle calls and the decisions made between two of them."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.idles = 0
+        self.decisions_since_idle = 0
+        self.most_decisions_between_idles = 0
+
+    def on_decision(self, e: DecisionMade) -> None:
+        super().on_decision(e)
+        self.decisions_since_idle += 1
+        self.most_decisions_between_idles = max(self.most_decisions_between_idles, self.decisions_since_idle)
+
+    def idle(self) -> None:
+        self.idles += 1
+        self.decisions_since_idle = 0
+
+
+def test_sinks_do_their_deferred_work_while_the_loop_waits_for_the_guidance_workers():
+    sink = _IdleCounting()
+    result = _direct(math.inf, worker_mode="process", sinks=(sink,))
+    assert result.scoreboard["is_over"]
+    decisions = len(sink.of(DecisionMade))
+    assert decisions > 20
+    # every control tick's decisions compute in the workers while the loop steps a tick, then it waits for them
+    assert sink.idles >= decisions // 2
+    assert sink.most_decisions_between_idles <= 2
 
 
 def test_the_pacer_keeps_sim_time_at_the_speed_factor_and_max_never_waits():

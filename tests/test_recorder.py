@@ -20,11 +20,14 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from sitl_peg.game.scoring import ScoringRules
 from sitl_peg.game.volume import EngagementVolume
+from sitl_peg.orchestrator.fleet import ObservedState, TruthState
+from sitl_peg.orchestrator.sinks import TelemetrySampled, TextLogged, TruthSampled
 from sitl_peg.recorder import RecorderError, RunRecorder
 from sitl_peg.recorder import schemas as S
 from sitl_peg.recorder.check import check_log
 from sitl_peg.recorder.cli import main as log_main
 from sitl_peg.recorder.reader import FlightLog, LogReadError, scan
+from sitl_peg.recorder.sink import McapSink
 from sitl_peg.recorder.summary import reconstruct_scoreboard, summarize_log
 from sitl_peg.recorder.synthetic import run_synthetic_match
 
@@ -228,6 +231,68 @@ def test_keyboard_interrupt_leaves_a_closed_log(tmp_path: Path) -> None:
     texts = [m.message for _, m in FlightLog(path).messages("/events")]
     assert texts[-1] == "run ended abnormally: interrupted"
     assert "uav0: mode - -> OFFBOARD, armed, in air, connected" in texts
+
+
+def _truth(k: int, down_m: float = -5.0) -> TruthSampled:
+    state = TruthState(k * 0.02, np.array([float(k), 0.0, down_m]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+    return TruthSampled("uav0", state)
+
+
+def test_sink_writes_its_queued_events_in_order_when_the_run_goes_idle_and_at_close(tmp_path: Path) -> None:
+    path = tmp_path / "q.mcap"
+    sink = McapSink(path)
+    written = sink.recorder.message_count
+    for k in range(3):
+        sink.on_truth(_truth(k))
+    sink.on_text(TextLogged(0.05, "after three samples"))
+    assert sink.recorder.message_count == written  # queued, not yet serialised
+    sink.idle()
+    assert sink.recorder.message_count == written + 3 * 3 + 1
+    sink.on_truth(_truth(3))
+    sink.close()
+    log = FlightLog(path)
+    assert [m.north_m for _, m in log.messages("/uav0/state")] == [0.0, 1.0, 2.0, 3.0]
+    assert [m.message for _, m in log.messages("/events")] == ["after three samples"]
+    assert check_log(path).intact
+
+
+def test_sink_bounds_its_queue(tmp_path: Path) -> None:
+    sink = McapSink(tmp_path / "b.mcap")
+    for k in range(McapSink.max_pending + 10):
+        sink.on_truth(_truth(k))
+    assert sink.recorder.message_count >= 3 * McapSink.max_pending  # written without waiting for idle
+    sink.close()
+    assert len(FlightLog(tmp_path / "b.mcap").messages("/uav0/pose")) == McapSink.max_pending + 10
+
+
+def test_a_bad_queued_event_is_named_and_the_log_keeps_everything_before_it(tmp_path: Path) -> None:
+    path = tmp_path / "bad_q.mcap"
+    sink = McapSink(path)
+    sink.on_truth(_truth(0))
+    sink.on_telemetry(TelemetrySampled("uav0", ObservedState(0.02, np.zeros(2), np.zeros(3), np.array([1.0, 0, 0, 0]))))
+    with pytest.raises(RecorderError, match="position_ned_m"):
+        sink.close()
+    assert sink.closed
+    assert check_log(path).intact
+    assert len(FlightLog(path).messages("/uav0/state")) == 1
+
+
+def test_queued_events_are_written_at_interpreter_exit(tmp_path: Path) -> None:
+    path = tmp_path / "exit.mcap"
+    script = textwrap.dedent(
+        f"""
+        import numpy as np
+        from sitl_peg.orchestrator.fleet import TruthState
+        from sitl_peg.orchestrator.sinks import TruthSampled
+        from sitl_peg.recorder.sink import McapSink
+        sink = McapSink({str(path)!r})
+        for k in range(5):
+            sink.on_truth(TruthSampled("uav0", TruthState(k * 0.02, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))))
+        """
+    )
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=60)
+    assert check_log(path).intact
+    assert len(FlightLog(path).messages("/uav0/state")) == 5
 
 
 def test_status_changes_become_events(tmp_path: Path) -> None:

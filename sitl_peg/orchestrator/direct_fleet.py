@@ -260,7 +260,7 @@ class DirectFleet:
         self.setpoints_sent[name] += 1
 
     async def advance_to(self, t_s: float) -> None:
-        await self.pacer.wait_for(t_s)
+        await self.pacer.wait_for(t_s, self.sink.idle)
         self._step_to(int(math.floor(t_s * PHYSICS_RATE_HZ + 1e-6)))
 
     def _step_to(self, target_steps: int) -> None:

@@ -22,6 +22,7 @@ import asyncio
 import enum
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -178,6 +179,10 @@ class FleetCommandError(RuntimeError):
 
 
 # ----------------------------------------------------------------------------------------------- pacing
+def do_nothing() -> None:
+    """A callback that does nothing (the default of optional hooks)."""
+
+
 class Pacer:
     """Keeps sim time from running ahead of ``speed_factor`` x wall time (lockstep and in-process fleets); with
     :data:`SPEED_MAX` it never waits. Also measures the achieved pace."""
@@ -193,17 +198,20 @@ class Pacer:
         self._wall0 = time.monotonic()
         self._sim0 = sim_t_s
 
-    async def wait_for(self, sim_t_s: float) -> None:
-        """Sleep until wall time allows sim time ``sim_t_s`` at the speed factor."""
+    async def wait_for(self, sim_t_s: float, while_waiting: Callable[[], None] = do_nothing) -> None:
+        """Sleep until wall time allows sim time ``sim_t_s`` at the speed factor; ``while_waiting()`` runs first
+        when it has to sleep (a sink's deferred work)."""
         if self._wall0 is None:
             self.start(sim_t_s)
             return
         if math.isinf(self.speed_factor):
             return
         due = self._wall0 + (sim_t_s - self._sim0) / self.speed_factor
-        delay = due - time.monotonic()
-        if delay > 0:
-            await asyncio.sleep(delay)
+        if due > time.monotonic():
+            while_waiting()
+            delay = due - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
 
     def achieved(self, sim_t_s: float) -> float:
         """Sim seconds per wall second since :meth:`start` (nan before)."""

@@ -415,6 +415,8 @@ class MatchLoop:
             if fut is None:
                 continue
             observed = a.in_flight_observed_s
+            if not fut.done():
+                self.sink.idle()  # the sinks' deferred work, while the workers compute
             try:
                 decision, solve_s = await fut
             except asyncio.CancelledError:

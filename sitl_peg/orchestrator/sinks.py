@@ -7,6 +7,11 @@ terminal scoreboard (:class:`sitl_peg.orchestrator.scoreboard.ScoreboardSink`), 
 emitters never test for ``None``. :class:`FanoutSink` hands each event to several sinks; a sink that raises is
 switched off with a warning to the others, so a viewer that went away never stops a run or its log.
 
+A sink may defer its work: :meth:`RunSink.idle` says the emitter is about to wait for something outside this
+thread (the guidance workers' decisions, the vehicle processes' lockstep answers, the wall clock), so deferred
+work done then costs the run no time; :meth:`RunSink.close` and ``on_run_finished`` get everything deferred done
+first.
+
 Times are sim seconds since the start of the run; frames and units as in :mod:`sitl_peg.orchestrator.fleet`.
 """
 
@@ -130,6 +135,8 @@ class RunSink(Protocol):
     def on_text(self, e: TextLogged) -> None: ...
     def on_schedule_warning(self, e: ScheduleWarning) -> None: ...
     def on_run_finished(self, e: RunFinished) -> None: ...
+    def idle(self) -> None:
+        """The emitter is about to wait (see the module docstring): do deferred work now."""
     def close(self) -> None: ...
 
 
@@ -164,6 +171,9 @@ class NullSink:
         pass
 
     def on_run_finished(self, e: RunFinished) -> None:
+        pass
+
+    def idle(self) -> None:
         pass
 
     def close(self) -> None:
@@ -221,6 +231,7 @@ class FanoutSink(NullSink):
     def __init__(self, sinks: Sequence[RunSink]) -> None:
         self.sinks: list[RunSink] = list(sinks)
         self.failed: dict[str, str] = {}
+        self._last_t_s = 0.0  # the sim time of the latest timed event: when a deferred write fails, it is "now"
 
     def _failed(self, sink: RunSink, exc: BaseException, t_s: float) -> None:
         if sink not in self.sinks:
@@ -236,6 +247,7 @@ class FanoutSink(NullSink):
                 pass
 
     def _each(self, deliver: Callable[[RunSink], None], t_s: float) -> None:
+        self._last_t_s = t_s or self._last_t_s
         for s in list(self.sinks):
             try:
                 deliver(s)
@@ -271,6 +283,9 @@ class FanoutSink(NullSink):
 
     def on_run_finished(self, e: RunFinished) -> None:
         self._each(lambda s: s.on_run_finished(e), 0.0)
+
+    def idle(self) -> None:
+        self._each(lambda s: s.idle(), self._last_t_s)
 
     def close(self) -> None:
         for s in list(self.sinks):

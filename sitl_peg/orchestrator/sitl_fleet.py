@@ -49,6 +49,7 @@ from sitl_peg.orchestrator.fleet import (
     PositionVelocityAccelerationSetpoint,
     TruthState,
     VehicleHealth,
+    do_nothing,
 )
 from sitl_peg.orchestrator.mavsdk_vehicle import DaemonThreadExecutor, MavsdkVehicle, route_mavsdk_log
 from sitl_peg.orchestrator.processes import FleetError, VehicleLaunch, VehicleProcesses, free_udp_ports
@@ -254,9 +255,12 @@ class LockstepClock:
         except TimeoutError:
             raise FleetCommandError(f"vehicle {name!r}: no lockstep HELLO within {timeout_wall_s:.0f} s") from None
 
-    async def advance_to(self, t_us: int, setpoint_keys: Mapping[str, int] | None = None) -> None:
+    async def advance_to(
+        self, t_us: int, setpoint_keys: Mapping[str, int] | None = None, while_waiting: Callable[[], None] = do_nothing
+    ) -> None:
         """Grant ``t_us`` to every live vehicle and wait for all of them to get there; ``setpoint_keys``: per
-        vehicle, the setpoint its grant waits for (see :mod:`sitl_peg.link.clock`)."""
+        vehicle, the setpoint its grant waits for (see :mod:`sitl_peg.link.clock`). ``while_waiting()`` runs
+        once the grants are out, while the vehicles step (a sink's deferred work)."""
         self._setpoint_keys = dict(setpoint_keys or {})
         if t_us <= self.granted_us and all(self.reached.get(n) and self.reached[n].t_us >= t_us for n in self._live()):
             return
@@ -272,6 +276,8 @@ class LockstepClock:
             self._waiters[n] = loop.create_future()
             self._grant(n)
         pending = {n: f for n, f in self._waiters.items() if n in names and not f.done()}
+        if pending:
+            while_waiting()
         started = time.monotonic()
         while pending:
             await asyncio.wait(pending.values(), timeout=self.resend_wall_s)
@@ -477,14 +483,17 @@ class SitlFleet:
         if self.wall_clock is not None:
             delay = self.wall_clock.wall_period(t_s - self.wall_clock.now())
             if delay > 0:
-                await asyncio.sleep(delay)
+                self.sink.idle()
+                await asyncio.sleep(max(0.0, self.wall_clock.wall_period(t_s - self.wall_clock.now())))
             self._drain_telemetry()
             return
         assert self.clock is not None
-        await (pacer or self.pacer).wait_for(t_s)
+        await (pacer or self.pacer).wait_for(t_s, self.sink.idle)
         t_us = int(round(t_s * 1e6 / PHYSICS_STEP_US)) * PHYSICS_STEP_US
         keys = {n: v.take_setpoint_key() for n, v in self.vehicles.items()}
-        await self.clock.advance_to(t_us, {n: k for n, k in keys.items() if n not in self.options.no_setpoint_sync})
+        await self.clock.advance_to(
+            t_us, {n: k for n, k in keys.items() if n not in self.options.no_setpoint_sync}, self.sink.idle
+        )
         self._now_us = max(self._now_us, t_us)
         await self._catch_up_telemetry(t_us)
         for name in self.names:

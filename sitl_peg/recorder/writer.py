@@ -29,7 +29,7 @@ import re
 import threading
 import time
 import weakref
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -151,6 +151,10 @@ def _pose(p: tuple[float, float, float], q: tuple[float, float, float, float]) -
 _LIVE: weakref.WeakSet[RunRecorder] = weakref.WeakSet()
 
 
+def _nothing() -> None:
+    pass
+
+
 @atexit.register
 def _close_all_at_exit() -> None:
     for rec in list(_LIVE):
@@ -207,6 +211,8 @@ class RunRecorder:
         self._last_t_s = 0.0
         self.closed = False
         self.message_count = 0
+        #: called first by :meth:`close` (also at exit): a writer that queues messages writes them then
+        self.before_close: Callable[[], None] = _nothing
         _LIVE.add(self)
         # Static frames: world (Foxglove z-up) -> ned.
         self._write(
@@ -800,6 +806,11 @@ class RunRecorder:
         with self._lock:
             if self.closed:
                 return
+            failure: Exception | None = None
+            try:
+                self.before_close()
+            except Exception as exc:  # noqa: BLE001 - the file is finished first, then the error is raised
+                failure = exc
             self.closed = True
             try:
                 if result is not None:
@@ -814,6 +825,8 @@ class RunRecorder:
             finally:
                 self._file.close()
                 _LIVE.discard(self)
+            if failure is not None:
+                raise failure
 
 
 def _json_default(o: Any) -> Any:
