@@ -97,8 +97,13 @@ def test_a_pursuer_that_is_not_the_capturer_keeps_out_of_it(own_at: list[float],
 
 
 # ------------------------------------------------------------------ one game, in-process vehicles, lockstep
-#: one game, with the campaign's guidance_time_budget_s: a guard only, so that a busy machine never cuts a decision short
-GAME = {**ONE_GAME, **{f"vehicles[{i}].guidance.time_budget_s": 10.0 for i in range(3)}}
+#: one game, with the campaign's guidance_time_budget_s: a guard only, so that a busy machine never cuts a decision short;
+#: the evader solves every pursuer model each decision, as it did when the squeezes these games replay were found
+GAME = {
+    **ONE_GAME,
+    **{f"vehicles[{i}].guidance.time_budget_s": 10.0 for i in range(3)},
+    "vehicles[2].guidance.models_per_decision": 0,
+}
 #: the pursuers as before the capturer role: every one keeps the 2 m keep-out from every teammate
 KEEPOUT_ONLY = {f"vehicles[{i}].guidance.capture_role_margin_m": 0.0 for i in range(2)}
 
@@ -166,3 +171,39 @@ def test_the_keepout_headway_keeps_two_pursuers_apart_in_a_squeeze_at_a_wall() -
     assert shipped.separation_m > 1.5, shipped.separation_m
     without = _game(6, **{f"vehicles[{i}].guidance.keepout_headway_s": 0.0 for i in range(2)})
     assert without.separation_m < 1.0, without.separation_m
+
+
+# ------------------------------------------------------------------ an evader facing several pursuers
+def test_an_evader_facing_three_pursuers_solves_one_model_a_decision_and_carries_the_others() -> None:
+    """``models_per_decision = 1``: after the first decision (every model solved, nothing to carry) each level-1
+    decision solves one pursuer model, the longest-carried, and carries the other two: re-timed and
+    re-propagated from where each pursuer is now, so every prediction starts at its pursuer's observed state."""
+    m = load_mission(MISSIONS_DIR / "three_vs_one.toml")
+    v = m.evader
+    params = {**v.guidance.params_dict(), "time_budget_s": 2.0, "models_per_decision": 1}
+    g = build_guidance(v.guidance.kind, v.role, params, v.airframe, m.volume, name=v.name,
+                       opponent_airframes=[p.airframe for p in m.pursuers])  # fmt: skip
+    assert isinstance(g, LevelKGuidance) and g.game.level_k == 1
+    own = _state([0.0, 0.0, -7.0], [1.0, 0.0, 0.0])
+    starts = ([-6.0, 3.0, -6.0], [5.0, -4.0, -8.0], [2.0, 6.0, -5.0])
+    velocities = ([2.0, -1.0, 0.0], [-2.0, 1.5, 0.0], [0.0, -2.0, 0.5])
+
+    def pursuers(t: float) -> list[PointMassState]:
+        return [_state(np.array(p) + t * np.array(u), u) for p, u in zip(starts, velocities, strict=True)]
+
+    first = g.decide(0.0, own, pursuers(0.0))
+    assert first.stats.models_carried == 0 and first.stats.solves >= 4  # three models, the own plan's cold iterations
+    solved_at: dict[int, list[float]] = {0: [], 1: [], 2: []}
+    for k in range(1, 7):
+        t = 0.1 * k
+        now = pursuers(t)
+        d = g.decide(t, _state(own.position_ned_m + t * own.velocity_ned_mps, own.velocity_ned_mps), now)
+        assert d.stats.level_k == 1 and d.stats.fallback is None
+        assert d.stats.models_carried == 2 and d.stats.solves == 2  # one model and the own plan
+        for pred, p in zip(d.predicted_opponents, now, strict=True):
+            np.testing.assert_allclose(pred.positions_ned_m[0], p.position_ned_m, atol=1e-9)
+        for j in range(3):
+            if g._memory.age_s(("pursuer", 1, j, 3), t) == 0.0:
+                solved_at[j].append(round(t, 1))
+    # round robin: each pursuer's model solved every third decision
+    assert solved_at == {0: [0.1, 0.4], 1: [0.2, 0.5], 2: [0.3, 0.6]}

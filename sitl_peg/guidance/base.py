@@ -111,6 +111,8 @@ class SolverStats:
     early_stops: int = 0
     #: some linearisation was carried from the previous decision (real-time iteration) instead of a cold guess
     warm_started: bool = False
+    #: opponent models carried from an earlier decision (re-timed, re-propagated) instead of solved again
+    models_carried: int = 0
     #: the flown plan (after the repair) breaks the keep-out / leaves the volume margin; both can hold at once
     keepout_violated: bool = False
     volume_violated: bool = False

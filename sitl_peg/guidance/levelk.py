@@ -19,7 +19,8 @@ Opponent models (:mod:`~sitl_peg.guidance.prediction`) run on a grid of ``model_
 step over the same horizon and carry their linearisation from one decision to the next (real-time iteration:
 one minorize-maximize step per decision, ``warm_iterations``); only the flown plan is solved on the own grid. A
 level-1 decision costs one own-grid program plus one model of about a quarter of its cost; level k adds
-``2k - 1`` models (pursuer) or ``k`` per pursuer plus ``k - 1`` (evader). While the keep-out binds, a pursuer
+``2k - 1`` models (pursuer) or ``k`` per pursuer plus ``k - 1`` (evader; with ``models_per_decision``, below,
+fewer). While the keep-out binds, a pursuer
 starts its keep-out iterations from its carried plan (:func:`~sitl_peg.guidance.keepout.plan_with_keepout`) and
 ends them after ``warm_iterations`` once an iterate keeps the separation: the keep-out linearisation too is
 refined once per decision and carried on, so a level-1 decision in a squeeze costs one own-grid program plus the
@@ -119,6 +120,20 @@ time-point share 24.4 / 24.8 / 20.9 % and 21.2 / 18.2 / 18.1 %; games with a cap
 100 / 97 / 97 %; pursuer breaches 0 / 2 / 0 and 1 / 0 / 0. The one pursuer on the same seeds: share 26.8 %,
 captures 93 %, first capture 6.3 s (two and three pursuers: 4.9 and 4.6 s).
 
+Carried pursuer models (``models_per_decision``, 1 in ``two_vs_one`` and ``three_vs_one``). An evader facing M
+pursuers solves one pursuer model per pursuer and level; with ``models_per_decision = n < M`` it solves n of them
+per level and decision, those carried longest (round robin), and carries the others: their last solve's inputs
+re-timed to now and re-propagated from where that pursuer is now
+(:meth:`~sitl_peg.guidance.prediction.ModelMemory.carried`), counted in ``SolverStats.models_carried``. A model
+that has none young enough to carry is solved. Measured on the shipped missions' recorded point-mass games (as
+``sitl-peg bench guidance`` replays them, 2 sets of 60 decisions), in cone programs of the flown plan's shape per
+evader decision, all solved -> one solved: level 1 1.64 -> 1.50 (two_vs_one) and 1.74 -> 1.47 (three_vs_one),
+level 2 2.27 -> 2.00 and 2.57 -> 2.02. Over seeds 1-30 (one game each, as above): pursuer time-point share
+24.8 -> 20.7 % and 18.2 -> 13.8 % (paired difference per game -4.2 +- 4.2 and -4.5 +- 3.4 points, one standard
+error: within the spread), games with a capture 100 -> 97 % and 97 -> 100 %, the evader's median decision CPU
+4.82 -> 4.42 ms and 5.71 -> 4.75 ms; the pursuers (unchanged) came within 1.42 / 0.88 m of each other at least,
+against 1.32 / 1.23 m, with 0 / 1 pursuer breaches against 2 / 0 (single games of chaotic play, as above).
+
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``.
 
@@ -170,6 +185,7 @@ from sitl_peg.guidance.base import (
 from sitl_peg.guidance.evader import EvaderPlanner
 from sitl_peg.guidance.keepout import SEPARATION_TOLERANCE_M, plan_separation_m
 from sitl_peg.guidance.prediction import (
+    CarriedModel,
     ModelGrid,
     ModelMemory,
     clipped_constant_velocity,
@@ -204,12 +220,13 @@ EVADER_HEDGES: tuple[str, ...] = ("none", "worst", "mean")
 
 class _SolveTally:
     """Adds up the cone programs of one decision (solves, interior-point iterations, solve time), the iteration
-    loops a convergence test stopped early, and the warm starts used."""
+    loops a convergence test stopped early, the warm starts used and the opponent models carried unsolved."""
 
     def __init__(self) -> None:
         self.solves, self.iterations, self.solve_time_s = 0, 0, 0.0
         self.early_stops = 0
         self.warm_starts = 0
+        self.models_carried = 0
 
     def count(self, out: PlanOutcome) -> PlanOutcome:
         self.solves += out.solves
@@ -258,6 +275,8 @@ class LevelKConfig(Settings):
                                              doc="largest position step that ends a minorize-maximize loop")  # fmt: skip
     model_step_ratio: int = setting(5, lo=1, hi=20, doc="own steps per step of the opponent models' grid (1: the own grid)")
     model_tolerance: float = setting(1e-5, lo=0.0, lo_open=True, hi=1e-3, doc="solver tolerance of the opponent models")
+    models_per_decision: int = setting(0, lo=0, hi=50,
+        doc="evader: pursuer models solved per level and decision at most, the longest-carried first; the others carried (0: all solved)")  # fmt: skip
     warm_iterations: int = setting(1, lo=1, hi=50,
         doc="steps of a loop with a carried linearisation (minorize-maximize; keep-out once an iterate keeps the separation)")  # fmt: skip
     evader_hedge: str = setting("mean", choices=EVADER_HEDGES, doc="how the evader weighs its pursuer models of levels 0..k")
@@ -554,6 +573,7 @@ class LevelKGuidance:
             thrust_repair_mps2=repaired,
             early_stops=tally.early_stops,
             warm_started=tally.warm_starts > 0,
+            models_carried=tally.models_carried,
             keepout_violated=keepout_bad,
             volume_violated=volume_bad,
         )
@@ -717,8 +737,8 @@ class LevelKGuidance:
         count = tally.count
         M = len(pursuers)
         level = 0
-        responses: list[SocpSolution] = []
-        all_levels: list[list[SocpSolution]] = []
+        responses: list[SocpSolution | CarriedModel] = []
+        all_levels: list[list[SocpSolution | CarriedModel]] = []
         if g.level_k >= 1:
             # Algorithm 2 with U_e* initialised by the level-0 assumption (this evader at constant velocity,
             # clamped to the hall as the pursuers' level-0 prediction is): the pursuer models at level 1 are
@@ -727,12 +747,20 @@ class LevelKGuidance:
             for lvl in range(1, g.level_k + 1):
                 if budget_clock.now_s() > deadline - 2e-3:
                     break
-                outs = []
+                outs: list[SocpSolution | CarriedModel] = []
+                solve = self._pursuer_models_to_solve(lvl, t_s, M)
                 for j, p in enumerate(pursuers):
                     p_x0 = np.concatenate([p.position_ned_m, p.velocity_ned_mps])
+                    key = ("pursuer", lvl, j, M)
+                    carried = None if j in solve else self._memory.carried(key, t_s, p_x0)
+                    if carried is not None:
+                        tally.models_carried += 1
+                        outs.append(carried)
+                        continue
                     out = count(self._opp_pursuer(j, M).plan(p_x0, hover_input(), e_model, deadline_s=deadline))
                     if not out.ok:
                         break
+                    self._memory.store(key, t_s, out.solution.inputs)
                     outs.append(out.solution)
                 if len(outs) != M:
                     break
@@ -760,7 +788,8 @@ class LevelKGuidance:
             targets = np.array([pp.positions_ned_m[1:] for pp in pred_plans])
             if g.evader_hedge != "none":  # the pursuer models of every level 0..k, not only level k
                 per_level = [[self.grid.plan(t_s, r.states, r.inputs, self.volume).positions_ned_m[1:] for r in rs] for rs in all_levels[:-1]]
-                per_level.append([self._cv_plan(t_s, p).positions_ned_m[1:] for p in pursuers])
+                N, dt = self.mpc.horizon_steps, self.mpc.dt_s  # level 0: the pursuers at constant velocity (as _cv_plan)
+                per_level.append([constant_velocity_prediction(p, N, dt, self.volume)[1:] for p in pursuers])
                 hyp = np.concatenate([targets[:, None], np.array(per_level).transpose(1, 0, 2, 3)], axis=1)  # (M, k+1, N, 3)
                 targets = hyp if g.evader_hedge == "mean" else hyp.reshape(-1, self.mpc.horizon_steps, 3)
             best = count(own_planner.plan(
@@ -777,6 +806,16 @@ class LevelKGuidance:
             )
             level = 0
         return best, pred_plans, level
+
+    def _pursuer_models_to_solve(self, level: int, t_s: float, n_pursuers: int) -> set[int]:
+        """Which pursuers' models of ``level`` this evader decision solves (``models_per_decision``): all of them
+        (0, or at least as many as there are pursuers), else that many, the longest-carried first (round robin);
+        the others are carried from their last solve, unless they have none young enough to carry."""
+        n = self.game.models_per_decision
+        if n <= 0 or n >= n_pursuers:
+            return set(range(n_pursuers))
+        age = {j: self._memory.age_s(("pursuer", level, j, n_pursuers), t_s) for j in range(n_pursuers)}
+        return set(sorted(age, key=lambda j: (-age[j], j))[:n])
 
     def _self_model(self, t_s: float, x0: FloatArray) -> FloatArray:
         """What this vehicle's opponent models assume it does at level 0, on the model grid (steps, 3).

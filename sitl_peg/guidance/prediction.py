@@ -27,6 +27,7 @@ inside the hall, never a phantom beyond a wall.
 from __future__ import annotations
 
 import math
+from collections.abc import Hashable
 from dataclasses import dataclass, replace
 from functools import cached_property
 
@@ -143,29 +144,47 @@ def clipped_constant_velocity(
     return np.asarray(np.clip(p, lo, hi), dtype=np.float64)
 
 
+@dataclass(frozen=True)
+class CarriedModel:
+    """An opponent model of an earlier decision carried to this one: its inputs re-timed to now and re-propagated
+    from the opponent's observed state (states (steps+1, 6), input nodes), in place of a new solve."""
+
+    states: FloatArray
+    inputs: FloatArray
+
+    @property
+    def positions_ned_m(self) -> FloatArray:
+        return self.states[:, :3]
+
+
 class ModelMemory:
-    """The previous decision's opponent models (input nodes on the model grid), one per level, for warm starts.
-    Linearisation points are clipped to the box ``lo_ned_m .. hi_ned_m`` (the volume margin, :func:`margin_box`)."""
+    """The previous decisions' opponent models (input nodes on the model grid), keyed by level (or by level and
+    opponent), for warm starts and for models carried instead of re-solved. Linearisation points are clipped to
+    the box ``lo_ned_m .. hi_ned_m`` (the volume margin, :func:`margin_box`)."""
 
     def __init__(self, grid: ModelGrid, lo_ned_m: FloatArray, hi_ned_m: FloatArray) -> None:
         self.grid = grid
         self._lo, self._hi = np.asarray(lo_ned_m, float), np.asarray(hi_ned_m, float)
         self._disc = make_discretisation(grid.own.discretisation, grid.dt_s)
-        self._models: dict[int, tuple[float, FloatArray]] = {}
+        self._models: dict[Hashable, tuple[float, FloatArray]] = {}
 
     def clear(self) -> None:
         self._models.clear()
 
-    def store(self, level: int, t0_s: float, inputs: FloatArray) -> None:
+    def store(self, key: Hashable, t0_s: float, inputs: FloatArray) -> None:
         U = np.asarray(inputs, float)
         if np.all(np.isfinite(U)):
-            self._models[level] = (float(t0_s), U.copy())
+            self._models[key] = (float(t0_s), U.copy())
 
-    def warm_start(self, level: int, t0_s: float, state: FloatArray) -> FloatArray | None:
-        """The stored model of ``level`` re-timed to ``t0_s`` and re-propagated from ``state`` (6,): positions
-        (steps, 3) at k = 1..steps, clipped to the box; None if there is none or it is older than the horizon (or
-        from the future: a reset clock)."""
-        entry = self._models.get(level)
+    def age_s(self, key: Hashable, t0_s: float) -> float:
+        """How old the stored model of ``key`` is at ``t0_s`` (inf: none)."""
+        entry = self._models.get(key)
+        return math.inf if entry is None else t0_s - entry[0]
+
+    def carried(self, key: Hashable, t0_s: float, state: FloatArray) -> CarriedModel | None:
+        """The stored model of ``key`` re-timed to ``t0_s`` and re-propagated from ``state`` (6,); None if there is
+        none or it is older than the horizon (or from the future: a reset clock)."""
+        entry = self._models.get(key)
         if entry is None:
             return None
         t_prev, U_prev = entry
@@ -177,6 +196,14 @@ class ModelMemory:
         # the stored node whose hold interval contains the middle of each new node's interval
         mid = age + self.grid.dt_s * (np.arange(n_nodes) + 0.5)
         idx = np.minimum(np.floor(mid / self.grid.dt_s).astype(np.int64), n_nodes - 1)
-        X = self._disc.propagate(np.asarray(state, float), U_prev[idx])
-        out = np.asarray(np.clip(X[1:, :3], self._lo, self._hi), dtype=np.float64)
-        return out if np.all(np.isfinite(out)) else None
+        U = U_prev[idx]
+        X = self._disc.propagate(np.asarray(state, float), U)
+        return CarriedModel(X, U) if np.all(np.isfinite(X)) else None
+
+    def warm_start(self, key: Hashable, t0_s: float, state: FloatArray) -> FloatArray | None:
+        """The stored model of ``key`` carried to ``t0_s`` from ``state`` (:meth:`carried`): its positions
+        (steps, 3) at k = 1..steps, clipped to the box; None if there is none or it is too old."""
+        model = self.carried(key, t0_s, state)
+        if model is None:
+            return None
+        return np.asarray(np.clip(model.states[1:, :3], self._lo, self._hi), dtype=np.float64)
