@@ -19,7 +19,8 @@ of cone programs per decision (opponent models on their coarser grid count as on
 meets 1.5 (k = 1) or 2.5 (k = 2), ``nontight`` decisions whose relaxation was not tight (``Gamma_k > ||u_k||``
 by > 1e-3 m/s^2), ``repaired`` decisions whose flown plan needed the thrust repair (a shortfall above 1e-6 m/s^2;
 smaller ones are the solver's tolerance), ``early`` iteration loops
-stopped by a convergence test, ``warm`` the fraction of decisions with a carried linearisation, ``cut`` decisions
+stopped by a convergence test, ``warm`` the fraction of decisions with a carried linearisation, ``carried`` the
+opponent models per decision carried from an earlier decision instead of solved (``models_per_decision``), ``cut`` decisions
 that the time budget cut below the asked level, ``statuses`` the status counts. The summary gives the recorded
 games' outcome (pursuer time-points within the capture radius, closest approach) and the machine load.
 
@@ -368,7 +369,7 @@ def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: 
     evader = mission.evader.name
     pursuers = [v.name for v in mission.pursuers]
     cpu, wall, one, programs = [], [], [], []
-    nontight = repaired = early = warm = cut = 0
+    nontight = repaired = early = warm = cut = carried = 0
     statuses: dict[str, int] = {}
     shapes = {"free": 0, "keepout": 0}
     for ticks in games:
@@ -404,6 +405,7 @@ def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: 
             repaired += int(st.thrust_repair_mps2 > REPAIR_REPORT_MPS2)
             early += st.early_stops
             warm += int(st.warm_started)
+            carried += st.models_carried
             cut += int(st.fallback is None and st.level_k < level)
             statuses[st.status] = statuses.get(st.status, 0) + 1
     med, p99 = _stats_ms(cpu)
@@ -426,6 +428,7 @@ def replay_decisions(mission: Mission, vehicle: VehicleSpec, level: int, games: 
         "repaired": repaired,
         "early": early,
         "warm": warm / max(1, len(programs)),
+        "carried": carried / max(1, len(programs)),  # opponent models carried unsolved, per decision
         "cut": cut,
         "n": len(programs),
         "keepout_shape": shapes["keepout"],
