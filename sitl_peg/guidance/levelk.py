@@ -133,6 +133,10 @@ level 2 2.27 -> 2.00 and 2.57 -> 2.02. Over seeds 1-30 (one game each, as above)
 error: within the spread), games with a capture 100 -> 97 % and 97 -> 100 %, the evader's median decision CPU
 4.82 -> 4.42 ms and 5.71 -> 4.75 ms; the pursuers (unchanged) came within 1.42 / 0.88 m of each other at least,
 against 1.32 / 1.23 m, with 0 / 1 pursuer breaches against 2 / 0 (single games of chaotic play, as above).
+Measured and not kept, the pursuer's mirror: solving its evader model every other decision and carrying it in
+between (the same seeds, with the evader as shipped): share 26.8 -> 17.7 % in one_vs_one (-9.1 +- 3.5 points),
+20.7 -> 12.2 % in two_vs_one (-8.4 +- 3.0), 13.8 -> 18.0 % in three_vs_one (+4.2 +- 2.5), for a median pursuer
+decision 3.34 -> 3.00 ms (one_vs_one): a pursuer needs its prediction of the evader fresh at every decision.
 
 Each decision respects a time budget (``MpcConfig.time_budget_s``): if the budget runs out, the highest
 completed level is used and reported in ``SolverStats.level_k``.
