@@ -65,6 +65,24 @@ def _truth(log: FlightLog, vehicle: str) -> list[tuple[float, np.ndarray]]:
     return [(t, np.array([m.north_m, m.east_m, m.down_m])) for t, m in log.messages(f"/{vehicle}/state")]
 
 
+def test_in_sitl_lockstep_the_sinks_catch_up_while_the_vehicles_step():
+    """Each lockstep tick grants sim time to the vehicle processes and waits for their answers: the sinks' deferred
+    work (the MCAP log's serialisation) is done in that wait, about once per tick."""
+    from sitl_peg.orchestrator.sinks import CollectingSink, TruthSampled
+
+    class Idles(CollectingSink):
+        idles = 0
+
+        def idle(self) -> None:
+            self.idles += 1
+
+    sink = Idles()
+    result = run_match(QUICK, speed_factor=float("inf"), quiet=True, record=False, sinks=(sink,), output=io.StringIO())
+    assert not result.aborted and result.clock == "lockstep", result.end_reason
+    ticks = len([e for e in sink.of(TruthSampled) if e.vehicle == "pursuer"])  # one truth sample per tick and vehicle
+    assert ticks > 100 and sink.idles >= 0.9 * ticks  # measured 1936 for 1877 ticks; none before the sinks deferred
+
+
 def test_quick_one_vs_one_flies_through_mavsdk_and_its_score_matches_the_logged_distances(tmp_path):
     before = _children()
     result = run_match(QUICK, speed_factor=K, log_dir=tmp_path, quiet=True)
