@@ -80,7 +80,7 @@ def test_in_sitl_lockstep_the_sinks_catch_up_while_the_vehicles_step():
     result = run_match(QUICK, speed_factor=float("inf"), quiet=True, record=False, sinks=(sink,), output=io.StringIO())
     assert not result.aborted and result.clock == "lockstep", result.end_reason
     ticks = len([e for e in sink.of(TruthSampled) if e.vehicle == "pursuer"])  # one truth sample per tick and vehicle
-    assert ticks > 100 and sink.idles >= 0.9 * ticks  # measured 1936 for 1877 ticks; none before the sinks deferred
+    assert ticks > 100 and sink.idles >= 0.9 * ticks  # measured: 1936 for 1877 ticks
 
 
 def test_quick_one_vs_one_flies_through_mavsdk_and_its_score_matches_the_logged_distances(tmp_path):
