@@ -374,3 +374,44 @@ def test_waiting_for_the_vehicle_time_is_woken_by_the_telemetry_thread_and_times
     woken, woken_after, stale, waited = asyncio.run(scenario())
     assert woken and woken_after < 4.0  # woken by the sample, long before its 5 s timeout
     assert not stale and waited >= 0.09  # no newer sample: the timeout, reported
+
+
+def test_offboard_start_sets_the_setpoint_again_when_mavsdk_forgot_it() -> None:
+    """MAVSDK drops a setpoint set before start() when a heartbeat shows the vehicle out of OFFBOARD more than 3 s
+    after its last start: start() then fails with NO_SETPOINT_SET. Each attempt sets the setpoint right before it."""
+    from types import SimpleNamespace
+
+    from sitl_peg.orchestrator.mavsdk_vehicle import MavsdkVehicle
+
+    class ForgetfulOffboard:
+        """Forgets the setpoint once, as a heartbeat landing between the setpoint and start() makes MAVSDK do."""
+
+        def __init__(self, vehicle: MavsdkVehicle) -> None:
+            self.vehicle, self.has_setpoint, self.forgot, self.starts = vehicle, False, False, 0
+
+        def set_position_ned(self, _sp: object) -> None:
+            self.has_setpoint = True
+
+        def start(self) -> None:
+            self.starts += 1
+            if not self.forgot:  # the heartbeat came after the last setpoint
+                self.forgot, self.has_setpoint = True, False
+            if not self.has_setpoint:
+                raise ResultError("NO_SETPOINT_SET")
+            self.vehicle.flight_mode = "OFFBOARD"
+
+    class ResultError(Exception):
+        """As MAVSDK's errors: the result's name in ``.result.name``."""
+
+        def __init__(self, name: str) -> None:
+            super().__init__(name)
+            self.result = SimpleNamespace(name=name)
+
+    async def scenario() -> int:
+        v = MavsdkVehicle("probe", "udpin://127.0.0.1:0")
+        fake = ForgetfulOffboard(v)
+        v._offboard = fake  # type: ignore[assignment]
+        await v.start_offboard((0.0, 0.0, -5.0), 0.0, timeout_s=5.0)
+        return fake.starts
+
+    assert asyncio.run(scenario()) == 2  # the first attempt found no setpoint, the second (set again) started

@@ -72,7 +72,7 @@ _NO_POSITION: PositionVelocitySample = (-math.inf, math.nan, math.nan, math.nan,
 #: wall seconds the geofence may take to upload and verify (repeated transfers under heavy loss)
 GEOFENCE_BUDGET_S = 60.0
 
-_RETRYABLE = {"TIMEOUT", "BUSY", "COMMAND_DENIED", "CONNECTION_ERROR", "NO_SYSTEM", "UNKNOWN", "FAILED"}
+_RETRYABLE = {"TIMEOUT", "BUSY", "COMMAND_DENIED", "CONNECTION_ERROR", "NO_SYSTEM", "UNKNOWN", "FAILED", "NO_SETPOINT_SET"}
 
 
 def _resolve(fut: asyncio.Future[None]) -> None:
@@ -582,12 +582,19 @@ class MavsdkVehicle:
     async def start_offboard(self, position_ned_m: Iterable[float], yaw_rad: float = 0.0, timeout_s: float = 10.0) -> None:
         """Stream a position setpoint first (PX4 needs the stream before the switch), then start offboard
         and wait until telemetry reports OFFBOARD."""
-        assert self._offboard is not None
+        offboard = self._offboard
+        assert offboard is not None
         p = [float(x) for x in position_ned_m]
         self.send_position(p, yaw_rad)
         await asyncio.sleep(0.3)
-        self.send_position(p, yaw_rad)
-        await self._run("offboard start", self._offboard.start, done=lambda: self.flight_mode == "OFFBOARD")
+
+        def start() -> Any:
+            # MAVSDK forgets the setpoint when a heartbeat shows the vehicle out of OFFBOARD more than 3 s after its
+            # last start (start() then fails with NO_SETPOINT_SET): set it again right before every attempt
+            self.send_position(p, yaw_rad)
+            return offboard.start()
+
+        await self._run("offboard start", start, done=lambda: self.flight_mode == "OFFBOARD")
         await self.wait_until("flight mode OFFBOARD", lambda: self.flight_mode == "OFFBOARD", timeout_s)
 
     async def stop_offboard(self) -> None:
