@@ -178,7 +178,7 @@ def test_goto_speed_orbit_and_return_phases(vehicle: Any) -> None:
             await arm_and_takeoff(c, 2.5)
             lat, lon = latlon(20.0, 0.0)
             await c.action.goto_location(lat, lon, DEFAULT_HOME.altitude_amsl_m + 5.0, 0.0)
-            assert await c.flight_mode_name() == "HOLD"
+            await until(lambda: _mode_is(c, "HOLD"), 10.0, "HOLD")
 
             async def at(target: tuple[float, float, float]) -> bool:
                 return distance(await c.position_ned(), target) < 0.4
@@ -192,7 +192,7 @@ def test_goto_speed_orbit_and_return_phases(vehicle: Any) -> None:
             assert _speed_xy(fast[-1][1]) == pytest.approx(2.0, abs=0.25)
             lat, lon = latlon(0.0, 0.0)
             await c.action.do_orbit(6.0, 3.0, OrbitYawBehavior.HOLD_FRONT_TO_CIRCLE_CENTER, lat, lon, DEFAULT_HOME.altitude_amsl_m + 5.0)
-            assert await c.flight_mode_name() == "POSCTL"  # PX4 reports Orbit as POSCTL
+            await until(lambda: _mode_is(c, "POSCTL"), 10.0, "POSCTL")  # PX4 reports Orbit as POSCTL
 
             async def on_circle() -> bool:
                 p = await c.position_ned()
@@ -315,7 +315,7 @@ def test_manual_control_position_and_altitude_mode(vehicle: Any) -> None:
         try:
             await asyncio.sleep(0.3)
             await mc.start_position_control()
-            assert await c.flight_mode_name() == "POSCTL"
+            await until(lambda: _mode_is(c, "POSCTL"), 10.0, "POSCTL")  # the telemetry's mode follows the ack
             await c.action.arm()
             sticks["z"] = 0.9  # climb
             await until(lambda: _height_above(c, 3.0), 30.0, "climb on the throttle")
@@ -333,7 +333,7 @@ def test_manual_control_position_and_altitude_mode(vehicle: Any) -> None:
             await sim_sleep(c, 2.0)
             assert distance(await c.position_ned(), here) < 0.3  # centred sticks hold the position
             await mc.start_altitude_control()
-            assert await c.flight_mode_name() == "ALTCTL"
+            await until(lambda: _mode_is(c, "ALTCTL"), 10.0, "ALTCTL")
             sticks["y"] = 0.5  # tilt right: accelerate east
             await sim_sleep(c, 2.0)
             assert (await c.velocity_ned())[1] > 1.0
