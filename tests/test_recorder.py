@@ -539,6 +539,19 @@ def test_salvage_of_any_truncation_is_a_time_prefix(
         assert not s.intact
 
 
+def test_a_damaged_result_record_leaves_the_rest_of_the_log_readable(small_log: Path, tmp_path: Path) -> None:
+    data = small_log.read_bytes()
+    text = b'{"ok": true}'  # the result's JSON, stored as text in its metadata record
+    assert data.count(text) >= 1
+    bad = tmp_path / "r.mcap"
+    bad.write_bytes(data.replace(text, b'{"ok"\x00 true}'))
+    log = FlightLog(bad)
+    assert log.result is None and log.undecodable == {"metadata:result": 1}
+    assert len(log.messages("/uav0/state")) == 300
+    summary = summarize_log(bad)
+    assert summary["result"] is None and summary["off_schedule"] is None
+
+
 @settings(
     max_examples=60,
     deadline=None,

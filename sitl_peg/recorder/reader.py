@@ -215,6 +215,14 @@ class _Decoders:
             ) from None
 
 
+def json_or_none(text: str) -> Any:
+    """``text`` parsed as JSON, or None when it is not JSON (a damaged record)."""
+    try:
+        return json.loads(text)
+    except (ValueError, TypeError):
+        return None
+
+
 class FlightLog:
     """A decoded flight log. ``messages(topic)`` gives ``[(t_s, message)]`` in time order, with ``t_s`` the sim
     time (log time minus the run's ``wall_epoch_ns``)."""
@@ -247,10 +255,16 @@ class FlightLog:
 
     @property
     def result(self) -> dict[str, Any] | None:
+        """The run's result (metadata ``result``); None when the log has none, or when its JSON is damaged (then
+        :attr:`undecodable` counts it under ``"metadata:result"``)."""
         meta = self.scan.metadata.get("result")
-        return (
-            json.loads(meta["result_json"]) if meta and "result_json" in meta else None
-        )
+        if not meta or "result_json" not in meta:
+            return None
+        value = json_or_none(meta["result_json"])
+        if not isinstance(value, dict):
+            self.undecodable["metadata:result"] = 1
+            return None
+        return value
 
     def topics(self) -> dict[str, int]:
         return {t: len(v) for t, v in sorted(self._by_topic.items())}

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from collections import Counter
 from pathlib import Path
@@ -10,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from sitl_peg.recorder.reader import FlightLog, LogReadError
+from sitl_peg.recorder.reader import FlightLog, LogReadError, json_or_none
 
 
 def _scoring_rules(log: FlightLog) -> Any:
@@ -22,7 +21,13 @@ def _scoring_rules(log: FlightLog) -> Any:
             f"{log.path}: run_info has no scoring_rules (recorded by RunRecorder.write_run_info(scoring_rules=...)),"
             " so the score events cannot be folded"
         )
-    return ScoringRules(**json.loads(raw))
+    rules = json_or_none(raw)
+    if not isinstance(rules, dict):
+        raise LogReadError(f"{log.path}: run_info scoring_rules is damaged (not a JSON object), so the score events cannot be folded")
+    try:
+        return ScoringRules(**rules)
+    except (TypeError, ValueError) as exc:
+        raise LogReadError(f"{log.path}: run_info scoring_rules cannot be read: {exc}") from None
 
 
 def score_events(log: FlightLog) -> list[dict[str, Any]]:
@@ -74,7 +79,7 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
         "mission": info.get("mission_name"),
         "seed": int(info["seed"]) if "seed" in info else None,
         "speed_factor": float(info["speed_factor"]) if "speed_factor" in info else None,
-        "software_versions": json.loads(info.get("software_versions", "{}")),
+        "software_versions": json_or_none(info.get("software_versions", "{}")),
         "sim_time_s": span,
         "fleet": info.get("fleet"),
         "clock": info.get("clock"),
@@ -90,7 +95,7 @@ def summarize_log(path: str | Path) -> dict[str, Any]:
         out["scoreboard_source"] = "score events"
     except LogReadError:
         states = log.messages("/game/state")
-        out["scoreboard"] = json.loads(states[-1][1].snapshot_json) if states else None
+        out["scoreboard"] = json_or_none(states[-1][1].snapshot_json) if states else None
         out["scoreboard_source"] = "last /game/state" if states else None
 
     min_dist: dict[str, tuple[float, float]] = {}
