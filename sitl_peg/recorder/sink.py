@@ -7,8 +7,9 @@ breaches and text lines. The result goes in when the run finishes; :meth:`McapSi
 
 Events are queued as they come and written, in the order they came, when the emitter goes idle (it waits for
 the guidance workers or the vehicles: serialising ~400 messages per sim second then costs the run no time), when
-``max_pending`` are queued, and before the file closes (also at interpreter exit). A crash therefore loses no
-more than the recorder's open chunk could.
+``max_pending`` are queued, and before the file closes (also at interpreter exit). A SIGKILL loses the queued
+events besides the recorder's open chunk: at most ``max_pending``, in a run the events since the last wait (a
+tick in SITL lockstep and on the wall clock, a control period on the direct fleet).
 """
 
 from __future__ import annotations
