@@ -764,7 +764,8 @@ class LevelKGuidance:
                     out = count(self._opp_pursuer(j, M).plan(p_x0, hover_input(), e_model, deadline_s=deadline))
                     if not out.ok:
                         break
-                    self._memory.store(key, t_s, out.solution.inputs)
+                    if len(solve) < M:  # carrying: this model may stand in for the next decisions' solves
+                        self._memory.store(key, t_s, out.solution.inputs)
                     outs.append(out.solution)
                 if len(outs) != M:
                     break
